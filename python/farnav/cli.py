@@ -1,0 +1,163 @@
+"""The ``farnav`` command line: parse, call the library, print. No logic lives here."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from .errors import FarnavError
+
+
+def _split_sequences(paths: Sequence[str]) -> list[tuple[Path, Path | None]]:
+    """Pair each sequence directory with the results CSV that follows it, if one does."""
+    pairs: list[tuple[Path, Path | None]] = []
+    for p in map(Path, paths):
+        if p.suffix.lower() == ".csv" and not p.is_dir():
+            if not pairs or pairs[-1][1] is not None:
+                raise FarnavError(f"{p}: a results file must follow its sequence directory")
+            pairs[-1] = (pairs[-1][0], p)
+        else:
+            pairs.append((p, None))
+    return pairs
+
+
+def _cmd_track(a: argparse.Namespace) -> int:
+    from .track import track_sequence
+
+    summary = track_sequence(a.sequence, results_path=a.output, config_path=a.config,
+                             clusters_path=a.clusters, mode=a.mode, progress=not a.quiet)
+    print(summary.format())
+    return 0
+
+
+def _cmd_simulate(a: argparse.Namespace) -> int:
+    from . import simulate
+
+    if a.preset:
+        if a.out is not None:
+            raise FarnavError("give either --preset NAME OUT or SCENARIO.toml OUT, not both")
+        scenario = simulate.preset_scenario(a.preset)
+        out = a.scenario
+    else:
+        if a.out is None:
+            raise FarnavError("usage: farnav simulate SCENARIO.toml OUT/ or --preset NAME OUT/")
+        scenario = simulate.load_scenario(a.scenario)
+        out = a.out
+    if a.seed is not None or a.frames is not None:
+        scenario = simulate.override(scenario, seed=a.seed, n_frames=a.frames)
+    written = simulate.simulate(scenario, out, progress=not a.quiet)
+    for path in written:
+        print(path)
+    return 0
+
+
+def _cmd_presets(a: argparse.Namespace) -> int:
+    from . import simulate
+
+    for name, text in simulate.describe_presets().items():
+        print(f"{name:24s} {text}")
+    return 0
+
+
+def _cmd_evaluate(a: argparse.Namespace) -> int:
+    from .evaluate import evaluate_sequences
+
+    evaluation = evaluate_sequences(_split_sequences(a.paths), write_json=not a.no_json)
+    print(evaluation.format_table())
+    return 0
+
+
+def _cmd_report(a: argparse.Namespace) -> int:
+    from .report import write_report
+
+    pairs = _split_sequences(a.paths)
+    if len(pairs) != 1:
+        raise FarnavError("farnav report takes one SEQUENCE [RESULTS.csv]")
+    seq, results = pairs[0]
+    out = write_report(seq, results_path=results, out_path=a.output, progress=not a.quiet)
+    print(out)
+    return 0
+
+
+def _cmd_demo(a: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    run_demo(out_dir=a.out, progress=not a.quiet)
+    return 0
+
+
+def _cmd_bench(a: argparse.Namespace) -> int:
+    from .bench import main as bench_main
+
+    return bench_main(a.args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``farnav`` command."""
+    p = argparse.ArgumentParser(prog="farnav", description=(
+        "Far-range optical navigation: find an uncooperative target among stars and hot pixels "
+        "and deliver its line of sight in J2000 and the camera attitude."))
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("track", help="run the pipeline over a sequence directory")
+    t.add_argument("sequence", type=Path, help="sequence directory (camera.toml, telemetry.csv)")
+    t.add_argument("-o", "--output", type=Path, default=None,
+                   help="results CSV (default SEQUENCE/results.csv)")
+    t.add_argument("--config", type=Path, default=None, help="pipeline TOML")
+    t.add_argument("--clusters", type=Path, default=None,
+                   help="also write a per-cluster CSV (what the pipeline saw)")
+    t.add_argument("--mode", choices=("paper", "robust"), default=None,
+                   help="override the config's mode")
+    t.set_defaults(func=_cmd_track)
+
+    s = sub.add_parser("simulate", help="render a scenario into a sequence directory")
+    s.add_argument("scenario", help="scenario TOML, or OUT when --preset is given")
+    s.add_argument("out", nargs="?", type=Path, default=None, help="output directory")
+    s.add_argument("--preset", default=None, help="a named preset (see farnav presets)")
+    s.add_argument("--seed", type=int, default=None, help="override the scenario seed")
+    s.add_argument("--frames", type=int, default=None, help="override the number of frames")
+    s.set_defaults(func=_cmd_simulate)
+
+    pr = sub.add_parser("presets", help="list the simulator presets")
+    pr.set_defaults(func=_cmd_presets)
+
+    e = sub.add_parser("evaluate", help="score results against truth (the paper's Tab. 2)")
+    e.add_argument("paths", nargs="+",
+                   help="SEQUENCE [RESULTS.csv] [SEQUENCE [RESULTS.csv] ...]")
+    e.add_argument("--no-json", action="store_true", help="do not write metrics.json")
+    e.set_defaults(func=_cmd_evaluate)
+
+    r = sub.add_parser("report", help="write a self-contained HTML report with the paper's figures")
+    r.add_argument("paths", nargs="+", help="SEQUENCE [RESULTS.csv]")
+    r.add_argument("-o", "--output", type=Path, default=None,
+                   help="HTML file (default SEQUENCE/report.html)")
+    r.set_defaults(func=_cmd_report)
+
+    d = sub.add_parser("demo", help="simulate, track, evaluate and report an ARGON-like sequence")
+    d.add_argument("--out", type=Path, default=None, help="work directory (default ./farnav-demo)")
+    d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="performance harness against peers, in one run")
+    b.add_argument("args", nargs=argparse.REMAINDER, help="arguments of farnav.bench")
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``farnav`` command; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except FarnavError as exc:
+        print(f"farnav: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("farnav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
