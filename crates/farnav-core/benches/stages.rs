@@ -1,0 +1,2 @@
+//! Criterion micro-benchmarks per stage (owner: performance).
+fn main() {}

@@ -1,0 +1,7 @@
+//! Python bindings of farnav-core, module `farnav._core` (owner: bindings).
+use pyo3::prelude::*;
+
+#[pymodule]
+fn _core(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+    Ok(())
+}
