@@ -88,6 +88,16 @@ def _cmd_demo(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_campaign(a: argparse.Namespace) -> int:
+    from .campaign import DEFAULT_PRESETS, run_campaign
+
+    presets = a.presets or list(DEFAULT_PRESETS)
+    result = run_campaign(a.out, presets=presets, n_frames=a.frames, workers=a.workers,
+                          progress=not a.quiet)
+    print(result.format_table())
+    return 0
+
+
 def _cmd_bench(a: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
@@ -139,6 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="simulate, track, evaluate and report an ARGON-like sequence")
     d.add_argument("--out", type=Path, default=None, help="work directory (default ./farnav-demo)")
     d.set_defaults(func=_cmd_demo)
+
+    c = sub.add_parser("campaign", help="simulate presets, track in paper and robust mode, compare")
+    c.add_argument("out", type=Path, help="output directory")
+    c.add_argument("--presets", nargs="*", default=None, help="presets (default: all but the demo)")
+    c.add_argument("--frames", type=int, default=None, help="override frames per preset")
+    c.add_argument("--workers", type=int, default=2, help="dask worker processes")
+    c.set_defaults(func=_cmd_campaign)
 
     b = sub.add_parser("bench", help="performance harness against peers, in one run")
     b.add_argument("args", nargs=argparse.REMAINDER, help="arguments of farnav.bench")
