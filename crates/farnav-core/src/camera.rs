@@ -2,6 +2,13 @@
 //! tangential distortion, and its iterative inverse.
 //!
 //! OWNER: stages. Skeleton signatures are the contract other modules use; keep them.
+//!
+//! Forward model (spec "Camera model"), for a camera-frame direction `(X, Y, Z)` with `Z > 0`:
+//! ideal offsets `xu = fx X / Z`, `yu = fy Y / Z` from the principal point, `r2 = xu^2 + yu^2`,
+//! `k = 1 + k1 r2 + k2 r2^2 + k3 r2^3`,
+//! `xd = xu k + 2 p1 xu yu + p2 (r2 + 2 xu^2)`, `yd = yu k + p1 (r2 + 2 yu^2) + 2 p2 xu yu`,
+//! pixel `(cx + xd, cy + yd)`. The inverse solves `d(xu, yu) = (xd, yd)` by Newton's method on
+//! the 2x2 Jacobian with a bounded number of iterations.
 
 use crate::{Vec2, Vec3};
 
@@ -19,6 +26,15 @@ impl core::fmt::Display for Error {
         }
     }
 }
+
+/// Most Newton iterations of the inverse distortion; a handful suffice for any realistic lens.
+pub const UNPROJECT_MAX_ITERATIONS: usize = 30;
+/// Newton stops once the step is below this, pixels.
+const UNPROJECT_STEP_TOL_PX: f64 = 1e-10;
+/// Round-trip accuracy the model must reach over the image to be accepted by [`CameraModel::new`], pixels.
+pub const ROUND_TRIP_TOL_PX: f64 = 1e-3;
+/// Samples per image edge used to validate the inverse and bound the field of view.
+const EDGE_SAMPLES: usize = 16;
 
 /// Intrinsics of the spec's camera model (all distortion coefficients in pixel units).
 #[derive(Debug, Clone, PartialEq)]
@@ -43,8 +59,21 @@ pub struct CameraModel {
     pub saturation: f64,
 }
 
+fn check(name: &'static str, value: f64, ok: bool) -> Result<(), Error> {
+    if value.is_finite() && ok {
+        Ok(())
+    } else {
+        Err(Error::InvalidParameter { name, value })
+    }
+}
+
 impl CameraModel {
     /// Build from the spec's camera.toml quantities, validating every field.
+    ///
+    /// Besides ranges (positive sizes, finite values, `saturation > 0`), the distortion must be
+    /// invertible over the image: the iterative inverse must round-trip every sampled point of
+    /// the image border and interior to [`ROUND_TRIP_TOL_PX`]; otherwise the offending
+    /// coefficient family (`radial` or `tangential`) is reported.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         width: u32,
@@ -56,32 +85,460 @@ impl CameraModel {
         tangential: [f64; 2],
         saturation: f64,
     ) -> Result<Self, Error> {
-        todo!()
+        check("width", width as f64, width > 0)?;
+        check("height", height as f64, height > 0)?;
+        check("principal_point[0]", principal_point[0], true)?;
+        check("principal_point[1]", principal_point[1], true)?;
+        check("focal_length_mm", focal_length_mm, focal_length_mm > 0.0)?;
+        check("pixel_size_um[0]", pixel_size_um[0], pixel_size_um[0] > 0.0)?;
+        check("pixel_size_um[1]", pixel_size_um[1], pixel_size_um[1] > 0.0)?;
+        check("radial[0]", radial[0], true)?;
+        check("radial[1]", radial[1], true)?;
+        check("radial[2]", radial[2], true)?;
+        check("tangential[0]", tangential[0], true)?;
+        check("tangential[1]", tangential[1], true)?;
+        check("saturation", saturation, saturation > 0.0)?;
+        let fx = focal_length_mm / (pixel_size_um[0] * 1e-3);
+        let fy = focal_length_mm / (pixel_size_um[1] * 1e-3);
+        check("focal_length_mm / pixel_size_um[0]", fx, fx > 0.0)?;
+        check("focal_length_mm / pixel_size_um[1]", fy, fy > 0.0)?;
+        let cam = Self {
+            width,
+            height,
+            cx: principal_point[0],
+            cy: principal_point[1],
+            fx,
+            fy,
+            radial,
+            tangential,
+            saturation,
+        };
+        if !(cam.max_round_trip_error_px() < ROUND_TRIP_TOL_PX) {
+            // Blame the family that is non-zero, radial first as it dominates real lenses; the
+            // value reported is that family's first coefficient.
+            let (name, value) = if tangential != [0.0, 0.0] && radial == [0.0, 0.0, 0.0] {
+                ("tangential", tangential[0])
+            } else {
+                ("radial", radial[0])
+            };
+            return Err(Error::InvalidParameter { name, value });
+        }
+        Ok(cam)
     }
 
     /// The VBS far range camera of the paper's Tab. 1, 12-bit (saturation 4095).
     pub fn vbs() -> Self {
-        todo!()
+        let fx = 20.187 / 8.6e-3;
+        let fy = 20.187 / 8.3e-3;
+        Self {
+            width: 752,
+            height: 580,
+            cx: 396.0,
+            cy: 289.0,
+            fx,
+            fy,
+            radial: [2.6e-8, 0.0, 0.0],
+            tangential: [0.0, 0.0],
+            saturation: 4095.0,
+        }
+    }
+
+    /// Distorted offsets from the principal point of ideal offsets `(xu, yu)`, pixels.
+    #[inline]
+    pub fn distort(&self, xu: f64, yu: f64) -> (f64, f64) {
+        let [k1, k2, k3] = self.radial;
+        let [p1, p2] = self.tangential;
+        let r2 = xu * xu + yu * yu;
+        let k = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        let xd = xu * k + 2.0 * p1 * xu * yu + p2 * (r2 + 2.0 * xu * xu);
+        let yd = yu * k + p1 * (r2 + 2.0 * yu * yu) + 2.0 * p2 * xu * yu;
+        (xd, yd)
+    }
+
+    /// Distorted offsets and the Jacobian `[[dxd/dxu, dxd/dyu], [dyd/dxu, dyd/dyu]]`.
+    #[inline]
+    fn distort_with_jacobian(&self, xu: f64, yu: f64) -> ((f64, f64), [[f64; 2]; 2]) {
+        let [k1, k2, k3] = self.radial;
+        let [p1, p2] = self.tangential;
+        let r2 = xu * xu + yu * yu;
+        let k = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        let dk = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3); // dk / d(r2)
+        let xd = xu * k + 2.0 * p1 * xu * yu + p2 * (r2 + 2.0 * xu * xu);
+        let yd = yu * k + p1 * (r2 + 2.0 * yu * yu) + 2.0 * p2 * xu * yu;
+        let cross = 2.0 * dk * xu * yu + 2.0 * p1 * xu + 2.0 * p2 * yu;
+        let j = [
+            [k + 2.0 * dk * xu * xu + 2.0 * p1 * yu + 6.0 * p2 * xu, cross],
+            [cross, k + 2.0 * dk * yu * yu + 6.0 * p1 * yu + 2.0 * p2 * xu],
+        ];
+        ((xd, yd), j)
     }
 
     /// Distorted pixel of a camera-frame direction; `None` when `dir_cam.z <= 0`.
     pub fn project(&self, dir_cam: &Vec3) -> Option<Vec2> {
-        todo!()
+        let z = dir_cam.z;
+        if !(z > 0.0) {
+            return None;
+        }
+        let xu = self.fx * dir_cam.x / z;
+        let yu = self.fy * dir_cam.y / z;
+        let (xd, yd) = self.distort(xu, yu);
+        let p = Vec2::new(self.cx + xd, self.cy + yd);
+        if p.x.is_finite() && p.y.is_finite() {
+            Some(p)
+        } else {
+            None
+        }
+    }
+
+    /// Ideal (undistorted) offsets from the principal point of a distorted pixel, and whether
+    /// Newton converged. Bounded by [`UNPROJECT_MAX_ITERATIONS`].
+    fn undistort(&self, pixel: &Vec2) -> ((f64, f64), bool) {
+        let xd = pixel.x - self.cx;
+        let yd = pixel.y - self.cy;
+        let (mut xu, mut yu) = (xd, yd);
+        if !(xd.is_finite() && yd.is_finite()) {
+            return ((f64::NAN, f64::NAN), false);
+        }
+        for _ in 0..UNPROJECT_MAX_ITERATIONS {
+            let ((ex, ey), j) = self.distort_with_jacobian(xu, yu);
+            let (rx, ry) = (ex - xd, ey - yd);
+            let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
+            let (sx, sy) = if det.abs() > 1e-12 && det.is_finite() {
+                ((j[1][1] * rx - j[0][1] * ry) / det, (j[0][0] * ry - j[1][0] * rx) / det)
+            } else {
+                // Singular Jacobian: fall back to a fixed-point step.
+                (rx, ry)
+            };
+            xu -= sx;
+            yu -= sy;
+            if !(xu.is_finite() && yu.is_finite()) {
+                return ((xu, yu), false);
+            }
+            if sx.abs() < UNPROJECT_STEP_TOL_PX && sy.abs() < UNPROJECT_STEP_TOL_PX {
+                return ((xu, yu), true);
+            }
+        }
+        let (ex, ey) = self.distort(xu, yu);
+        let ok = (ex - xd).abs() < ROUND_TRIP_TOL_PX * 1e-3 && (ey - yd).abs() < ROUND_TRIP_TOL_PX * 1e-3;
+        ((xu, yu), ok)
     }
 
     /// Unit camera-frame direction of a distorted pixel (iterative inverse, bounded iterations,
-    /// round trip < 1e-3 px over the image).
+    /// round trip < 1e-3 px over the image). A non-finite pixel gives a non-finite vector; use
+    /// [`CameraModel::unproject_checked`] to detect that.
     pub fn unproject(&self, pixel: &Vec2) -> Vec3 {
-        todo!()
+        let ((xu, yu), _) = self.undistort(pixel);
+        let v = Vec3::new(xu / self.fx, yu / self.fy, 1.0);
+        v / v.norm()
+    }
+
+    /// Like [`CameraModel::unproject`], but `None` if the pixel is not finite or the inverse did
+    /// not converge.
+    pub fn unproject_checked(&self, pixel: &Vec2) -> Option<Vec3> {
+        let ((xu, yu), ok) = self.undistort(pixel);
+        if !ok {
+            return None;
+        }
+        let v = Vec3::new(xu / self.fx, yu / self.fy, 1.0);
+        let n = v.norm();
+        if n.is_finite() {
+            Some(v / n)
+        } else {
+            None
+        }
     }
 
     /// True if `pixel` lies on the image at least `margin_px` inside its outer pixel edges.
+    /// The outer edges are at -0.5 and `width - 0.5` (pixel centres at integers).
     pub fn in_image(&self, pixel: &Vec2, margin_px: f64) -> bool {
-        todo!()
+        let lo = -0.5 + margin_px;
+        pixel.x >= lo
+            && pixel.y >= lo
+            && pixel.x <= self.width as f64 - 0.5 - margin_px
+            && pixel.y <= self.height as f64 - 0.5 - margin_px
+    }
+
+    /// Points on the outer image border (edges at -0.5 and size - 0.5), `EDGE_SAMPLES` per edge
+    /// including the corners, passed to `f`.
+    fn for_each_border_point(&self, mut f: impl FnMut(Vec2)) {
+        let x0 = -0.5;
+        let y0 = -0.5;
+        let x1 = self.width as f64 - 0.5;
+        let y1 = self.height as f64 - 0.5;
+        for i in 0..=EDGE_SAMPLES {
+            let t = i as f64 / EDGE_SAMPLES as f64;
+            let x = x0 + t * (x1 - x0);
+            let y = y0 + t * (y1 - y0);
+            f(Vec2::new(x, y0));
+            f(Vec2::new(x, y1));
+            f(Vec2::new(x0, y));
+            f(Vec2::new(x1, y));
+        }
+    }
+
+    /// Largest round-trip error `|project(unproject(p)) - p|` over the border and a coarse
+    /// interior grid, pixels (infinite if any point fails).
+    pub fn max_round_trip_error_px(&self) -> f64 {
+        let mut worst: f64 = 0.0;
+        let mut visit = |p: Vec2| {
+            let e = match self.unproject_checked(&p).and_then(|d| self.project(&d)) {
+                Some(q) => (q - p).norm(),
+                None => f64::INFINITY,
+            };
+            worst = if e.is_nan() { f64::INFINITY } else { worst.max(e) };
+        };
+        self.for_each_border_point(&mut visit);
+        let (w, h) = (self.width as f64, self.height as f64);
+        for i in 0..=EDGE_SAMPLES {
+            for j in 0..=EDGE_SAMPLES {
+                let x = -0.5 + w * i as f64 / EDGE_SAMPLES as f64;
+                let y = -0.5 + h * j as f64 / EDGE_SAMPLES as f64;
+                visit(Vec2::new(x, y));
+            }
+        }
+        worst
     }
 
     /// Half-angle of a cone around the boresight that contains the whole image, radians.
+    ///
+    /// The largest boresight angle over samples of the outer image border (corners included),
+    /// plus one pixel's angle so that the border between samples is covered too.
     pub fn half_diagonal_fov_rad(&self) -> f64 {
-        todo!()
+        let mut worst: f64 = 0.0;
+        self.for_each_border_point(|p| {
+            let d = self.unproject(&p);
+            let a = d.z.clamp(-1.0, 1.0).acos();
+            if a.is_finite() {
+                worst = worst.max(a);
+            }
+        });
+        worst + (1.0 / self.fx.min(self.fy)).atan()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vbs_new() -> CameraModel {
+        CameraModel::new(752, 580, [396.0, 289.0], 20.187, [8.6, 8.3], [2.6e-8, 0.0, 0.0], [0.0, 0.0], 4095.0)
+            .unwrap()
+    }
+
+    fn angle(a: &Vec3, b: &Vec3) -> f64 {
+        a.cross(b).norm().atan2(a.dot(b))
+    }
+
+    #[test]
+    fn test_vbs_matches_new_with_table_1_values() {
+        assert_eq!(CameraModel::vbs(), vbs_new());
+        let c = CameraModel::vbs();
+        assert!((c.fx - 2347.325_581_395).abs() < 1e-6);
+        assert!((c.fy - 2432.168_674_699).abs() < 1e-6);
+    }
+
+    #[test]
+    fn test_vbs_field_of_view_is_18_2_by_13_6_deg() {
+        let c = CameraModel::vbs();
+        let (w, h) = (c.width as f64, c.height as f64);
+        let fov_x = angle(&c.unproject(&Vec2::new(-0.5, c.cy)), &c.unproject(&Vec2::new(w - 0.5, c.cy)));
+        let fov_y = angle(&c.unproject(&Vec2::new(c.cx, -0.5)), &c.unproject(&Vec2::new(c.cx, h - 0.5)));
+        // The paper's 18.2 x 13.6 deg is the pinhole field (sensor size over focal length); the
+        // pincushion distortion (k1 > 0) pulls the edges in by a few hundredths of a degree.
+        let pin_x = 2.0 * (752.0 * 8.6e-3 / 2.0 / 20.187_f64).atan();
+        let pin_y = 2.0 * (580.0 * 8.3e-3 / 2.0 / 20.187_f64).atan();
+        assert!((pin_x.to_degrees() - 18.2).abs() < 0.05 && (pin_y.to_degrees() - 13.6).abs() < 0.05);
+        assert!((fov_x.to_degrees() - 18.2).abs() < 0.1, "fov_x {}", fov_x.to_degrees());
+        assert!((fov_y.to_degrees() - 13.6).abs() < 0.1, "fov_y {}", fov_y.to_degrees());
+        assert!(fov_x < pin_x && fov_y < pin_y);
+        // About 0.024 deg a pixel at the centre.
+        let p = angle(&c.unproject(&Vec2::new(c.cx, c.cy)), &c.unproject(&Vec2::new(c.cx + 1.0, c.cy)));
+        assert!((p.to_degrees() - 0.0244).abs() < 0.0005);
+    }
+
+    #[test]
+    fn test_vbs_corner_radial_distortion_is_about_3_px() {
+        let c = CameraModel::vbs();
+        // Closed form of the spec: ideal corner offset r, distorted r (1 + k1 r^2).
+        let corner = Vec2::new(-0.5, -0.5);
+        let d = c.unproject(&corner);
+        let ideal = Vec2::new(c.cx + c.fx * d.x / d.z, c.cy + c.fy * d.y / d.z);
+        let shift = (ideal - corner).norm();
+        assert!(shift > 2.5 && shift < 3.5, "corner distortion {shift} px");
+        // Distorted radius of the ideal one is r (1 + k1 r^2).
+        let r_ideal = (ideal - Vec2::new(c.cx, c.cy)).norm();
+        let r_dist = (corner - Vec2::new(c.cx, c.cy)).norm();
+        assert!((r_ideal * (1.0 + 2.6e-8 * r_ideal * r_ideal) - r_dist).abs() < 1e-6);
+    }
+
+    #[test]
+    fn test_project_matches_spec_formula() {
+        let c = CameraModel { tangential: [3e-6, -2e-6], ..CameraModel::vbs() };
+        let dir = Vec3::new(0.05, -0.03, 1.0).normalize();
+        let p = c.project(&dir).unwrap();
+        let xu = c.fx * dir.x / dir.z;
+        let yu = c.fy * dir.y / dir.z;
+        let r2 = xu * xu + yu * yu;
+        let k = 1.0 + 2.6e-8 * r2;
+        let xd = xu * k + 2.0 * 3e-6 * xu * yu + -2e-6 * (r2 + 2.0 * xu * xu);
+        let yd = yu * k + 3e-6 * (r2 + 2.0 * yu * yu) + 2.0 * -2e-6 * xu * yu;
+        assert!((p.x - (396.0 + xd)).abs() < 1e-9);
+        assert!((p.y - (289.0 + yd)).abs() < 1e-9);
+    }
+
+    fn assert_round_trip_on_grid(c: &CameraModel) {
+        let mut worst: f64 = 0.0;
+        let n = 40;
+        for i in 0..=n {
+            for j in 0..=n {
+                let p = Vec2::new(
+                    -0.5 + c.width as f64 * i as f64 / n as f64,
+                    -0.5 + c.height as f64 * j as f64 / n as f64,
+                );
+                let d = c.unproject(&p);
+                assert!((d.norm() - 1.0).abs() < 1e-12);
+                let q = c.project(&d).unwrap();
+                worst = worst.max((q - p).norm());
+            }
+        }
+        assert!(worst < 1e-6, "worst round trip {worst} px");
+    }
+
+    #[test]
+    fn test_unproject_round_trips_over_whole_image_including_corners() {
+        assert_round_trip_on_grid(&CameraModel::vbs());
+    }
+
+    #[test]
+    fn test_unproject_round_trips_with_tangential_and_higher_radial_terms() {
+        let c = CameraModel::new(
+            752,
+            580,
+            [380.0, 300.0],
+            20.187,
+            [8.6, 8.3],
+            [-4e-8, 1e-14, -2e-20],
+            [5e-6, -4e-6],
+            4095.0,
+        )
+        .unwrap();
+        // The terms are not negligible: several pixels at the corners.
+        let d = c.unproject(&Vec2::new(-0.5, -0.5));
+        let ideal = Vec2::new(c.cx + c.fx * d.x / d.z, c.cy + c.fy * d.y / d.z);
+        assert!((ideal - Vec2::new(-0.5, -0.5)).norm() > 3.0);
+        assert_round_trip_on_grid(&c);
+    }
+
+    #[test]
+    fn test_project_rejects_directions_behind_the_camera() {
+        let c = CameraModel::vbs();
+        assert!(c.project(&Vec3::new(0.1, 0.0, 0.0)).is_none());
+        assert!(c.project(&Vec3::new(0.1, 0.0, -1.0)).is_none());
+        assert!(c.project(&Vec3::new(f64::NAN, 0.0, 1.0)).is_none());
+        assert!(c.project(&Vec3::new(0.0, 0.0, f64::NAN)).is_none());
+        assert_eq!(c.project(&Vec3::new(0.0, 0.0, 2.0)), Some(Vec2::new(396.0, 289.0)));
+    }
+
+    #[test]
+    fn test_unproject_checked_rejects_non_finite_pixels() {
+        let c = CameraModel::vbs();
+        assert!(c.unproject_checked(&Vec2::new(f64::NAN, 3.0)).is_none());
+        assert!(c.unproject_checked(&Vec2::new(f64::INFINITY, 3.0)).is_none());
+        assert!(c.unproject_checked(&Vec2::new(10.0, 3.0)).is_some());
+    }
+
+    #[test]
+    fn test_invalid_parameters_are_rejected_by_name() {
+        let ok = |w, h, pp: [f64; 2], f, ps: [f64; 2], rad: [f64; 3], tan: [f64; 2], sat| {
+            CameraModel::new(w, h, pp, f, ps, rad, tan, sat)
+        };
+        let base = ([396.0, 289.0], 20.187, [8.6, 8.3], [2.6e-8, 0.0, 0.0], [0.0, 0.0], 4095.0);
+        let name_of = |r: Result<CameraModel, Error>| match r {
+            Err(Error::InvalidParameter { name, .. }) => name,
+            Ok(_) => "ok",
+        };
+        assert_eq!(name_of(ok(0, 580, base.0, base.1, base.2, base.3, base.4, base.5)), "width");
+        assert_eq!(name_of(ok(752, 0, base.0, base.1, base.2, base.3, base.4, base.5)), "height");
+        assert_eq!(
+            name_of(ok(752, 580, [f64::NAN, 1.0], base.1, base.2, base.3, base.4, base.5)),
+            "principal_point[0]"
+        );
+        assert_eq!(name_of(ok(752, 580, base.0, 0.0, base.2, base.3, base.4, base.5)), "focal_length_mm");
+        assert_eq!(name_of(ok(752, 580, base.0, -1.0, base.2, base.3, base.4, base.5)), "focal_length_mm");
+        assert_eq!(
+            name_of(ok(752, 580, base.0, base.1, [0.0, 8.3], base.3, base.4, base.5)),
+            "pixel_size_um[0]"
+        );
+        assert_eq!(
+            name_of(ok(752, 580, base.0, base.1, [8.6, f64::INFINITY], base.3, base.4, base.5)),
+            "pixel_size_um[1]"
+        );
+        assert_eq!(
+            name_of(ok(752, 580, base.0, base.1, base.2, [f64::NAN, 0.0, 0.0], base.4, base.5)),
+            "radial[0]"
+        );
+        assert_eq!(
+            name_of(ok(752, 580, base.0, base.1, base.2, base.3, [0.0, f64::NAN], base.5)),
+            "tangential[1]"
+        );
+        assert_eq!(name_of(ok(752, 580, base.0, base.1, base.2, base.3, base.4, 0.0)), "saturation");
+        // Distortion so strong the image folds over: the inverse cannot reach the corners.
+        assert_eq!(
+            name_of(ok(752, 580, base.0, base.1, base.2, [-5e-6, 0.0, 0.0], base.4, base.5)),
+            "radial"
+        );
+        assert_eq!(name_of(ok(752, 580, base.0, base.1, base.2, base.3, base.4, base.5)), "ok");
+    }
+
+    #[test]
+    fn test_in_image_uses_outer_pixel_edges_and_margin() {
+        let c = CameraModel::vbs();
+        assert!(c.in_image(&Vec2::new(-0.5, -0.5), 0.0));
+        assert!(c.in_image(&Vec2::new(751.5, 579.5), 0.0));
+        assert!(!c.in_image(&Vec2::new(751.6, 100.0), 0.0));
+        assert!(!c.in_image(&Vec2::new(100.0, -0.6), 0.0));
+        assert!(!c.in_image(&Vec2::new(2.0, 100.0), 3.0));
+        assert!(c.in_image(&Vec2::new(2.5, 100.0), 3.0));
+        assert!(!c.in_image(&Vec2::new(f64::NAN, 100.0), 0.0));
+    }
+
+    #[test]
+    fn test_half_diagonal_fov_bounds_every_corner() {
+        for c in [
+            CameraModel::vbs(),
+            CameraModel { cx: 100.0, cy: 500.0, tangential: [4e-6, 3e-6], ..CameraModel::vbs() },
+        ] {
+            let half = c.half_diagonal_fov_rad();
+            let (w, h) = (c.width as f64, c.height as f64);
+            let mut worst: f64 = 0.0;
+            for p in [(-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5)] {
+                let a = angle(&c.unproject(&Vec2::new(p.0, p.1)), &Vec3::z());
+                worst = worst.max(a);
+                assert!(a <= half, "corner {p:?} at {a} beyond {half}");
+            }
+            // Not wastefully large: within about a pixel of the farthest corner.
+            assert!(half - worst < 2.0 / c.fx.min(c.fy));
+        }
+        // VBS: the farthest corner, its ideal radius solved independently by bisection of
+        // r (1 + k1 r^2) = r_d (radial-only distortion keeps the direction).
+        let c = CameraModel::vbs();
+        let mut expected: f64 = 0.0;
+        for (dx, dy) in [(396.5_f64, 289.5_f64), (355.5, 289.5), (396.5, 290.5), (355.5, 290.5)] {
+            let rd = dx.hypot(dy);
+            let (mut lo, mut hi) = (0.0, rd);
+            for _ in 0..200 {
+                let mid = 0.5 * (lo + hi);
+                if mid * (1.0 + 2.6e-8 * mid * mid) < rd {
+                    lo = mid
+                } else {
+                    hi = mid
+                }
+            }
+            let s = lo / rd;
+            expected = expected.max(((s * dx / c.fx).powi(2) + (s * dy / c.fy).powi(2)).sqrt().atan());
+        }
+        let d = c.half_diagonal_fov_rad();
+        let pixel = (1.0 / c.fx.min(c.fy)).atan();
+        assert!((d - (expected + pixel)).abs() < 1e-9, "{d} vs {expected}");
     }
 }
