@@ -17,8 +17,8 @@ from conftest_report_helpers import (ARCSEC, SMALL_CAMERA, add_unknown_columns, 
                                      make_sequence, read_csv, write_csv)
 
 from farnav.errors import InputError  # noqa: E402
-from farnav.evaluate import (COMBINED_JSON, METRICS_JSON, Evaluation, evaluate_sequences,  # noqa: E402
-                             load_run, rotation_angle_arcsec)
+from farnav.evaluate import (COMBINED_JSON, METRICS_JSON, Evaluation,  # noqa: E402
+                             evaluate_sequences, load_run, rotation_angle_arcsec)
 
 
 def _one(seq: Path, results: Path | None = None, **kw) -> dict:
@@ -129,7 +129,8 @@ def test_q_and_minus_q_give_the_same_metrics(tmp_path):
                         offsets_px=np.full((12, 2), 0.3))
     before = _one(seq, write_json=False)
     header, rows = read_csv(seq / "results.csv")
-    qcols = [i for i, h in enumerate(header) if h.startswith(("q_cam_from_j2000", "q_cam_from_body"))]
+    qcols = [i for i, h in enumerate(header)
+             if h.startswith(("q_cam_from_j2000", "q_cam_from_body"))]
     for r in rows:
         for i in qcols:
             r[i] = repr(-float(r[i]))

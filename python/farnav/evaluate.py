@@ -16,6 +16,18 @@ results CSV, matches rows by ``frame`` and computes, vectorised over frames:
   inverse(q_body_from_j2000_telemetry)`` and the true ``q_cam_from_body`` of truth.csv, arcsec.
 
 Extra columns are ignored unless listed in docs/design.md, and those are optional.
+
+Metric keys (percentages ``*_pct``, angles ``*_arcsec``; NaN, or null in JSON, when undefined):
+``n_frames, n_visible, n_absent, n_reported, n_hits, n_false_targets, n_false_in_absent,
+n_wrong_object, hit_rate_pct, false_target_of_reported_pct, false_target_of_absent_pct``
+(reported frames among frames without a visible target), ``absent_no_report_pct``,
+``x_err_lt_1px_pct, x_err_lt_2px_pct, y_err_lt_1px_pct, y_err_lt_2px_pct, xy_err_lt_1px_pct``
+(of hits), ``x_err_mean_abs_arcsec, y_err_mean_abs_arcsec``, ``attitude_err_median_arcsec,
+attitude_err_mean_arcsec, attitude_err_p95_arcsec``, ``attitude_err_settled_median_arcsec`` and
+``n_settled`` (frames after the first 10 with truth ``n_stars_visible >= 4`` when known),
+``mount_err_median_arcsec, mount_err_final_arcsec`` (estimated mount vs truth),
+``mount_filter_err_median_arcsec, mount_filter_err_final_arcsec`` (the results' own
+``q_cam_from_body`` vs truth), ``pixel_x_arcsec, pixel_y_arcsec`` (one pixel).
 """
 
 from __future__ import annotations
@@ -167,7 +179,8 @@ class Run:
         return r.as_quat()
 
 
-def _norm_frame(text: str) -> str:
+def normalise_frame_path(text: str) -> str:
+    """A frame path as written in a CSV, normalised for matching rows of different files."""
     # Outside tools may write "./frames/a.png" or Windows separators for the same file.
     s = text.strip().replace("\\", "/")
     return posixpath.normpath(s) if s else s
@@ -268,7 +281,7 @@ def _order(frames: Sequence[str], rows: Sequence[dict[str, str]], path: Path,
     index = {f: i for i, f in enumerate(frames)}
     where = np.full(len(frames), -1, dtype=np.int64)
     for j, r in enumerate(rows):
-        f = _norm_frame(r.get("frame") or "")
+        f = normalise_frame_path(r.get("frame") or "")
         i = index.get(f)
         if i is None:
             raise SequenceError(f"frame '{f}' is not a frame of {reference.name}", path=path,
@@ -365,7 +378,7 @@ def load_run(seq_dir: str | Path, results_path: str | Path | None = None, *,
     tel_rows, _ = _read_csv(tel_path, TELEMETRY_COLUMNS)
     if not tel_rows:
         raise SequenceError("telemetry has no rows", path=tel_path)
-    frames = tuple(_norm_frame(r.get("frame") or "") for r in tel_rows)
+    frames = tuple(normalise_frame_path(r.get("frame") or "") for r in tel_rows)
     seen: dict[str, int] = {}
     for i, f in enumerate(frames):
         if not f:
