@@ -215,7 +215,7 @@ table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.92em; }
 th, td { border: 1px solid #bbb; padding: 0.25em 0.7em; }
 th[scope="row"] { text-align: left; font-weight: 500; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
-tr.extra:first-of-type td, tr.sep td { border-top: 2px solid #777; }
+tr.sep td, tr.sep th { border-top: 2px solid #777; }
 dl.meta { display: grid; grid-template-columns: max-content auto; gap: 0.15em 1em; }
 dl.meta dt { font-weight: 600; } dl.meta dd { margin: 0; word-break: break-all; }
 figure { margin: 1.6em 0; border-top: 1px solid #ddd; padding-top: 0.8em; }
