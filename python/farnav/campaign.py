@@ -23,10 +23,10 @@ DEFAULT_PRESETS = (
 # Metric keys of farnav.evaluate shown in the comparison table, with their headings.
 TABLE_COLUMNS = (
     ("hit_rate_pct", "hit rate %"),
-    ("false_of_reported_pct", "false targets % of reported"),
+    ("false_target_of_reported_pct", "false targets % of reported"),
     ("absent_no_report_pct", "absent frames with no report %"),
-    ("xy_lt_1px_pct", "x & y < 1 px %"),
-    ("attitude_err_median_arcsec", "attitude err median arcsec"),
+    ("xy_err_lt_1px_pct", "x & y < 1 px %"),
+    ("attitude_err_settled_median_arcsec", "attitude err median arcsec (settled)"),
 )
 
 
