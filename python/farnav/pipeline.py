@@ -1,0 +1,123 @@
+"""The pipeline of the core, built from Python objects: a thin wrapper of
+``farnav._core.FrameProcessor``.
+
+:class:`Pipeline` turns a :class:`~farnav.camera.Camera`, a Hipparcos star table and a
+:class:`~farnav.config.PipelineConfig` into the core's objects once, then processes frames one at
+a time, carrying the tracker state. It holds no logic of the method itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence as SequenceABC
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .camera import Camera
+from .config import PipelineConfig
+from .spec import julian_epoch_year
+
+if TYPE_CHECKING:
+    from .sequence import Sequence
+
+CATALOG_MAG_MARGIN = 0.5
+"""Stars this much fainter than ``starid.mag_limit`` are also given to the core, magnitudes, so
+that its own magnitude cut, not the loader's, decides."""
+
+
+def core_camera(camera: Camera) -> Any:
+    """The core's ``CameraModel`` of a :class:`~farnav.camera.Camera`."""
+    from . import _core
+
+    c = camera
+    return _core.CameraModel(c.width, c.height, list(c.principal_point), c.focal_length_mm,
+                             list(c.pixel_size_um), list(c.radial), list(c.tangential),
+                             c.saturation)
+
+
+def load_star_catalog(config: PipelineConfig, t_j2000_s: float) -> Any:
+    """The Hipparcos stars down to ``config.starid.mag_limit`` (plus a margin), with proper
+    motion to the epoch of ``t_j2000_s`` (TT seconds since J2000.0), as a ``farnav.catalog``
+    star table (hip, ra_rad, dec_rad, mag)."""
+    from .catalog import load_hipparcos
+
+    return load_hipparcos(mag_limit=config.starid.mag_limit + CATALOG_MAG_MARGIN,
+                          epoch_jyear=julian_epoch_year(t_j2000_s))
+
+
+def core_catalog(stars: Any) -> Any:
+    """The core's ``StarCatalog`` of a star table with ``ra_rad``, ``dec_rad``, ``mag``, ``hip``."""
+    from . import _core
+
+    return _core.StarCatalog(np.ascontiguousarray(stars.ra_rad, dtype=np.float64),
+                             np.ascontiguousarray(stars.dec_rad, dtype=np.float64),
+                             np.ascontiguousarray(stars.mag, dtype=np.float64),
+                             np.ascontiguousarray(stars.hip, dtype=np.uint32))
+
+
+class Pipeline:
+    """The far range pipeline over one sequence of frames.
+
+    Args:
+        config: pipeline parameters.
+        camera: the camera model.
+        stars: star table (``hip``, ``ra_rad``, ``dec_rad``, ``mag``), J2000, at the epoch of the
+            frames.
+        q_cam_from_body_prior: a-priori mount (x, y, z, w).
+        capacities: core buffer capacities (``max_clusters``, ``max_runs``, ``max_stars``,
+            ``max_hot``), None for the core's defaults.
+
+    Raises:
+        ConfigError: the core rejects a config or camera value.
+    """
+
+    def __init__(self, config: PipelineConfig, camera: Camera, stars: Any,
+                 q_cam_from_body_prior: SequenceABC[float],
+                 capacities: dict[str, int] | None = None):
+        from . import _core
+
+        self.config = config
+        self.camera = camera
+        self.n_catalog_stars = len(stars.hip)
+        self._fp = _core.FrameProcessor(
+            config.to_core_dict(), core_camera(camera), core_catalog(stars),
+            np.asarray(q_cam_from_body_prior, dtype=np.float64), capacities)
+
+    @classmethod
+    def from_sequence(cls, seq: Sequence, config: PipelineConfig, *, stars: Any = None,
+                      capacities: dict[str, int] | None = None) -> Pipeline:
+        """The pipeline of an opened sequence: its camera, mount prior and hot pixels; the
+        Hipparcos catalog at the epoch of the first frame unless ``stars`` is given."""
+        if stars is None:
+            stars = load_star_catalog(config, seq.frames[0].t_j2000_s)
+        p = cls(config, seq.camera, stars, seq.q_cam_from_body, capacities)
+        if len(seq.hotspots):
+            p.set_hotspots(seq.hotspots)
+        return p
+
+    def set_hotspots(self, xy_px: np.ndarray) -> None:
+        """Seed the hot-pixel map with known hot pixels, (n, 2) as (x, y) pixels."""
+        self._fp.set_hotspots(np.ascontiguousarray(xy_px, dtype=np.float64).reshape(-1, 2))
+
+    def process(self, image: np.ndarray, t_j2000_s: float, q_body_from_j2000: np.ndarray,
+                v_j2000_mps: np.ndarray | None = None) -> Any:
+        """Process one frame; returns the core's ``FrameResult``.
+
+        Args:
+            image: 2-D C-contiguous uint8/uint16/float32 image, rows = y.
+            t_j2000_s: exposure mid-time, TT seconds since J2000.0, increasing.
+            q_body_from_j2000: spacecraft attitude (x, y, z, w).
+            v_j2000_mps: spacecraft orbital velocity in J2000, m/s, or None.
+        """
+        v = None if v_j2000_mps is None else np.asarray(v_j2000_mps, dtype=np.float64)
+        return self._fp.process_frame(image, float(t_j2000_s),
+                                      np.asarray(q_body_from_j2000, dtype=np.float64), v)
+
+    def reset(self) -> None:
+        """Forget tracks, target and mount estimate; keep the hot-pixel map."""
+        self._fp.reset()
+
+    @property
+    def q_cam_from_body(self) -> np.ndarray:
+        """Current mount estimate (x, y, z, w)."""
+        return np.asarray(self._fp.q_cam_from_body)

@@ -1,0 +1,279 @@
+"""``farnav track``: run the pipeline over a sequence directory and write ``results.csv``.
+
+Frames are decoded by a small thread pool ahead of the sequential tracker (the PNG, TIFF and FITS
+decoders release the GIL, and so does the core), with a bounded number of frames in flight, so
+the tracker rarely waits and memory stays at a few frames. Outputs are written atomically: a run
+that fails leaves no partial file and any earlier results untouched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import os
+import statistics
+import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from .config import PipelineConfig, load_config
+from .errors import ConfigError, FrameError, InputError, SequenceError
+from .sequence import Sequence
+from .spec import RESULTS_COLUMNS, atomic_write, format_float
+
+RESULTS_EXTRA_COLUMNS = (
+    "q_cam_from_body_x", "q_cam_from_body_y", "q_cam_from_body_z", "q_cam_from_body_w",
+    "q_aberration_x", "q_aberration_y", "q_aberration_z", "q_aberration_w",
+    "attitude_updated", "target_confidence", "target_flags", "status",
+)
+"""Columns farnav writes after the spec's required ones (docs/design.md)."""
+
+RESULTS_ALL_COLUMNS = RESULTS_COLUMNS + RESULTS_EXTRA_COLUMNS
+
+CLUSTER_COLUMNS = ("frame", "x", "y", "weighted_size", "n_pixels", "peak", "class", "hip",
+                   "track_id", "flags")
+"""Columns of the optional clusters.csv (docs/design.md)."""
+
+CLUSTER_CLASSES = ("unknown", "star", "target", "hotspot")
+"""Names of the core's cluster class codes 0..3."""
+
+_UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
+
+
+@dataclass(frozen=True)
+class TrackSummary:
+    """What a tracking run did.
+
+    Attributes:
+        sequence: the sequence directory.
+        results_path: the results CSV written.
+        clusters_path: the clusters CSV written, or None.
+        mode: the pipeline mode that ran.
+        n_frames: frames processed.
+        n_target_found: frames with a target reported.
+        mean_stars: mean clusters identified as stars per frame.
+        median_stars: median of the same.
+        n_attitude_updates: frames on which the q-method updated the mount estimate.
+        n_hotspots_last: clusters marked as hot spots in the last frame.
+        n_hotspots_max: most clusters marked as hot spots in one frame.
+        n_catalog_stars: catalog stars given to the core.
+        wall_time_s: the whole run (catalog, decoding, tracking, writing), seconds.
+        loop_time_s: decoding and tracking the frames, seconds.
+        core_time_s: time spent in the core's process_frame, seconds.
+        decode_wait_s: time the tracker waited for a decoded frame, seconds.
+        workers: decoding threads.
+    """
+
+    sequence: Path
+    results_path: Path
+    clusters_path: Path | None
+    mode: str
+    n_frames: int
+    n_target_found: int
+    mean_stars: float
+    median_stars: float
+    n_attitude_updates: int
+    n_hotspots_last: int
+    n_hotspots_max: int
+    n_catalog_stars: int
+    wall_time_s: float
+    loop_time_s: float
+    core_time_s: float
+    decode_wait_s: float
+    workers: int
+
+    @property
+    def frames_per_second(self) -> float:
+        """Frames decoded and tracked per second of the frame loop."""
+        return self.n_frames / self.loop_time_s if self.loop_time_s > 0 else float("inf")
+
+    def format(self) -> str:
+        """A short human summary."""
+        pct = 100.0 * self.n_target_found / self.n_frames if self.n_frames else 0.0
+        lines = [
+            f"tracked {self.n_frames} frames of {self.sequence} ({self.mode} mode)",
+            f"  target found     {self.n_target_found} frames ({pct:.1f} %)",
+            f"  stars per frame  mean {self.mean_stars:.1f}, median {self.median_stars:g} "
+            f"({self.n_catalog_stars} catalog stars)",
+            f"  attitude updates {self.n_attitude_updates}",
+            f"  hot spots        {self.n_hotspots_last} in the last frame "
+            f"(at most {self.n_hotspots_max})",
+            f"  time             {self.wall_time_s:.2f} s, {self.frames_per_second:.1f} frames/s "
+            f"(core {self.core_time_s:.2f} s, waiting for decoding {self.decode_wait_s:.2f} s, "
+            f"{self.workers} decoder threads)",
+            f"  results          {self.results_path}",
+        ]
+        if self.clusters_path is not None:
+            lines.append(f"  clusters         {self.clusters_path}")
+        return "\n".join(lines)
+
+
+def _decode_ahead(seq: Sequence, workers: int, wait: list[float]) -> Iterator[np.ndarray]:
+    """Yield the frames in order, decoded by ``workers`` threads at most ``2 * workers`` ahead.
+
+    The time spent blocked on a frame is added to ``wait[0]``.
+    """
+    n = len(seq)
+    depth = 2 * workers
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="farnav-decode") as pool:
+        pending: deque[Future] = deque()
+        nxt = 0
+        try:
+            while nxt < n and len(pending) < depth:
+                pending.append(pool.submit(seq.read_frame, nxt))
+                nxt += 1
+            while pending:
+                t0 = time.perf_counter()
+                image = pending.popleft().result()
+                wait[0] += time.perf_counter() - t0
+                if nxt < n:
+                    pending.append(pool.submit(seq.read_frame, nxt))
+                    nxt += 1
+                yield image
+        finally:
+            # On an error (here or in the consumer) drop the frames not yet started.
+            for fut in pending:
+                fut.cancel()
+
+
+def _fmt_vec(v: Any, n: int) -> list[str]:
+    if v is None:
+        return [""] * n
+    return [format_float(float(x), _UNIT_DIGITS) for x in np.asarray(v, dtype=float)]
+
+
+def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
+    found = bool(r.target_found)
+    row = [frame, time_utc, "1" if found else "0"]
+    if found:
+        row += [format_float(float(r.target_x)), format_float(float(r.target_y))]
+        row += _fmt_vec(r.los_j2000, 3)
+    else:
+        row += [""] * 5
+    row += _fmt_vec(r.q_cam_from_j2000, 4)
+    row += [str(int(r.n_clusters)), str(int(r.n_stars)), str(int(r.n_hotspots))]
+    row += _fmt_vec(r.q_cam_from_body, 4)
+    row += _fmt_vec(r.q_aberration, 4)
+    row.append("1" if r.attitude_updated else "0")
+    if found:
+        row += [format_float(float(r.target_confidence), 6), str(int(r.target_flags))]
+    else:
+        row += ["", ""]
+    row.append(str(r.status))
+    return row
+
+
+def _write_clusters(writer: Any, frame: str, clusters: dict[str, np.ndarray]) -> None:
+    cols = [np.asarray(clusters[k]) for k in ("x", "y", "weighted_size", "n_pixels", "peak",
+                                               "class", "hip", "track_id", "flags")]
+    x, y, ws, npx, peak, cls, hip, tid, flags = cols
+    for i in range(len(x)):
+        c = int(cls[i])
+        name = CLUSTER_CLASSES[c] if 0 <= c < len(CLUSTER_CLASSES) else "unknown"
+        writer.writerow([frame, format_float(float(x[i])), format_float(float(y[i])),
+                         format_float(float(ws[i])), int(npx[i]), format_float(float(peak[i])),
+                         name, int(hip[i]), int(tid[i]), int(flags[i])])
+
+
+def _resolve_config(config_path: str | Path | None, mode: str | None) -> PipelineConfig:
+    if config_path is not None:
+        return load_config(config_path, mode=mode)
+    return PipelineConfig.for_mode(mode or "robust")
+
+
+def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
+                   config_path: str | Path | None = None,
+                   clusters_path: str | Path | None = None, mode: str | None = None,
+                   progress: bool = True, *, workers: int | None = None) -> TrackSummary:
+    """Run the pipeline over every frame of a sequence, in telemetry order.
+
+    Args:
+        seq_dir: the sequence directory (camera.toml, telemetry.csv, frames, hotspots.csv).
+        results_path: the results CSV; default ``SEQUENCE/results.csv``.
+        config_path: a pipeline TOML (see :func:`farnav.config.example_toml`); default: the
+            defaults of ``mode``.
+        clusters_path: also write every cluster of every frame here (docs/design.md columns).
+        mode: ``"paper"`` or ``"robust"``; overrides the config file's mode.
+        progress: show a progress bar on stderr.
+        workers: frame decoding threads; default ``min(4, cpu count)``.
+
+    Returns:
+        Counts and timings of the run.
+
+    Raises:
+        SequenceError: a bad sequence directory (names file, row, field).
+        ConfigError: a bad config file or camera.toml (names file and key).
+        FrameError: a frame that cannot be decoded or has the wrong size (names the frame).
+    """
+    t_start = time.perf_counter()
+    config = _resolve_config(config_path, mode)
+    seq = Sequence.open(seq_dir)
+    results_path = Path(results_path) if results_path is not None else seq.root / "results.csv"
+    clusters_path = Path(clusters_path) if clusters_path is not None else None
+    workers = max(1, workers if workers is not None else min(4, os.cpu_count() or 1))
+
+    from .pipeline import Pipeline
+
+    try:
+        pipe = Pipeline.from_sequence(seq, config)
+    except ConfigError as exc:
+        # The core names the key; say which file it came from.
+        if config_path is not None and exc.path is None:
+            raise ConfigError(str(exc), path=config_path) from exc
+        raise
+
+    n_stars: list[int] = []
+    n_found = n_att = hot_last = hot_max = 0
+    core_s = 0.0
+    wait = [0.0]
+    t_loop = time.perf_counter()
+    clusters_cm = (atomic_write(clusters_path) if clusters_path is not None
+                   else contextlib.nullcontext())
+    decoded = _decode_ahead(seq, workers, wait)
+    with atomic_write(results_path) as rfh, clusters_cm as cfh, contextlib.closing(decoded):
+        rw = csv.writer(rfh, lineterminator="\n")
+        rw.writerow(RESULTS_ALL_COLUMNS)
+        cw = None
+        if cfh is not None:
+            cw = csv.writer(cfh, lineterminator="\n")
+            cw.writerow(CLUSTER_COLUMNS)
+        bar = tqdm(total=len(seq), desc="track", unit="frame", disable=not progress)
+        try:
+            for fr, image in zip(seq.frames, decoded):
+                t0 = time.perf_counter()
+                try:
+                    r = pipe.process(image, fr.t_j2000_s, fr.q_body_from_j2000, fr.v_j2000_mps)
+                except FrameError as exc:
+                    raise FrameError(f"rejected by the pipeline: {exc}", path=fr.path) from exc
+                except InputError as exc:
+                    raise SequenceError(f"rejected by the pipeline: {exc}",
+                                        path=seq.telemetry_path, row=fr.row) from exc
+                core_s += time.perf_counter() - t0
+                rw.writerow(_results_row(fr.frame, fr.time_utc, r))
+                if cw is not None:
+                    _write_clusters(cw, fr.frame, r.clusters)
+                n_found += bool(r.target_found)
+                n_att += bool(r.attitude_updated)
+                n_stars.append(int(r.n_stars))
+                hot_last = int(r.n_hotspots)
+                hot_max = max(hot_max, hot_last)
+                bar.update(1)
+        finally:
+            bar.close()
+    t_end = time.perf_counter()
+    return TrackSummary(
+        sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
+        mode=config.mode, n_frames=len(n_stars), n_target_found=n_found,
+        mean_stars=statistics.fmean(n_stars), median_stars=statistics.median(n_stars),
+        n_attitude_updates=n_att, n_hotspots_last=hot_last, n_hotspots_max=hot_max,
+        n_catalog_stars=pipe.n_catalog_stars, wall_time_s=t_end - t_start,
+        loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=wait[0],
+        workers=workers)
+
