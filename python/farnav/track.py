@@ -225,9 +225,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         pipe = Pipeline.from_sequence(seq, config)
     except ConfigError as exc:
         # The core names the key; say which file it came from.
-        if config_path is not None and exc.path is None:
-            raise ConfigError(str(exc), path=config_path) from exc
-        raise
+        raise _with_source(exc, config_path, seq.root / "camera.toml") from exc
 
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
@@ -277,3 +275,23 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=wait[0],
         workers=workers)
 
+
+
+_CAMERA_KEYS = ("width", "height", "principal_point", "focal_length_mm", "pixel_size_um",
+                "radial", "tangential", "saturation")
+
+
+def _with_source(exc: ConfigError, config_path: str | Path | None,
+                 camera_toml: Path) -> ConfigError:
+    """``exc`` (raised by the core, without a file) attributed to the file its key lives in."""
+    if exc.path is not None:
+        return exc
+    key = exc.field or ""
+    if key.split(".")[0] in PipelineConfig.robust().to_core_dict() and config_path is not None:
+        out = ConfigError(str(exc), path=config_path)
+    elif key.split(".")[-1] in _CAMERA_KEYS:
+        out = ConfigError(str(exc), path=camera_toml)
+    else:
+        return exc
+    out.field = exc.field
+    return out
