@@ -1,0 +1,285 @@
+"""Detector rendering: pixel-integrated PSF stamps, noise, hot pixels, cosmic rays, ROI extraction.
+
+Images are float64 arrays in DN with rows = y and columns = x; pixel centres at integers. Each
+source is drawn only into a small stamp around it, so the cost per frame is set by the full-frame
+noise, not by the number of stars.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.special import erf
+
+from .scenario import RoiConfig, SensorConfig
+
+_SQRT2 = math.sqrt(2.0)
+_GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
+
+
+def centred_peak_fraction(sigma_px: float | np.ndarray) -> np.ndarray:
+    """Fraction of a pixel-integrated Gaussian's flux in its pixel when centred on it."""
+    return erf(0.5 / (_SQRT2 * np.asarray(sigma_px, float))) ** 2
+
+
+def defocus_offsets(radius_px: float) -> np.ndarray:
+    """Sample points (m, 2) filling a pillbox of ``radius_px`` evenly (sunflower pattern), px."""
+    if radius_px <= 0:
+        return np.zeros((1, 2))
+    m = int(min(37, max(7, math.ceil(3.0 * radius_px * radius_px))))
+    i = np.arange(m)
+    r = radius_px * np.sqrt((i + 0.5) / m)
+    a = i * _GOLDEN_ANGLE
+    return np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
+
+
+@dataclass(frozen=True)
+class Stamps:
+    """Rendered sources: per-source stamps and where they sit in the image.
+
+    Attributes:
+        x0, y0: column and row of each stamp's top-left pixel (n,), int.
+        values: stamps (n, size, size), DN.
+    """
+
+    x0: np.ndarray
+    y0: np.ndarray
+    values: np.ndarray
+
+    @property
+    def peaks(self) -> np.ndarray:
+        """Largest pixel of each stamp (n,), DN."""
+        if self.values.shape[0] == 0:
+            return np.zeros(0)
+        return self.values.reshape(self.values.shape[0], -1).max(axis=1)
+
+
+def render_stamps(x_start: np.ndarray, y_start: np.ndarray, x_end: np.ndarray, y_end: np.ndarray,
+                  total_dn: np.ndarray, sigma_px: float, defocus_radius_px: float = 0.0,
+                  max_blur_steps: int = 64) -> Stamps:
+    """Pixel-integrated Gaussian PSF stamps of point sources moving in a line during the exposure.
+
+    Each pixel gets the PSF integrated over its area (differences of ``erf`` along x and y), for
+    samples spaced at most 0.5 px along the motion and, with defocus, over a pillbox.
+
+    Args:
+        x_start, y_start: source positions at the start of the exposure (n,), px.
+        x_end, y_end: positions at the end (n,), px.
+        total_dn: total signal of each source (n,), DN.
+        sigma_px: Gaussian sigma, px (one value for the batch).
+        defocus_radius_px: pillbox radius convolved with the Gaussian, px.
+        max_blur_steps: cap on the samples along the motion.
+    """
+    xs = np.asarray(x_start, float)
+    ys = np.asarray(y_start, float)
+    xe = np.asarray(x_end, float)
+    ye = np.asarray(y_end, float)
+    flux = np.asarray(total_dn, float)
+    n = xs.shape[0]
+    if n == 0:
+        return Stamps(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 1, 1)))
+    length = np.hypot(xe - xs, ye - ys)
+    k = int(min(max_blur_steps, max(1, math.ceil(float(length.max()) / 0.5))))
+    f = (np.arange(k) + 0.5) / k
+    sx = xs[:, None] + f[None, :] * (xe - xs)[:, None]          # (n, k)
+    sy = ys[:, None] + f[None, :] * (ye - ys)[:, None]
+    off = defocus_offsets(defocus_radius_px)                    # (m, 2)
+    sx = (sx[:, :, None] + off[None, None, :, 0]).reshape(n, -1)   # (n, s)
+    sy = (sy[:, :, None] + off[None, None, :, 1]).reshape(n, -1)
+    half_len = 0.5 * min(float(length.max()), 0.5 * max_blur_steps)
+    half = int(math.ceil(4.0 * sigma_px + half_len + defocus_radius_px + 1.0))
+    size = 2 * half + 1
+    cx = np.rint(0.5 * (xs + xe)).astype(int)
+    cy = np.rint(0.5 * (ys + ye)).astype(int)
+    x0 = cx - half
+    y0 = cy - half
+    edges = np.arange(size + 1) - 0.5                          # pixel edges relative to x0
+    scale = 1.0 / (_SQRT2 * sigma_px)
+    ex = erf((edges[None, None, :] + (x0[:, None] - sx)[:, :, None]) * scale)
+    ey = erf((edges[None, None, :] + (y0[:, None] - sy)[:, :, None]) * scale)
+    px = 0.5 * np.diff(ex, axis=-1)                             # (n, s, size)
+    py = 0.5 * np.diff(ey, axis=-1)
+    vals = np.einsum("nsr,nsc->nrc", py, px) * (flux / sx.shape[1])[:, None, None]
+    return Stamps(x0, y0, vals)
+
+
+def add_stamps(image: np.ndarray, stamps: Stamps) -> None:
+    """Add stamps into ``image`` (float, rows x cols) in place, clipping at the borders."""
+    if stamps.values.shape[0] == 0:
+        return
+    h, w = image.shape
+    n, size, _ = stamps.values.shape
+    rr = stamps.y0[:, None, None] + np.arange(size)[None, :, None]
+    cc = stamps.x0[:, None, None] + np.arange(size)[None, None, :]
+    rr, cc = np.broadcast_arrays(rr, cc)
+    ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+    flat = (rr[ok] * w + cc[ok])
+    image.ravel()[:] += np.bincount(flat, weights=stamps.values[ok], minlength=h * w)
+
+
+class Sensor:
+    """The detector: fixed defects and background maps, then per-frame exposure and readout.
+
+    Args:
+        cfg: sensor configuration.
+        width, height: image size, px.
+        saturation: full-scale value, DN.
+        hot_rng: generator for the fixed hot pixels (drawn once for the whole sequence).
+    """
+
+    def __init__(self, cfg: SensorConfig, width: int, height: int, saturation: float,
+                 hot_rng: np.random.Generator):
+        self.cfg = cfg
+        self.width, self.height = width, height
+        self.saturation = float(saturation)
+        yy, xx = np.mgrid[0:height, 0:width].astype(float)
+        cxm, cym = 0.5 * (width - 1), 0.5 * (height - 1)
+        r2 = ((xx - cxm) ** 2 + (yy - cym) ** 2) / (cxm * cxm + cym * cym)
+        self.vignetting_map = 1.0 - cfg.vignetting * r2 if cfg.vignetting > 0 else None
+        static = np.zeros((height, width))
+        if cfg.gradient_dn > 0:
+            a = math.radians(cfg.gradient_angle_deg)
+            proj = (xx - cxm) * math.cos(a) + (yy - cym) * math.sin(a)
+            static += cfg.gradient_dn * (proj - proj.min()) / max(np.ptp(proj), 1e-9)
+        if cfg.glow_dn > 0:
+            d = np.hypot(xx, yy) / (0.5 * math.hypot(width, height))
+            static += cfg.glow_dn * np.exp(-d * d)
+        self.static_bg = static if (cfg.gradient_dn > 0 or cfg.glow_dn > 0) else None
+        self.hot_x, self.hot_y, self.hot_level = self._draw_hot_pixels(hot_rng)
+
+    def _draw_hot_pixels(self, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        c = self.cfg
+        n = c.n_hot_pixels
+        x = rng.integers(2, self.width - 3, size=n)
+        y = rng.integers(2, self.height - 3, size=n)
+        level = rng.uniform(c.hot_min_dn, c.hot_max_dn, size=n)
+        pair = rng.random(n) < c.hot_pair_fraction
+        xs = list(x)
+        ys = list(y)
+        lv = list(level)
+        for i in np.flatnonzero(pair):
+            xs.append(x[i] + 1)  # the neighbour to the right, a little dimmer
+            ys.append(y[i])
+            lv.append(0.6 * level[i])
+        return np.asarray(xs, int), np.asarray(ys, int), np.asarray(lv, float)
+
+    def hot_pixel_values(self, exposure_s: float) -> np.ndarray:
+        """Hot pixel signal for one exposure: a fixed level plus a part growing with time, DN."""
+        return self.hot_level + self.cfg.hot_rate_dn_per_s * exposure_s
+
+    def background_rate(self) -> float:
+        """Mean diffuse + dark background rate at the image centre, DN/s."""
+        return self.cfg.sky_dn_per_s + self.cfg.dark_dn_per_s
+
+    def noise_sigma(self, exposure_s: float) -> float:
+        """Noise rms of the flat background at the image centre, DN."""
+        bg = self.background_rate() * exposure_s
+        return math.sqrt(self.cfg.read_noise_dn**2 + self.cfg.gain_dn_per_e * bg)
+
+    def vignetting_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Optical transmission at pixel positions (1 without vignetting)."""
+        if self.cfg.vignetting <= 0:
+            return np.ones_like(np.asarray(x, float))
+        cxm, cym = 0.5 * (self.width - 1), 0.5 * (self.height - 1)
+        r2 = ((np.asarray(x) - cxm) ** 2 + (np.asarray(y) - cym) ** 2) / (cxm * cxm + cym * cym)
+        return np.clip(1.0 - self.cfg.vignetting * r2, 0.0, 1.0)
+
+    def read_out(self, signal_dn: np.ndarray, exposure_s: float,
+                 rng: np.random.Generator) -> np.ndarray:
+        """Turn an expected source signal (DN, vignetting applied) into a 16-bit frame.
+
+        Source photons get exact Poisson noise; the smooth background gets the Gaussian limit of
+        its shot noise plus read noise (identical in distribution to far below the read noise).
+        Then bias, hot pixels and cosmic rays are added, and the result quantised and clipped at
+        full scale.
+        """
+        c = self.cfg
+        g = c.gain_dn_per_e
+        h, w = signal_dn.shape
+        img = signal_dn.copy()
+        flat = img.ravel()
+        nz = np.flatnonzero(flat > 0.0)
+        if nz.size:
+            flat[nz] = rng.poisson(flat[nz] / g) * g
+        sky = c.sky_dn_per_s * exposure_s
+        dark = c.dark_dn_per_s * exposure_s
+        noise = rng.standard_normal((h, w))
+        if self.vignetting_map is None and self.static_bg is None:
+            bg = sky + dark
+            img += bg + c.bias_dn + noise * math.sqrt(c.read_noise_dn**2 + g * bg)
+        else:
+            bg = sky * (self.vignetting_map if self.vignetting_map is not None else 1.0) + dark
+            if self.static_bg is not None:
+                bg = bg + self.static_bg
+            img += bg + c.bias_dn + noise * np.sqrt(c.read_noise_dn**2 + g * bg)
+        if self.hot_x.size:
+            np.add.at(img, (self.hot_y, self.hot_x), self.hot_pixel_values(exposure_s))
+        self._add_cosmic_rays(img, rng)
+        np.rint(img, out=img)
+        np.clip(img, 0.0, self.saturation, out=img)
+        return img.astype(np.uint16)
+
+    def _add_cosmic_rays(self, img: np.ndarray, rng: np.random.Generator) -> None:
+        c = self.cfg
+        if c.cosmic_rays_per_frame <= 0:
+            return
+        count = int(rng.poisson(c.cosmic_rays_per_frame))
+        h, w = img.shape
+        for _ in range(count):
+            x = rng.uniform(0, w - 1)
+            y = rng.uniform(0, h - 1)
+            length = rng.uniform(0.0, c.cosmic_ray_max_len_px)
+            ang = rng.uniform(0.0, 2.0 * math.pi)
+            m = max(1, int(math.ceil(length / 0.5)) + 1)
+            t = np.linspace(0.0, length, m)
+            xi = np.clip(np.rint(x + t * math.cos(ang)).astype(int), 0, w - 1)
+            yi = np.clip(np.rint(y + t * math.sin(ang)).astype(int), 0, h - 1)
+            pix = np.unique(yi * w + xi)
+            img.ravel()[pix] += c.cosmic_ray_dn * rng.uniform(0.5, 1.5, size=pix.size)
+
+
+def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
+                noise_sigma_dn: float) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+    """Keep windows around the brightest local maxima and set every other pixel to exactly 0.
+
+    Windows are ``size_px`` wide and start ``size_px // 2`` rows above their maximum; only the
+    first ``max_rows`` rows are kept, so objects taller than that lose their bottom rows (VBS).
+    A maximum within half a window of a brighter chosen one does not get its own window.
+
+    Args:
+        image: the full frame (uint16).
+        cfg: ROI settings.
+        floor_dn: background level (bias + sky + dark), DN.
+        noise_sigma_dn: background noise, DN.
+
+    Returns:
+        The ROI frame (same dtype) and the windows as (x0, y0, x1, y1), half-open.
+    """
+    h, w = image.shape
+    thr = floor_dn + cfg.threshold_sigma * noise_sigma_dn
+    mx = ndimage.maximum_filter(image, size=3, mode="nearest")
+    cand = np.flatnonzero(((image == mx) & (image > thr)).ravel())
+    out = np.zeros_like(image)
+    windows: list[tuple[int, int, int, int]] = []
+    if cand.size == 0:
+        return out, windows
+    vals = image.ravel()[cand]
+    order = np.lexsort((cand, -vals.astype(np.int64)))  # brightest first, then row-major
+    half = cfg.size_px // 2
+    chosen: list[tuple[int, int]] = []
+    for idx in cand[order]:
+        y, x = divmod(int(idx), w)
+        if any(abs(x - cx) <= half and abs(y - cy) <= half for cx, cy in chosen):
+            continue
+        chosen.append((x, y))
+        x0, y0 = max(0, x - half), max(0, y - half)
+        x1 = min(w, x - half + cfg.size_px)
+        y1 = min(h, y - half + min(cfg.size_px, cfg.max_rows))
+        out[y0:y1, x0:x1] = image[y0:y1, x0:x1]
+        windows.append((x0, y0, x1, y1))
+        if len(chosen) >= cfg.n_windows:
+            break
+    return out, windows
