@@ -3,16 +3,53 @@
 //!
 //! OWNER: identification.
 //!
-//! Paper mode matches each predicted star to the nearest cluster within `match_radius_px`,
-//! one-to-one. Robust mode first finds the pixel offset / small rotation that makes the most
-//! predicted stars land on clusters (consensus voting over pairs, tolerant to a prior attitude
-//! off by up to `max_prior_error_deg`), then refines with a tight radius; it only accepts a
-//! solution whose matches are geometrically consistent.
+//! Prediction (eq. 4): catalog stars within the camera's half-diagonal field of view around the
+//! boresight (a [`StarCatalog::query_cone`]) are rotated into the camera frame with the apparent
+//! attitude, `r_cam = q_cam_from_j2000_apparent * r_j2000`; those with `z > 0`, inside the image
+//! and not fainter than `mag_limit` are projected with the camera model h.
+//!
+//! Paper mode ([`StarIdMethod::Nearest`]) matches each predicted star to the nearest cluster
+//! within `match_radius_px`, one-to-one. Conflicts are resolved greedily by distance: every star
+//! proposes its two nearest clusters within the radius, the proposals are sorted by distance and
+//! accepted when neither the star nor the cluster is taken yet. (Greedy equals the optimal
+//! assignment whenever the radius discs of the stars do not overlap on a shared cluster, which is
+//! the normal case for a 3 px radius.)
+//!
+//! Robust mode ([`StarIdMethod::Consensus`]) first finds the small rotation that makes the most
+//! predicted stars land on clusters, tolerant to a prior attitude off by up to
+//! `max_prior_error_deg`, then refines with a tight radius; it only accepts a solution whose
+//! matches are geometrically consistent:
+//! 1. fast path: nearest matching with `refine_radius_px`; if at least `min_consensus` of the
+//!    brightest `max_anchor_stars` predicted stars and half of the reference count (the smaller of
+//!    those stars and the usable clusters) are matched, the prior is good and this is the answer
+//!    (steady state: the same matches as Nearest with the tight radius);
+//! 2. voting: the brightest `max_anchor_clusters` usable clusters (not skipped, not saturated,
+//!    partial or touching exact zeros) and the brightest `max_anchor_stars` stars predicted over the
+//!    image enlarged by the prior error vote for their pixel offset `cluster - star` in a coarse
+//!    2-D histogram of [`VOTE_BIN_PX`] bins (a fixed-size hash table sized at construction; only
+//!    offsets the prior error can explain vote). Bins are scored by the votes of their 3 x 3
+//!    neighbourhood, so an offset on a bin edge or smeared by a small roll still scores fully;
+//! 3. verification of the best [`MAX_CANDIDATES`] offsets: every predicted star is shifted by the
+//!    candidate offset and matched within 4 px; a small 3-D rotation of the camera frame is fitted
+//!    to the matched pairs by linearised least squares (unprojected cluster directions against
+//!    predicted star directions; this is the 2-D similarity "offset + rotation about the boresight"
+//!    done exactly through the camera model, so the non-uniform shift of a 1 deg tilt across the
+//!    field and the roll are both absorbed), the stars are re-predicted, re-matched within
+//!    `max(2 refine_radius_px, 3 px)`, refitted, and finally matched within `refine_radius_px`;
+//! 4. the candidate with the most final matches wins if it has at least `min_consensus` matches
+//!    and a residual RMS of at most [`MAX_CONSENSUS_RMS_FRACTION`] `* refine_radius_px`;
+//!    otherwise identification falls back to Nearest with the prior and `match_radius_px`, with
+//!    `consensus_used = false`.
+//!
+//! The work per frame is bounded by `max_anchor_clusters * max_anchor_stars` votes, a fixed number
+//! of candidates, and the predicted-star and cluster capacities given at construction; nothing is
+//! allocated by [`StarIdentifier::identify`].
 
 use crate::camera::CameraModel;
 use crate::catalog::StarCatalog;
-use crate::detect::Cluster;
-use crate::Quat;
+use crate::detect::{flags as dflags, Cluster};
+use crate::{Quat, Vec2, Vec3};
+use nalgebra::Matrix3;
 
 /// Star identification method.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -59,6 +96,57 @@ impl Default for StarIdConfig {
     }
 }
 
+/// Largest `max_anchor_clusters` and `max_anchor_stars` accepted (bounds the vote table).
+pub const MAX_ANCHORS: u32 = 256;
+/// Bin size of the offset histogram, pixels.
+pub const VOTE_BIN_PX: f64 = 2.0;
+/// Offsets (histogram peaks) verified per frame.
+pub const MAX_CANDIDATES: usize = 4;
+/// Consensus solutions need a residual RMS of at most this fraction of `refine_radius_px`.
+pub const MAX_CONSENSUS_RMS_FRACTION: f64 = 0.6;
+
+/// The fast path needs the rotation fitted to the tight matches to move every predicted star by
+/// less than this fraction of `refine_radius_px`.
+const FAST_PATH_SHIFT_FRACTION: f64 = 0.5;
+/// Radius of the first, offset-only matching of a candidate, pixels.
+const CANDIDATE_RADIUS_PX: f64 = 4.0;
+/// Gauss-Newton iterations of each rotation fit.
+const FIT_ITERATIONS: usize = 3;
+/// Damping of each rotation-fit step, in units of the normal matrix (squared radians per star):
+/// about the weight of one star 20 px from the boresight on the roll axis.
+const FIT_DAMPING: f64 = 1e-4;
+/// Lowered magnitude limits tried when the cone query overflows its buffer.
+const MAG_RETRIES: usize = 8;
+
+impl StarIdConfig {
+    /// Check every field; the error names the field (prefixed `starid.`).
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |field: &'static str, reason: &str| Err(crate::Error::Config { field, reason: reason.to_string() });
+        if !self.mag_limit.is_finite() {
+            return bad("starid.mag_limit", "must be finite");
+        }
+        if !(self.match_radius_px.is_finite() && self.match_radius_px > 0.0) {
+            return bad("starid.match_radius_px", "must be finite and > 0");
+        }
+        if !(self.max_prior_error_deg.is_finite() && (0.0..=10.0).contains(&self.max_prior_error_deg)) {
+            return bad("starid.max_prior_error_deg", "must be in [0, 10] degrees");
+        }
+        if !(self.refine_radius_px.is_finite() && self.refine_radius_px > 0.0) {
+            return bad("starid.refine_radius_px", "must be finite and > 0");
+        }
+        if self.min_consensus < 2 {
+            return bad("starid.min_consensus", "must be at least 2 (a rotation needs two stars)");
+        }
+        if self.max_anchor_clusters == 0 || self.max_anchor_clusters > MAX_ANCHORS {
+            return bad("starid.max_anchor_clusters", "must be in [1, 256]");
+        }
+        if self.max_anchor_stars == 0 || self.max_anchor_stars > MAX_ANCHORS {
+            return bad("starid.max_anchor_stars", "must be in [1, 256]");
+        }
+        Ok(())
+    }
+}
+
 /// A cluster identified as a catalog star.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StarMatch {
@@ -81,29 +169,167 @@ pub struct StarIdStats {
     pub n_matched: u32,
     /// The consensus step found and applied an offset (robust mode).
     pub consensus_used: bool,
-    /// The consensus offset, pixels (x, y), zero when unused.
+    /// The consensus offset, pixels (x, y), zero when unused: the displacement of the
+    /// principal point's star under the fitted correction.
     pub offset_px: [f64; 2],
     /// More predicted stars than capacity; the faintest were dropped.
     pub overflow: bool,
+}
+
+/// A catalog star predicted in the image.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PredictedStar {
+    /// Catalog index.
+    pub star: u32,
+    /// Magnitude.
+    pub mag: f64,
+    /// Camera-frame unit direction under the prior apparent attitude.
+    pub r_cam: Vec3,
+    /// Predicted pixel x under the prior apparent attitude.
+    pub x_prior: f64,
+    /// Predicted pixel y under the prior apparent attitude.
+    pub y_prior: f64,
+    /// Predicted pixel x under the current correction.
+    pub x: f64,
+    /// Predicted pixel y.
+    pub y: f64,
+    /// Inside the image under the current correction.
+    pub in_image: bool,
+    /// Inside the field enlarged by the prior error (consensus search region).
+    pub in_region: bool,
+}
+
+/// A proposed star-cluster pair of the greedy matching.
+#[derive(Debug, Clone, Copy)]
+struct Proposal {
+    d2: f64,
+    pred: u32,
+    cluster: u32,
+}
+
+/// One cell of the offset vote table.
+#[derive(Debug, Clone, Copy)]
+struct VoteCell {
+    key: u64,
+    count: u32,
+    sum_dx: f64,
+    sum_dy: f64,
+}
+
+const EMPTY_KEY: u64 = u64::MAX;
+
+impl VoteCell {
+    const EMPTY: VoteCell = VoteCell { key: EMPTY_KEY, count: 0, sum_dx: 0.0, sum_dy: 0.0 };
+}
+
+#[inline]
+fn bin_key(bx: i32, by: i32) -> u64 {
+    ((bx as u32 as u64) << 32) | (by as u32 as u64)
+}
+
+#[inline]
+fn hash_key(key: u64, mask: usize) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 17) as usize & mask
+}
+
+/// Outcome of the consensus search.
+#[derive(Debug, Clone, Copy)]
+enum Consensus {
+    /// The prior explains the stars (fast path).
+    Prior,
+    /// A correction explains them better.
+    Corrected(Solution),
+    /// No consistent solution.
+    Failed,
+}
+
+/// A candidate correction and how well it explains the stars.
+#[derive(Debug, Clone, Copy)]
+struct Solution {
+    q_corr: Quat,
+    n_matched: usize,
+    rms_px: f64,
 }
 
 /// Star identifier with buffers sized at construction.
 #[derive(Debug, Clone)]
 pub struct StarIdentifier {
     config: StarIdConfig,
-    // predicted stars, votes, ...
+    max_stars: usize,
+    max_clusters: usize,
+    /// Cone query output (catalog indices), larger than `max_stars` so the faintest are cut.
+    query: Vec<u32>,
+    /// Predicted stars, brightest first.
+    pred: Vec<PredictedStar>,
+    /// Usable cluster indices (not skipped, finite) sorted by x.
+    xorder: Vec<u32>,
+    /// x of `xorder`.
+    xs: Vec<f64>,
+    /// Cluster may anchor the consensus and enter rotation fits.
+    good: Vec<bool>,
+    /// Unit camera directions of the clusters (consensus only).
+    u_cam: Vec<Vec3>,
+    proposals: Vec<Proposal>,
+    star_taken: Vec<bool>,
+    cluster_taken: Vec<bool>,
+    /// Accepted (pred index, cluster index) pairs of the last matching.
+    pairs: Vec<(u32, u32)>,
+    /// Best solution's pairs.
+    best_pairs: Vec<(u32, u32)>,
+    anchor_clusters: Vec<u32>,
+    votes: Vec<VoteCell>,
+    vote_used: Vec<u32>,
+    candidates: Vec<(u32, f64, f64)>,
+    /// Correction of the last frame: `q_cam_from_j2000_apparent_corrected = last_correction *
+    /// q_cam_from_j2000_apparent` (identity when no consensus correction was applied).
+    last_correction: Quat,
 }
 
 impl StarIdentifier {
     /// Identifier predicting at most `max_stars` catalog stars per frame and matching at most
     /// `max_clusters` clusters.
     pub fn new(config: StarIdConfig, max_stars: usize, max_clusters: usize) -> crate::Result<Self> {
-        todo!()
+        config.validate()?;
+        if max_stars == 0 || max_stars > 1 << 20 {
+            return Err(crate::Error::Config { field: "capacities.max_stars", reason: "must be in [1, 2^20]".into() });
+        }
+        if max_clusters == 0 || max_clusters > 1 << 20 {
+            return Err(crate::Error::Config { field: "capacities.max_clusters", reason: "must be in [1, 2^20]".into() });
+        }
+        let query_cap = 4 * max_stars + 64;
+        // Room for every vote of the brightest anchors, and for the all-cluster pass in fields
+        // of up to ~4x as many clusters (only offsets within the prior error vote).
+        let max_votes = 4 * (config.max_anchor_clusters as usize) * (config.max_anchor_stars as usize);
+        let table = (2 * max_votes).next_power_of_two().max(64);
+        Ok(Self {
+            config,
+            max_stars,
+            max_clusters,
+            query: Vec::with_capacity(query_cap),
+            pred: Vec::with_capacity(query_cap),
+            xorder: Vec::with_capacity(max_clusters),
+            xs: Vec::with_capacity(max_clusters),
+            good: Vec::with_capacity(max_clusters),
+            u_cam: Vec::with_capacity(max_clusters),
+            proposals: Vec::with_capacity(2 * query_cap),
+            star_taken: Vec::with_capacity(query_cap),
+            cluster_taken: Vec::with_capacity(max_clusters),
+            pairs: Vec::with_capacity(max_clusters.min(query_cap)),
+            best_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
+            anchor_clusters: Vec::with_capacity(max_clusters),
+            votes: vec![VoteCell::EMPTY; table],
+            vote_used: Vec::with_capacity(max_votes),
+            candidates: Vec::with_capacity(MAX_CANDIDATES),
+            last_correction: Quat::identity(),
+        })
     }
 
     /// Predict the stars with the *apparent* camera attitude `q_cam_from_j2000_apparent` and mark
     /// clusters; clears and fills `out` (sized at construction). `skip[j]` excludes cluster j
     /// (e.g. a known hot pixel).
+    ///
+    /// `out` is filled up to its capacity only (give it at least `max_clusters`); a shorter `skip`
+    /// means the missing clusters are not skipped; clusters beyond `max_clusters` are ignored.
     pub fn identify(
         &mut self,
         clusters: &[Cluster],
@@ -113,11 +339,829 @@ impl StarIdentifier {
         q_cam_from_j2000_apparent: &Quat,
         out: &mut Vec<StarMatch>,
     ) -> StarIdStats {
-        todo!()
+        out.clear();
+        self.last_correction = Quat::identity();
+        let mut stats = StarIdStats::default();
+        let clusters = &clusters[..clusters.len().min(self.max_clusters)];
+        let consensus = self.config.method == StarIdMethod::Consensus;
+        let margin_rad = if consensus { self.config.max_prior_error_deg.to_radians() } else { 0.0 };
+        stats.overflow = self.predict(catalog, camera, q_cam_from_j2000_apparent, margin_rad);
+        self.index_clusters(clusters, skip);
+
+        if consensus {
+            self.unproject_clusters(clusters, camera);
+            match self.consensus(clusters, camera) {
+                Consensus::Prior => {}
+                Consensus::Corrected(sol) => {
+                    self.apply_correction(camera, &sol.q_corr);
+                    core::mem::swap(&mut self.pairs, &mut self.best_pairs);
+                    self.last_correction = sol.q_corr;
+                    stats.consensus_used = true;
+                    let c = Vec2::new(camera.cx, camera.cy);
+                    if let Some(p) = camera.project(&(sol.q_corr * Vec3::z())) {
+                        stats.offset_px = [p.x - c.x, p.y - c.y];
+                    }
+                }
+                Consensus::Failed => {
+                    self.apply_correction(camera, &Quat::identity());
+                    self.match_nearest(clusters, self.config.match_radius_px, false);
+                }
+            }
+        } else {
+            self.match_nearest(clusters, self.config.match_radius_px, false);
+        }
+
+        stats.n_predicted = self.pred.iter().filter(|p| p.in_image).count() as u32;
+        for &(pi, cj) in &self.pairs {
+            if out.len() == out.capacity() {
+                stats.overflow = true;
+                break;
+            }
+            let p = &self.pred[pi as usize];
+            out.push(StarMatch { cluster: cj, star: p.star, x_pred: p.x, y_pred: p.y });
+        }
+        stats.n_matched = out.len() as u32;
+        stats
     }
 
     /// The configuration.
     pub fn config(&self) -> &StarIdConfig {
         &self.config
+    }
+
+    /// Rotation of the camera frame found by the consensus step of the last frame:
+    /// `last_correction() * q_cam_from_j2000_apparent` is the attitude the matches fit (identity
+    /// when no correction was applied).
+    pub fn last_correction(&self) -> Quat {
+        self.last_correction
+    }
+
+    /// Stars predicted on the last frame (inside the image, or inside the enlarged search region
+    /// in consensus mode), brightest first, with their final predicted pixels.
+    pub fn predicted(&self) -> &[PredictedStar] {
+        &self.pred
+    }
+
+    /// Eq. 4: rotate the catalog stars of the field into the camera frame and project them.
+    /// Returns true when the capacity cut some stars.
+    fn predict(&mut self, catalog: &StarCatalog, camera: &CameraModel, q: &Quat, margin_rad: f64) -> bool {
+        self.pred.clear();
+        let axis_j2000 = q.inverse() * Vec3::z();
+        let half_angle = camera.half_diagonal_fov_rad() + margin_rad;
+        let margin_px = margin_px(camera, margin_rad);
+        let mut mag_limit = self.config.mag_limit;
+        let mut overflow = false;
+        for _ in 0..MAG_RETRIES {
+            if catalog.query_cone(&axis_j2000, half_angle, mag_limit, &mut self.query) {
+                break;
+            }
+            overflow = true;
+            mag_limit -= 0.5;
+        }
+        for &i in &self.query {
+            let r_cam = q * catalog.los_j2000(i);
+            if !(r_cam.z > 1e-6) {
+                continue;
+            }
+            let Some(p) = camera.project(&r_cam) else { continue };
+            if !(p.x.is_finite() && p.y.is_finite()) {
+                continue;
+            }
+            let in_image = camera.in_image(&p, 0.0);
+            let in_region = in_image || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
+            if in_region && self.pred.len() < self.pred.capacity() {
+                self.pred.push(PredictedStar {
+                    star: i,
+                    mag: catalog.mag(i),
+                    r_cam,
+                    x_prior: p.x,
+                    y_prior: p.y,
+                    x: p.x,
+                    y: p.y,
+                    in_image,
+                    in_region,
+                });
+            }
+        }
+        self.pred.sort_unstable_by(|a, b| a.mag.total_cmp(&b.mag).then(a.star.cmp(&b.star)));
+        if self.pred.len() > self.max_stars {
+            self.pred.truncate(self.max_stars);
+            overflow = true;
+        }
+        overflow
+    }
+
+    /// Sort the usable clusters by x and mark the anchor-quality ones.
+    fn index_clusters(&mut self, clusters: &[Cluster], skip: &[bool]) {
+        self.xorder.clear();
+        self.good.clear();
+        for (j, c) in clusters.iter().enumerate() {
+            let skipped = skip.get(j).copied().unwrap_or(false);
+            let usable = !skipped && c.x.is_finite() && c.y.is_finite();
+            let bad = dflags::SATURATED | dflags::PARTIAL | dflags::ZERO_BORDER;
+            self.good.push(usable && c.flags & bad == 0 && c.weighted_size.is_finite());
+            if usable {
+                self.xorder.push(j as u32);
+            }
+        }
+        self.xorder.sort_unstable_by(|&a, &b| clusters[a as usize].x.total_cmp(&clusters[b as usize].x).then(a.cmp(&b)));
+        self.xs.clear();
+        for &j in &self.xorder {
+            self.xs.push(clusters[j as usize].x);
+        }
+    }
+
+    /// Greedy one-to-one matching of the predicted stars (inside the image, or inside the search
+    /// region when `region`) to the nearest usable clusters within `radius_px`; fills `pairs`.
+    fn match_nearest(&mut self, clusters: &[Cluster], radius_px: f64, region: bool) -> usize {
+        self.proposals.clear();
+        let r2 = radius_px * radius_px;
+        for (pi, p) in self.pred.iter().enumerate() {
+            if !(if region { p.in_region } else { p.in_image }) {
+                continue;
+            }
+            // The two nearest clusters within the radius.
+            let mut best = [(f64::INFINITY, u32::MAX); 2];
+            let lo = self.xs.partition_point(|&x| x < p.x - radius_px);
+            for k in lo..self.xs.len() {
+                if self.xs[k] > p.x + radius_px {
+                    break;
+                }
+                let j = self.xorder[k];
+                let c = &clusters[j as usize];
+                let d2 = (c.x - p.x) * (c.x - p.x) + (c.y - p.y) * (c.y - p.y);
+                if d2 <= r2 {
+                    if d2 < best[0].0 {
+                        best[1] = best[0];
+                        best[0] = (d2, j);
+                    } else if d2 < best[1].0 {
+                        best[1] = (d2, j);
+                    }
+                }
+            }
+            for &(d2, j) in &best {
+                if j != u32::MAX && self.proposals.len() < self.proposals.capacity() {
+                    self.proposals.push(Proposal { d2, pred: pi as u32, cluster: j });
+                }
+            }
+        }
+        self.proposals.sort_unstable_by(|a, b| a.d2.total_cmp(&b.d2).then(a.pred.cmp(&b.pred)).then(a.cluster.cmp(&b.cluster)));
+        self.star_taken.clear();
+        self.star_taken.resize(self.pred.len(), false);
+        self.cluster_taken.clear();
+        self.cluster_taken.resize(clusters.len(), false);
+        self.pairs.clear();
+        for prop in &self.proposals {
+            let (pi, cj) = (prop.pred as usize, prop.cluster as usize);
+            if self.star_taken[pi] || self.cluster_taken[cj] || self.pairs.len() == self.pairs.capacity() {
+                continue;
+            }
+            self.star_taken[pi] = true;
+            self.cluster_taken[cj] = true;
+            self.pairs.push((prop.pred, prop.cluster));
+        }
+        // Keep the pair order stable and meaningful: brightest star first.
+        self.pairs.sort_unstable();
+        self.pairs.len()
+    }
+
+    /// (brightest predicted stars in the image considered, how many of them are in `pairs`).
+    fn bright_matched(&self) -> (usize, usize) {
+        let k = self.config.max_anchor_stars as usize;
+        let mut n = 0;
+        let mut last = 0usize;
+        for (pi, p) in self.pred.iter().enumerate() {
+            if p.in_image {
+                n += 1;
+                if n == k {
+                    last = pi;
+                    break;
+                }
+            }
+            last = pi;
+        }
+        let matched = self.pairs.iter().filter(|&&(pi, _)| (pi as usize) <= last && self.pred[pi as usize].in_image).count();
+        (n, matched)
+    }
+
+    /// Re-predict every star with `q_corr * r_cam`.
+    fn apply_correction(&mut self, camera: &CameraModel, q_corr: &Quat) {
+        for p in self.pred.iter_mut() {
+            let r = q_corr * p.r_cam;
+            match camera.project(&r).filter(|_| r.z > 1e-6) {
+                Some(px) if px.x.is_finite() && px.y.is_finite() => {
+                    p.x = px.x;
+                    p.y = px.y;
+                    p.in_image = camera.in_image(&px, 0.0);
+                }
+                _ => {
+                    p.in_image = false;
+                }
+            }
+        }
+    }
+
+    /// Shift every predicted star by a pixel offset from its prior position.
+    fn apply_offset(&mut self, dx: f64, dy: f64) {
+        for p in self.pred.iter_mut() {
+            p.x = p.x_prior + dx;
+            p.y = p.y_prior + dy;
+        }
+    }
+
+    /// Unit camera directions of all clusters, for the rotation fits.
+    fn unproject_clusters(&mut self, clusters: &[Cluster], camera: &CameraModel) {
+        self.u_cam.clear();
+        for c in clusters {
+            let u = if c.x.is_finite() && c.y.is_finite() { camera.unproject(&Vec2::new(c.x, c.y)) } else { Vec3::z() };
+            self.u_cam.push(if u.iter().all(|v| v.is_finite()) { u } else { Vec3::z() });
+        }
+    }
+
+    /// Steps 1-4 of the module doc. On `Prior`, `pairs` holds the tight nearest matches; on
+    /// `Corrected`, `best_pairs` holds the matches of the solution.
+    fn consensus(&mut self, clusters: &[Cluster], camera: &CameraModel) -> Consensus {
+        // 1. Fast path: most bright stars within the tight radius, and the rotation fitted to
+        // them moves no predicted star by a measurable amount.
+        let n_tight = self.match_nearest(clusters, self.config.refine_radius_px, false);
+        let (n_bright, n_bright_matched) = self.bright_matched();
+        let n_good = self.good.iter().filter(|&&g| g).count();
+        let n_ref = n_bright.min(n_good);
+        let enough = n_bright_matched >= self.config.min_consensus as usize && 2 * n_bright_matched >= n_ref;
+        let mut best: Option<Solution> = None;
+        self.best_pairs.clear();
+        if n_tight >= 3 {
+            if let Some(q_fit) = self.fit_rotation(&Quat::identity()) {
+                if enough && self.max_shift_px(camera, &q_fit) < FAST_PATH_SHIFT_FRACTION * self.config.refine_radius_px {
+                    return Consensus::Prior;
+                }
+                // The tight matches say the prior is off: refine from their fit first.
+                self.verify(clusters, camera, q_fit, &mut best);
+                if best.as_ref().is_some_and(|b| 2 * b.n_matched >= n_ref && b.n_matched >= n_tight) {
+                    return best.map_or(Consensus::Failed, Consensus::Corrected);
+                }
+            }
+        }
+
+        // 2-3. Vote with the brightest anchors, then with every usable cluster if that fails.
+        for pass in 0..2 {
+            self.vote(clusters, camera, pass == 1);
+            for ci in 0..self.candidates.len() {
+                let (_, dx, dy) = self.candidates[ci];
+                self.apply_offset(dx, dy);
+                self.match_nearest(clusters, CANDIDATE_RADIUS_PX, true);
+                let Some(q0) = self.fit_rotation(&Quat::identity()) else { continue };
+                self.verify(clusters, camera, q0, &mut best);
+            }
+            if best.is_some() {
+                break;
+            }
+        }
+        best.map_or(Consensus::Failed, Consensus::Corrected)
+    }
+
+    /// Largest pixel displacement of the in-image predicted stars under `q_corr`.
+    fn max_shift_px(&self, camera: &CameraModel, q_corr: &Quat) -> f64 {
+        let mut worst: f64 = 0.0;
+        for p in self.pred.iter().filter(|p| p.in_image) {
+            if let Some(px) = camera.project(&(q_corr * p.r_cam)) {
+                worst = worst.max(((px.x - p.x_prior).powi(2) + (px.y - p.y_prior).powi(2)).sqrt());
+            } else {
+                return f64::INFINITY;
+            }
+        }
+        worst
+    }
+
+    /// Step 3 from a starting correction `q0`: re-predict, match within
+    /// `max(2 refine_radius_px, 3 px)`, refit, match within `refine_radius_px`; keeps the result
+    /// in `best` (and its pairs in `best_pairs`) when it passes step 4 and beats `best`.
+    fn verify(&mut self, clusters: &[Cluster], camera: &CameraModel, q0: Quat, best: &mut Option<Solution>) {
+        self.apply_correction(camera, &q0);
+        self.match_nearest(clusters, (2.0 * self.config.refine_radius_px).max(3.0), false);
+        let Some(q_corr) = self.fit_rotation(&q0) else { return };
+        self.apply_correction(camera, &q_corr);
+        let n = self.match_nearest(clusters, self.config.refine_radius_px, false);
+        let rms = self.rms_px(clusters);
+        let ok = n >= self.config.min_consensus as usize && rms <= MAX_CONSENSUS_RMS_FRACTION * self.config.refine_radius_px;
+        let better = match best {
+            None => true,
+            Some(b) => n > b.n_matched || (n == b.n_matched && rms < b.rms_px),
+        };
+        if ok && better {
+            *best = Some(Solution { q_corr, n_matched: n, rms_px: rms });
+            self.best_pairs.clear();
+            self.best_pairs.extend_from_slice(&self.pairs);
+        }
+    }
+
+    /// Step 2: offset votes of anchor clusters against the brightest predicted stars into the
+    /// hash histogram; fills `candidates` with the best peaks (votes, mean dx, mean dy). `all`
+    /// uses every usable cluster instead of the brightest `max_anchor_clusters` (for fields where
+    /// bright non-star clusters crowd out the stars); votes beyond the table's capacity are
+    /// dropped.
+    fn vote(&mut self, clusters: &[Cluster], camera: &CameraModel, all: bool) {
+        let margin_rad = self.config.max_prior_error_deg.to_radians();
+        // Offsets the prior error can cause: tilt (f * err) plus roll at the corners (rho * err).
+        let half_diag_px = 0.5 * ((camera.width as f64).powi(2) + (camera.height as f64).powi(2)).sqrt();
+        let bound_px = margin_rad * (camera.fx.abs().max(camera.fy.abs()) + half_diag_px) * 1.1 + 2.0 * VOTE_BIN_PX;
+
+        self.anchor_clusters.clear();
+        for (j, &g) in self.good.iter().enumerate() {
+            if g {
+                self.anchor_clusters.push(j as u32);
+            }
+        }
+        if !all {
+            self.anchor_clusters.sort_unstable_by(|&a, &b| {
+                clusters[b as usize].weighted_size.total_cmp(&clusters[a as usize].weighted_size).then(a.cmp(&b))
+            });
+            self.anchor_clusters.truncate(self.config.max_anchor_clusters as usize);
+        }
+        let mask = self.votes.len() - 1;
+        for &slot in &self.vote_used {
+            self.votes[slot as usize] = VoteCell::EMPTY;
+        }
+        self.vote_used.clear();
+        let n_anchor_stars = (self.config.max_anchor_stars as usize).min(self.pred.len());
+        'clusters: for &j in &self.anchor_clusters {
+            let c = &clusters[j as usize];
+            for p in &self.pred[..n_anchor_stars] {
+                let (dx, dy) = (c.x - p.x_prior, c.y - p.y_prior);
+                if dx * dx + dy * dy > bound_px * bound_px {
+                    continue;
+                }
+                let key = bin_key((dx / VOTE_BIN_PX).floor() as i32, (dy / VOTE_BIN_PX).floor() as i32);
+                let mut h = hash_key(key, mask);
+                // At most half of the cells are used: the probe always ends.
+                for _ in 0..self.votes.len() {
+                    let cell = &mut self.votes[h];
+                    if cell.key == EMPTY_KEY {
+                        if self.vote_used.len() == self.vote_used.capacity() {
+                            break 'clusters;
+                        }
+                        cell.key = key;
+                        self.vote_used.push(h as u32);
+                    }
+                    if cell.key == key {
+                        cell.count += 1;
+                        cell.sum_dx += dx;
+                        cell.sum_dy += dy;
+                        break;
+                    }
+                    h = (h + 1) & mask;
+                }
+            }
+        }
+
+        // Best bins by their 3 x 3 neighbourhood, peaks at least 3 bins apart.
+        let mut cand_bins: [(i32, i32, u32); MAX_CANDIDATES] = [(0, 0, 0); MAX_CANDIDATES];
+        let mut n_cand = 0usize;
+        for ui in 0..self.vote_used.len() {
+            let cell = self.votes[self.vote_used[ui] as usize];
+            let (bx, by) = ((cell.key >> 32) as u32 as i32, cell.key as u32 as i32);
+            let (score, _, _) = self.neighbourhood(bx, by);
+            if score < self.config.min_consensus {
+                continue;
+            }
+            let near = cand_bins[..n_cand].iter().position(|cb| (cb.0 - bx).abs() <= 2 && (cb.1 - by).abs() <= 2);
+            let slot = match near {
+                Some(k) => (score > cand_bins[k].2).then_some(k),
+                None if n_cand < MAX_CANDIDATES => {
+                    n_cand += 1;
+                    Some(n_cand - 1)
+                }
+                None => (score > cand_bins[n_cand - 1].2).then_some(n_cand - 1),
+            };
+            if let Some(k) = slot {
+                cand_bins[k] = (bx, by, score);
+                cand_bins[..n_cand].sort_unstable_by(|a, b| b.2.cmp(&a.2).then((a.0, a.1).cmp(&(b.0, b.1))));
+            }
+        }
+        self.candidates.clear();
+        for cb in &cand_bins[..n_cand] {
+            let (score, sx, sy) = self.neighbourhood(cb.0, cb.1);
+            if score > 0 {
+                self.candidates.push((score, sx / score as f64, sy / score as f64));
+            }
+        }
+    }
+
+    /// Votes and offset sums of the 3 x 3 bins around (bx, by).
+    fn neighbourhood(&self, bx: i32, by: i32) -> (u32, f64, f64) {
+        let mask = self.votes.len() - 1;
+        let (mut n, mut sx, mut sy) = (0u32, 0.0, 0.0);
+        for ddx in -1..=1 {
+            for ddy in -1..=1 {
+                let key = bin_key(bx.wrapping_add(ddx), by.wrapping_add(ddy));
+                let mut h = hash_key(key, mask);
+                for _ in 0..self.votes.len() {
+                    let cell = &self.votes[h];
+                    if cell.key == key {
+                        n += cell.count;
+                        sx += cell.sum_dx;
+                        sy += cell.sum_dy;
+                        break;
+                    }
+                    if cell.key == EMPTY_KEY {
+                        break;
+                    }
+                    h = (h + 1) & mask;
+                }
+            }
+        }
+        (n, sx, sy)
+    }
+
+    /// Small rotation `q_corr` (camera frame) with `u_j ~ q_corr * r_i` over `pairs`, by
+    /// Gauss-Newton from `q_start`: with `r' = q * r`, the linearised least squares of
+    /// `|u - (r' + d x r')|^2` gives `sum(I - r' r'^T) d = sum(r' x u)`. A small damping
+    /// [`FIT_DAMPING`] on each step keeps the roll about the boresight near its start when the
+    /// matched stars are too close together to determine it (Levenberg-Marquardt style; with
+    /// stars spread over the field its effect vanishes within the iterations). Uses the
+    /// anchor-quality clusters when at least two are matched, else all. `None` when degenerate.
+    fn fit_rotation(&self, q_start: &Quat) -> Option<Quat> {
+        let n_good = self.pairs.iter().filter(|&&(_, cj)| self.good[cj as usize]).count();
+        let use_all = n_good < 2;
+        if self.pairs.len() < 2 {
+            return None;
+        }
+        let mut q = *q_start;
+        for _ in 0..FIT_ITERATIONS {
+            let mut a = Matrix3::<f64>::zeros();
+            let mut b = Vec3::zeros();
+            for &(pi, cj) in &self.pairs {
+                if !use_all && !self.good[cj as usize] {
+                    continue;
+                }
+                let r = q * self.pred[pi as usize].r_cam;
+                let u = self.u_cam[cj as usize];
+                a += Matrix3::identity() - r * r.transpose();
+                b += r.cross(&u);
+            }
+            a += Matrix3::identity() * FIT_DAMPING;
+            let det = a.determinant();
+            if !(det.is_finite() && det > 1e-12) {
+                return None;
+            }
+            let d = a.try_inverse()? * b;
+            if !d.iter().all(|v| v.is_finite()) {
+                return None;
+            }
+            q = Quat::from_scaled_axis(d) * q;
+        }
+        Some(q)
+    }
+
+    /// RMS distance of the current pairs, pixels.
+    fn rms_px(&self, clusters: &[Cluster]) -> f64 {
+        if self.pairs.is_empty() {
+            return f64::INFINITY;
+        }
+        let mut s = 0.0;
+        for &(pi, cj) in &self.pairs {
+            let p = &self.pred[pi as usize];
+            let c = &clusters[cj as usize];
+            s += (c.x - p.x).powi(2) + (c.y - p.y).powi(2);
+        }
+        (s / self.pairs.len() as f64).sqrt()
+    }
+}
+
+/// Pixel margin of the consensus search region for a prior error of `margin_rad`.
+fn margin_px(camera: &CameraModel, margin_rad: f64) -> f64 {
+    if margin_rad > 0.0 {
+        margin_rad * camera.fx.abs().max(camera.fy.abs()) + 2.0 * VOTE_BIN_PX
+    } else {
+        0.0
+    }
+}
+
+/// True if `p` is within `margin_px` outside the image's outer pixel edges (or inside).
+fn in_rect(camera: &CameraModel, p: &Vec2, margin_px: f64) -> bool {
+    p.x >= -0.5 - margin_px
+        && p.x <= camera.width as f64 - 0.5 + margin_px
+        && p.y >= -0.5 - margin_px
+        && p.y <= camera.height as f64 - 0.5 + margin_px
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic generator for tests (64-bit LCG, top 53 bits).
+    struct Lcg(u64);
+    impl Lcg {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn gauss(&mut self) -> f64 {
+            let u1 = self.uniform().max(1e-300);
+            let u2 = self.uniform();
+            (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
+        }
+    }
+
+    /// Uniform sky to magnitude 7.5, ~90 stars in the VBS field.
+    fn random_catalog(seed: u64) -> StarCatalog {
+        let mut rng = Lcg(seed);
+        let n = 15_000;
+        let mut ra = Vec::with_capacity(n);
+        let mut dec = Vec::with_capacity(n);
+        let mut mag = Vec::with_capacity(n);
+        for _ in 0..n {
+            ra.push(rng.uniform() * 2.0 * core::f64::consts::PI);
+            dec.push((2.0 * rng.uniform() - 1.0).asin());
+            mag.push(7.5 + rng.uniform().max(1e-12).log10() / 0.45);
+        }
+        let id: Vec<u32> = (0..n as u32).map(|i| 1000 + i).collect();
+        StarCatalog::new(&ra, &dec, &mag, &id).unwrap()
+    }
+
+    /// A detected frame: clusters of the visible stars (some missing), spurious clusters, and the
+    /// true catalog index of each cluster.
+    struct Frame {
+        clusters: Vec<Cluster>,
+        truth: Vec<Option<u32>>,
+    }
+
+    fn make_frame(cat: &StarCatalog, cam: &CameraModel, q_true: &Quat, seed: u64, missing: f64, n_spurious: usize) -> Frame {
+        let mut rng = Lcg(seed);
+        let mut clusters = Vec::new();
+        let mut truth = Vec::new();
+        let axis = q_true.inverse() * Vec3::z();
+        let mut idx = Vec::with_capacity(4096);
+        assert!(cat.query_cone(&axis, 0.3, 7.5, &mut idx));
+        for &i in &idx {
+            let r = q_true * cat.los_j2000(i);
+            let Some(p) = cam.project(&r) else { continue };
+            if !cam.in_image(&p, 0.0) || rng.uniform() < missing {
+                continue;
+            }
+            let size = 10f64.powf(-0.4 * (cat.mag(i) - 6.0));
+            clusters.push(Cluster {
+                x: p.x + 0.1 * rng.gauss(),
+                y: p.y + 0.1 * rng.gauss(),
+                weighted_size: size,
+                n_pixels: 9,
+                peak: 0.3,
+                ..Default::default()
+            });
+            truth.push(Some(i));
+        }
+        for _ in 0..n_spurious {
+            clusters.push(Cluster {
+                x: rng.uniform() * (cam.width as f64 - 1.0),
+                y: rng.uniform() * (cam.height as f64 - 1.0),
+                weighted_size: 0.05 + 3.0 * rng.uniform(),
+                n_pixels: 4,
+                peak: 0.2,
+                ..Default::default()
+            });
+            truth.push(None);
+        }
+        Frame { clusters, truth }
+    }
+
+    fn q_true() -> Quat {
+        Quat::from_euler_angles(0.4, -1.1, 2.3)
+    }
+
+    /// Prior = error * truth: `tilt_deg` about the camera axis (cos 30, sin 30, 0), then
+    /// `roll_deg` about the boresight.
+    fn prior(q: &Quat, tilt_deg: f64, roll_deg: f64) -> Quat {
+        let axis = nalgebra::Unit::new_normalize(Vec3::new(30f64.to_radians().cos(), 30f64.to_radians().sin(), 0.0));
+        let e = Quat::from_axis_angle(&Vec3::z_axis(), roll_deg.to_radians()) * Quat::from_axis_angle(&axis, tilt_deg.to_radians());
+        e * q
+    }
+
+    /// (correct, wrong, stars with a cluster).
+    fn score(frame: &Frame, out: &[StarMatch]) -> (usize, usize, usize) {
+        let mut correct = 0;
+        let mut wrong = 0;
+        for m in out {
+            if frame.truth[m.cluster as usize] == Some(m.star) {
+                correct += 1;
+            } else {
+                wrong += 1;
+            }
+        }
+        (correct, wrong, frame.truth.iter().filter(|t| t.is_some()).count())
+    }
+
+    fn run(method: StarIdMethod, tilt_deg: f64, roll_deg: f64, seed: u64) -> (usize, usize, usize, StarIdStats) {
+        let cat = random_catalog(17);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let frame = make_frame(&cat, &cam, &q, seed, 0.1, 20);
+        let config = StarIdConfig { method, ..Default::default() };
+        let mut id = StarIdentifier::new(config, 1024, 1024).unwrap();
+        let mut out = Vec::with_capacity(1024);
+        let skip = vec![false; frame.clusters.len()];
+        let stats = id.identify(&frame.clusters, &skip, &cat, &cam, &prior(&q, tilt_deg, roll_deg), &mut out);
+        let (c, w, n) = score(&frame, &out);
+        (c, w, n, stats)
+    }
+
+    #[test]
+    fn test_consensus_identifies_stars_with_prior_errors_up_to_one_degree() {
+        for (k, &(tilt, roll)) in [(0.0, 0.0), (0.3, 0.0), (1.0, 0.2), (0.0, 1.0), (0.8, -0.5)].iter().enumerate() {
+            let (correct, wrong, n, stats) = run(StarIdMethod::Consensus, tilt, roll, 100 + k as u64);
+            assert!(n > 40, "a field with enough stars ({n})");
+            assert_eq!(wrong, 0, "tilt {tilt} roll {roll}: {stats:?}");
+            assert!(correct as f64 >= 0.9 * n as f64, "tilt {tilt} roll {roll}: {correct} of {n}, {stats:?}");
+            assert_eq!(stats.n_matched as usize, correct);
+            // 1 deg ~ 41 px on the VBS camera: the offset says how far the prior was.
+            let off = (stats.offset_px[0].powi(2) + stats.offset_px[1].powi(2)).sqrt();
+            assert!((off - tilt * 41.0).abs() < 2.5, "offset {off} px for {tilt} deg");
+            assert_eq!(stats.consensus_used, tilt > 0.0 || roll > 0.0, "fast path only when the prior is good");
+        }
+    }
+
+    #[test]
+    fn test_nearest_fails_with_one_degree_prior_error() {
+        let (correct, _wrong, n, _) = run(StarIdMethod::Nearest, 1.0, 0.2, 101);
+        assert!((correct as f64) < 0.1 * n as f64, "{correct} of {n}");
+        let (correct, wrong, n, _) = run(StarIdMethod::Nearest, 0.0, 0.0, 101);
+        assert_eq!(wrong, 0);
+        assert!(correct as f64 >= 0.95 * n as f64, "{correct} of {n}");
+    }
+
+    #[test]
+    fn test_consensus_steady_state_equals_nearest_with_tight_radius() {
+        let cat = random_catalog(17);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let frame = make_frame(&cat, &cam, &q, 7, 0.1, 20);
+        let skip = vec![false; frame.clusters.len()];
+        let mut out_c = Vec::with_capacity(1024);
+        let mut out_n = Vec::with_capacity(1024);
+        let mut cons = StarIdentifier::new(StarIdConfig::default(), 1024, 1024).unwrap();
+        let nearest_cfg = StarIdConfig { method: StarIdMethod::Nearest, match_radius_px: 1.5, ..Default::default() };
+        let mut near = StarIdentifier::new(nearest_cfg, 1024, 1024).unwrap();
+        // A prior 0.5 px off is still steady state.
+        let qp = prior(&q, 0.5 / 41.0, 0.0);
+        let sc = cons.identify(&frame.clusters, &skip, &cat, &cam, &qp, &mut out_c);
+        let sn = near.identify(&frame.clusters, &skip, &cat, &cam, &qp, &mut out_n);
+        assert!(!sc.consensus_used);
+        assert_eq!(sc.offset_px, [0.0, 0.0]);
+        assert_eq!(out_c, out_n);
+        assert_eq!(sc.n_predicted, sn.n_predicted);
+        assert_eq!(cons.last_correction(), Quat::identity());
+    }
+
+    #[test]
+    fn test_consensus_rejects_a_field_without_stars() {
+        let cat = random_catalog(17);
+        let cam = CameraModel::vbs();
+        let mut rng = Lcg(3);
+        let clusters: Vec<Cluster> = (0..60)
+            .map(|_| Cluster {
+                x: rng.uniform() * 751.0,
+                y: rng.uniform() * 579.0,
+                weighted_size: rng.uniform(),
+                n_pixels: 5,
+                ..Default::default()
+            })
+            .collect();
+        let mut id = StarIdentifier::new(StarIdConfig::default(), 1024, 1024).unwrap();
+        let mut out = Vec::with_capacity(1024);
+        let stats = id.identify(&clusters, &[], &cat, &cam, &q_true(), &mut out);
+        assert!(!stats.consensus_used, "{stats:?}");
+        assert!(stats.n_predicted > 40);
+        // Only chance coincidences within the 3 px fallback radius remain.
+        assert!(out.len() <= 3, "{}", out.len());
+    }
+
+    #[test]
+    fn test_skipped_and_saturated_clusters() {
+        let cat = random_catalog(17);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let mut frame = make_frame(&cat, &cam, &q, 9, 0.0, 0);
+        let n = frame.clusters.len();
+        let mut skip = vec![false; n];
+        skip[0] = true;
+        // Saturated clusters cannot anchor, but are still marked as stars.
+        for c in frame.clusters.iter_mut().step_by(3) {
+            c.flags |= dflags::SATURATED;
+        }
+        let mut id = StarIdentifier::new(StarIdConfig::default(), 1024, 1024).unwrap();
+        let mut out = Vec::with_capacity(1024);
+        let stats = id.identify(&frame.clusters, &skip, &cat, &cam, &prior(&q, 0.6, 0.1), &mut out);
+        assert!(stats.consensus_used);
+        assert!(out.iter().all(|m| m.cluster != 0), "a skipped cluster is never a star");
+        assert!(out.iter().any(|m| frame.clusters[m.cluster as usize].flags & dflags::SATURATED != 0));
+        let (correct, wrong, _) = score(&frame, &out);
+        assert_eq!(wrong, 0);
+        assert!(correct as f64 >= 0.9 * (n - 1) as f64);
+    }
+
+    #[test]
+    fn test_prediction_respects_capacity_magnitude_and_image() {
+        let cat = random_catalog(17);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let cfg = StarIdConfig { method: StarIdMethod::Nearest, mag_limit: 6.5, ..Default::default() };
+        let mut id = StarIdentifier::new(cfg.clone(), 1024, 64).unwrap();
+        let mut out = Vec::with_capacity(64);
+        let stats = id.identify(&[], &[], &cat, &cam, &q, &mut out);
+        // Brute force over the whole catalog.
+        let want = (0..cat.len() as u32)
+            .filter(|&i| {
+                let r = q * cat.los_j2000(i);
+                cat.mag(i) <= 6.5 && r.z > 0.0 && cam.project(&r).is_some_and(|p| cam.in_image(&p, 0.0))
+            })
+            .count();
+        assert_eq!(stats.n_predicted as usize, want);
+        assert!(!stats.overflow);
+        assert!(out.is_empty());
+        assert!(id.predicted().windows(2).all(|w| w[0].mag <= w[1].mag), "brightest first");
+        let mut small = StarIdentifier::new(cfg, 10, 64).unwrap();
+        let stats = small.identify(&[], &[], &cat, &cam, &q, &mut out);
+        assert!(stats.overflow);
+        assert_eq!(stats.n_predicted, 10);
+        let faintest_kept = small.predicted().iter().map(|p| p.mag).fold(f64::MIN, f64::max);
+        assert!(id.predicted()[10..].iter().all(|p| p.mag >= faintest_kept), "the faintest are dropped");
+    }
+
+    #[test]
+    fn test_nearest_is_one_to_one_closest_first() {
+        // Two stars 2 px apart and one cluster between them, closer to the second.
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let dirs = [cam.unproject(&Vec2::new(300.0, 200.0)), cam.unproject(&Vec2::new(302.0, 200.0))];
+        let ra: Vec<f64> = dirs.iter().map(|d| d.y.atan2(d.x)).collect();
+        let dec: Vec<f64> = dirs.iter().map(|d| d.z.asin()).collect();
+        let cat = StarCatalog::new(&ra, &dec, &[5.0, 5.5], &[1, 2]).unwrap();
+        let clusters = [
+            Cluster { x: 301.3, y: 200.0, weighted_size: 1.0, ..Default::default() },
+            Cluster { x: 298.0, y: 200.0, weighted_size: 1.0, ..Default::default() },
+        ];
+        let cfg = StarIdConfig { method: StarIdMethod::Nearest, ..Default::default() };
+        let mut id = StarIdentifier::new(cfg, 16, 16).unwrap();
+        let mut out = Vec::with_capacity(16);
+        id.identify(&clusters, &[], &cat, &cam, &q, &mut out);
+        assert_eq!(out.len(), 2);
+        let m0 = out.iter().find(|m| m.cluster == 0).unwrap();
+        let m1 = out.iter().find(|m| m.cluster == 1).unwrap();
+        assert_eq!(cat.id(m0.star), 2, "the closer star takes the shared cluster");
+        assert_eq!(cat.id(m1.star), 1, "the other star falls back to its second choice");
+        assert!((m0.x_pred - 302.0).abs() < 1e-6 && (m0.y_pred - 200.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn test_config_validation_names_the_field() {
+        let bad = StarIdConfig { refine_radius_px: 0.0, ..Default::default() };
+        match StarIdentifier::new(bad, 16, 16) {
+            Err(crate::Error::Config { field, .. }) => assert_eq!(field, "starid.refine_radius_px"),
+            other => panic!("{other:?}"),
+        }
+        let bad = StarIdConfig { min_consensus: 1, ..Default::default() };
+        assert!(matches!(bad.validate(), Err(crate::Error::Config { field: "starid.min_consensus", .. })));
+        assert!(StarIdentifier::new(StarIdConfig::default(), 0, 16).is_err());
+    }
+
+    #[test]
+    fn test_consensus_survives_bright_clutter_and_missing_stars() {
+        // Harsh fields: 30 % of the stars missing, fluxes scattered by x0.5-1.5, and 60 spurious
+        // clusters mostly brighter than the stars (they crowd the brightest anchors), random prior
+        // errors up to 1.2 deg tilt and +-1 deg roll.
+        let cat = random_catalog(23);
+        let cam = CameraModel::vbs();
+        let mut rng = Lcg(77);
+        let mut id = StarIdentifier::new(StarIdConfig::default(), 1024, 1024).unwrap();
+        let mut out = Vec::with_capacity(1024);
+        let (mut wrong_total, mut missing_total) = (0, 0);
+        for trial in 0..40 {
+            let q = Quat::from_euler_angles(rng.uniform() * 6.0, rng.uniform() * 3.0, rng.uniform() * 6.0);
+            let mut frame = make_frame(&cat, &cam, &q, 1000 + trial, 0.3, 0);
+            missing_total += (frame.clusters.len() as f64 / 0.7 * 0.3) as usize;
+            for c in frame.clusters.iter_mut() {
+                c.weighted_size *= 0.5 + rng.uniform();
+            }
+            for _ in 0..60 {
+                frame.clusters.push(Cluster {
+                    x: rng.uniform() * 751.0,
+                    y: rng.uniform() * 579.0,
+                    weighted_size: 5.0 * rng.uniform(),
+                    n_pixels: 4,
+                    ..Default::default()
+                });
+                frame.truth.push(None);
+            }
+            let (tilt, roll, dir) = (1.2 * rng.uniform(), 2.0 * rng.uniform() - 1.0, 360.0 * rng.uniform());
+            let axis = nalgebra::Unit::new_normalize(Vec3::new(dir.to_radians().cos(), dir.to_radians().sin(), 0.0));
+            let qp = Quat::from_axis_angle(&Vec3::z_axis(), roll.to_radians()) * Quat::from_axis_angle(&axis, tilt.to_radians()) * q;
+            let stats = id.identify(&frame.clusters, &[], &cat, &cam, &qp, &mut out);
+            let (correct, wrong, n) = score(&frame, &out);
+            assert!(correct as f64 >= 0.9 * n as f64, "trial {trial} tilt {tilt:.2} roll {roll:.2}: {correct}/{n} {stats:?}");
+            wrong_total += wrong;
+        }
+        // A wrong match needs a spurious cluster within 1.5 px of a star whose own cluster is
+        // missing: expected count ~ missing stars * 60 * pi 1.5^2 / (752 * 580).
+        let chance = missing_total as f64 * 60.0 * core::f64::consts::PI * 2.25 / (752.0 * 580.0);
+        assert!((wrong_total as f64) <= 3.0 * chance + 2.0, "{wrong_total} wrong, chance {chance:.1}");
     }
 }
