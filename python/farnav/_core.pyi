@@ -32,18 +32,17 @@ class CameraModel:
         principal_point: (cx, cy), pixels.
         focal_length_mm: effective focal length, mm.
         pixel_size_um: pixel pitch (x, y), micrometres; fx = focal_length_mm / (pitch_x * 1e-3).
-        radial: (k1, k2, k3) on r^2, r^4, r^6, with r the ideal offset in pixels.
-        tangential: (p1, p2), offsets in pixels.
+        radial: (k1, k2, k3) on r^2, r^4, r^6, with r the ideal offset in pixels; None for 0.
+        tangential: (p1, p2), offsets in pixels; None for 0.
         saturation: pixel value of full scale; intensity is value / saturation clipped to [0, 1].
 
     Raises:
         ConfigError: a parameter is not finite or out of range (``field`` names it).
     """
 
-    def __init__(self, width: int, height: int, principal_point: tuple[float, float],
-                 focal_length_mm: float, pixel_size_um: tuple[float, float],
-                 radial: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 tangential: tuple[float, float] = (0.0, 0.0),
+    def __init__(self, width: int, height: int, principal_point: _ArrayLike,
+                 focal_length_mm: float, pixel_size_um: _ArrayLike,
+                 radial: _ArrayLike | None = None, tangential: _ArrayLike | None = None,
                  saturation: float = 4095.0) -> None: ...
     @staticmethod
     def vbs() -> CameraModel:

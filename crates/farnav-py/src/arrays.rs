@@ -155,6 +155,10 @@ fn borrow_error(reason: &str) -> PyErr {
 
 /// `numpy.asarray(obj, dtype=float64)`, refused with an `InputError` naming `name`.
 pub fn f64_array<'py>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
+    f64_array_as(obj, name, Kind::Input)
+}
+
+fn f64_array_as<'py>(obj: &Bound<'py, PyAny>, name: &str, kind: Kind) -> PyResult<Bound<'py, PyArrayDyn<f64>>> {
     let py = obj.py();
     let np = py.import("numpy")?;
     let kwargs = pyo3::types::PyDict::new(py);
@@ -162,9 +166,8 @@ pub fn f64_array<'py>(obj: &Bound<'py, PyAny>, name: &str) -> PyResult<Bound<'py
     let a = np
         .getattr("asarray")?
         .call((obj,), Some(&kwargs))
-        .map_err(|e| err(Kind::Input, format!("{name} must be an array of numbers ({e})"), Some(name)))?;
-    a.cast_into::<PyArrayDyn<f64>>()
-        .map_err(|_| err(Kind::Input, format!("{name} must be an array of numbers"), Some(name)))
+        .map_err(|e| err(kind, format!("{name} must be an array of numbers ({e})"), Some(name)))?;
+    a.cast_into::<PyArrayDyn<f64>>().map_err(|_| err(kind, format!("{name} must be an array of numbers"), Some(name)))
 }
 
 /// Rows of an `(n, N)` array (or a single `(N,)` row); the flag says whether it was 1-D.
@@ -200,14 +203,19 @@ pub fn rows<const N: usize>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<(Vec
     }
 }
 
-/// A vector of exactly `N` numbers.
+/// A vector of exactly `N` numbers (any sequence or array), refused with an `InputError`.
 pub fn vector<const N: usize>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<[f64; N]> {
-    let a = f64_array(obj, name)?;
+    vector_as::<N>(obj, name, Kind::Input)
+}
+
+/// A vector of exactly `N` numbers, refused with an error of class `kind` naming `name`.
+pub fn vector_as<const N: usize>(obj: &Bound<'_, PyAny>, name: &str, kind: Kind) -> PyResult<[f64; N]> {
+    let a = f64_array_as(obj, name, kind)?;
     let ro = a.readonly();
     let v = ro.as_array();
     if v.len() != N || v.ndim() != 1 {
         return Err(err(
-            Kind::Input,
+            kind,
             format!("{name} must have shape ({N},), got {:?}", v.shape()),
             Some(name),
         ));

@@ -4,7 +4,7 @@ use farnav_core::{CameraModel, StarCatalog, Vec2, Vec3};
 use numpy::PyArray1;
 use pyo3::prelude::*;
 
-use crate::arrays::{rows, rows_to_py, vec1};
+use crate::arrays::{rows, rows_to_py, vec1, vector_as};
 use crate::errors::{err, IntoPyResult, Kind};
 
 /// Camera model of the sequence format (pinhole + pixel-unit radial/tangential distortion).
@@ -16,18 +16,28 @@ pub struct PyCameraModel(pub CameraModel);
 impl PyCameraModel {
     #[new]
     #[pyo3(signature = (width, height, principal_point, focal_length_mm, pixel_size_um,
-                        radial=(0.0, 0.0, 0.0), tangential=(0.0, 0.0), saturation=4095.0))]
+                        radial=None, tangential=None, saturation=4095.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         width: i64,
         height: i64,
-        principal_point: (f64, f64),
+        principal_point: &Bound<'_, PyAny>,
         focal_length_mm: f64,
-        pixel_size_um: (f64, f64),
-        radial: (f64, f64, f64),
-        tangential: (f64, f64),
+        pixel_size_um: &Bound<'_, PyAny>,
+        radial: Option<&Bound<'_, PyAny>>,
+        tangential: Option<&Bound<'_, PyAny>>,
         saturation: f64,
     ) -> PyResult<Self> {
+        let principal_point = vector_as::<2>(principal_point, "principal_point", Kind::Config)?;
+        let pixel_size_um = vector_as::<2>(pixel_size_um, "pixel_size_um", Kind::Config)?;
+        let radial = match radial.filter(|r| !r.is_none()) {
+            Some(r) => vector_as::<3>(r, "radial", Kind::Config)?,
+            None => [0.0; 3],
+        };
+        let tangential = match tangential.filter(|t| !t.is_none()) {
+            Some(t) => vector_as::<2>(t, "tangential", Kind::Config)?,
+            None => [0.0; 2],
+        };
         let w = u32::try_from(width)
             .ok()
             .filter(|w| *w > 0)
@@ -35,16 +45,7 @@ impl PyCameraModel {
         let h = u32::try_from(height).ok().filter(|h| *h > 0).ok_or_else(|| {
             err(Kind::Config, format!("camera height must be a positive integer, got {height}"), Some("height"))
         })?;
-        CameraModel::new(
-            w,
-            h,
-            [principal_point.0, principal_point.1],
-            focal_length_mm,
-            [pixel_size_um.0, pixel_size_um.1],
-            [radial.0, radial.1, radial.2],
-            [tangential.0, tangential.1],
-            saturation,
-        )
+        CameraModel::new(w, h, principal_point, focal_length_mm, pixel_size_um, radial, tangential, saturation)
         .map_err(farnav_core::Error::Camera)
         .py()
         .map(PyCameraModel)

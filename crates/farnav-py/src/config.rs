@@ -11,7 +11,7 @@ use farnav_core::detect::{BackgroundMode, DetectCapacity, DetectConfig, Threshol
 use farnav_core::pipeline::{AttitudeConfig, Capacities, Mode, PipelineConfig};
 use farnav_core::starid::{StarIdConfig, StarIdMethod};
 use farnav_core::target::{TargetConfig, TargetMethod};
-use farnav_core::track::{HotspotMethod, TrackConfig};
+use farnav_core::track::{HotspotMethod, LinkMethod, TrackConfig};
 use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyString};
 
@@ -27,6 +27,7 @@ const HOTSPOT_METHODS: &[(&str, HotspotMethod)] = &[
     ("evidence", HotspotMethod::Evidence),
     ("user_list_only", HotspotMethod::UserListOnly),
 ];
+const LINK_METHODS: &[(&str, LinkMethod)] = &[("paper", LinkMethod::Paper), ("motion_model", LinkMethod::MotionModel)];
 const TARGET_METHODS: &[(&str, TargetMethod)] = &[("paper", TargetMethod::Paper), ("track", TargetMethod::Track)];
 
 fn name_of<T: PartialEq + Copy>(table: &[(&'static str, T)], v: T) -> &'static str {
@@ -104,7 +105,25 @@ fn starid_to_dict<'py>(py: Python<'py>, c: &StarIdConfig) -> PyResult<Bound<'py,
 }
 
 fn track_to_dict<'py>(py: Python<'py>, c: &TrackConfig) -> PyResult<Bound<'py, PyDict>> {
-    let TrackConfig { w_p, w_s, dp_max_px, ds_max, n_min, v_min_px_s, hotspot_method, hot_radius_px } = c;
+    let TrackConfig {
+        w_p,
+        w_s,
+        dp_max_px,
+        ds_max,
+        n_min,
+        v_min_px_s,
+        hotspot_method,
+        hot_radius_px,
+        link,
+        ds_rel_max,
+        dp_fast_px,
+        static_tol_px,
+        hot_evidence,
+        sharp_ratio,
+        psf_ratio,
+        inertial_tol_px,
+        jitter_min_px,
+    } = c;
     let d = PyDict::new(py);
     d.set_item("w_p", *w_p)?;
     d.set_item("w_s", *w_s)?;
@@ -114,6 +133,15 @@ fn track_to_dict<'py>(py: Python<'py>, c: &TrackConfig) -> PyResult<Bound<'py, P
     d.set_item("v_min_px_s", *v_min_px_s)?;
     d.set_item("hotspot_method", name_of(HOTSPOT_METHODS, *hotspot_method))?;
     d.set_item("hot_radius_px", *hot_radius_px)?;
+    d.set_item("link", name_of(LINK_METHODS, *link))?;
+    d.set_item("ds_rel_max", *ds_rel_max)?;
+    d.set_item("dp_fast_px", *dp_fast_px)?;
+    d.set_item("static_tol_px", *static_tol_px)?;
+    d.set_item("hot_evidence", *hot_evidence)?;
+    d.set_item("sharp_ratio", *sharp_ratio)?;
+    d.set_item("psf_ratio", *psf_ratio)?;
+    d.set_item("inertial_tol_px", *inertial_tol_px)?;
+    d.set_item("jitter_min_px", *jitter_min_px)?;
     Ok(d)
 }
 
@@ -314,6 +342,15 @@ fn apply_track(d: &Bound<'_, PyDict>, prefix: &str, c: &mut TrackConfig) -> PyRe
             "v_min_px_s" => c.v_min_px_s = num(&v, &p)?,
             "hotspot_method" => c.hotspot_method = choice(&v, &p, HOTSPOT_METHODS)?,
             "hot_radius_px" => c.hot_radius_px = num(&v, &p)?,
+            "link" => c.link = choice(&v, &p, LINK_METHODS)?,
+            "ds_rel_max" => c.ds_rel_max = num(&v, &p)?,
+            "dp_fast_px" => c.dp_fast_px = num(&v, &p)?,
+            "static_tol_px" => c.static_tol_px = num(&v, &p)?,
+            "hot_evidence" => c.hot_evidence = num(&v, &p)?,
+            "sharp_ratio" => c.sharp_ratio = num(&v, &p)?,
+            "psf_ratio" => c.psf_ratio = num(&v, &p)?,
+            "inertial_tol_px" => c.inertial_tol_px = num(&v, &p)?,
+            "jitter_min_px" => c.jitter_min_px = num(&v, &p)?,
             _ => return Err(unknown(&p, prefix, &track_to_dict(d.py(), c)?)),
         }
     }
