@@ -227,7 +227,7 @@ def test_target_grows_to_several_pixels_at_close_range():
     cut = img[int(y) - half:int(y) + half + 1, int(x) - half:int(x) + half + 1].astype(float)
     yy, xx = np.mgrid[-half:half + 1, -half:half + 1]
     m = cut.sum()
-    mx, my = (cut * xx).sum() / m, (cut * yy).sum() / m
+    mx = (cut * xx).sum() / m
     sx = math.sqrt((cut * (xx - mx) ** 2).sum() / m)
     expected = math.sqrt(0.9**2 + (0.5 * sim.target_radius_px[0]) ** 2 + 1 / 12)
     assert sx == pytest.approx(expected, rel=0.1)

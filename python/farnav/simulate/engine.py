@@ -296,7 +296,8 @@ class SequenceSimulator:
         self.n_frames = n
         self.t_s = start + cadence * np.arange(n)
         if self.t_s[0] < 0:
-            raise ConfigError("the first frame lies before the epoch", field="sequence.start_offset_s")
+            raise ConfigError("the first frame lies before the epoch",
+                              field="sequence.start_offset_s")
         self.t_j2000_s = world.epoch_j2000_s + self.t_s
         cam = world.camera
         g = world.geometry(self.t_s)
@@ -345,14 +346,16 @@ class SequenceSimulator:
         ratio = (sc.target.albedo * sc.target.radius_m**2 * phase_fn / g.range_m**2
                  / g.sun_dist_au**2)
         with np.errstate(divide="ignore"):
-            self.target_mag = np.where(ratio > 0, SUN_MAG - 2.5 * np.log10(np.maximum(ratio, 1e-300)),
-                                       np.inf)
+            self.target_mag = np.where(
+                ratio > 0, SUN_MAG - 2.5 * np.log10(np.maximum(ratio, 1e-300)), np.inf)
         lit = sc.target.enabled & ~self.eclipse & (ratio > 0)
         in_field = (los_cam[:, 2] > 0) & cam.in_image(
             np.nan_to_num(self.target_px, nan=-1e9), sc.target.visible_margin_px)
         self.target_visible = lit & in_field
         self.target_lit = lit & (los_cam[:, 2] > 0)
-        self.target_sigma_px = np.sqrt(sc.sensor.psf_sigma_px**2 + (0.5 * self.target_radius_px) ** 2)
+        # A uniform disc of radius R has a second moment of R^2 / 4 per axis.
+        self.target_sigma_px = np.sqrt(sc.sensor.psf_sigma_px**2
+                                       + (0.5 * self.target_radius_px) ** 2)
         self.target_rate_dn_s = sc.stars.flux_mag0_dn_per_s * 10.0 ** (-0.4 * self.target_mag)
         self.exposure_s = self._exposures()
         self.sun_cam = self.rot_cam.apply(g.sun_dir)

@@ -117,7 +117,7 @@ class Waypoint:
 
 @dataclass(frozen=True, kw_only=True)
 class RelativeConfig:
-    """Target motion relative to the chaser (target minus chaser), D'Amico's relative orbit elements.
+    """Target motion relative to the chaser (target minus chaser) as D'Amico's relative elements.
 
     All ROE are given times the chaser's semi-major axis a, in metres, at the epoch.
 
