@@ -13,16 +13,43 @@
 //!
 //! `Mode::Paper` and `Mode::Robust` are two compositions of the same stages, selected by the
 //! per-stage methods in [`PipelineConfig`]; see [`PipelineConfig::paper`] and
-//! [`PipelineConfig::robust`].
+//! [`PipelineConfig::robust`]. `mode` itself selects two behaviours of the attitude step that only
+//! make sense with consensus identification: in `Robust`, a star whose residual after the q-method
+//! exceeds `max_residual_px` is dropped and the fit repeated (at most [`MAX_OUTLIER_ROUNDS`]
+//! times), and when consensus identification found the prior off by more than
+//! [`ACQUISITION_OFFSET_PX`] the mount filter is reset to the new mount instead of blended
+//! (acquisition), so that a 1 deg mount error is absorbed on the first frame with stars.
+//!
+//! Attitudes and aberration (see [`crate::aberration`]): the a-priori true camera attitude of a
+//! frame is `q_cam_from_j2000 = q_cam_from_body * q_body_from_j2000` (filtered mount, telemetry);
+//! stars are predicted with the apparent attitude `q_aberration^-1 * q_cam_from_j2000`; the
+//! q-method fits the apparent attitude, `q_aberration * q_apparent` is the true one, whose mount
+//! (eq. 15) enters the filter (eq. 16). The tracker and the target selector get the apparent
+//! attitude corrected by the consensus step when it applied one (so their frame-to-frame
+//! attitude change is the real one even while the mount estimate is being acquired). The frame's
+//! reported attitude, used for the line of sight of eq. 17, is the filtered mount after this
+//! frame's update composed with the telemetry attitude.
 
-use crate::aberration::AberrationConfig;
+use crate::aberration::{self, AberrationConfig};
+use crate::attitude::{self, MountFilter};
 use crate::camera::CameraModel;
 use crate::catalog::StarCatalog;
-use crate::detect::{DetectConfig, DetectStats, ImageView, Pixel};
-use crate::starid::{StarIdConfig, StarIdStats};
-use crate::target::TargetConfig;
-use crate::track::{TrackConfig, TrackStats};
-use crate::{Quat, Vec3};
+use crate::detect::{
+    flags as dflags, BackgroundMode, Cluster, DetectCapacity, DetectConfig, DetectStats, Detector, ImageError, ImageView,
+    Pixel, ThresholdMode,
+};
+use crate::starid::{StarIdConfig, StarIdMethod, StarIdStats, StarIdentifier, StarMatch};
+use crate::target::{TargetConfig, TargetFrame, TargetMethod, TargetSelector};
+use crate::track::{HotspotMethod, TrackConfig, TrackFrame, TrackStats, Tracker};
+use crate::{Error, Quat, Vec2, Vec3};
+
+/// Robust mode: a consensus offset larger than this (pixels) resets the mount filter to the new
+/// measurement instead of blending it (acquisition of a prior that was far off).
+pub const ACQUISITION_OFFSET_PX: f64 = 5.0;
+/// Robust mode: rounds of dropping stars above `max_residual_px` and refitting.
+pub const MAX_OUTLIER_ROUNDS: usize = 2;
+/// Largest accepted capacity of any buffer.
+const MAX_CAPACITY: usize = 1 << 24;
 
 /// Which composition of stages runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -81,15 +108,112 @@ impl PipelineConfig {
     /// The paper's method: nearest-neighbour star marking, velocity hot spots, eq. 11-13 target,
     /// n_min = 10.
     pub fn paper() -> Self {
-        todo!()
+        Self {
+            mode: Mode::Paper,
+            detect: DetectConfig { threshold: ThresholdMode::Auto, background: BackgroundMode::Global, ..DetectConfig::default() },
+            starid: StarIdConfig { method: StarIdMethod::Nearest, match_radius_px: 3.0, ..StarIdConfig::default() },
+            track: TrackConfig { hotspot_method: HotspotMethod::Velocity, ..TrackConfig::default() },
+            target: TargetConfig { method: TargetMethod::Paper, ..TargetConfig::default() },
+            attitude: AttitudeConfig { estimate: true, n_min: 10, lambda: 0.9, ..AttitudeConfig::default() },
+            aberration: AberrationConfig::default(),
+        }
     }
     /// farnav's robust composition (the default).
     pub fn robust() -> Self {
-        todo!()
+        Self {
+            mode: Mode::Robust,
+            detect: DetectConfig { threshold: ThresholdMode::Auto, background: BackgroundMode::Local, ..DetectConfig::default() },
+            starid: StarIdConfig { method: StarIdMethod::Consensus, ..StarIdConfig::default() },
+            track: TrackConfig { hotspot_method: HotspotMethod::Evidence, ..TrackConfig::default() },
+            target: TargetConfig { method: TargetMethod::Track, ..TargetConfig::default() },
+            attitude: AttitudeConfig { n_min: 4, ..AttitudeConfig::default() },
+            aberration: AberrationConfig::default(),
+        }
     }
-    /// Check every field; the error names the field.
+    /// Check every field; the error names the field (`"starid.match_radius_px"`).
     pub fn validate(&self) -> crate::Result<()> {
-        todo!()
+        let bad = |field: &'static str, reason: &str| Err(Error::Config { field, reason: reason.to_string() });
+        let d = &self.detect;
+        if !(d.i1.is_finite() && (0.0..=1.0).contains(&d.i1)) {
+            return bad("detect.i1", "must be in [0, 1]");
+        }
+        if !(d.i2.is_finite() && d.i2 >= d.i1 && d.i2 <= 1.0) {
+            return bad("detect.i2", "must be in [i1, 1]");
+        }
+        if !(d.k_low.is_finite() && d.k_low > 0.0) {
+            return bad("detect.k_low", "must be finite and > 0");
+        }
+        if !(d.k_high.is_finite() && d.k_high >= d.k_low) {
+            return bad("detect.k_high", "must be finite and >= k_low");
+        }
+        if d.mesh_px < 4 {
+            return bad("detect.mesh_px", "must be at least 4");
+        }
+        if d.sample_step == 0 {
+            return bad("detect.sample_step", "must be at least 1");
+        }
+        if d.min_pixels == 0 {
+            return bad("detect.min_pixels", "must be at least 1");
+        }
+        self.starid.validate()?;
+        let t = &self.track;
+        let nonneg = |v: f64| v.is_finite() && v >= 0.0;
+        if !nonneg(t.w_p) {
+            return bad("track.w_p", "must be finite and >= 0");
+        }
+        if !nonneg(t.w_s) {
+            return bad("track.w_s", "must be finite and >= 0");
+        }
+        if !(t.w_p + t.w_s > 0.0) {
+            return bad("track.w_p", "w_p + w_s must be > 0");
+        }
+        if !(t.dp_max_px.is_finite() && t.dp_max_px > 0.0) {
+            return bad("track.dp_max_px", "must be finite and > 0");
+        }
+        if !(t.ds_max.is_finite() && t.ds_max > 0.0) {
+            return bad("track.ds_max", "must be finite and > 0");
+        }
+        if !nonneg(t.v_min_px_s) {
+            return bad("track.v_min_px_s", "must be finite and >= 0");
+        }
+        if !nonneg(t.hot_radius_px) {
+            return bad("track.hot_radius_px", "must be finite and >= 0");
+        }
+        let g = &self.target;
+        if !(g.gate_px.is_finite() && g.gate_px > 0.0) {
+            return bad("target.gate_px", "must be finite and > 0");
+        }
+        if !(g.min_confidence.is_finite() && (0.0..=1.0).contains(&g.min_confidence)) {
+            return bad("target.min_confidence", "must be in [0, 1]");
+        }
+        let a = &self.attitude;
+        if a.n_min < 2 {
+            return bad("attitude.n_min", "must be at least 2 (the q-method needs two stars)");
+        }
+        if !(a.lambda.is_finite() && (0.0..1.0).contains(&a.lambda)) {
+            return bad("attitude.lambda", "must be in [0, 1)");
+        }
+        if !(a.max_residual_px.is_finite() && a.max_residual_px > 0.0) {
+            return bad("attitude.max_residual_px", "must be finite and > 0");
+        }
+        Ok(())
+    }
+}
+
+impl Capacities {
+    /// Check every field; the error names the field (`"capacities.max_clusters"`).
+    pub fn validate(&self) -> crate::Result<()> {
+        let check = |field: &'static str, v: usize| {
+            if v == 0 || v > MAX_CAPACITY {
+                Err(Error::Config { field, reason: format!("must be in [1, {MAX_CAPACITY}], got {v}") })
+            } else {
+                Ok(())
+            }
+        };
+        check("capacities.max_clusters", self.max_clusters)?;
+        check("capacities.max_runs", self.max_runs)?;
+        check("capacities.max_stars", self.max_stars)?;
+        check("capacities.max_hot", self.max_hot)
     }
 }
 
@@ -222,11 +346,106 @@ pub struct FrameResult {
     pub track: TrackStats,
 }
 
+impl ClusterTable {
+    /// Empty table whose vectors hold `n` clusters without reallocating.
+    pub fn with_capacity(n: usize) -> Self {
+        Self {
+            x: Vec::with_capacity(n),
+            y: Vec::with_capacity(n),
+            weighted_size: Vec::with_capacity(n),
+            n_pixels: Vec::with_capacity(n),
+            peak: Vec::with_capacity(n),
+            flags: Vec::with_capacity(n),
+            class: Vec::with_capacity(n),
+            hip: Vec::with_capacity(n),
+            track_id: Vec::with_capacity(n),
+        }
+    }
+
+    /// Number of clusters in the table.
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    /// True when the table has no clusters.
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+
+    fn clear(&mut self) {
+        self.x.clear();
+        self.y.clear();
+        self.weighted_size.clear();
+        self.n_pixels.clear();
+        self.peak.clear();
+        self.flags.clear();
+        self.class.clear();
+        self.hip.clear();
+        self.track_id.clear();
+    }
+}
+
+impl FrameResult {
+    fn new(max_clusters: usize, q_cam_from_body: Quat) -> Self {
+        Self {
+            status: FrameStatus::Empty,
+            target: None,
+            q_cam_from_j2000: Quat::identity(),
+            q_cam_from_body,
+            q_aberration: Quat::identity(),
+            attitude_updated: false,
+            n_clusters: 0,
+            n_stars: 0,
+            n_hotspots: 0,
+            clusters: ClusterTable::with_capacity(max_clusters),
+            detect: DetectStats::default(),
+            starid: StarIdStats::default(),
+            track: TrackStats::default(),
+        }
+    }
+}
+
+/// What the attitude step of the last frame did (diagnostics).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct AttitudeStats {
+    /// Matched stars usable for the q-method (not saturated, truncated, partial, hot or target).
+    pub n_usable: u32,
+    /// Stars in the final fit (after outlier rounds).
+    pub n_fit: u32,
+    /// RMS reprojection residual of the final fit, pixels (NaN when no fit).
+    pub rms_px: f64,
+    /// The fit was rejected by the residual check.
+    pub rejected: bool,
+    /// The mount filter was reset to the measurement (acquisition) instead of blended.
+    pub reset: bool,
+}
+
 /// The pipeline with its state carried over frames.
 #[derive(Debug)]
 pub struct FrameProcessor {
     config: PipelineConfig,
-    // camera, catalog, detector, identifier, tracker, target selector, mount filter, buffers, result
+    camera: CameraModel,
+    catalog: StarCatalog,
+    q_cam_from_body_prior: Quat,
+    detector: Detector,
+    identifier: StarIdentifier,
+    tracker: Tracker,
+    selector: TargetSelector,
+    mount: MountFilter,
+    /// Time of the last accepted frame.
+    last_t_j2000_s: Option<f64>,
+    clusters: Vec<Cluster>,
+    skip: Vec<bool>,
+    matches: Vec<StarMatch>,
+    star_of: Vec<Option<u32>>,
+    star_mag: Vec<f64>,
+    /// Matches entering the q-method (indices into `matches`).
+    fit_idx: Vec<u32>,
+    r_cam: Vec<Vec3>,
+    r_j2000: Vec<Vec3>,
+    residual_px: Vec<f64>,
+    attitude_stats: AttitudeStats,
+    result: FrameResult,
 }
 
 impl FrameProcessor {
@@ -238,24 +457,312 @@ impl FrameProcessor {
         q_cam_from_body_prior: Quat,
         capacities: Capacities,
     ) -> crate::Result<Self> {
-        todo!()
+        config.validate()?;
+        capacities.validate()?;
+        let q_prior = checked_quat(&q_cam_from_body_prior)
+            .ok_or_else(|| Error::Config { field: "q_cam_from_body_prior", reason: "not a finite unit quaternion".into() })?;
+        let n = capacities.max_clusters;
+        let detector = Detector::new(
+            config.detect.clone(),
+            camera.width as usize,
+            camera.height as usize,
+            camera.saturation,
+            DetectCapacity { max_clusters: n, max_runs: capacities.max_runs },
+        )?;
+        let identifier = StarIdentifier::new(config.starid.clone(), capacities.max_stars, n)?;
+        let tracker = Tracker::new(config.track.clone(), n, capacities.max_hot)?;
+        let selector = TargetSelector::new(config.target.clone(), n)?;
+        let mount = MountFilter::new(q_prior, config.attitude.lambda);
+        Ok(Self {
+            config,
+            camera,
+            catalog,
+            q_cam_from_body_prior: q_prior,
+            detector,
+            identifier,
+            tracker,
+            selector,
+            mount,
+            last_t_j2000_s: None,
+            clusters: Vec::with_capacity(n),
+            skip: Vec::with_capacity(n),
+            matches: Vec::with_capacity(n),
+            star_of: Vec::with_capacity(n),
+            star_mag: Vec::with_capacity(n),
+            fit_idx: Vec::with_capacity(n),
+            r_cam: Vec::with_capacity(n),
+            r_j2000: Vec::with_capacity(n),
+            residual_px: Vec::with_capacity(n),
+            attitude_stats: AttitudeStats::default(),
+            result: FrameResult::new(n, q_prior),
+        })
     }
 
     /// Seed the hot-pixel map with known hot pixels (the spec's `hotspots.csv`), pixels.
     pub fn set_hotspots(&mut self, xy_px: &[[f64; 2]]) {
-        todo!()
+        self.tracker.set_user_hotspots(xy_px);
     }
 
     /// Process one frame. Errors only for invalid input (wrong image size, non-finite or
     /// non-increasing time, bad quaternion or velocity); a frame where nothing is found is an
     /// `Ok` result with a status.
+    ///
+    /// A frame rejected with an error leaves the state unchanged.
     pub fn process_frame<T: Pixel>(&mut self, input: &FrameInput<'_, T>) -> crate::Result<&FrameResult> {
-        todo!()
+        // 0. Input checks, before any state changes.
+        let (w, h) = (input.image.width(), input.image.height());
+        if w != self.camera.width as usize || h != self.camera.height as usize {
+            return Err(Error::Image(ImageError::SizeMismatch {
+                width: w,
+                height: h,
+                expected_width: self.camera.width as usize,
+                expected_height: self.camera.height as usize,
+            }));
+        }
+        let t = input.t_j2000_s;
+        if !t.is_finite() {
+            return Err(Error::Input { field: "t_j2000_s", reason: format!("not finite ({t})") });
+        }
+        if let Some(last) = self.last_t_j2000_s {
+            if !(t > last) {
+                return Err(Error::Input {
+                    field: "t_j2000_s",
+                    reason: format!("time must increase strictly: {t} s after {last} s"),
+                });
+            }
+        }
+        let q_body = checked_quat(&input.q_body_from_j2000).ok_or_else(|| Error::Input {
+            field: "q_body_from_j2000",
+            reason: "not a finite unit quaternion".into(),
+        })?;
+        if let Some(v) = &input.v_j2000_mps {
+            if !v.iter().all(|x| x.is_finite()) {
+                return Err(Error::Input { field: "v_j2000_mps", reason: "not finite".into() });
+            }
+        }
+
+        // 1. Clusters (eq. 1-2).
+        let detect_stats = self.detector.detect(&input.image, &mut self.clusters).map_err(Error::Image)?;
+        self.last_t_j2000_s = Some(t);
+        let n = self.clusters.len();
+
+        // 2. Aberration (eq. 18-24) for the a-priori true attitude.
+        let q_cam_prior = *self.mount.q_cam_from_body() * q_body;
+        let q_ab = aberration::aberration_quaternion(&self.config.aberration, &q_cam_prior, t, input.v_j2000_mps.as_ref());
+        let q_apparent = q_ab.inverse() * q_cam_prior;
+
+        // 3. Stars (eq. 3-4), skipping clusters on the hot-pixel map.
+        self.skip.clear();
+        for c in &self.clusters {
+            self.skip.push(self.tracker.is_hot(c.x, c.y));
+        }
+        let starid_stats =
+            self.identifier.identify(&self.clusters, &self.skip, &self.catalog, &self.camera, &q_apparent, &mut self.matches);
+        let q_apparent_best = self.identifier.last_correction() * q_apparent;
+        self.star_of.clear();
+        self.star_of.resize(n, None);
+        self.star_mag.clear();
+        self.star_mag.resize(n, f64::NAN);
+        for m in &self.matches {
+            if let Some(slot) = self.star_of.get_mut(m.cluster as usize) {
+                *slot = Some(m.star);
+                self.star_mag[m.cluster as usize] = self.catalog.mag(m.star);
+            }
+        }
+
+        // 4. Tracking (eq. 5-10) and hot spots.
+        let track_stats = self.tracker.update(&TrackFrame {
+            clusters: &self.clusters,
+            star: &self.star_of,
+            q_cam_from_j2000: &q_apparent_best,
+            t_j2000_s: t,
+            camera: &self.camera,
+        });
+
+        // 5. Target (eq. 11-13 or track based).
+        let choice = self.selector.select(&TargetFrame {
+            clusters: &self.clusters,
+            star: &self.star_of,
+            star_mag: &self.star_mag,
+            tracks: self.tracker.tracks(),
+            q_cam_from_j2000: &q_apparent_best,
+            t_j2000_s: t,
+            camera: &self.camera,
+        });
+        let target_cluster = choice.and_then(|c| c.cluster);
+
+        // 6. Camera attitude (eq. 14-16).
+        let attitude_updated = self.update_attitude(&q_body, &q_ab, &starid_stats, target_cluster);
+
+        // 7. Line of sight (eq. 17) with the filtered mount.
+        let q_cam_from_body = *self.mount.q_cam_from_body();
+        let q_cam = q_cam_from_body * q_body;
+        let target = match choice {
+            Some(c) if n > 0 && c.x_px.is_finite() && c.y_px.is_finite() => {
+                let r_cam = self.camera.unproject(&Vec2::new(c.x_px, c.y_px));
+                let los = attitude::los_j2000(&q_cam, &r_cam);
+                los.iter().all(|v| v.is_finite()).then_some(TargetReport {
+                    x_px: c.x_px,
+                    y_px: c.y_px,
+                    los_j2000: los,
+                    confidence: c.confidence,
+                    flags: c.flags,
+                    cluster: c.cluster,
+                })
+            }
+            _ => None,
+        };
+
+        // The result.
+        let tracks = self.tracker.tracks();
+        let r = &mut self.result;
+        r.clusters.clear();
+        let (mut n_stars, mut n_hot) = (0u32, 0u32);
+        for (j, c) in self.clusters.iter().enumerate() {
+            let track = tracks.get(j);
+            let hot = self.skip[j] || track.is_some_and(|t| t.hot);
+            let class = if target.is_some() && target_cluster == Some(j as u32) {
+                ClusterClass::Target
+            } else if self.star_of[j].is_some() {
+                ClusterClass::Star
+            } else if hot {
+                ClusterClass::Hotspot
+            } else {
+                ClusterClass::Unknown
+            };
+            match class {
+                ClusterClass::Star => n_stars += 1,
+                ClusterClass::Hotspot => n_hot += 1,
+                _ => {}
+            }
+            let t = &mut r.clusters;
+            if t.x.len() < t.x.capacity() {
+                t.x.push(c.x);
+                t.y.push(c.y);
+                t.weighted_size.push(c.weighted_size);
+                t.n_pixels.push(c.n_pixels);
+                t.peak.push(c.peak);
+                t.flags.push(c.flags);
+                t.class.push(class);
+                t.hip.push(self.star_of[j].map_or(0, |s| self.catalog.id(s)));
+                t.track_id.push(track.map_or(0, |t| t.track_id));
+            }
+        }
+        r.status = if n == 0 {
+            FrameStatus::Empty
+        } else if target.is_some() {
+            FrameStatus::Target
+        } else {
+            FrameStatus::NoTarget
+        };
+        r.target = target;
+        r.q_cam_from_j2000 = q_cam;
+        r.q_cam_from_body = q_cam_from_body;
+        r.q_aberration = q_ab;
+        r.attitude_updated = attitude_updated;
+        r.n_clusters = n as u32;
+        r.n_stars = n_stars;
+        r.n_hotspots = n_hot;
+        r.detect = detect_stats;
+        r.starid = starid_stats;
+        r.track = track_stats;
+        Ok(&self.result)
+    }
+
+    /// Step 6: q-method on the usable matches (eq. 14), true attitude through the aberration
+    /// correction, mount of eq. 15, residual check, filter of eq. 16 (or reset on acquisition).
+    fn update_attitude(&mut self, q_body: &Quat, q_ab: &Quat, starid: &StarIdStats, target: Option<u32>) -> bool {
+        self.attitude_stats = AttitudeStats { rms_px: f64::NAN, ..AttitudeStats::default() };
+        let cfg = &self.config.attitude;
+        if !cfg.estimate {
+            return false;
+        }
+        let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::PARTIAL;
+        self.fit_idx.clear();
+        let tracks = self.tracker.tracks();
+        for (k, m) in self.matches.iter().enumerate() {
+            let j = m.cluster as usize;
+            let Some(c) = self.clusters.get(j) else { continue };
+            let hot = tracks.get(j).is_some_and(|t| t.hot);
+            if c.flags & bad != 0 || hot || target == Some(m.cluster) {
+                continue;
+            }
+            self.fit_idx.push(k as u32);
+        }
+        self.attitude_stats.n_usable = self.fit_idx.len() as u32;
+        let n_min = cfg.n_min as usize;
+        let rounds = if self.config.mode == Mode::Robust { MAX_OUTLIER_ROUNDS } else { 0 };
+        let mut q_meas = None;
+        for round in 0..=rounds {
+            if self.fit_idx.len() < n_min {
+                break;
+            }
+            self.r_cam.clear();
+            self.r_j2000.clear();
+            for &k in &self.fit_idx {
+                let m = &self.matches[k as usize];
+                let c = &self.clusters[m.cluster as usize];
+                self.r_cam.push(self.camera.unproject(&Vec2::new(c.x, c.y)));
+                self.r_j2000.push(self.catalog.los_j2000(m.star));
+            }
+            // eq. 14 with unit weights, as in the paper: the apparent attitude.
+            let Ok(q) = attitude::q_method(&self.r_cam, &self.r_j2000, None) else { break };
+            self.residual_px.clear();
+            let mut sum2 = 0.0;
+            for (i, &k) in self.fit_idx.iter().enumerate() {
+                let c = &self.clusters[self.matches[k as usize].cluster as usize];
+                let d = match self.camera.project(&(q * self.r_j2000[i])) {
+                    Some(p) => ((p.x - c.x).powi(2) + (p.y - c.y).powi(2)).sqrt(),
+                    None => f64::INFINITY,
+                };
+                self.residual_px.push(d);
+                sum2 += d * d;
+            }
+            let rms = (sum2 / self.fit_idx.len() as f64).sqrt();
+            self.attitude_stats.n_fit = self.fit_idx.len() as u32;
+            self.attitude_stats.rms_px = rms;
+            q_meas = Some((q, rms));
+            let worst = self.residual_px.iter().copied().fold(0.0, f64::max);
+            if round == rounds || worst <= cfg.max_residual_px {
+                break;
+            }
+            // Drop the stars the fit does not explain and refit.
+            let mut keep = 0;
+            for i in 0..self.fit_idx.len() {
+                if self.residual_px[i] <= cfg.max_residual_px {
+                    self.fit_idx[keep] = self.fit_idx[i];
+                    keep += 1;
+                }
+            }
+            self.fit_idx.truncate(keep);
+            q_meas = None;
+        }
+        let Some((q_apparent_meas, rms)) = q_meas else { return false };
+        if !(rms <= cfg.max_residual_px) {
+            self.attitude_stats.rejected = true;
+            return false;
+        }
+        let q_true = q_ab * q_apparent_meas;
+        let mount_new = attitude::mount_from_attitudes(&q_true, q_body);
+        let offset = (starid.offset_px[0].powi(2) + starid.offset_px[1].powi(2)).sqrt();
+        if self.config.mode == Mode::Robust && starid.consensus_used && offset > ACQUISITION_OFFSET_PX {
+            self.mount.reset_to(&mount_new);
+            self.attitude_stats.reset = true;
+        } else {
+            self.mount.update(&mount_new);
+        }
+        true
     }
 
     /// Forget the history (tracks, target, mount back to the prior); keeps the hot-pixel map.
+    ///
+    /// The time order check restarts too: the next frame may have any time.
     pub fn reset(&mut self) {
-        todo!()
+        self.tracker.reset();
+        self.selector.reset();
+        self.mount = MountFilter::new(self.q_cam_from_body_prior, self.config.attitude.lambda);
+        self.last_t_j2000_s = None;
+        self.attitude_stats = AttitudeStats::default();
     }
 
     /// The configuration.
@@ -265,6 +772,116 @@ impl FrameProcessor {
 
     /// Current mount estimate.
     pub fn q_cam_from_body(&self) -> Quat {
-        todo!()
+        *self.mount.q_cam_from_body()
+    }
+
+    /// The result of the last processed frame.
+    pub fn result(&self) -> &FrameResult {
+        &self.result
+    }
+
+    /// What the attitude step did on the last frame.
+    pub fn attitude_stats(&self) -> AttitudeStats {
+        self.attitude_stats
+    }
+
+    /// Star matches of the last frame.
+    pub fn star_matches(&self) -> &[StarMatch] {
+        &self.matches
+    }
+
+    /// The camera model.
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    /// The star catalog.
+    pub fn catalog(&self) -> &StarCatalog {
+        &self.catalog
+    }
+}
+
+/// The quaternion normalised, or `None` if it is not finite or far from unit norm.
+fn checked_quat(q: &Quat) -> Option<Quat> {
+    let c = q.quaternion().coords;
+    if !c.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let norm = c.norm();
+    if !(norm > 0.5 && norm < 2.0) {
+        return None;
+    }
+    Some(Quat::from_quaternion(*q.quaternion()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn test_paper_and_robust_compositions() {
+        let p = PipelineConfig::paper();
+        assert_eq!(p.mode, Mode::Paper);
+        assert_eq!((p.detect.threshold, p.detect.background), (ThresholdMode::Auto, BackgroundMode::Global));
+        assert_eq!(p.starid.method, StarIdMethod::Nearest);
+        assert_eq!(p.starid.match_radius_px, 3.0);
+        assert_eq!(p.track.hotspot_method, HotspotMethod::Velocity);
+        assert_eq!(p.target.method, TargetMethod::Paper);
+        assert_eq!((p.attitude.n_min, p.attitude.lambda), (10, 0.9));
+        assert!(p.aberration.enabled && p.aberration.annual && p.aberration.orbital);
+        let r = PipelineConfig::robust();
+        assert_eq!(r.mode, Mode::Robust);
+        assert_eq!((r.detect.threshold, r.detect.background), (ThresholdMode::Auto, BackgroundMode::Local));
+        assert_eq!(r.starid.method, StarIdMethod::Consensus);
+        assert_eq!(r.track.hotspot_method, HotspotMethod::Evidence);
+        assert_eq!(r.target.method, TargetMethod::Track);
+        assert_eq!(r.attitude.n_min, 4);
+        assert_eq!(PipelineConfig::default(), r);
+        assert!(p.validate().is_ok() && r.validate().is_ok());
+    }
+
+    #[test]
+    fn test_validate_names_the_bad_field() {
+        let field_of = |c: PipelineConfig| match c.validate() {
+            Err(Error::Config { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        let mut c = PipelineConfig::robust();
+        c.detect.i2 = 0.01;
+        assert_eq!(field_of(c), "detect.i2");
+        let mut c = PipelineConfig::robust();
+        c.starid.match_radius_px = f64::NAN;
+        assert_eq!(field_of(c), "starid.match_radius_px");
+        let mut c = PipelineConfig::paper();
+        c.track.dp_max_px = -1.0;
+        assert_eq!(field_of(c), "track.dp_max_px");
+        let mut c = PipelineConfig::paper();
+        c.target.min_confidence = 2.0;
+        assert_eq!(field_of(c), "target.min_confidence");
+        let mut c = PipelineConfig::robust();
+        c.attitude.lambda = 1.0;
+        assert_eq!(field_of(c), "attitude.lambda");
+        let mut c = PipelineConfig::robust();
+        c.attitude.n_min = 1;
+        assert_eq!(field_of(c), "attitude.n_min");
+        let caps = Capacities { max_stars: 0, ..Capacities::default() };
+        assert!(matches!(caps.validate(), Err(Error::Config { field: "capacities.max_stars", .. })));
+        assert!(Capacities::default().validate().is_ok());
+    }
+
+    #[test]
+    fn test_checked_quat_normalises_and_rejects() {
+        let raw = nalgebra::Quaternion::new(1.01, 0.0, 0.0, 0.0);
+        let q = checked_quat(&Quat::new_unchecked(raw)).unwrap();
+        assert!((q.quaternion().norm() - 1.0).abs() < 1e-15);
+        assert!(checked_quat(&Quat::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0))).is_none());
+        assert!(checked_quat(&Quat::new_unchecked(nalgebra::Quaternion::new(0.0, 0.0, 0.0, 0.0))).is_none());
+    }
+
+    #[test]
+    fn test_cluster_table_capacity() {
+        let t = ClusterTable::with_capacity(8);
+        assert!(t.is_empty());
+        assert!(t.x.capacity() >= 8 && t.class.capacity() >= 8 && t.track_id.capacity() >= 8);
     }
 }
