@@ -146,7 +146,8 @@ fn track_to_dict<'py>(py: Python<'py>, c: &TrackConfig) -> PyResult<Bound<'py, P
 }
 
 fn target_to_dict<'py>(py: Python<'py>, c: &TargetConfig) -> PyResult<Bound<'py, PyDict>> {
-    let TargetConfig { method, confirm_frames, coast_frames, report_coasted, gate_px, min_confidence } = c;
+    let TargetConfig { method, confirm_frames, coast_frames, report_coasted, gate_px, min_confidence, reacquire_frames } =
+        c;
     let d = PyDict::new(py);
     d.set_item("method", name_of(TARGET_METHODS, *method))?;
     d.set_item("confirm_frames", *confirm_frames)?;
@@ -154,6 +155,7 @@ fn target_to_dict<'py>(py: Python<'py>, c: &TargetConfig) -> PyResult<Bound<'py,
     d.set_item("report_coasted", *report_coasted)?;
     d.set_item("gate_px", *gate_px)?;
     d.set_item("min_confidence", *min_confidence)?;
+    d.set_item("reacquire_frames", *reacquire_frames)?;
     Ok(d)
 }
 
@@ -368,6 +370,7 @@ fn apply_target(d: &Bound<'_, PyDict>, prefix: &str, c: &mut TargetConfig) -> Py
             "report_coasted" => c.report_coasted = boolean(&v, &p)?,
             "gate_px" => c.gate_px = num(&v, &p)?,
             "min_confidence" => c.min_confidence = num(&v, &p)?,
+            "reacquire_frames" => c.reacquire_frames = uint(&v, &p)?,
             _ => return Err(unknown(&p, prefix, &target_to_dict(d.py(), c)?)),
         }
     }
