@@ -143,12 +143,17 @@ def write_camera_toml(path: str | Path, camera: Camera, q_cam_from_body: Sequenc
         f"pixel_size_um = [{c.pixel_size_um[0]!r}, {c.pixel_size_um[1]!r}]\n"
         f"radial = [{c.radial[0]!r}, {c.radial[1]!r}, {c.radial[2]!r}]\n"
         f"tangential = [{c.tangential[0]!r}, {c.tangential[1]!r}]\n"
-        f"saturation = {c.saturation!r}\n"
+        f"saturation = {_toml_number(c.saturation)}\n"
         "\n[mounting]\n"
         f"q_cam_from_body = [{q[0]!r}, {q[1]!r}, {q[2]!r}, {q[3]!r}]\n"
     )
     with atomic_write(path) as fh:
         fh.write(text)
+
+
+def _toml_number(value: float) -> str:
+    """An integral float as a TOML integer (``4095``), anything else as a float."""
+    return str(int(value)) if float(value).is_integer() else repr(float(value))
 
 
 @contextlib.contextmanager
