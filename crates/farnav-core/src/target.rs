@@ -8,11 +8,25 @@
 //! coordinates, confirmed over several frames, coasted through short gaps, given a confidence,
 //! and not reported when the evidence is weak; a star-marked cluster on the target's predicted
 //! position that is brighter than its star explains is taken as a star-target merge.
+//!
+//! Robust in detail:
+//! - A cluster is a *candidate* when it is not a star, not hot, not hot-suspect (static without
+//!   the optics' PSF), not sharper than the PSF, does not move like a star, and follows its own
+//!   motion model; its candidate age counts the consecutive frames it has been one.
+//! - Acquisition: a candidate of age >= `confirm_frames`, ranked by age, motion-model residual
+//!   and a preference for the slower image motion (the target's apparent motion is slow compared
+//!   with crossing objects in every pointing mode); the margin over the runner-up enters the
+//!   confidence. After a target was lost, a candidate must also agree with the lost target's
+//!   extrapolated position and image speed, or else persist `reacquire_frames`.
+//! - Following: the confirmed target keeps its track; when the track breaks, the nearest
+//!   acceptable cluster within `gate_px` of the prediction (constant velocity in image and in
+//!   rotation-compensated coordinates) continues it. Without one it is coasted for
+//!   `coast_frames` frames, then lost.
 
 use crate::camera::CameraModel;
-use crate::detect::Cluster;
-use crate::track::ClusterTrack;
-use crate::Quat;
+use crate::detect::{flags as dflags, Cluster};
+use crate::track::{ClusterTrack, Shape};
+use crate::{Quat, Vec2};
 
 /// Bit flags of a target report (also written to results.csv as `target_flags`).
 pub mod flags {
@@ -52,6 +66,9 @@ pub struct TargetConfig {
     pub gate_px: f64,
     /// Reports below this confidence are withheld, [0, 1]. Default 0.5.
     pub min_confidence: f64,
+    /// After the target was lost, a candidate that disagrees with its extrapolated position or
+    /// image speed must persist this many frames before it is taken as the target. Default 50.
+    pub reacquire_frames: u32,
 }
 
 impl Default for TargetConfig {
@@ -63,7 +80,35 @@ impl Default for TargetConfig {
             report_coasted: false,
             gate_px: 6.0,
             min_confidence: 0.5,
+            reacquire_frames: 50,
         }
+    }
+}
+
+impl TargetConfig {
+    /// The paper's rule (eq. 11-13), every frame on its own.
+    pub fn paper() -> Self {
+        Self { method: TargetMethod::Paper, ..Self::default() }
+    }
+
+    /// Check every field; the error names the field.
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |field: &'static str, reason: &str| {
+            Err(crate::Error::Config { field, reason: reason.to_string() })
+        };
+        if self.confirm_frames == 0 {
+            return bad("target.confirm_frames", "must be >= 1");
+        }
+        if !(self.gate_px.is_finite() && self.gate_px > 0.0) {
+            return bad("target.gate_px", "must be finite and > 0");
+        }
+        if !(self.min_confidence.is_finite() && (0.0..=1.0).contains(&self.min_confidence)) {
+            return bad("target.min_confidence", "must be in [0, 1]");
+        }
+        if self.reacquire_frames < self.confirm_frames {
+            return bad("target.reacquire_frames", "must be >= confirm_frames");
+        }
+        Ok(())
     }
 }
 
@@ -101,28 +146,541 @@ pub struct TargetChoice {
     pub flags: u32,
 }
 
+/// Confidence lost per coasted frame (multiplicative).
+const COAST_DECAY: f64 = 0.6;
+/// Confidence factor of a star-merged measurement (its centre is pulled toward the star).
+const MERGED_FACTOR: f64 = 0.8;
+/// Confidence factor of a truncated cluster (its centre is biased).
+const TRUNCATED_FACTOR: f64 = 0.9;
+/// Largest brightness ratio between the target and a cluster continuing it off its track.
+const BRIGHTNESS_RATIO: f64 = 4.0;
+/// Smoothing gain of the target's velocities.
+const VEL_GAIN: f64 = 0.5;
+/// Smoothing gain of the innovation residuals and the brightness.
+const AVG_GAIN: f64 = 0.3;
+/// Fewest clean identified stars for the photometric merge test.
+const MERGE_MIN_STARS: usize = 3;
+/// Excess flux of a merged cluster, as a fraction of the target's own weighted size.
+const MERGE_MIN_EXCESS: f64 = 0.3;
+/// Smallest log flux excess over the star's expected flux for a merge.
+const MERGE_MIN_LOG_EXCESS: f64 = 0.3;
+/// Image speed tolerance of re-acquisition: |v - v_lost| <= max(this, |v_lost|), px per frame.
+const REACQ_SPEED_TOL_PX: f64 = 1.5;
+
+/// The confirmed target's state.
+#[derive(Debug, Clone, Copy)]
+struct Tgt {
+    track_id: u32,
+    /// Last position (measured, or predicted when coasted or merged), pixels.
+    p: [f64; 2],
+    q: Quat,
+    t: f64,
+    v_img: [f64; 2],
+    v_in: [f64; 2],
+    res_img: f64,
+    res_in: f64,
+    s: f64,
+    age: u32,
+    since_acq: u32,
+    margin_acq: f64,
+    misses: u32,
+    conf: f64,
+    dt_frame: f64,
+}
+
+/// What is remembered of a lost target, for re-acquisition.
+#[derive(Debug, Clone, Copy)]
+struct Lost {
+    p: [f64; 2],
+    q: Quat,
+    t: f64,
+    v_img: [f64; 2],
+    v_in: [f64; 2],
+    dt_frame: f64,
+}
+
 /// Target selector with state carried over frames.
 #[derive(Debug, Clone)]
 pub struct TargetSelector {
     config: TargetConfig,
-    // candidate tracks, motion model...
+    max_clusters: usize,
+    age: Vec<u32>,
+    prev_age: Vec<u32>,
+    target: Option<Tgt>,
+    lost: Option<Lost>,
+    scratch: Vec<f64>,
+    has_prev: bool,
+    prev_t: f64,
+}
+
+#[inline]
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    let d = (a[0] - b[0]).hypot(a[1] - b[1]);
+    if d.is_nan() {
+        f64::INFINITY
+    } else {
+        d
+    }
+}
+
+#[inline]
+fn norm(v: [f64; 2]) -> f64 {
+    v[0].hypot(v[1])
+}
+
+/// A pixel seen at attitude `q_from` as a fixed inertial direction, projected at `q_to`
+/// (eq. 5-6); NaN when not projectable.
+fn propagate(cam: &CameraModel, q_from: &Quat, q_to: &Quat, p: [f64; 2]) -> [f64; 2] {
+    cam.unproject_checked(&Vec2::new(p[0], p[1]))
+        .and_then(|r| cam.project(&(q_to * q_from.inverse() * r)))
+        .map(|v| [v.x, v.y])
+        .unwrap_or([f64::NAN; 2])
+}
+
+/// Report flags from a cluster's detection flags.
+pub fn cluster_flags(c: &Cluster) -> u32 {
+    let mut f = 0;
+    if c.flags & dflags::ZERO_BORDER != 0 {
+        f |= flags::TRUNCATED;
+    }
+    if c.flags & dflags::SATURATED != 0 {
+        f |= flags::SATURATED;
+    }
+    if c.flags & dflags::IMAGE_BORDER != 0 {
+        f |= flags::IMAGE_BORDER;
+    }
+    f
+}
+
+/// Confidence from track age: `a / (a + confirm / 2)`.
+fn conf_age(age: u32, confirm: u32) -> f64 {
+    let a = age as f64;
+    a / (a + 0.5 * confirm as f64)
+}
+
+/// Confidence from a distance to the motion model: `1 / (1 + (r / (gate / 2))^2)`.
+fn conf_fit(r: f64, gate: f64) -> f64 {
+    let x = r / (0.5 * gate);
+    if x.is_finite() {
+        1.0 / (1.0 + x * x)
+    } else {
+        0.0
+    }
+}
+
+/// Median of `buf` (reordered); NaN when empty.
+fn median(buf: &mut [f64]) -> f64 {
+    let n = buf.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    let mid = n / 2;
+    buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let hi = buf[mid];
+    if n % 2 == 1 {
+        hi
+    } else {
+        let lo = buf[..mid].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lo + hi)
+    }
 }
 
 impl TargetSelector {
     /// Selector for at most `max_clusters` clusters per frame.
     pub fn new(config: TargetConfig, max_clusters: usize) -> crate::Result<Self> {
-        todo!()
+        config.validate()?;
+        Ok(Self {
+            config,
+            max_clusters,
+            age: Vec::with_capacity(max_clusters),
+            prev_age: Vec::with_capacity(max_clusters),
+            target: None,
+            lost: None,
+            scratch: Vec::with_capacity(max_clusters),
+            has_prev: false,
+            prev_t: f64::NAN,
+        })
     }
+
     /// Choose this frame's target, or none.
     pub fn select(&mut self, frame: &TargetFrame<'_>) -> Option<TargetChoice> {
-        todo!()
+        let n = frame.clusters.len().min(frame.tracks.len()).min(self.max_clusters);
+        if self.config.method == TargetMethod::Paper {
+            return paper_select(frame, n);
+        }
+        let dt = if self.has_prev { frame.t_j2000_s - self.prev_t } else { f64::NAN };
+
+        self.age.clear();
+        for j in 0..n {
+            let a = if self.is_candidate(frame, j) {
+                let before = frame.tracks[j]
+                    .prev
+                    .and_then(|i| self.prev_age.get(i as usize).copied())
+                    .unwrap_or(0);
+                before.saturating_add(1)
+            } else {
+                0
+            };
+            self.age.push(a);
+        }
+
+        let mut out = None;
+        if self.target.is_some() {
+            out = self.follow(frame, n, dt);
+        }
+        if self.target.is_none() {
+            out = self.acquire(frame, n, dt);
+        }
+
+        core::mem::swap(&mut self.age, &mut self.prev_age);
+        self.has_prev = frame.t_j2000_s.is_finite();
+        self.prev_t = frame.t_j2000_s;
+        out.filter(|c| c.confidence >= self.config.min_confidence)
     }
+
+    /// Candidate test of cluster `j` (see module doc).
+    fn is_candidate(&self, frame: &TargetFrame<'_>, j: usize) -> bool {
+        let tr = &frame.tracks[j];
+        let star = frame.star.get(j).copied().flatten().is_some();
+        !star
+            && !tr.hot
+            && !tr.hot_suspect
+            && !tr.inertial_static
+            && tr.shape != Shape::Sharp
+            && (tr.prev.is_none() || tr.resid_px <= self.config.gate_px)
+    }
+
+    /// Follow the confirmed target into this frame: measure, or coast, or lose it.
+    fn follow(&mut self, frame: &TargetFrame<'_>, n: usize, dt: f64) -> Option<TargetChoice> {
+        let mut tgt = self.target?;
+        let cfg = self.config.clone();
+        let q = frame.q_cam_from_j2000;
+        let dt_t = frame.t_j2000_s - tgt.t;
+        if !(dt_t.is_finite() && dt_t > 0.0) {
+            self.target = None;
+            return None;
+        }
+        if dt.is_finite() && dt > 0.0 {
+            tgt.dt_frame = dt;
+        }
+        let p_img = [tgt.p[0] + tgt.v_img[0] * dt_t, tgt.p[1] + tgt.v_img[1] * dt_t];
+        let pr = propagate(frame.camera, &tgt.q, q, tgt.p);
+        let p_in = [pr[0] + tgt.v_in[0] * dt_t, pr[1] + tgt.v_in[1] * dt_t];
+        let gate = cfg.gate_px * (1.0 + 0.5 * tgt.misses as f64);
+
+        let mut best: Option<(usize, f64, f64, bool)> = None; // (j, key, distance, merged)
+        for j in 0..n {
+            let tr = &frame.tracks[j];
+            let c = &frame.clusters[j];
+            if tr.hot {
+                continue;
+            }
+            let d = dist([c.x, c.y], p_img).min(dist([c.x, c.y], p_in));
+            if !(d <= gate) {
+                continue;
+            }
+            let same = tr.track_id == tgt.track_id && tr.track_id != 0;
+            let mut merged = false;
+            if frame.star.get(j).copied().flatten().is_some() {
+                if !self.merge_evidence(frame, n, j, &tgt) {
+                    continue;
+                }
+                merged = true;
+            } else {
+                if tr.inertial_static || tr.shape == Shape::Sharp {
+                    continue;
+                }
+                if !same {
+                    if tr.prev.is_some() {
+                        if tr.hot_suspect {
+                            continue;
+                        }
+                    } else if tgt.misses > 0 {
+                        // A fresh cluster may only continue a target seen last frame.
+                        continue;
+                    }
+                    let s = c.weighted_size;
+                    if tgt.s > 0.0 && !(s > 0.0 && (s / tgt.s).ln().abs() <= BRIGHTNESS_RATIO.ln()) {
+                        continue;
+                    }
+                }
+            }
+            let key = if same { 0.5 * d } else { d };
+            if best.map(|b| key < b.1).unwrap_or(true) {
+                best = Some((j, key, d, merged));
+            }
+        }
+
+        let p_best = if tgt.res_in <= tgt.res_img && pr[0].is_finite() && pr[1].is_finite() { p_in } else { p_img };
+        match best {
+            Some((j, _, d, merged)) => {
+                let c = &frame.clusters[j];
+                let cj = [c.x, c.y];
+                if merged {
+                    // The centre is pulled toward the star: keep the motion model's position.
+                    tgt.p = p_best;
+                } else {
+                    let inst_img = [(cj[0] - tgt.p[0]) / dt_t, (cj[1] - tgt.p[1]) / dt_t];
+                    let inst_in = [(cj[0] - pr[0]) / dt_t, (cj[1] - pr[1]) / dt_t];
+                    for k in 0..2 {
+                        tgt.v_img[k] += VEL_GAIN * (inst_img[k] - tgt.v_img[k]);
+                        if inst_in[k].is_finite() {
+                            tgt.v_in[k] += VEL_GAIN * (inst_in[k] - tgt.v_in[k]);
+                        }
+                    }
+                    tgt.res_img += AVG_GAIN * (dist(cj, p_img).min(1e3) - tgt.res_img);
+                    tgt.res_in += AVG_GAIN * (dist(cj, p_in).min(1e3) - tgt.res_in);
+                    if c.weighted_size > 0.0 {
+                        tgt.s += AVG_GAIN * (c.weighted_size - tgt.s);
+                    }
+                    tgt.p = cj;
+                    tgt.track_id = frame.tracks[j].track_id;
+                }
+                tgt.q = *q;
+                tgt.t = frame.t_j2000_s;
+                tgt.age = tgt.age.saturating_add(1);
+                tgt.since_acq = tgt.since_acq.saturating_add(1);
+                tgt.misses = 0;
+                let mut fl = cluster_flags(c);
+                let mut conf = conf_age(tgt.age, cfg.confirm_frames) * conf_fit(d, cfg.gate_px) * self.margin_factor(&tgt);
+                if merged {
+                    fl |= flags::MERGED_STAR;
+                    conf *= MERGED_FACTOR;
+                }
+                if fl & flags::TRUNCATED != 0 {
+                    conf *= TRUNCATED_FACTOR;
+                }
+                tgt.conf = conf;
+                self.target = Some(tgt);
+                Some(TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: conf.clamp(0.0, 1.0), flags: fl })
+            }
+            None => {
+                tgt.misses = tgt.misses.saturating_add(1);
+                let inside = frame.camera.in_image(&Vec2::new(p_best[0], p_best[1]), 0.0);
+                if tgt.misses > cfg.coast_frames || !inside {
+                    self.lost = Some(Lost {
+                        p: p_best,
+                        q: *q,
+                        t: frame.t_j2000_s,
+                        v_img: tgt.v_img,
+                        v_in: tgt.v_in,
+                        dt_frame: tgt.dt_frame,
+                    });
+                    self.target = None;
+                    return None;
+                }
+                tgt.p = p_best;
+                tgt.q = *q;
+                tgt.t = frame.t_j2000_s;
+                tgt.conf *= COAST_DECAY;
+                self.target = Some(tgt);
+                if cfg.report_coasted {
+                    Some(TargetChoice {
+                        cluster: None,
+                        x_px: p_best[0],
+                        y_px: p_best[1],
+                        confidence: tgt.conf.clamp(0.0, 1.0),
+                        flags: flags::COASTED,
+                    })
+                } else {
+                    None
+                }
+            }
+        }
+    }
+
+    /// The acquisition margin, relaxed to 1 over `2 * confirm_frames` frames of continuity.
+    fn margin_factor(&self, tgt: &Tgt) -> f64 {
+        let relax = (tgt.since_acq as f64 / (2.0 * self.config.confirm_frames as f64)).min(1.0);
+        let m = tgt.margin_acq + (1.0 - tgt.margin_acq) * relax;
+        0.5 + 0.5 * m.clamp(0.0, 1.0)
+    }
+
+    /// Whether star-marked cluster `j` is brighter than its catalog star explains: the target
+    /// merged with the star. Flux scale from the median `s / 10^(-0.4 mag)` of the frame's other
+    /// clean identified stars; without enough of them, only the target's own continuing track
+    /// with the target's brightness counts.
+    fn merge_evidence(&mut self, frame: &TargetFrame<'_>, n: usize, j: usize, tgt: &Tgt) -> bool {
+        let c = &frame.clusters[j];
+        let s = c.weighted_size;
+        if !(s > 0.0) {
+            return false;
+        }
+        let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
+        let ln10_04 = 0.4 * core::f64::consts::LN_10;
+        self.scratch.clear();
+        for k in 0..n {
+            if k == j || frame.star.get(k).copied().flatten().is_none() {
+                continue;
+            }
+            let ck = &frame.clusters[k];
+            let mag = frame.star_mag.get(k).copied().unwrap_or(f64::NAN);
+            if ck.flags & bad != 0 || !mag.is_finite() || !(ck.weighted_size > 0.0) {
+                continue;
+            }
+            if self.scratch.len() < self.scratch.capacity() {
+                // ln of the flux scale: s = scale * 10^(-0.4 mag).
+                self.scratch.push(ck.weighted_size.ln() + ln10_04 * mag);
+            }
+        }
+        let mag_j = frame.star_mag.get(j).copied().unwrap_or(f64::NAN);
+        if self.scratch.len() >= MERGE_MIN_STARS && mag_j.is_finite() {
+            let l = median(&mut self.scratch);
+            for v in self.scratch.iter_mut() {
+                *v = (*v - l).abs();
+            }
+            let scatter = 1.4826 * median(&mut self.scratch);
+            let expected = (l - ln10_04 * mag_j).exp();
+            let log_excess = (s / expected).ln();
+            log_excess > MERGE_MIN_LOG_EXCESS.max(3.0 * scatter) && s - expected >= MERGE_MIN_EXCESS * tgt.s
+        } else {
+            frame.tracks[j].track_id == tgt.track_id && s >= 0.7 * tgt.s
+        }
+    }
+
+    /// Whether candidate `j` agrees with the lost target's extrapolated position and speed.
+    fn agrees_with_lost(&self, frame: &TargetFrame<'_>, j: usize, lost: &Lost) -> bool {
+        let c = &frame.clusters[j];
+        let gap = frame.t_j2000_s - lost.t;
+        if !(gap.is_finite() && gap >= 0.0) {
+            return false;
+        }
+        let dtf = if lost.dt_frame > 0.0 { lost.dt_frame } else { 1.0 };
+        let frames = gap / dtf;
+        let speed_lost = norm(lost.v_img) * dtf;
+        let speed = norm(frame.tracks[j].motion_px_s) * dtf;
+        if !((speed - speed_lost).abs() <= REACQ_SPEED_TOL_PX.max(speed_lost)) {
+            return false;
+        }
+        let p_img = [lost.p[0] + lost.v_img[0] * gap, lost.p[1] + lost.v_img[1] * gap];
+        let pr = propagate(frame.camera, &lost.q, frame.q_cam_from_j2000, lost.p);
+        let p_in = [pr[0] + lost.v_in[0] * gap, pr[1] + lost.v_in[1] * gap];
+        let d = dist([c.x, c.y], p_img).min(dist([c.x, c.y], p_in));
+        let gate = self.config.gate_px * (1.0 + 0.5 * frames) + 0.5 * speed_lost * frames;
+        d <= gate
+    }
+
+    /// Acquire a new target among confirmed candidates.
+    fn acquire(&mut self, frame: &TargetFrame<'_>, n: usize, dt: f64) -> Option<TargetChoice> {
+        let cfg = &self.config;
+        let dtf = if dt.is_finite() && dt > 0.0 { dt } else { 1.0 };
+        // Eligibility and the slowest eligible image speed.
+        let eligible = |j: usize| -> Option<f64> {
+            let a = *self.age.get(j)?;
+            if a < cfg.confirm_frames {
+                return None;
+            }
+            let sig = match &self.lost {
+                Some(l) if self.agrees_with_lost(frame, j, l) => 1.0,
+                Some(_) if a >= cfg.reacquire_frames => 0.5,
+                Some(_) => return None,
+                None => 1.0,
+            };
+            Some(sig)
+        };
+        let mut v_slow = f64::INFINITY;
+        for j in 0..n {
+            if eligible(j).is_some() {
+                v_slow = v_slow.min(norm(frame.tracks[j].motion_px_s) * dtf);
+            }
+        }
+        if !v_slow.is_finite() {
+            return None;
+        }
+        let mut best: Option<(usize, f64, f64)> = None; // (j, rank, quality)
+        let mut second = 0.0f64;
+        for j in 0..n {
+            let Some(sig) = eligible(j) else { continue };
+            let tr = &frame.tracks[j];
+            let quality = conf_age(self.age[j], cfg.confirm_frames) * conf_fit(tr.resid_px, cfg.gate_px);
+            let speed = norm(tr.motion_px_s) * dtf;
+            let rank = quality * sig * (1.0 + v_slow) / (1.0 + speed);
+            match best {
+                Some((_, r, _)) if rank <= r => second = second.max(rank),
+                _ => {
+                    if let Some((_, r, _)) = best {
+                        second = second.max(r);
+                    }
+                    best = Some((j, rank, quality));
+                }
+            }
+        }
+        let (j, rank, quality) = best?;
+        let margin = if rank > 0.0 { (1.0 - second / rank).clamp(0.0, 1.0) } else { 0.0 };
+        let c = &frame.clusters[j];
+        let tr = &frame.tracks[j];
+        let tgt = Tgt {
+            track_id: tr.track_id,
+            p: [c.x, c.y],
+            q: *frame.q_cam_from_j2000,
+            t: frame.t_j2000_s,
+            v_img: tr.motion_px_s,
+            v_in: tr.motion_inertial_px_s,
+            res_img: tr.resid_px,
+            res_in: tr.resid_px,
+            s: c.weighted_size.max(0.0),
+            age: self.age[j],
+            since_acq: 0,
+            margin_acq: margin,
+            misses: 0,
+            conf: 0.0,
+            dt_frame: dtf,
+        };
+        let mut conf = quality * self.margin_factor(&tgt);
+        let fl = cluster_flags(c);
+        if fl & flags::TRUNCATED != 0 {
+            conf *= TRUNCATED_FACTOR;
+        }
+        self.target = Some(Tgt { conf, ..tgt });
+        self.lost = None;
+        Some(TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: conf.clamp(0.0, 1.0), flags: fl })
+    }
+
     /// Forget the target history.
     pub fn reset(&mut self) {
-        todo!()
+        self.age.clear();
+        self.prev_age.clear();
+        self.target = None;
+        self.lost = None;
+        self.has_prev = false;
+        self.prev_t = f64::NAN;
     }
+
     /// The configuration.
     pub fn config(&self) -> &TargetConfig {
         &self.config
     }
+}
+
+/// Eq. 11-13: among linked clusters, the non-star, non-hot one whose displacement differs most
+/// from the average displacement of all linked clusters. Confidence 1 (the paper has none).
+fn paper_select(frame: &TargetFrame<'_>, n: usize) -> Option<TargetChoice> {
+    // Eq. 12: average of Delta p_i (eq. 11) over I_linked.
+    let mut sum = 0.0;
+    let mut count = 0usize;
+    for tr in frame.tracks.iter().take(n) {
+        if tr.prev.is_some() {
+            sum += tr.dp_px;
+            count += 1;
+        }
+    }
+    if count == 0 {
+        return None;
+    }
+    let avg = sum / count as f64;
+    // Eq. 13 over I_cand.
+    let mut best: Option<(usize, f64)> = None;
+    for j in 0..n {
+        let tr = &frame.tracks[j];
+        if tr.prev.is_none() || tr.hot || frame.star.get(j).copied().flatten().is_some() {
+            continue;
+        }
+        let dev = (tr.dp_px - avg).abs();
+        if best.map(|b| dev > b.1).unwrap_or(true) {
+            best = Some((j, dev));
+        }
+    }
+    let (j, _) = best?;
+    let c = &frame.clusters[j];
+    Some(TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: 1.0, flags: cluster_flags(c) })
 }

@@ -10,10 +10,23 @@
 //! not move with the camera: zero pixel motion while the attitude moves, a PSF sharper than the
 //! optics, persistence; a static cluster whose sub-pixel centroid jitters with the attitude is
 //! never flagged. Flagged pixels persist in a hot-pixel map, seeded from the user's list.
+//!
+//! Robust linking ([`LinkMethod::MotionModel`]) predicts every previous cluster under two
+//! hypotheses and links on the nearer one: its own constant velocity in image coordinates, and
+//! its own constant velocity relative to a fixed inertial direction (camera rotation removed, so
+//! that uncatalogued stars and objects seen through a slew are followed). A common offset of the
+//! star predictions (attitude or mount error) is measured from the linked stars and removed in a
+//! second assignment. Unlinked non-star clusters get a second chance with the wider gate
+//! `dp_fast_px` for fast movers.
+//!
+//! The PSF of the optics is learned online from identified stars: second moments `mxx + myy`
+//! against peak height. A cluster is [`Shape::Sharp`] when it is much narrower than stars of
+//! comparable peak, [`Shape::PsfLike`] when it is as wide as they are.
 
 use crate::camera::CameraModel;
-use crate::detect::Cluster;
-use crate::Quat;
+use crate::detect::{flags as dflags, Cluster};
+use crate::lap::LapSolver;
+use crate::{Quat, Vec2};
 
 /// How hot spots are recognised.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -24,6 +37,16 @@ pub enum HotspotMethod {
     Evidence,
     /// Only the user's list (for target pointing, as the paper recommends).
     UserListOnly,
+}
+
+/// How previous clusters are predicted into the current frame for linking.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LinkMethod {
+    /// Eq. 7: stars propagated with the attitude change, all others at their previous centre.
+    Paper,
+    /// Robust: per-track constant velocity in image and in rotation-compensated coordinates,
+    /// star-offset refinement and a fast-mover pass (see module doc).
+    MotionModel,
 }
 
 /// Tracking configuration.
@@ -45,6 +68,31 @@ pub struct TrackConfig {
     pub hotspot_method: HotspotMethod,
     /// Radius around a hot-pixel map entry within which a cluster is a hot spot, pixels. Default 1.5.
     pub hot_radius_px: f64,
+    /// Link prediction. Default `MotionModel` (the paper mode uses `Paper`).
+    pub link: LinkMethod,
+    /// Relative size gate: a pair is also allowed when Delta s <= `ds_rel_max * max(s_i, s_j)`,
+    /// so bright clusters are not cut by the absolute gate; 0 disables (paper). Default 0.7.
+    pub ds_rel_max: f64,
+    /// Gate of the fast-mover pass for clusters left unlinked, pixels; 0 disables (paper).
+    /// Only with `LinkMethod::MotionModel`. Default 24.0.
+    pub dp_fast_px: f64,
+    /// A frame-to-frame image displacement at or below this is "static", pixels. Default 0.05.
+    pub static_tol_px: f64,
+    /// Evidence score at which a static cluster is flagged hot (`Evidence`): +2 per static
+    /// frame when sharper than the PSF, +1 when neither sharp nor PSF-like while the stars
+    /// move or the attitude jitters; any motion resets it, a PSF-like shape zeroes it. Default 4.0.
+    pub hot_evidence: f64,
+    /// Sharp when `mxx + myy` is below this fraction of the stars' at similar peak. Default 0.3.
+    pub sharp_ratio: f64,
+    /// PSF-like when `mxx + myy` is at least this fraction of the stars'. Default 0.6.
+    pub psf_ratio: f64,
+    /// An unidentified track whose displacement relative to where a star would have gone stays
+    /// below this (or 3x the frame's star residual scatter, if larger) moves like a star,
+    /// pixels per frame. Default 0.5.
+    pub inertial_tol_px: f64,
+    /// Attitude jitter, as the change of the predicted star displacement between consecutive
+    /// frames, above which a static cluster is evidence of a hot pixel, pixels. Default 0.15.
+    pub jitter_min_px: f64,
 }
 
 impl Default for TrackConfig {
@@ -58,8 +106,98 @@ impl Default for TrackConfig {
             v_min_px_s: 0.001,
             hotspot_method: HotspotMethod::Evidence,
             hot_radius_px: 1.5,
+            link: LinkMethod::MotionModel,
+            ds_rel_max: 0.7,
+            dp_fast_px: 24.0,
+            static_tol_px: 0.05,
+            hot_evidence: 4.0,
+            sharp_ratio: 0.3,
+            psf_ratio: 0.6,
+            inertial_tol_px: 0.5,
+            jitter_min_px: 0.15,
         }
     }
+}
+
+impl TrackConfig {
+    /// The paper's tracker: eq. 7 linking, absolute gates only, velocity hot-spot rule.
+    pub fn paper() -> Self {
+        Self {
+            hotspot_method: HotspotMethod::Velocity,
+            link: LinkMethod::Paper,
+            ds_rel_max: 0.0,
+            dp_fast_px: 0.0,
+            ..Self::default()
+        }
+    }
+
+    /// Check every field; the error names the field.
+    pub fn validate(&self) -> crate::Result<()> {
+        let bad = |field: &'static str, reason: &str| {
+            Err(crate::Error::Config { field, reason: reason.to_string() })
+        };
+        let nonneg = |v: f64| v.is_finite() && v >= 0.0;
+        if !nonneg(self.w_p) {
+            return bad("track.w_p", "must be finite and >= 0");
+        }
+        if !nonneg(self.w_s) {
+            return bad("track.w_s", "must be finite and >= 0");
+        }
+        if !(self.w_p + self.w_s > 0.0) {
+            return bad("track.w_p", "w_p + w_s must be > 0");
+        }
+        if !(self.dp_max_px.is_finite() && self.dp_max_px > 0.0) {
+            return bad("track.dp_max_px", "must be finite and > 0");
+        }
+        if !(self.ds_max.is_finite() && self.ds_max > 0.0) {
+            return bad("track.ds_max", "must be finite and > 0");
+        }
+        if !nonneg(self.v_min_px_s) {
+            return bad("track.v_min_px_s", "must be finite and >= 0");
+        }
+        if !nonneg(self.hot_radius_px) {
+            return bad("track.hot_radius_px", "must be finite and >= 0");
+        }
+        if !nonneg(self.ds_rel_max) {
+            return bad("track.ds_rel_max", "must be finite and >= 0");
+        }
+        if !nonneg(self.dp_fast_px) {
+            return bad("track.dp_fast_px", "must be finite and >= 0");
+        }
+        if !nonneg(self.static_tol_px) {
+            return bad("track.static_tol_px", "must be finite and >= 0");
+        }
+        if !(self.hot_evidence.is_finite() && self.hot_evidence > 0.0) {
+            return bad("track.hot_evidence", "must be finite and > 0");
+        }
+        if !(self.sharp_ratio.is_finite() && self.sharp_ratio > 0.0 && self.sharp_ratio < 1.0) {
+            return bad("track.sharp_ratio", "must be in (0, 1)");
+        }
+        if !(self.psf_ratio.is_finite() && self.psf_ratio >= self.sharp_ratio && self.psf_ratio <= 1.0) {
+            return bad("track.psf_ratio", "must be in [sharp_ratio, 1]");
+        }
+        if !nonneg(self.inertial_tol_px) {
+            return bad("track.inertial_tol_px", "must be finite and >= 0");
+        }
+        if !nonneg(self.jitter_min_px) {
+            return bad("track.jitter_min_px", "must be finite and >= 0");
+        }
+        Ok(())
+    }
+}
+
+/// Shape of a cluster against the learned PSF of the optics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Shape {
+    /// No reference (too few identified stars of comparable peak yet), or a star itself.
+    #[default]
+    Unknown,
+    /// Much narrower than the PSF (a single pixel always is): hot pixel or cosmic ray.
+    Sharp,
+    /// Between sharp and PSF-like.
+    Intermediate,
+    /// As wide as stars of comparable peak: a real object seen through the optics.
+    PsfLike,
 }
 
 /// Tracking state of one cluster of the current frame.
@@ -79,6 +217,26 @@ pub struct ClusterTrack {
     pub dp_inertial_px: f64,
     /// Marked as a hot spot.
     pub hot: bool,
+    /// Recent image-frame velocity of the motion model (filtered), pixels per second.
+    pub motion_px_s: [f64; 2],
+    /// Recent velocity relative to a fixed inertial direction (camera rotation removed),
+    /// pixels per second.
+    pub motion_inertial_px_s: [f64; 2],
+    /// Smoothed distance between the cluster and its motion-model prediction, pixels (0 until
+    /// the track has been predicted once).
+    pub resid_px: f64,
+    /// Consecutive linked frames with image displacement <= `static_tol_px`.
+    pub static_run: u32,
+    /// Linked frames with image displacement > `static_tol_px`.
+    pub moved_frames: u32,
+    /// Static now without a PSF-like shape, or carrying hot-pixel evidence: not hot yet, but
+    /// not to be trusted as a target either.
+    pub hot_suspect: bool,
+    /// Moves like a star (an uncatalogued star or background object): its displacement relative
+    /// to a fixed inertial direction stays within the tolerance.
+    pub inertial_static: bool,
+    /// Shape against the learned PSF.
+    pub shape: Shape,
 }
 
 /// One frame's input to the tracker.
@@ -105,42 +263,1349 @@ pub struct TrackStats {
     pub n_hot: u32,
     /// The assignment problem had to be cut to capacity.
     pub overflow: bool,
+    /// The hot-pixel map is full: an entry could not be stored.
+    pub hot_overflow: bool,
+    /// Entries in the hot-pixel map after this frame.
+    pub n_hot_map: u32,
+    /// Common offset removed from the star predictions (robust), pixels (x, y).
+    pub star_offset_px: [f64; 2],
+    /// Median distance of linked stars from their (offset-corrected) prediction, pixels.
+    pub star_resid_px: f64,
+}
+
+/// Ring of (ln peak, mxx + myy) of identified stars: the learned PSF.
+const PSF_RING: usize = 256;
+/// Nearest reference stars (in ln peak) whose median moment is the reference.
+const PSF_K: usize = 7;
+/// Fewest reference stars for a shape statement.
+const PSF_MIN_REF: usize = 3;
+/// Reference moments below this (undersampled optics) make no shape statement, pixels^2.
+const PSF_MIN_MOMENT: f64 = 0.2;
+/// Reference stars may be at most this much brighter (peak ratio) than the query; fainter ones
+/// are always allowed because their thresholded moments are smaller (conservative for "sharp").
+const PSF_MAX_BRIGHTER: f64 = 4.0;
+/// Displacement of a fixed inertial direction that counts as "the stars move", pixels.
+const STARS_MOVE_PX: f64 = 0.5;
+/// Residual offset of star predictions that triggers the second assignment, pixels.
+const OFFSET_MIN_PX: f64 = 0.25;
+/// Fewest star-to-star links to measure an offset.
+const OFFSET_MIN_STARS: usize = 3;
+/// Smoothing gain of the motion-model velocities.
+const VEL_GAIN: f64 = 0.5;
+/// Smoothing gain of the residual and inertial-displacement averages.
+const AVG_GAIN: f64 = 0.5;
+
+/// One entry of the hot-pixel map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct HotEntry {
+    x: f64,
+    y: f64,
+    user: bool,
+}
+
+/// Internal per-cluster state, aligned with a frame's clusters.
+#[derive(Debug, Clone, Copy, Default)]
+struct State {
+    x: f64,
+    y: f64,
+    s: f64,
+    star: bool,
+    has_vel: bool,
+    v_img: [f64; 2],
+    v_in: [f64; 2],
+    /// The last link's image displacement and star-predicted displacement (jitter test).
+    has_da: bool,
+    d: [f64; 2],
+    a: [f64; 2],
+    has_resid: bool,
+    resid: f64,
+    n_in: u32,
+    inertial_avg: f64,
+    hot_score: f64,
+    hot_latched: bool,
 }
 
 /// Frame-to-frame tracker with buffers sized at construction.
 #[derive(Debug, Clone)]
 pub struct Tracker {
     config: TrackConfig,
-    // previous clusters, tracks, cost matrix, LapSolver, hot-pixel map...
+    max_clusters: usize,
+    max_hot: usize,
+    prev: Vec<State>,
+    cur: Vec<State>,
+    prev_tracks: Vec<ClusterTrack>,
+    tracks: Vec<ClusterTrack>,
+    has_prev: bool,
+    prev_q: Quat,
+    prev_t: f64,
+    /// Previous centres propagated as fixed inertial directions (eq. 5-6), NaN when not
+    /// projectable; without the star offset.
+    prop: Vec<[f64; 2]>,
+    /// Up to two predictions per previous cluster, and how many are valid.
+    hyp: Vec<[[f64; 2]; 2]>,
+    n_hyp: Vec<u8>,
+    cost: Vec<f64>,
+    lap: LapSolver,
+    row_to_col: Vec<Option<u32>>,
+    col_to_row: Vec<Option<u32>>,
+    fast_rows: Vec<u32>,
+    fast_cols: Vec<u32>,
+    fast_out: Vec<Option<u32>>,
+    scratch_x: Vec<f64>,
+    scratch_y: Vec<f64>,
+    hot: Vec<HotEntry>,
+    psf: Vec<[f64; 2]>,
+    psf_next: usize,
+    next_id: u32,
+    star_offset: [f64; 2],
+}
+
+#[inline]
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+#[inline]
+fn finite2(a: [f64; 2]) -> bool {
+    a[0].is_finite() && a[1].is_finite()
+}
+
+/// Eq. 9 with the gates: `(w_p dp + w_s ds) / (w_p + w_s)`, or infinity when
+/// `dp > dp_gate` or `ds > ds_gate` (the pair can never be linked). Non-finite inputs are gated.
+pub fn similarity(dp: f64, ds: f64, w_p: f64, w_s: f64, dp_gate: f64, ds_gate: f64) -> f64 {
+    if !(dp.is_finite() && ds.is_finite()) || dp > dp_gate || ds > ds_gate {
+        return f64::INFINITY;
+    }
+    let mu = (w_p * dp + w_s * ds) / (w_p + w_s);
+    if mu.is_finite() {
+        mu
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// Median of the first `n` values of `buf` (reordered); NaN when empty.
+fn median(buf: &mut [f64]) -> f64 {
+    let n = buf.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    let mid = n / 2;
+    buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let hi = buf[mid];
+    if n % 2 == 1 {
+        hi
+    } else {
+        let lo = buf[..mid].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lo + hi)
+    }
 }
 
 impl Tracker {
     /// Tracker for at most `max_clusters` clusters per frame and `max_hot` hot-map entries.
     pub fn new(config: TrackConfig, max_clusters: usize, max_hot: usize) -> crate::Result<Self> {
-        todo!()
+        config.validate()?;
+        if max_clusters == 0 {
+            return Err(crate::Error::Config { field: "max_clusters", reason: "must be >= 1".into() });
+        }
+        let m2 = max_clusters.checked_mul(max_clusters).ok_or(crate::Error::Config {
+            field: "max_clusters",
+            reason: "too large for the cost matrix".into(),
+        })?;
+        Ok(Self {
+            config,
+            max_clusters,
+            max_hot,
+            prev: Vec::with_capacity(max_clusters),
+            cur: Vec::with_capacity(max_clusters),
+            prev_tracks: Vec::with_capacity(max_clusters),
+            tracks: Vec::with_capacity(max_clusters),
+            has_prev: false,
+            prev_q: Quat::identity(),
+            prev_t: f64::NAN,
+            prop: Vec::with_capacity(max_clusters),
+            hyp: Vec::with_capacity(max_clusters),
+            n_hyp: Vec::with_capacity(max_clusters),
+            cost: vec![f64::INFINITY; m2],
+            lap: LapSolver::new(max_clusters, max_clusters),
+            row_to_col: vec![None; max_clusters],
+            col_to_row: vec![None; max_clusters],
+            fast_rows: Vec::with_capacity(max_clusters),
+            fast_cols: Vec::with_capacity(max_clusters),
+            fast_out: vec![None; max_clusters],
+            scratch_x: Vec::with_capacity(max_clusters.max(PSF_RING)),
+            scratch_y: Vec::with_capacity(max_clusters.max(PSF_RING)),
+            hot: Vec::with_capacity(max_hot),
+            psf: Vec::with_capacity(PSF_RING),
+            psf_next: 0,
+            next_id: 1,
+            star_offset: [0.0, 0.0],
+        })
     }
-    /// Seed the persistent hot-pixel map with the user's list (pixels).
+
+    /// Seed the persistent hot-pixel map with the user's list (pixels). Replaces the entries of
+    /// an earlier user list and keeps the learned ones; non-finite entries are skipped. Entries
+    /// beyond the map's capacity are dropped (see [`Tracker::hot_map_len`]).
     pub fn set_user_hotspots(&mut self, xy_px: &[[f64; 2]]) {
-        todo!()
+        self.hot.retain(|e| !e.user);
+        for p in xy_px {
+            if !finite2(*p) {
+                continue;
+            }
+            if self.hot.len() >= self.max_hot {
+                break;
+            }
+            self.hot.push(HotEntry { x: p[0], y: p[1], user: true });
+        }
     }
+
+    /// Entries in the hot-pixel map (user and learned).
+    pub fn hot_map_len(&self) -> usize {
+        self.hot.len()
+    }
+
     /// Whether a pixel position is in the hot-pixel map.
     pub fn is_hot(&self, x_px: f64, y_px: f64) -> bool {
-        todo!()
+        if !(x_px.is_finite() && y_px.is_finite()) {
+            return false;
+        }
+        let r = self.config.hot_radius_px;
+        self.hot.iter().any(|e| dist([e.x, e.y], [x_px, y_px]) <= r)
     }
+
+    /// Add a learned entry unless one is already within the radius; false when the map is full.
+    fn add_hot(&mut self, x: f64, y: f64) -> bool {
+        if self.is_hot(x, y) {
+            return true;
+        }
+        if self.hot.len() >= self.max_hot {
+            return false;
+        }
+        self.hot.push(HotEntry { x, y, user: false });
+        true
+    }
+
+    /// Shape of a non-star cluster against the learned PSF. Without a reference a single-pixel
+    /// cluster counts as sharp; with undersampled optics (tiny star moments) nothing is said.
+    fn shape_of(&self, c: &Cluster) -> Shape {
+        let single = c.n_pixels <= 1;
+        let m = if single { 0.0 } else { c.mxx + c.myy };
+        let p = c.peak - c.background;
+        if !(m.is_finite() && p.is_finite() && p > 0.0) {
+            return if single { Shape::Sharp } else { Shape::Unknown };
+        }
+        let lp = p.ln();
+        let lmax = lp + PSF_MAX_BRIGHTER.ln();
+        // K nearest reference stars in ln peak among those not much brighter.
+        let mut best_d = [f64::INFINITY; PSF_K];
+        let mut best_m = [0.0f64; PSF_K];
+        for e in self.psf.iter() {
+            if e[0] > lmax {
+                continue;
+            }
+            let d = (e[0] - lp).abs();
+            if d < best_d[PSF_K - 1] {
+                let mut k = PSF_K - 1;
+                while k > 0 && best_d[k - 1] > d {
+                    best_d[k] = best_d[k - 1];
+                    best_m[k] = best_m[k - 1];
+                    k -= 1;
+                }
+                best_d[k] = d;
+                best_m[k] = e[1];
+            }
+        }
+        let n = best_d.iter().filter(|d| d.is_finite()).count();
+        if n < PSF_MIN_REF {
+            return if single { Shape::Sharp } else { Shape::Unknown };
+        }
+        let m_ref = median(&mut best_m[..n]);
+        if !(m_ref >= PSF_MIN_MOMENT) {
+            return Shape::Unknown;
+        }
+        if m < self.config.sharp_ratio * m_ref {
+            Shape::Sharp
+        } else if m >= self.config.psf_ratio * m_ref {
+            Shape::PsfLike
+        } else {
+            Shape::Intermediate
+        }
+    }
+
+    /// Learn the PSF from this frame's identified, clean stars.
+    fn learn_psf(&mut self, clusters: &[Cluster], star: &[Option<u32>], n: usize) {
+        let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
+        for (j, c) in clusters.iter().enumerate().take(n) {
+            if star.get(j).copied().flatten().is_none() || c.flags & bad != 0 {
+                continue;
+            }
+            let m = c.mxx + c.myy;
+            let p = c.peak - c.background;
+            if !(m.is_finite() && m >= 0.0 && p.is_finite() && p > 0.0) {
+                continue;
+            }
+            let e = [p.ln(), m];
+            if self.psf.len() < PSF_RING {
+                self.psf.push(e);
+            } else if let Some(slot) = self.psf.get_mut(self.psf_next) {
+                *slot = e;
+            }
+            self.psf_next = (self.psf_next + 1) % PSF_RING;
+        }
+    }
+
+    /// Predictions of every previous cluster for linking, with the star offset applied.
+    fn build_hypotheses(&mut self, dt: f64) {
+        self.hyp.clear();
+        self.n_hyp.clear();
+        let off = self.star_offset;
+        for (i, p) in self.prev.iter().enumerate() {
+            let prop = self.prop.get(i).copied().unwrap_or([f64::NAN; 2]);
+            let prop_o = [prop[0] + off[0], prop[1] + off[1]];
+            let mut h = [[f64::NAN; 2]; 2];
+            let mut n = 0u8;
+            match self.config.link {
+                LinkMethod::Paper => {
+                    // Eq. 7: c_prop for stars, c_prev otherwise.
+                    let c = if p.star { prop } else { [p.x, p.y] };
+                    if finite2(c) {
+                        h[0] = c;
+                        n = 1;
+                    }
+                }
+                LinkMethod::MotionModel => {
+                    let inertial = self.prev_tracks.get(i).map(|t| t.inertial_static).unwrap_or(false);
+                    if p.star && (!p.has_vel || inertial) {
+                        if finite2(prop_o) {
+                            h[0] = prop_o;
+                            n = 1;
+                        }
+                    } else {
+                        let (vi, vn) = if p.has_vel { (p.v_img, p.v_in) } else { ([0.0; 2], [0.0; 2]) };
+                        let a = [p.x + vi[0] * dt, p.y + vi[1] * dt];
+                        let b = [prop_o[0] + vn[0] * dt, prop_o[1] + vn[1] * dt];
+                        if finite2(a) {
+                            h[n as usize] = a;
+                            n += 1;
+                        }
+                        if finite2(b) {
+                            h[n as usize] = b;
+                            n += 1;
+                        }
+                    }
+                }
+            }
+            self.hyp.push(h);
+            self.n_hyp.push(n);
+        }
+    }
+
+    /// Eq. 7-9 costs of all (previous, current) pairs into `cost` (row-major m x n).
+    fn fill_costs(&mut self, clusters: &[Cluster], n: usize) {
+        let m = self.prev.len();
+        let cfg = &self.config;
+        for i in 0..m {
+            let p = self.prev[i];
+            let h = self.hyp[i];
+            let nh = self.n_hyp[i] as usize;
+            let row = &mut self.cost[i * n..(i + 1) * n];
+            for (j, slot) in row.iter_mut().enumerate() {
+                let c = &clusters[j];
+                let cj = [c.x, c.y];
+                let mut dp = f64::INFINITY;
+                for hk in h.iter().take(nh) {
+                    dp = dp.min(dist(cj, *hk));
+                }
+                let ds = (c.weighted_size - p.s).abs();
+                let ds_gate = cfg.ds_max.max(cfg.ds_rel_max * c.weighted_size.abs().max(p.s.abs()));
+                *slot = similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_max_px, ds_gate);
+            }
+        }
+    }
+
+    /// Solve the assignment of `m x n` costs into `row_to_col`; false on a solver error.
+    fn solve(&mut self, m: usize, n: usize) -> bool {
+        let ok = self
+            .lap
+            .solve(&self.cost[..m * n], m, n, &mut self.row_to_col[..m])
+            .is_ok();
+        if !ok {
+            for r in self.row_to_col.iter_mut().take(m) {
+                *r = None;
+            }
+        }
+        ok
+    }
+
+    /// Median offset of linked stars from their predictions (no offset); count of pairs.
+    fn measure_star_offset(&mut self, clusters: &[Cluster], star: &[Option<u32>], m: usize) -> usize {
+        self.scratch_x.clear();
+        self.scratch_y.clear();
+        for i in 0..m {
+            let Some(j) = self.row_to_col[i] else { continue };
+            let j = j as usize;
+            let (Some(p), Some(c)) = (self.prev.get(i), clusters.get(j)) else { continue };
+            if !p.star || star.get(j).copied().flatten().is_none() {
+                continue;
+            }
+            let pr = self.prop[i];
+            if !finite2(pr) || self.scratch_x.len() >= self.scratch_x.capacity() {
+                continue;
+            }
+            self.scratch_x.push(c.x - pr[0]);
+            self.scratch_y.push(c.y - pr[1]);
+        }
+        let k = self.scratch_x.len();
+        if k >= OFFSET_MIN_STARS {
+            self.star_offset = [median(&mut self.scratch_x), median(&mut self.scratch_y)];
+        }
+        k
+    }
+
     /// Link this frame to the previous one and update velocities and hot spots.
     pub fn update(&mut self, frame: &TrackFrame<'_>) -> TrackStats {
-        todo!()
+        let mut stats = TrackStats::default();
+        let clusters_all = frame.clusters;
+        let n = clusters_all.len().min(self.max_clusters);
+        if n < clusters_all.len() {
+            stats.overflow = true;
+        }
+        let clusters = &clusters_all[..n];
+        let star = frame.star;
+        let is_star = |j: usize| star.get(j).copied().flatten().is_some();
+        let cam = frame.camera;
+        let q = frame.q_cam_from_j2000;
+        let q_ok = q.coords.iter().all(|v| v.is_finite());
+        let dt = frame.t_j2000_s - self.prev_t;
+        let m = if self.has_prev && q_ok && dt.is_finite() && dt > 0.0 { self.prev.len() } else { 0 };
+        let robust = self.config.link == LinkMethod::MotionModel;
+
+        // Eq. 5-6: previous centres as fixed inertial directions, seen with this frame's attitude.
+        let q_rel = if m > 0 { q * self.prev_q.inverse() } else { Quat::identity() };
+        self.prop.clear();
+        for p in self.prev.iter().take(m) {
+            let pr = cam
+                .unproject_checked(&Vec2::new(p.x, p.y))
+                .and_then(|r| cam.project(&(q_rel * r)))
+                .map(|v| [v.x, v.y])
+                .unwrap_or([f64::NAN; 2]);
+            self.prop.push(pr);
+        }
+
+        self.learn_psf(clusters, star, n);
+
+        // Assignment (rows: previous clusters, columns: current clusters).
+        for r in self.row_to_col.iter_mut() {
+            *r = None;
+        }
+        self.star_offset = [0.0, 0.0];
+        if m > 0 && n > 0 {
+            self.build_hypotheses(dt);
+            self.fill_costs(clusters, n);
+            if !self.solve(m, n) {
+                stats.overflow = true;
+            }
+            if robust {
+                let star_pairs = self.measure_star_offset(clusters, star, m);
+                if star_pairs >= OFFSET_MIN_STARS && self.star_offset[0].hypot(self.star_offset[1]) > OFFSET_MIN_PX {
+                    self.build_hypotheses(dt);
+                    self.fill_costs(clusters, n);
+                    if !self.solve(m, n) {
+                        stats.overflow = true;
+                    }
+                } else if star_pairs < OFFSET_MIN_STARS {
+                    self.star_offset = [0.0, 0.0];
+                }
+                if self.config.dp_fast_px > self.config.dp_max_px {
+                    self.fast_pass(clusters, star, m, n);
+                }
+            }
+        }
+        for c in self.col_to_row.iter_mut() {
+            *c = None;
+        }
+        for i in 0..m {
+            if let Some(j) = self.row_to_col[i] {
+                if let Some(slot) = self.col_to_row.get_mut(j as usize) {
+                    *slot = Some(i as u32);
+                }
+            }
+        }
+        let off = self.star_offset;
+        stats.star_offset_px = off;
+
+        // Scatter of linked stars around their corrected prediction: the noise floor of
+        // "moves like a star".
+        self.scratch_x.clear();
+        for j in 0..n {
+            let Some(i) = self.col_to_row[j] else { continue };
+            let i = i as usize;
+            if !(self.prev[i].star && is_star(j)) {
+                continue;
+            }
+            let pr = self.prop[i];
+            if finite2(pr) && self.scratch_x.len() < self.scratch_x.capacity() {
+                let c = &clusters[j];
+                self.scratch_x.push(dist([c.x, c.y], [pr[0] + off[0], pr[1] + off[1]]));
+            }
+        }
+        let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
+        stats.star_resid_px = star_resid;
+        let inertial_tol = self.config.inertial_tol_px.max(3.0 * star_resid);
+
+        // Per-cluster state.
+        self.cur.clear();
+        self.tracks.clear();
+        let cfg = self.config.clone();
+        for j in 0..n {
+            let c = &clusters[j];
+            let cj = [c.x, c.y];
+            let st_j = is_star(j);
+            let shape = if st_j { Shape::Unknown } else { self.shape_of(c) };
+            let mut s = State { x: c.x, y: c.y, s: c.weighted_size, star: st_j, ..State::default() };
+            let mut t = ClusterTrack { shape, ..ClusterTrack::default() };
+            let mut moving_now = false;
+            match self.col_to_row[j] {
+                Some(i) => {
+                    let iu = i as usize;
+                    let p = self.prev[iu];
+                    let pt = self.prev_tracks[iu];
+                    t.track_id = pt.track_id;
+                    t.prev = Some(i);
+                    // Eq. 10: running average of the image velocity over the N linked frames.
+                    let d = [c.x - p.x, c.y - p.y];
+                    let nprev = pt.n_linked as f64;
+                    t.n_linked = pt.n_linked.saturating_add(1);
+                    t.velocity_px_s = [
+                        (nprev * pt.velocity_px_s[0] + d[0] / dt) / (nprev + 1.0),
+                        (nprev * pt.velocity_px_s[1] + d[1] / dt) / (nprev + 1.0),
+                    ];
+                    // Eq. 11.
+                    let dn = d[0].hypot(d[1]);
+                    t.dp_px = dn;
+                    let pr = self.prop[iu];
+                    let star_at = if finite2(pr) { [pr[0] + off[0], pr[1] + off[1]] } else { [p.x, p.y] };
+                    let a = [star_at[0] - p.x, star_at[1] - p.y];
+                    let dpi = dist(cj, star_at);
+                    t.dp_inertial_px = dpi;
+
+                    // Motion model: residual of the prediction made before this frame, then update.
+                    if p.has_vel {
+                        let pi = [p.x + p.v_img[0] * dt, p.y + p.v_img[1] * dt];
+                        let pn = [star_at[0] + p.v_in[0] * dt, star_at[1] + p.v_in[1] * dt];
+                        let r = dist(cj, pi).min(dist(cj, pn));
+                        s.resid = if p.has_resid { (1.0 - AVG_GAIN) * p.resid + AVG_GAIN * r } else { r };
+                        s.has_resid = true;
+                    }
+                    let inst_img = [d[0] / dt, d[1] / dt];
+                    let inst_in = [(c.x - star_at[0]) / dt, (c.y - star_at[1]) / dt];
+                    if p.has_vel {
+                        for k in 0..2 {
+                            s.v_img[k] = p.v_img[k] + VEL_GAIN * (inst_img[k] - p.v_img[k]);
+                            s.v_in[k] = p.v_in[k] + VEL_GAIN * (inst_in[k] - p.v_in[k]);
+                        }
+                    } else {
+                        s.v_img = inst_img;
+                        s.v_in = inst_in;
+                    }
+                    s.has_vel = true;
+                    t.motion_px_s = s.v_img;
+                    t.motion_inertial_px_s = s.v_in;
+                    t.resid_px = if s.has_resid { s.resid } else { 0.0 };
+
+                    // Moves like a star?
+                    s.n_in = p.n_in.saturating_add(1);
+                    s.inertial_avg = if p.n_in == 0 { dpi } else { (1.0 - AVG_GAIN) * p.inertial_avg + AVG_GAIN * dpi };
+                    t.inertial_static = !st_j && s.inertial_avg < inertial_tol;
+
+                    // Hot-pixel evidence.
+                    let is_static = dn <= cfg.static_tol_px;
+                    s.hot_latched = p.hot_latched;
+                    if is_static {
+                        t.static_run = pt.static_run.saturating_add(1);
+                        t.moved_frames = pt.moved_frames;
+                        let jitter = if p.has_da {
+                            let r = [(d[0] - a[0]) - (p.d[0] - p.a[0]), (d[1] - a[1]) - (p.d[1] - p.a[1])];
+                            r[0].hypot(r[1])
+                        } else {
+                            0.0
+                        };
+                        let stars_move = a[0].hypot(a[1]) >= STARS_MOVE_PX;
+                        s.hot_score = match shape {
+                            Shape::Sharp => p.hot_score + 2.0,
+                            Shape::PsfLike => 0.0,
+                            Shape::Intermediate if stars_move || jitter >= cfg.jitter_min_px => p.hot_score + 1.0,
+                            _ => p.hot_score,
+                        };
+                    } else {
+                        t.static_run = 0;
+                        t.moved_frames = pt.moved_frames.saturating_add(1);
+                        s.hot_score = 0.0;
+                        moving_now = dn > 4.0 * cfg.static_tol_px && t.moved_frames >= 2;
+                        if moving_now {
+                            s.hot_latched = false;
+                        }
+                    }
+                    s.has_da = true;
+                    s.d = d;
+                    s.a = a;
+
+                    match cfg.hotspot_method {
+                        HotspotMethod::Velocity => {
+                            let v = t.velocity_px_s[0].hypot(t.velocity_px_s[1]);
+                            if t.n_linked > cfg.n_min && v < cfg.v_min_px_s {
+                                s.hot_latched = true;
+                                if !self.add_hot(c.x, c.y) {
+                                    stats.hot_overflow = true;
+                                }
+                            }
+                        }
+                        HotspotMethod::Evidence => {
+                            if !st_j && is_static && t.static_run >= 2 && s.hot_score >= cfg.hot_evidence {
+                                s.hot_latched = true;
+                                if !self.add_hot(c.x, c.y) {
+                                    stats.hot_overflow = true;
+                                }
+                            }
+                        }
+                        HotspotMethod::UserListOnly => {}
+                    }
+                    t.hot_suspect = (is_static && shape != Shape::PsfLike) || s.hot_score > 0.0;
+                    stats.n_linked += 1;
+                }
+                None => {
+                    t.track_id = self.next_id;
+                    self.next_id = self.next_id.checked_add(1).unwrap_or(1);
+                }
+            }
+            let on_map = self.is_hot(c.x, c.y);
+            t.hot = match cfg.link {
+                // A moving track passing over a map entry is not a hot pixel (robust only).
+                LinkMethod::MotionModel => (on_map || s.hot_latched) && !moving_now,
+                LinkMethod::Paper => on_map || s.hot_latched,
+            };
+            if cfg.hotspot_method == HotspotMethod::UserListOnly {
+                t.hot = on_map && !(robust && moving_now);
+            }
+            if t.hot {
+                t.hot_suspect = false;
+                stats.n_hot += 1;
+            }
+            self.cur.push(s);
+            self.tracks.push(t);
+        }
+
+        stats.n_hot_map = self.hot.len() as u32;
+        core::mem::swap(&mut self.prev, &mut self.cur);
+        core::mem::swap(&mut self.prev_tracks, &mut self.tracks);
+        // `tracks` must describe the frame just processed: copy it back (no allocation).
+        self.tracks.clear();
+        self.tracks.extend_from_slice(&self.prev_tracks);
+        if q_ok && frame.t_j2000_s.is_finite() {
+            self.has_prev = true;
+            self.prev_q = *q;
+            self.prev_t = frame.t_j2000_s;
+        } else {
+            self.has_prev = false;
+        }
+        stats
     }
-    /// Track state per cluster of the last frame given to `update`.
+
+    /// Second chance for unlinked non-star clusters: previous centre, wide gate `dp_fast_px`.
+    fn fast_pass(&mut self, clusters: &[Cluster], star: &[Option<u32>], m: usize, n: usize) {
+        for c in self.col_to_row.iter_mut() {
+            *c = None;
+        }
+        for i in 0..m {
+            if let Some(j) = self.row_to_col[i] {
+                if let Some(slot) = self.col_to_row.get_mut(j as usize) {
+                    *slot = Some(i as u32);
+                }
+            }
+        }
+        self.fast_rows.clear();
+        self.fast_cols.clear();
+        for i in 0..m {
+            let hot = self.prev_tracks.get(i).map(|t| t.hot || t.inertial_static).unwrap_or(true);
+            if self.row_to_col[i].is_none() && !self.prev[i].star && !hot {
+                self.fast_rows.push(i as u32);
+            }
+        }
+        for j in 0..n {
+            if self.col_to_row[j].is_none() && star.get(j).copied().flatten().is_none() {
+                self.fast_cols.push(j as u32);
+            }
+        }
+        let (fm, fn_) = (self.fast_rows.len(), self.fast_cols.len());
+        if fm == 0 || fn_ == 0 {
+            return;
+        }
+        let cfg = &self.config;
+        for (a, &i) in self.fast_rows.iter().enumerate() {
+            let p = self.prev[i as usize];
+            for (b, &j) in self.fast_cols.iter().enumerate() {
+                let c = &clusters[j as usize];
+                let dp = dist([c.x, c.y], [p.x, p.y]);
+                let ds = (c.weighted_size - p.s).abs();
+                let ds_gate = cfg.ds_max.max(cfg.ds_rel_max * c.weighted_size.abs().max(p.s.abs()));
+                self.cost[a * fn_ + b] = similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_fast_px, ds_gate);
+            }
+        }
+        if self.lap.solve(&self.cost[..fm * fn_], fm, fn_, &mut self.fast_out[..fm]).is_err() {
+            return;
+        }
+        for a in 0..fm {
+            if let Some(b) = self.fast_out[a] {
+                let i = self.fast_rows[a] as usize;
+                if let Some(&j) = self.fast_cols.get(b as usize) {
+                    self.row_to_col[i] = Some(j);
+                }
+            }
+        }
+    }
+
+    /// Track state per cluster of the last frame given to `update` (aligned with its clusters;
+    /// shorter only if that frame had more clusters than the capacity).
     pub fn tracks(&self) -> &[ClusterTrack] {
-        todo!()
+        &self.tracks
     }
-    /// Forget all history except the hot-pixel map.
+
+    /// Forget all history except the hot-pixel map (and the learned PSF).
     pub fn reset(&mut self) {
-        todo!()
+        self.prev.clear();
+        self.cur.clear();
+        self.prev_tracks.clear();
+        self.tracks.clear();
+        self.has_prev = false;
+        self.prev_t = f64::NAN;
+        self.star_offset = [0.0, 0.0];
     }
+
     /// The configuration.
     pub fn config(&self) -> &TrackConfig {
         &self.config
+    }
+}
+
+/// Synthetic multi-frame scenes for the tracking and target tests: catalog stars seen through a
+/// commanded attitude with jitter and telemetry noise, a target, hot pixels, intruders, cosmic
+/// rays. Deterministic (a hand-written LCG).
+#[cfg(test)]
+pub(crate) mod sim {
+    use super::*;
+    use crate::Vec3;
+
+    /// 64-bit linear congruential generator (Knuth's MMIX constants).
+    pub struct Lcg(pub u64);
+
+    impl Lcg {
+        /// Uniform in [0, 1).
+        pub fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (self.0 >> 11) as f64 / (1u64 << 53) as f64
+        }
+        /// Standard normal (Box-Muller).
+        pub fn gauss(&mut self) -> f64 {
+            let u1 = self.uniform().max(1e-300);
+            let u2 = self.uniform();
+            (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
+        }
+    }
+
+    /// Background level of every synthetic cluster, intensity.
+    pub const BG: f64 = 0.02;
+    /// Peak-to-flux ratio of a PSF-sampled cluster.
+    pub const PSF_PEAK: f64 = 0.18;
+    /// `mxx + myy` of a PSF-sampled cluster (sigma ~0.85 px after thresholding), px^2.
+    pub const PSF_M: f64 = 1.3;
+
+    /// A cluster with the given centre, weighted size, pixel count, `mxx + myy` and peak ratio.
+    pub fn cluster(x: f64, y: f64, s: f64, n_pixels: u32, m: f64, peak_ratio: f64) -> Cluster {
+        Cluster {
+            x,
+            y,
+            weighted_size: s,
+            n_pixels,
+            peak: BG + peak_ratio * s,
+            mxx: 0.5 * m,
+            myy: 0.5 * m,
+            mxy: 0.0,
+            bbox: [0; 4],
+            background: BG,
+            flags: 0,
+        }
+    }
+
+    /// A star- or target-like (PSF-sampled) cluster.
+    pub fn psf_cluster(x: f64, y: f64, s: f64) -> Cluster {
+        cluster(x, y, s, 12, PSF_M, PSF_PEAK)
+    }
+
+    /// A single hot pixel.
+    pub fn hot_pixel(x: f64, y: f64, s: f64) -> Cluster {
+        cluster(x, y, s, 1, 0.0, 1.0)
+    }
+
+    /// Camera attitude turned by `angle` about the camera y axis (image x motion).
+    pub fn rot_y(angle: f64) -> Quat {
+        Quat::from_axis_angle(&Vec3::y_axis(), angle)
+    }
+
+    /// A moving object given by its image position under the commanded attitude per frame.
+    pub type Path = Box<dyn Fn(usize) -> Option<[f64; 2]>>;
+
+    /// Scene parameters.
+    pub struct Scene {
+        pub n_frames: usize,
+        pub dt_s: f64,
+        /// Commanded rotation per frame about camera y, rad (0: inertial pointing).
+        pub omega_rad: f64,
+        /// True attitude jitter per axis (white), pixels.
+        pub jitter_px: f64,
+        /// Attitude telemetry noise per axis (white), pixels.
+        pub telemetry_px: f64,
+        /// Centroid noise of PSF clusters, pixels.
+        pub centroid_px: f64,
+        pub n_stars: usize,
+        pub unidentified_frac: f64,
+        pub target: Option<Path>,
+        pub target_s: f64,
+        pub target_m: f64,
+        /// Hot pixels: position, pixel count, `mxx + myy`.
+        pub hot: Vec<([f64; 2], u32, f64)>,
+        pub intruders: Vec<Path>,
+        pub cosmic_per_frame: usize,
+        /// A catalog star passes through the target at this frame.
+        pub merge_at: Option<usize>,
+        pub seed: u64,
+    }
+
+    impl Default for Scene {
+        fn default() -> Self {
+            Self {
+                n_frames: 30,
+                dt_s: 30.0,
+                omega_rad: 1.8f64.to_radians(),
+                jitter_px: 0.0,
+                telemetry_px: 0.03,
+                centroid_px: 0.03,
+                n_stars: 160,
+                unidentified_frac: 0.1,
+                target: None,
+                target_s: 30.0,
+                target_m: PSF_M,
+                hot: Vec::new(),
+                intruders: Vec::new(),
+                cosmic_per_frame: 1,
+                merge_at: None,
+                seed: 1,
+            }
+        }
+    }
+
+    /// One rendered frame.
+    pub struct Frame {
+        pub clusters: Vec<Cluster>,
+        pub star: Vec<Option<u32>>,
+        pub star_mag: Vec<f64>,
+        pub q_meas: Quat,
+        pub t: f64,
+        /// Index of the target's cluster, and its true position.
+        pub target: Option<usize>,
+        pub target_px: Option<[f64; 2]>,
+        /// Indices of the hot-pixel clusters.
+        pub hot: Vec<usize>,
+        /// Indices of intruder clusters.
+        pub intruders: Vec<usize>,
+    }
+
+    /// Render the scene with the VBS camera.
+    pub fn render(sc: &Scene) -> Vec<Frame> {
+        let cam = CameraModel::vbs();
+        let mut rng = Lcg(sc.seed);
+        // Stars in a band swept by the boresight: longitude about camera y, latitude out of it.
+        let span = sc.omega_rad * sc.n_frames as f64;
+        let mut stars = Vec::new();
+        for k in 0..sc.n_stars {
+            let lon = -0.2 + (span + 0.4) * rng.uniform();
+            let lat = (rng.uniform() - 0.5) * 0.28;
+            let r = Vec3::new(lon.sin() * lat.cos(), lat.sin(), lon.cos() * lat.cos());
+            let mag = 3.0 + 4.5 * rng.uniform();
+            let ident = rng.uniform() >= sc.unidentified_frac;
+            stars.push((r, mag, ident, k as u32));
+        }
+        let q_cmd = |k: usize| rot_y(-sc.omega_rad * k as f64);
+        let small = |rng: &mut Lcg, px: f64| {
+            let a = px / cam.fx;
+            Quat::from_scaled_axis(Vec3::new(a * rng.gauss(), a * rng.gauss(), 0.0))
+        };
+        let to_true = |q_true: &Quat, qc: &Quat, p: [f64; 2]| -> Option<[f64; 2]> {
+            let r = qc.inverse() * cam.unproject(&Vec2::new(p[0], p[1]));
+            let v = cam.project(&(q_true * r))?;
+            if cam.in_image(&v, 3.0) {
+                Some([v.x, v.y])
+            } else {
+                None
+            }
+        };
+        // The merge star: on the target's direction at `merge_at`, 0.8 px aside.
+        if let (Some(km), Some(path)) = (sc.merge_at, sc.target.as_ref()) {
+            if let Some(p) = path(km) {
+                let r = q_cmd(km).inverse() * cam.unproject(&Vec2::new(p[0] + 0.8, p[1]));
+                stars.push((r, 5.0, true, sc.n_stars as u32));
+            }
+        }
+        let mut frames = Vec::new();
+        for k in 0..sc.n_frames {
+            let qc = q_cmd(k);
+            let q_true = small(&mut rng, sc.jitter_px) * qc;
+            let q_meas = small(&mut rng, sc.telemetry_px) * q_true;
+            let mut f = Frame {
+                clusters: Vec::new(),
+                star: Vec::new(),
+                star_mag: Vec::new(),
+                q_meas,
+                t: 1.0e8 + sc.dt_s * k as f64,
+                target: None,
+                target_px: None,
+                hot: Vec::new(),
+                intruders: Vec::new(),
+            };
+            let target_px = sc.target.as_ref().and_then(|p| p(k)).and_then(|p| to_true(&q_true, &qc, p));
+            let mut merged_into: Option<usize> = None;
+            for (r, mag, ident, id) in stars.iter() {
+                let Some(v) = cam.project(&(q_true * r)) else { continue };
+                if !cam.in_image(&v, 3.0) {
+                    continue;
+                }
+                let s = 20.0 * 10f64.powf(-0.4 * (mag - 4.0));
+                let (x, y) = (v.x + sc.centroid_px * rng.gauss(), v.y + sc.centroid_px * rng.gauss());
+                if let Some(tp) = target_px {
+                    if (x - tp[0]).hypot(y - tp[1]) < 2.5 {
+                        // Star and target merge into one cluster, identified as the star.
+                        let st = sc.target_s;
+                        let c = psf_cluster((st * tp[0] + s * x) / (st + s), (st * tp[1] + s * y) / (st + s), st + s);
+                        merged_into = Some(f.clusters.len());
+                        f.clusters.push(c);
+                        f.star.push(Some(*id));
+                        f.star_mag.push(*mag);
+                        continue;
+                    }
+                }
+                f.clusters.push(psf_cluster(x, y, s * (1.0 + 0.03 * rng.gauss())));
+                f.star.push(if *ident { Some(*id) } else { None });
+                f.star_mag.push(if *ident { *mag } else { f64::NAN });
+            }
+            if let Some(tp) = target_px {
+                f.target_px = Some(tp);
+                if let Some(j) = merged_into {
+                    f.target = Some(j);
+                } else {
+                    let mut c = psf_cluster(
+                        tp[0] + sc.centroid_px * rng.gauss(),
+                        tp[1] + sc.centroid_px * rng.gauss(),
+                        sc.target_s * (1.0 + 0.03 * rng.gauss()),
+                    );
+                    c.mxx = 0.5 * sc.target_m;
+                    c.myy = 0.5 * sc.target_m;
+                    f.target = Some(f.clusters.len());
+                    f.clusters.push(c);
+                    f.star.push(None);
+                    f.star_mag.push(f64::NAN);
+                }
+            }
+            for (p, npx, m) in sc.hot.iter() {
+                f.hot.push(f.clusters.len());
+                let mut c = cluster(p[0] + 0.002 * rng.gauss(), p[1] + 0.002 * rng.gauss(), 0.5, *npx, *m, 1.0 / *npx as f64);
+                c.weighted_size = 0.5 * (1.0 + 0.02 * rng.gauss());
+                f.clusters.push(c);
+                f.star.push(None);
+                f.star_mag.push(f64::NAN);
+            }
+            for path in sc.intruders.iter() {
+                if let Some(p) = path(k).and_then(|p| to_true(&q_true, &qc, p)) {
+                    f.intruders.push(f.clusters.len());
+                    f.clusters.push(psf_cluster(p[0] + sc.centroid_px * rng.gauss(), p[1] + sc.centroid_px * rng.gauss(), 20.0));
+                    f.star.push(None);
+                    f.star_mag.push(f64::NAN);
+                }
+            }
+            for _ in 0..sc.cosmic_per_frame {
+                let x = 5.0 + 740.0 * rng.uniform();
+                let y = 5.0 + 570.0 * rng.uniform();
+                f.clusters.push(cluster(x, y, 1.5, 3, 0.67, 0.5));
+                f.star.push(None);
+                f.star_mag.push(f64::NAN);
+            }
+            frames.push(f);
+        }
+        frames
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sim::*;
+    use super::*;
+    use crate::Vec3;
+
+    fn frame<'a>(c: &'a [Cluster], star: &'a [Option<u32>], q: &'a Quat, t: f64, cam: &'a CameraModel) -> TrackFrame<'a> {
+        TrackFrame { clusters: c, star, q_cam_from_j2000: q, t_j2000_s: t, camera: cam }
+    }
+
+    /// Independent pinhole-plus-distortion projection of a camera-frame direction (spec model).
+    fn project_ref(cam: &CameraModel, r: &Vec3) -> [f64; 2] {
+        let (xu, yu) = (cam.fx * r.x / r.z, cam.fy * r.y / r.z);
+        let r2 = xu * xu + yu * yu;
+        let k = 1.0 + cam.radial[0] * r2;
+        [cam.cx + xu * k, cam.cy + yu * k]
+    }
+
+    #[test]
+    fn test_similarity_eq9_values_and_gates() {
+        // (1 * 3 + 0.5 * 2) / 1.5
+        assert!((similarity(3.0, 2.0, 1.0, 0.5, 8.0, 5.0) - 4.0 / 1.5).abs() < 1e-12);
+        assert!((similarity(0.0, 0.0, 1.0, 0.5, 8.0, 5.0)).abs() < 1e-12);
+        assert!((similarity(2.0, 4.0, 2.0, 1.0, 8.0, 5.0) - 8.0 / 3.0).abs() < 1e-12);
+        assert_eq!(similarity(8.01, 0.0, 1.0, 0.5, 8.0, 5.0), f64::INFINITY);
+        assert_eq!(similarity(1.0, 5.01, 1.0, 0.5, 8.0, 5.0), f64::INFINITY);
+        assert_eq!(similarity(f64::NAN, 0.0, 1.0, 0.5, 8.0, 5.0), f64::INFINITY);
+        // On the gate is still allowed (the paper: infinity only when above).
+        assert!(similarity(8.0, 5.0, 1.0, 0.5, 8.0, 5.0).is_finite());
+    }
+
+    #[test]
+    fn test_track_links_star_after_attitude_change() {
+        let cam = CameraModel::vbs();
+        // Eq. 5-7: stars propagated with a ~50 px attitude change; a decoy non-star cluster sits
+        // where each star was before, so linking at the previous centre would pick the decoy.
+        let dirs = [Vec3::new(0.02, 0.01, 1.0), Vec3::new(-0.05, 0.03, 1.0), Vec3::new(0.07, -0.04, 1.0), Vec3::new(-0.01, -0.06, 1.0)];
+        let q1 = rot_y(0.1) * Quat::from_axis_angle(&Vec3::x_axis(), 0.2);
+        let angle = (50.0 / cam.fx).atan();
+        let q2 = rot_y(-angle) * q1;
+        let mut tr = Tracker::new(TrackConfig::paper(), 64, 16).unwrap();
+        let r_j2000: Vec<Vec3> = dirs.iter().map(|d| q1.inverse() * d.normalize()).collect();
+        let px = |q: &Quat| -> Vec<[f64; 2]> { r_j2000.iter().map(|r| project_ref(&cam, &(q * r))).collect() };
+        let p1 = px(&q1);
+        let p2 = px(&q2);
+        let c1: Vec<Cluster> = p1.iter().map(|p| psf_cluster(p[0], p[1], 10.0)).collect();
+        let s1: Vec<Option<u32>> = (0..4).map(|k| Some(k as u32)).collect();
+        tr.update(&frame(&c1, &s1, &q1, 0.0, &cam));
+        // Current frame: stars in reverse order, then decoys at the old positions.
+        let mut c2: Vec<Cluster> = p2.iter().rev().map(|p| psf_cluster(p[0], p[1], 10.0)).collect();
+        c2.extend(p1.iter().map(|p| psf_cluster(p[0] + 0.3, p[1], 10.0)));
+        let s2: Vec<Option<u32>> = (0..8).map(|k| if k < 4 { Some(3 - k as u32) } else { None }).collect();
+        let st = tr.update(&frame(&c2, &s2, &q2, 30.0, &cam));
+        let t = tr.tracks();
+        assert_eq!(t.len(), 8);
+        for j in 0..4 {
+            assert_eq!(t[j].prev, Some(3 - j as u32), "star {j} linked to its own previous cluster");
+            assert!(t[j].dp_inertial_px < 1e-3, "propagation error {}", t[j].dp_inertial_px);
+            assert!((t[j].dp_px - 50.0).abs() < 3.0, "image displacement {}", t[j].dp_px);
+            assert_eq!(t[j].n_linked, 1);
+        }
+        for j in 4..8 {
+            assert_eq!(t[j].prev, None, "decoy {j} must stay unlinked");
+        }
+        assert_eq!(st.n_linked, 4);
+        // Track ids carry over.
+        assert!(t[0].track_id >= 1 && t[0].track_id <= 4);
+    }
+
+    #[test]
+    fn test_track_gates_make_pairs_unlinkable() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let mut tr = Tracker::new(TrackConfig::paper(), 16, 16).unwrap();
+        let c1 = [psf_cluster(100.0, 100.0, 3.0), psf_cluster(300.0, 300.0, 3.0), psf_cluster(500.0, 200.0, 3.0)];
+        let s = [None, None, None];
+        tr.update(&frame(&c1, &s, &q, 0.0, &cam));
+        // Just beyond dp_max (8 px); same position but Delta s beyond ds_max (5); within both.
+        let c2 = [psf_cluster(108.1, 100.0, 3.0), psf_cluster(300.0, 300.0, 8.2), psf_cluster(507.0, 200.0, 7.9)];
+        tr.update(&frame(&c2, &s, &q, 30.0, &cam));
+        let t = tr.tracks();
+        assert_eq!(t[0].prev, None);
+        assert_eq!(t[1].prev, None);
+        assert_eq!(t[2].prev, Some(2));
+    }
+
+    /// Eq. 7-9 cost computed here from scratch (paper mode, identity attitude: c_prop = c_prev).
+    fn paper_cost(a: &Cluster, b: &Cluster) -> f64 {
+        let dp = ((a.x - b.x).powi(2) + (a.y - b.y).powi(2)).sqrt();
+        let ds = (a.weighted_size - b.weighted_size).abs();
+        if dp > 8.0 || ds > 5.0 {
+            f64::INFINITY
+        } else {
+            (dp + 0.5 * ds) / 1.5
+        }
+    }
+
+    #[test]
+    fn test_track_assignment_is_optimal_against_brute_force() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let mut rng = Lcg(7);
+        for trial in 0..20 {
+            let mut tr = Tracker::new(TrackConfig::paper(), 16, 16).unwrap();
+            // Crowded: 5 previous and 6 current clusters within a few pixels of each other.
+            let prev: Vec<Cluster> = (0..5)
+                .map(|_| psf_cluster(200.0 + 12.0 * rng.uniform(), 200.0 + 12.0 * rng.uniform(), 2.0 + 6.0 * rng.uniform()))
+                .collect();
+            let cur: Vec<Cluster> = (0..6)
+                .map(|_| psf_cluster(200.0 + 12.0 * rng.uniform(), 200.0 + 12.0 * rng.uniform(), 2.0 + 6.0 * rng.uniform()))
+                .collect();
+            let sp = vec![None; 5];
+            let sc = vec![None; 6];
+            tr.update(&frame(&prev, &sp, &q, 0.0, &cam));
+            tr.update(&frame(&cur, &sc, &q, 30.0, &cam));
+            // Brute force: every injective map prev -> cur or unassigned; most links first, then
+            // the least total cost.
+            let mut best = (0usize, f64::INFINITY);
+            let mut assign = [usize::MAX; 5];
+            fn rec(i: usize, used: u32, n_links: usize, cost: f64, prev: &[Cluster], cur: &[Cluster], assign: &mut [usize; 5], best: &mut (usize, f64), best_assign: &mut [usize; 5]) {
+                if i == prev.len() {
+                    if n_links > best.0 || (n_links == best.0 && cost < best.1 - 1e-12) {
+                        *best = (n_links, cost);
+                        *best_assign = *assign;
+                    }
+                    return;
+                }
+                assign[i] = usize::MAX;
+                rec(i + 1, used, n_links, cost, prev, cur, assign, best, best_assign);
+                for j in 0..cur.len() {
+                    let c = paper_cost(&prev[i], &cur[j]);
+                    if used & (1 << j) == 0 && c.is_finite() {
+                        assign[i] = j;
+                        rec(i + 1, used | (1 << j), n_links + 1, cost + c, prev, cur, assign, best, best_assign);
+                    }
+                }
+                assign[i] = usize::MAX;
+            }
+            let mut best_assign = [usize::MAX; 5];
+            rec(0, 0, 0, 0.0, &prev, &cur, &mut assign, &mut best, &mut best_assign);
+            let t = tr.tracks();
+            let mut n_links = 0;
+            let mut total = 0.0;
+            for (j, tj) in t.iter().enumerate() {
+                if let Some(i) = tj.prev {
+                    n_links += 1;
+                    total += paper_cost(&prev[i as usize], &cur[j]);
+                }
+            }
+            assert_eq!(n_links, best.0, "trial {trial}: number of links");
+            assert!((total - best.1).abs() < 1e-9, "trial {trial}: cost {total} vs brute force {}", best.1);
+        }
+    }
+
+    #[test]
+    fn test_track_velocity_eq10_is_running_mean() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let mut tr = Tracker::new(TrackConfig::paper(), 8, 8).unwrap();
+        let steps = [(1.0, 0.5, 30.0), (2.0, -1.0, 20.0), (0.5, 0.5, 40.0), (-1.0, 3.0, 30.0), (1.5, 0.0, 25.0)];
+        let (mut x, mut y, mut t) = (300.0, 300.0, 0.0);
+        let s = [None];
+        tr.update(&frame(&[psf_cluster(x, y, 5.0)], &s, &q, t, &cam));
+        let mut inst = Vec::new();
+        for (k, (dx, dy, dt)) in steps.iter().enumerate() {
+            x += dx;
+            y += dy;
+            t += dt;
+            inst.push([dx / dt, dy / dt]);
+            tr.update(&frame(&[psf_cluster(x, y, 5.0)], &s, &q, t, &cam));
+            let tk = tr.tracks()[0];
+            assert_eq!(tk.n_linked as usize, k + 1);
+            // Eq. 10 unrolled: the arithmetic mean of the per-link velocities.
+            let mean_x = inst.iter().map(|v| v[0]).sum::<f64>() / inst.len() as f64;
+            let mean_y = inst.iter().map(|v| v[1]).sum::<f64>() / inst.len() as f64;
+            assert!((tk.velocity_px_s[0] - mean_x).abs() < 1e-12);
+            assert!((tk.velocity_px_s[1] - mean_y).abs() < 1e-12);
+            assert!((tk.dp_px - dx.hypot(*dy)).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn test_paper_hotspot_rule_after_n_min_frames() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let cfg = TrackConfig::paper();
+        let n_min = cfg.n_min;
+        let mut tr = Tracker::new(cfg, 8, 8).unwrap();
+        let s = [None, None];
+        for k in 0..(n_min + 4) {
+            // A static cluster, and one moving 1 px per 30 s frame (0.033 px/s > v_min).
+            let c = [psf_cluster(100.0, 100.0, 5.0), psf_cluster(400.0 + k as f64, 300.0, 5.0)];
+            tr.update(&frame(&c, &s, &q, 30.0 * k as f64, &cam));
+            let t = tr.tracks();
+            assert_eq!(t[0].n_linked, k);
+            assert_eq!(t[0].hot, k > n_min, "frame {k}: N = {} vs N_min = {n_min}", t[0].n_linked);
+            assert!(!t[1].hot);
+        }
+        assert!(tr.is_hot(100.0, 100.0) && tr.is_hot(101.0, 100.5));
+        assert!(!tr.is_hot(102.0, 100.0));
+        // The map persists: after a reset a new cluster there is hot at once.
+        tr.reset();
+        tr.update(&frame(&[psf_cluster(100.4, 99.8, 5.0)], &[None], &q, 1000.0, &cam));
+        assert!(tr.tracks()[0].hot);
+        assert_eq!(tr.tracks()[0].n_linked, 0);
+    }
+
+    #[test]
+    fn test_user_hotspot_list_marks_clusters() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        for cfg in [TrackConfig::paper(), TrackConfig::default(), TrackConfig { hotspot_method: HotspotMethod::UserListOnly, ..TrackConfig::default() }] {
+            let mut tr = Tracker::new(cfg, 8, 4).unwrap();
+            tr.set_user_hotspots(&[[50.0, 60.0], [f64::NAN, 1.0], [700.0, 500.0]]);
+            assert_eq!(tr.hot_map_len(), 2);
+            let c = [psf_cluster(51.0, 60.5, 5.0), psf_cluster(53.0, 60.0, 5.0), psf_cluster(700.0, 500.0, 5.0)];
+            tr.update(&frame(&c, &[None, None, None], &q, 0.0, &cam));
+            let t = tr.tracks();
+            assert!(t[0].hot && !t[1].hot && t[2].hot);
+            // A new list replaces the old user entries.
+            tr.set_user_hotspots(&[[53.0, 60.0]]);
+            assert!(!tr.is_hot(50.0, 60.0) && tr.is_hot(53.0, 60.0));
+        }
+    }
+
+    #[test]
+    fn test_hot_map_capacity_is_reported_not_grown() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let mut tr = Tracker::new(TrackConfig::paper(), 8, 1).unwrap();
+        tr.set_user_hotspots(&[[10.0, 10.0], [20.0, 20.0]]);
+        assert_eq!(tr.hot_map_len(), 1);
+        let mut overflow = false;
+        for k in 0..14 {
+            let st = tr.update(&frame(&[psf_cluster(300.0, 300.0, 5.0)], &[None], &q, 30.0 * k as f64, &cam));
+            overflow |= st.hot_overflow;
+        }
+        assert!(overflow);
+        assert_eq!(tr.hot_map_len(), 1);
+        // Still hot through its own track even though the map is full.
+        assert!(tr.tracks()[0].hot);
+    }
+
+    #[test]
+    fn test_robust_link_measures_common_star_offset() {
+        // The attitude given for the second frame is off by ~6 px (e.g. a mount update): the
+        // stars are still linked, the offset is measured and removed from dp_inertial.
+        let cam = CameraModel::vbs();
+        let mut rng = Lcg(3);
+        let q1 = rot_y(0.3);
+        let q2_true = rot_y(-1.8f64.to_radians()) * q1;
+        let q2_told = Quat::from_axis_angle(&Vec3::x_axis(), 6.0 / cam.fx) * q2_true;
+        let dirs: Vec<Vec3> = (0..12)
+            .map(|_| q1.inverse() * Vec3::new(0.12 * (rng.uniform() - 0.5), 0.1 * (rng.uniform() - 0.5), 1.0).normalize())
+            .collect();
+        let mk = |q: &Quat| -> Vec<Cluster> {
+            dirs.iter().filter_map(|r| cam.project(&(q * r))).map(|p| psf_cluster(p.x, p.y, 8.0)).collect()
+        };
+        let c1 = mk(&q1);
+        let c2 = mk(&q2_true);
+        let s: Vec<Option<u32>> = (0..c1.len() as u32).map(Some).collect();
+        assert_eq!(c1.len(), c2.len());
+        let mut tr = Tracker::new(TrackConfig::default(), 32, 8).unwrap();
+        tr.update(&frame(&c1, &s, &q1, 0.0, &cam));
+        let st = tr.update(&frame(&c2, &s, &q2_told, 30.0, &cam));
+        assert_eq!(st.n_linked as usize, c2.len());
+        let off = st.star_offset_px[0].hypot(st.star_offset_px[1]);
+        assert!((off - 6.0).abs() < 0.3, "offset {off}");
+        for (j, t) in tr.tracks().iter().enumerate() {
+            assert_eq!(t.prev, Some(j as u32));
+            assert!(t.dp_inertial_px < 0.3, "dp_inertial {}", t.dp_inertial_px);
+        }
+    }
+
+    #[test]
+    fn test_robust_fast_pass_links_fast_mover_paper_does_not() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let mut robust = Tracker::new(TrackConfig::default(), 8, 8).unwrap();
+        let mut paper = Tracker::new(TrackConfig::paper(), 8, 8).unwrap();
+        let mut linked = [0, 0];
+        for k in 0..6 {
+            let c = [psf_cluster(100.0 + 15.0 * k as f64, 200.0 + 5.0 * k as f64, 10.0)];
+            robust.update(&frame(&c, &[None], &q, 30.0 * k as f64, &cam));
+            paper.update(&frame(&c, &[None], &q, 30.0 * k as f64, &cam));
+            linked[0] += robust.tracks()[0].prev.is_some() as u32;
+            linked[1] += paper.tracks()[0].prev.is_some() as u32;
+        }
+        assert_eq!(linked, [5, 0]);
+        let t = robust.tracks()[0];
+        // The motion model has the velocity (15, 5) px per 30 s.
+        assert!((t.motion_px_s[0] - 0.5).abs() < 1e-9 && (t.motion_px_s[1] - 5.0 / 30.0).abs() < 1e-9);
+        assert!(t.resid_px < 1e-9);
+    }
+
+    #[test]
+    fn test_robust_marks_uncatalogued_star_inertially_static() {
+        // Orbit-fixed pointing: an unidentified star moves with the star field, the target not.
+        let frames = render(&Scene {
+            n_frames: 8,
+            target: Some(Box::new(|k| Some([380.0 + 1.5 * k as f64, 290.0]))),
+            unidentified_frac: 0.3,
+            ..Scene::default()
+        });
+        let cam = CameraModel::vbs();
+        let mut tr = Tracker::new(TrackConfig::default(), 512, 64).unwrap();
+        let mut n_checked = 0;
+        for f in frames.iter() {
+            tr.update(&frame(&f.clusters, &f.star, &f.q_meas, f.t, &cam));
+            let t = tr.tracks();
+            let ti = f.target.unwrap();
+            if t[ti].n_linked >= 1 {
+                assert!(!t[ti].inertial_static);
+                assert!(t[ti].dp_inertial_px > 50.0);
+            }
+            for (j, tj) in t.iter().enumerate() {
+                if f.star[j].is_none() && j != ti && tj.n_linked >= 1 && !f.hot.contains(&j) && f.clusters[j].n_pixels > 3 {
+                    assert!(tj.inertial_static, "unidentified star {j} at {:?}", (f.clusters[j].x, f.clusters[j].y));
+                    n_checked += 1;
+                }
+            }
+        }
+        assert!(n_checked > 10, "only {n_checked} unidentified star links checked");
+    }
+
+    #[test]
+    fn test_robust_psf_learned_from_stars_classifies_shapes() {
+        let frames = render(&Scene { n_frames: 3, hot: vec![([200.0, 150.0], 1, 0.0), ([500.0, 400.0], 2, 0.25)], ..Scene::default() });
+        let cam = CameraModel::vbs();
+        let mut tr = Tracker::new(TrackConfig::default(), 512, 64).unwrap();
+        for f in frames.iter() {
+            tr.update(&frame(&f.clusters, &f.star, &f.q_meas, f.t, &cam));
+        }
+        let f = frames.last().unwrap();
+        let t = tr.tracks();
+        assert_eq!(t[f.hot[0]].shape, Shape::Sharp);
+        // A 2-px pair: mxx + myy = 0.25 against the stars' 1.3.
+        assert_eq!(t[f.hot[1]].shape, Shape::Sharp);
+        // A PSF-sized cluster with the stars' width is PSF-like.
+        let c = psf_cluster(300.0, 300.0, 3.0);
+        assert_eq!(tr.shape_of(&c), Shape::PsfLike);
+        let mut c2 = c;
+        c2.mxx = 0.3;
+        c2.myy = 0.3;
+        assert_eq!(tr.shape_of(&c2), Shape::Intermediate);
+    }
+
+    #[test]
+    fn test_update_survives_bad_input() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let mut tr = Tracker::new(TrackConfig::default(), 2, 2).unwrap();
+        // More clusters than capacity, a short star slice, non-finite values, time going back.
+        let mut c = [psf_cluster(1.0, 1.0, 1.0), psf_cluster(f64::NAN, 3.0, 1.0), psf_cluster(5.0, 5.0, f64::INFINITY)];
+        let st = tr.update(&frame(&c, &[], &q, 0.0, &cam));
+        assert!(st.overflow);
+        assert_eq!(tr.tracks().len(), 2);
+        c[0].x = 1.2;
+        tr.update(&frame(&c, &[None], &q, -5.0, &cam));
+        assert!(tr.tracks().iter().all(|t| t.prev.is_none()));
+        tr.update(&frame(&c, &[None], &q, 10.0, &cam));
+        tr.update(&frame(&c, &[None], &q, f64::NAN, &cam));
+        assert!(Tracker::new(TrackConfig { dp_max_px: -1.0, ..TrackConfig::default() }, 4, 4).is_err());
+        assert!(Tracker::new(TrackConfig::default(), 0, 4).is_err());
     }
 }
