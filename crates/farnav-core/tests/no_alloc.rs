@@ -1,0 +1,83 @@
+//! `FrameProcessor::process_frame` does not allocate in steady state: a counting global allocator
+//! (this test binary only) counts the allocations made by the test thread while frames 3..20 of
+//! a synthetic sequence are processed, in both compositions.
+
+mod common;
+
+use farnav_core::{Capacities, FrameInput, FrameProcessor, ImageView, PipelineConfig};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note() {
+    if COUNTING.try_with(|c| c.get()).unwrap_or(false) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: every call is forwarded unchanged to the system allocator; the counter has no effect on
+// the memory handed out.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn test_process_frame_does_not_allocate_in_steady_state() {
+    // The counter sees an allocation of this thread.
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(true));
+    let v: Vec<u8> = std::hint::black_box(Vec::with_capacity(64));
+    COUNTING.with(|c| c.set(false));
+    drop(v);
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed) - before, 1, "the counting allocator works");
+
+    let sc = common::Scenario { n_frames: 21, ..common::Scenario::default() };
+    let seq = common::simulate(&sc);
+    let (w, h) = (seq.camera.width as usize, seq.camera.height as usize);
+    for config in [PipelineConfig::robust(), PipelineConfig::paper()] {
+        let name = format!("{:?}", config.mode);
+        let mut fp = FrameProcessor::new(config, seq.camera.clone(), seq.catalog.clone(), seq.q_cam_from_body_prior, Capacities::default())
+            .unwrap();
+        fp.set_hotspots(&[[120.0, 410.0]]);
+        let mut per_frame = Vec::with_capacity(seq.frames.len());
+        for (k, f) in seq.frames.iter().enumerate() {
+            let image = ImageView::new(&f.image, w, h, w).unwrap();
+            let input = FrameInput { image, t_j2000_s: f.t_j2000_s, q_body_from_j2000: f.q_body_from_j2000, v_j2000_mps: Some(f.v_orbital) };
+            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            COUNTING.with(|c| c.set(true));
+            let n_clusters = fp.process_frame(&input).map(|r| r.n_clusters);
+            COUNTING.with(|c| c.set(false));
+            let n = ALLOCATIONS.load(Ordering::Relaxed) - before;
+            assert!(n_clusters.unwrap() > 0);
+            per_frame.push((k, n));
+        }
+        eprintln!("{name}: allocations per frame {per_frame:?}");
+        let steady: usize = per_frame[3..=20].iter().map(|&(_, n)| n).sum();
+        assert_eq!(steady, 0, "{name}: allocations in frames 3..20: {per_frame:?}");
+    }
+}
