@@ -112,8 +112,8 @@ impl PipelineConfig {
             mode: Mode::Paper,
             detect: DetectConfig { threshold: ThresholdMode::Auto, background: BackgroundMode::Global, ..DetectConfig::default() },
             starid: StarIdConfig { method: StarIdMethod::Nearest, match_radius_px: 3.0, ..StarIdConfig::default() },
-            track: TrackConfig { hotspot_method: HotspotMethod::Velocity, ..TrackConfig::default() },
-            target: TargetConfig { method: TargetMethod::Paper, ..TargetConfig::default() },
+            track: TrackConfig::paper(),
+            target: TargetConfig::paper(),
             attitude: AttitudeConfig { estimate: true, n_min: 10, lambda: 0.9, ..AttitudeConfig::default() },
             aberration: AberrationConfig::default(),
         }
@@ -156,36 +156,8 @@ impl PipelineConfig {
             return bad("detect.min_pixels", "must be at least 1");
         }
         self.starid.validate()?;
-        let t = &self.track;
-        let nonneg = |v: f64| v.is_finite() && v >= 0.0;
-        if !nonneg(t.w_p) {
-            return bad("track.w_p", "must be finite and >= 0");
-        }
-        if !nonneg(t.w_s) {
-            return bad("track.w_s", "must be finite and >= 0");
-        }
-        if !(t.w_p + t.w_s > 0.0) {
-            return bad("track.w_p", "w_p + w_s must be > 0");
-        }
-        if !(t.dp_max_px.is_finite() && t.dp_max_px > 0.0) {
-            return bad("track.dp_max_px", "must be finite and > 0");
-        }
-        if !(t.ds_max.is_finite() && t.ds_max > 0.0) {
-            return bad("track.ds_max", "must be finite and > 0");
-        }
-        if !nonneg(t.v_min_px_s) {
-            return bad("track.v_min_px_s", "must be finite and >= 0");
-        }
-        if !nonneg(t.hot_radius_px) {
-            return bad("track.hot_radius_px", "must be finite and >= 0");
-        }
-        let g = &self.target;
-        if !(g.gate_px.is_finite() && g.gate_px > 0.0) {
-            return bad("target.gate_px", "must be finite and > 0");
-        }
-        if !(g.min_confidence.is_finite() && (0.0..=1.0).contains(&g.min_confidence)) {
-            return bad("target.min_confidence", "must be in [0, 1]");
-        }
+        self.track.validate()?;
+        self.target.validate()?;
         let a = &self.attitude;
         if a.n_min < 2 {
             return bad("attitude.n_min", "must be at least 2 (the q-method needs two stars)");
