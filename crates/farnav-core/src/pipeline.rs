@@ -3,9 +3,12 @@
 //! OWNER: identification.
 //!
 //! `FrameProcessor::new` sizes every buffer; `process_frame` does not allocate. Per frame:
+//! 0. check the input (image size against the camera, time finite and strictly increasing,
+//!    finite attitude and velocity); a rejected frame leaves the state unchanged;
 //! 1. detect clusters ([`crate::detect`]);
 //! 2. aberration correction quaternion for this frame ([`crate::aberration`]);
-//! 3. predict catalog stars with the apparent camera attitude and mark clusters ([`crate::starid`]);
+//! 3. predict catalog stars with the apparent camera attitude and mark clusters, skipping those on
+//!    the hot-pixel map ([`crate::starid`]);
 //! 4. link to the previous frame, update velocities and hot spots ([`crate::track`]);
 //! 5. choose the target ([`crate::target`]);
 //! 6. if enough stars: q-method, mount of eq. 15, filter of eq. 16 ([`crate::attitude`]);
@@ -172,23 +175,6 @@ impl PipelineConfig {
     }
 }
 
-impl Capacities {
-    /// Check every field; the error names the field (`"capacities.max_clusters"`).
-    pub fn validate(&self) -> crate::Result<()> {
-        let check = |field: &'static str, v: usize| {
-            if v == 0 || v > MAX_CAPACITY {
-                Err(Error::Config { field, reason: format!("must be in [1, {MAX_CAPACITY}], got {v}") })
-            } else {
-                Ok(())
-            }
-        };
-        check("capacities.max_clusters", self.max_clusters)?;
-        check("capacities.max_runs", self.max_runs)?;
-        check("capacities.max_stars", self.max_stars)?;
-        check("capacities.max_hot", self.max_hot)
-    }
-}
-
 /// Buffer capacities, fixed at construction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Capacities {
@@ -205,6 +191,23 @@ pub struct Capacities {
 impl Default for Capacities {
     fn default() -> Self {
         Self { max_clusters: 1024, max_runs: 65536, max_stars: 1024, max_hot: 4096 }
+    }
+}
+
+impl Capacities {
+    /// Check every field; the error names the field (`"capacities.max_clusters"`).
+    pub fn validate(&self) -> crate::Result<()> {
+        let check = |field: &'static str, v: usize| {
+            if v == 0 || v > MAX_CAPACITY {
+                Err(Error::Config { field, reason: format!("must be in [1, {MAX_CAPACITY}], got {v}") })
+            } else {
+                Ok(())
+            }
+        };
+        check("capacities.max_clusters", self.max_clusters)?;
+        check("capacities.max_runs", self.max_runs)?;
+        check("capacities.max_stars", self.max_stars)?;
+        check("capacities.max_hot", self.max_hot)
     }
 }
 
@@ -380,7 +383,8 @@ impl FrameResult {
 /// What the attitude step of the last frame did (diagnostics).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct AttitudeStats {
-    /// Matched stars usable for the q-method (not saturated, truncated, partial, hot or target).
+    /// Matched stars usable for the q-method (not saturated, truncated, on the image border,
+    /// partial, hot or the target).
     pub n_usable: u32,
     /// Stars in the final fit (after outlier rounds).
     pub n_fit: u32,
@@ -649,7 +653,9 @@ impl FrameProcessor {
         if !cfg.estimate {
             return false;
         }
-        let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::PARTIAL;
+        // Centroids of saturated, truncated (ROI edge or image border) and partial clusters are
+        // biased: they identify stars but do not measure the attitude.
+        let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
         self.fit_idx.clear();
         let tracks = self.tracker.tracks();
         for (k, m) in self.matches.iter().enumerate() {
