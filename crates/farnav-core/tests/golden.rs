@@ -188,6 +188,18 @@ fn test_hot_pixels_are_classified_and_never_stars() {
     }
     eprintln!("hot pixel classes on the last frame: {last_classes:?}");
     assert!(last_classes.iter().all(|c| *c == Some(ClusterClass::Hotspot)), "{last_classes:?}");
+
+    // reset() forgets tracks but keeps the hot-pixel map: hot on the very first frame after it.
+    fp.reset();
+    let f = &seq.frames[0];
+    let image = ImageView::new(&f.image, w, h, w).unwrap();
+    let input = FrameInput { image, t_j2000_s: f.t_j2000_s, q_body_from_j2000: f.q_body_from_j2000, v_j2000_mps: None };
+    let r = fp.process_frame(&input).unwrap();
+    let t = &r.clusters;
+    for hp in &seq.scenario.hot_pixels {
+        let j = (0..t.x.len()).find(|&j| (t.x[j] - hp[0] as f64).abs() < 0.5 && (t.y[j] - hp[1] as f64).abs() < 0.5);
+        assert_eq!(j.map(|j| t.class[j]), Some(ClusterClass::Hotspot), "hot pixel {hp:?} after reset");
+    }
 }
 
 #[test]
