@@ -141,6 +141,34 @@ fn test_robust_mode_absorbs_a_one_degree_mount_error_within_ten_frames() {
 }
 
 #[test]
+fn test_aberration_correction_removes_the_mount_bias() {
+    // Without the correction of eq. 18-24, the mount absorbs the aberration: a bias of about
+    // |v x boresight| / c (~14 arcsec here); with it, the mount is within a few arcsec.
+    let seq = sequence_robust();
+    let last = seq.frames.last().unwrap();
+    let v = common::annual_velocity(last.t_j2000_s) + last.v_orbital;
+    let boresight = last.q_cam_from_j2000.inverse() * Vec3::z();
+    let expected_bias = (v.cross(&boresight).norm() / common::C).to_degrees() * 3600.0;
+    let mut off = PipelineConfig::robust();
+    off.aberration.enabled = false;
+    let mut fp_off = processor(seq, off, seq.q_cam_from_body_prior);
+    let o_off = run(seq, &mut fp_off);
+    let mut fp_on = processor(seq, PipelineConfig::robust(), seq.q_cam_from_body_prior);
+    let o_on = run(seq, &mut fp_on);
+    let bias_off = median(o_off[10..].iter().map(|f| f.mount_err_arcsec).collect());
+    let bias_on = median(o_on[10..].iter().map(|f| f.mount_err_arcsec).collect());
+    let los_off = median(o_off[10..].iter().filter_map(|f| f.los_err_arcsec).collect());
+    let los_on = median(o_on[10..].iter().filter_map(|f| f.los_err_arcsec).collect());
+    eprintln!(
+        "aberration: expected bias {expected_bias:.1} arcsec; median mount error off {bias_off:.1}, on {bias_on:.1}; \
+         median LOS error off {los_off:.1}, on {los_on:.1} arcsec"
+    );
+    assert!((bias_off - expected_bias).abs() < 0.3 * expected_bias, "{bias_off} vs {expected_bias}");
+    assert!(bias_on < 0.25 * expected_bias);
+    assert!(los_on < los_off);
+}
+
+#[test]
 fn test_paper_mode_runs_and_reports() {
     let seq = sequence_robust();
     // As published: nearest-neighbour marking within 3 px cannot absorb a 0.3 deg (12 px) prior
