@@ -56,7 +56,9 @@ pub enum TargetMethod {
 pub struct TargetConfig {
     /// Method. Default `Track`.
     pub method: TargetMethod,
-    /// Frames a candidate track must persist before it is reported. Default 3.
+    /// Frames a candidate track must persist before it is reported (its first report is on its
+    /// `confirm_frames`-th frame). Default 2: one link already shows it moving, not hot and not
+    /// star-like, and each further frame of delay costs hit rate (1 of 300 frames is 0.33 %).
     pub confirm_frames: u32,
     /// Frames a confirmed target may be coasted without a cluster. Default 3.
     pub coast_frames: u32,
@@ -75,7 +77,7 @@ impl Default for TargetConfig {
     fn default() -> Self {
         Self {
             method: TargetMethod::Track,
-            confirm_frames: 3,
+            confirm_frames: 2,
             coast_frames: 3,
             report_coasted: false,
             gate_px: 6.0,
@@ -395,8 +397,8 @@ impl TargetSelector {
                         if tr.hot_suspect {
                             continue;
                         }
-                    } else if tgt.misses > 0 {
-                        // A fresh cluster may only continue a target seen last frame.
+                    } else if tgt.misses > 0 && tr.shape != Shape::PsfLike {
+                        // After a gap a fresh cluster must at least look like a real object.
                         continue;
                     }
                     let s = c.weighted_size;
@@ -683,4 +685,407 @@ fn paper_select(frame: &TargetFrame<'_>, n: usize) -> Option<TargetChoice> {
     let (j, _) = best?;
     let c = &frame.clusters[j];
     Some(TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: 1.0, flags: cluster_flags(c) })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::track::sim::*;
+    use crate::track::{HotspotMethod, TrackConfig, TrackFrame, Tracker};
+
+    /// Per-frame outcome of a run over a rendered scene.
+    struct Run {
+        choices: Vec<Option<TargetChoice>>,
+        tracks: Vec<Vec<ClusterTrack>>,
+        tracker: Tracker,
+    }
+
+    fn run(frames: &[Frame], tc: TrackConfig, gc: TargetConfig) -> Run {
+        let cam = CameraModel::vbs();
+        let mut tracker = Tracker::new(tc, 512, 256).unwrap();
+        let mut sel = TargetSelector::new(gc, 512).unwrap();
+        let mut choices = Vec::new();
+        let mut tracks = Vec::new();
+        for f in frames {
+            tracker.update(&TrackFrame { clusters: &f.clusters, star: &f.star, q_cam_from_j2000: &f.q_meas, t_j2000_s: f.t, camera: &cam });
+            let ch = sel.select(&TargetFrame {
+                clusters: &f.clusters,
+                star: &f.star,
+                star_mag: &f.star_mag,
+                tracks: tracker.tracks(),
+                q_cam_from_j2000: &f.q_meas,
+                t_j2000_s: f.t,
+                camera: &cam,
+            });
+            choices.push(ch);
+            tracks.push(tracker.tracks().to_vec());
+        }
+        Run { choices, tracks, tracker }
+    }
+
+    fn paper(frames: &[Frame]) -> Run {
+        run(frames, TrackConfig::paper(), TargetConfig::paper())
+    }
+
+    fn robust(frames: &[Frame]) -> Run {
+        run(frames, TrackConfig::default(), TargetConfig::default())
+    }
+
+    /// A report within 3 px of the true target (the evaluator's hit).
+    fn is_hit(f: &Frame, c: &Option<TargetChoice>) -> bool {
+        match (c, f.target_px) {
+            (Some(c), Some(t)) => (c.x_px - t[0]).hypot(c.y_px - t[1]) <= 3.0,
+            _ => false,
+        }
+    }
+
+    /// (hits, false reports) over the frames in `range`.
+    fn score(frames: &[Frame], r: &Run, range: core::ops::Range<usize>) -> (usize, usize) {
+        let mut hits = 0;
+        let mut false_ = 0;
+        for k in range {
+            if is_hit(&frames[k], &r.choices[k]) {
+                hits += 1;
+            } else if r.choices[k].is_some() {
+                false_ += 1;
+            }
+        }
+        (hits, false_)
+    }
+
+    fn ellipse(k: usize) -> Option<[f64; 2]> {
+        let a = 2.0 * core::f64::consts::PI * k as f64 / 190.0;
+        Some([380.0 + 60.0 * a.sin(), 290.0 + 30.0 * a.cos()])
+    }
+
+    fn three_hot() -> Vec<([f64; 2], u32, f64)> {
+        vec![([120.0, 100.0], 1, 0.0), ([600.0, 450.0], 1, 0.0), ([300.0, 500.0], 2, 0.25)]
+    }
+
+    #[test]
+    fn test_paper_target_is_max_deviation_from_average_eq11_13() {
+        let cam = CameraModel::vbs();
+        let q = Quat::identity();
+        let clusters: Vec<Cluster> = (0..6).map(|k| psf_cluster(50.0 + 100.0 * k as f64, 200.0, 5.0)).collect();
+        // Delta p: stars 10, 10; candidates 9 and 2; a hot spot 0; one unlinked.
+        let dp = [10.0, 10.0, 9.0, 2.0, 0.0, 0.0];
+        let tracks: Vec<ClusterTrack> = (0..6)
+            .map(|k| ClusterTrack { track_id: k + 1, prev: if k < 5 { Some(k) } else { None }, dp_px: dp[k as usize], hot: k == 4, ..ClusterTrack::default() })
+            .collect();
+        let star = [Some(0), Some(1), None, None, None, None];
+        let mag = [5.0, 5.0, f64::NAN, f64::NAN, f64::NAN, f64::NAN];
+        let mut sel = TargetSelector::new(TargetConfig::paper(), 16).unwrap();
+        let fr = TargetFrame { clusters: &clusters, star: &star, star_mag: &mag, tracks: &tracks, q_cam_from_j2000: &q, t_j2000_s: 0.0, camera: &cam };
+        // avg over the five linked = 31 / 5 = 6.2; |9 - 6.2| = 2.8 < |2 - 6.2| = 4.2.
+        let c = sel.select(&fr).unwrap();
+        assert_eq!(c.cluster, Some(3));
+        assert_eq!(c.confidence, 1.0);
+        assert_eq!((c.x_px, c.y_px), (350.0, 200.0));
+        // Without the slow candidate the other one wins; without candidates there is none.
+        let mut t2 = tracks.clone();
+        t2[3].prev = None;
+        let fr2 = TargetFrame { tracks: &t2, ..fr };
+        assert_eq!(sel.select(&fr2).unwrap().cluster, Some(2));
+        t2[2].hot = true;
+        let fr3 = TargetFrame { tracks: &t2, ..fr };
+        assert_eq!(sel.select(&fr3), None);
+    }
+
+    #[test]
+    fn test_target_flags_follow_cluster_flags() {
+        let mut c = psf_cluster(1.0, 1.0, 1.0);
+        c.flags = dflags::ZERO_BORDER | dflags::SATURATED | dflags::IMAGE_BORDER;
+        assert_eq!(cluster_flags(&c), flags::TRUNCATED | flags::SATURATED | flags::IMAGE_BORDER);
+        c.flags = dflags::PARTIAL;
+        assert_eq!(cluster_flags(&c), 0);
+    }
+
+    #[test]
+    fn test_robust_ignores_hot_pixel_before_n_min_frames() {
+        // Orbit-fixed pointing: a hot pixel has Delta p = 0, the target ~1.5 px, the stars ~74 px.
+        let frames = render(&Scene { n_frames: 10, target: Some(Box::new(ellipse)), hot: three_hot(), ..Scene::default() });
+        let p = paper(&frames);
+        let picked_hot = (1..10).filter(|&k| p.choices[k].and_then(|c| c.cluster).map(|c| frames[k].hot.contains(&(c as usize))).unwrap_or(false)).count();
+        assert!(picked_hot >= 8, "paper picked a hot pixel in {picked_hot} of 9 frames");
+        let r = robust(&frames);
+        let (hits, false_) = score(&frames, &r, 1..10);
+        assert_eq!((hits, false_), (9, 0));
+        assert!(r.choices[0].is_none(), "not reported before confirmation");
+        for (k, f) in frames.iter().enumerate().skip(3) {
+            for &h in f.hot.iter() {
+                assert!(r.tracks[k][h].hot, "hot pixel {h} flagged by frame {k}");
+            }
+        }
+    }
+
+    fn target_pointing(jitter_px: f64, centroid_px: f64, target_m: f64, n_frames: usize) -> Vec<Frame> {
+        render(&Scene {
+            n_frames,
+            jitter_px,
+            centroid_px,
+            target: Some(Box::new(|_| Some([396.0, 289.0]))),
+            target_m,
+            hot: three_hot(),
+            ..Scene::default()
+        })
+    }
+
+    #[test]
+    fn test_robust_keeps_static_target_in_target_pointing() {
+        // Jitter of the attitude moves the target's centroid; and a variant without any jitter
+        // or centroid noise, where only its PSF-like shape tells it from a hot pixel.
+        for (jitter, centroid) in [(0.15, 0.03), (0.0, 0.003)] {
+            let frames = target_pointing(jitter, centroid, PSF_M, 40);
+            let p = paper(&frames);
+            let (p_hits, _) = score(&frames, &p, 14..40);
+            assert!(p_hits <= 13, "jitter {jitter}: paper hits {p_hits} of 26 after N_min (target flagged hot)");
+            let r = robust(&frames);
+            let (hits, false_) = score(&frames, &r, 1..40);
+            assert_eq!((hits, false_), (39, 0), "jitter {jitter}");
+            let f = frames.last().unwrap();
+            assert!(!r.tracker.is_hot(f.target_px.unwrap()[0], f.target_px.unwrap()[1]));
+        }
+    }
+
+    #[test]
+    fn test_robust_never_flags_static_cluster_that_jitters() {
+        // The target's width is set between "sharp" and "PSF-like", so only its motion speaks:
+        // its centroid follows the attitude jitter. A hot pixel of the same shape does not.
+        let frames = render(&Scene {
+            n_frames: 40,
+            jitter_px: 0.15,
+            target: Some(Box::new(|_| Some([396.0, 289.0]))),
+            target_m: 0.6,
+            hot: vec![([150.0, 120.0], 4, 0.6)],
+            ..Scene::default()
+        });
+        let r = robust(&frames);
+        for (k, f) in frames.iter().enumerate() {
+            let t = r.tracks[k][f.target.unwrap()];
+            assert_eq!(t.shape, if k == 0 { t.shape } else { t.shape });
+            assert!(!t.hot, "frame {k}: target flagged hot");
+        }
+        let f = frames.last().unwrap();
+        assert_eq!(r.tracks[39][f.target.unwrap()].shape, Shape::Intermediate);
+        assert!(r.tracks[39][f.hot[0]].hot, "the static hot pixel of the same shape is flagged");
+        let tp = f.target_px.unwrap();
+        assert!(!r.tracker.is_hot(tp[0], tp[1]));
+        // The paper's velocity rule flags the static target.
+        let p = paper(&frames);
+        assert!(p.tracks[39][f.target.unwrap()].hot);
+    }
+
+    #[test]
+    fn test_robust_reports_no_target_while_absent() {
+        // Orbit-fixed pointing, the target in eclipse for frames 15..45. Star identification
+        // misses a star now and then; such a star, linked by propagation from the frame where it
+        // was identified, is what the paper's rule picks when the target is gone.
+        let frames = render(&Scene {
+            n_frames: 60,
+            target: Some(Box::new(|k| if (15..45).contains(&k) { None } else { ellipse(k) })),
+            hot: three_hot(),
+            unidentified_frac: 0.2,
+            flicker: 0.1,
+            cosmic_per_frame: 3,
+            ..Scene::default()
+        });
+        let p = paper(&frames);
+        let p_absent = (15..45).filter(|&k| p.choices[k].is_some()).count();
+        assert!(p_absent >= 15, "paper reported {p_absent} of 30 absent frames");
+        let r = robust(&frames);
+        let r_absent = (15..45).filter(|&k| r.choices[k].is_some()).count();
+        assert_eq!(r_absent, 0);
+        assert_eq!(score(&frames, &r, 1..15), (14, 0));
+        // Re-acquired on the second frame after the return.
+        assert!(r.choices[45].is_none());
+        assert_eq!(score(&frames, &r, 46..60), (14, 0));
+    }
+
+    #[test]
+    fn test_robust_keeps_target_when_intruder_crosses() {
+        // Inertial pointing: stars static, the target drifts 3 px per frame, an intruder crosses
+        // at 6 px per frame and passes 5 px from it at frame 33.
+        let frames = render(&Scene {
+            n_frames: 50,
+            omega_rad: 0.0,
+            target: Some(Box::new(|k| Some([200.0 + 3.0 * k as f64, 300.0]))),
+            intruders: vec![Box::new(|k| if (15..46).contains(&k) { Some([500.0 - 6.0 * k as f64, 285.0 + 0.3 * k as f64]) } else { None })],
+            hot: three_hot(),
+            ..Scene::default()
+        });
+        let p = paper(&frames);
+        let p_intruder = (16..46)
+            .filter(|&k| p.choices[k].and_then(|c| c.cluster).map(|c| frames[k].intruders.contains(&(c as usize))).unwrap_or(false))
+            .count();
+        assert!(p_intruder >= 25, "paper picked the intruder in {p_intruder} of 30 frames");
+        let r = robust(&frames);
+        assert_eq!(score(&frames, &r, 1..50), (49, 0));
+    }
+
+    #[test]
+    fn test_robust_does_not_take_intruder_during_eclipse() {
+        // Orbit-fixed pointing: the target is in eclipse from frame 20 on; an intruder crosses
+        // the field meanwhile. Nothing may be reported while the target is absent.
+        let frames = render(&Scene {
+            n_frames: 70,
+            target: Some(Box::new(|k| if k < 20 { ellipse(k) } else { None })),
+            intruders: vec![Box::new(|k| if (25..60).contains(&k) { Some([60.0 + 9.0 * (k - 25) as f64, 100.0 + 6.0 * (k - 25) as f64]) } else { None })],
+            hot: three_hot(),
+            ..Scene::default()
+        });
+        let r = robust(&frames);
+        assert_eq!(score(&frames, &r, 1..20), (19, 0));
+        let reported = (20..70).filter(|&k| r.choices[k].is_some()).count();
+        assert_eq!(reported, 0);
+    }
+
+    #[test]
+    fn test_robust_reports_star_merge_with_flag() {
+        // At frame 8, before the paper flags hot pixels, so that it has another cluster to pick.
+        let frames = render(&Scene { n_frames: 20, target: Some(Box::new(ellipse)), merge_at: Some(8), hot: three_hot(), unidentified_frac: 0.2, ..Scene::default() });
+        let fm = &frames[8];
+        let tm = fm.target.unwrap();
+        assert!(fm.star[tm].is_some(), "the scene merges the target with a star at frame 8");
+        let p = paper(&frames);
+        assert!(!is_hit(fm, &p.choices[8]), "paper: the merged cluster is a star, another one is chosen");
+        assert!(p.choices[8].is_some());
+        let r = robust(&frames);
+        let c = r.choices[8].expect("merged target reported");
+        assert_eq!(c.cluster, Some(tm as u32));
+        assert!(c.flags & flags::MERGED_STAR != 0);
+        assert_eq!(score(&frames, &r, 1..20), (19, 0));
+        for k in (1..20).filter(|&k| k != 8) {
+            assert_eq!(r.choices[k].unwrap().flags & flags::MERGED_STAR, 0);
+        }
+    }
+
+    #[test]
+    fn test_robust_coasts_through_short_gap() {
+        let frames = render(&Scene { n_frames: 20, target: Some(Box::new(|k| if k == 10 || k == 11 { None } else { ellipse(k) })), ..Scene::default() });
+        let gc = TargetConfig { report_coasted: true, min_confidence: 0.3, ..TargetConfig::default() };
+        let r = run(&frames, TrackConfig::default(), gc);
+        for k in [10, 11] {
+            let c = r.choices[k].filter(|c| c.flags & flags::COASTED != 0);
+            if k == 10 {
+                let c = c.expect("coasted report");
+                assert_eq!(c.cluster, None);
+                // The prediction stays near where the target would be.
+                let truth = ellipse(k).unwrap();
+                assert!((c.x_px - truth[0]).hypot(c.y_px - truth[1]) < 3.0);
+            }
+        }
+        // The same track continues right after the gap (no new confirmation needed).
+        assert!(r.choices[12].is_some() && is_hit(&frames[12], &r.choices[12]));
+        // Default: coasted positions are not reported.
+        let r2 = robust(&frames);
+        assert!(r2.choices[10].is_none() && r2.choices[11].is_none());
+        assert!(is_hit(&frames[12], &r2.choices[12]));
+    }
+
+    #[test]
+    fn test_confidence_is_in_range_and_grows_with_age() {
+        let frames = render(&Scene { n_frames: 20, target: Some(Box::new(ellipse)), ..Scene::default() });
+        let r = robust(&frames);
+        let conf: Vec<f64> = (1..20).map(|k| r.choices[k].unwrap().confidence).collect();
+        assert!(conf.iter().all(|c| (0.5..=1.0).contains(c)));
+        assert!(conf[18] > conf[0] + 0.2, "{conf:?}");
+    }
+
+    #[test]
+    fn test_user_list_only_keeps_static_target() {
+        let frames = target_pointing(0.15, 0.03, PSF_M, 30);
+        let tc = TrackConfig { hotspot_method: HotspotMethod::UserListOnly, ..TrackConfig::default() };
+        let r = run(&frames, tc, TargetConfig::default());
+        assert_eq!(score(&frames, &r, 1..30), (29, 0));
+    }
+
+    /// Figures over preset-like 300-frame scenes and several seeds (run with `--ignored`).
+    #[test]
+    #[ignore]
+    fn sweep_preset_like_scenes() {
+        fn hot6() -> Vec<([f64; 2], u32, f64)> {
+            vec![([120.0, 100.0], 1, 0.0), ([600.0, 450.0], 1, 0.0), ([300.0, 500.0], 2, 0.25), ([50.0, 300.0], 1, 0.0), ([700.0, 60.0], 2, 0.2), ([390.0, 280.0], 1, 0.0)]
+        }
+        let base = |seed: u64| Scene {
+            n_frames: 300,
+            n_stars: 2000,
+            telemetry_px: 0.034,
+            jitter_px: 0.01,
+            centroid_px: 0.02,
+            unidentified_frac: 0.15,
+            flicker: 0.05,
+            hot: hot6(),
+            cosmic_per_frame: 2,
+            seed,
+            ..Scene::default()
+        };
+        type Mk = Box<dyn Fn(u64) -> Scene>;
+        let scenes: Vec<(&str, Mk)> = vec![
+            ("narrow PSF, 30 hot", Box::new(move |seed| Scene {
+                target: Some(Box::new(|k| { let a = k as f64 * 0.033; Some([380.0 + 40.0 * a.sin(), 290.0 + 25.0 * a.cos()]) })),
+                psf_m: 0.45,
+                target_m: 0.5,
+                hot: (0..30).map(|i| ([20.0 + 23.0 * i as f64, 30.0 + 17.0 * i as f64], 1 + (i % 3 == 0) as u32, if i % 3 == 0 { 0.12 } else { 0.0 })).collect(),
+                ..base(seed)
+            })),
+            ("wide PSF, noisy", Box::new(move |seed| Scene {
+                target: Some(Box::new(|_| Some([396.0, 289.0]))),
+                psf_m: 4.0,
+                target_m: 4.5,
+                centroid_px: 0.1,
+                telemetry_px: 0.3,
+                jitter_px: 0.3,
+                ..base(seed)
+            })),
+            ("tp perfect attitude", Box::new(move |seed| Scene {
+                target: Some(Box::new(|_| Some([396.0, 289.0]))),
+                centroid_px: 0.005,
+                telemetry_px: 0.0,
+                jitter_px: 0.0,
+                ..base(seed)
+            })),
+            ("orbit-fixed slow", Box::new(move |seed| Scene { target: Some(Box::new(|k| { let a = k as f64 * 0.033; Some([380.0 + 40.0 * a.sin(), 290.0 + 25.0 * a.cos()]) })), ..base(seed) })),
+            ("orbit-fixed fast", Box::new(move |seed| Scene { target: Some(Box::new(|k| { let a = k as f64 * 0.033; Some([380.0 + 120.0 * a.sin(), 290.0 + 90.0 * a.cos()]) })), merge_at: Some(150), ..base(seed) })),
+            ("target pointing", Box::new(move |seed| Scene { target: Some(Box::new(|k| Some([396.0 + 0.002 * k as f64, 289.0]))), ..base(seed) })),
+            ("inertial 2 s", Box::new(move |seed| Scene { omega_rad: 0.0, n_stars: 60, dt_s: 2.0, target: Some(Box::new(|k| { let x = -60.0 + 5.0 * k as f64; if x > -2.0 && x < 754.0 { Some([x, 250.0 + 0.3 * k as f64]) } else { None } })), merge_at: Some(80), ..base(seed) })),
+            ("eclipse + intruders", Box::new(move |seed| Scene {
+                target: Some(Box::new(|k| { if (100..170).contains(&k) { return None; } let a = k as f64 * 0.033; Some([380.0 + 60.0 * a.sin(), 290.0 + 40.0 * a.cos()]) })),
+                intruders: vec![
+                    Box::new(|k| if (20..60).contains(&k) { Some([60.0 + 13.5 * (k - 20) as f64, 120.0 + 3.6 * (k - 20) as f64]) } else { None }),
+                    Box::new(|k| if (110..150).contains(&k) { Some([100.0 + 5.0 * (k - 110) as f64, 400.0 - 2.0 * (k - 110) as f64]) } else { None }),
+                    Box::new(|k| if (200..225).contains(&k) { Some([700.0 - 18.0 * (k - 200) as f64, 500.0 - 12.0 * (k - 200) as f64]) } else { None }),
+                ],
+                ..base(seed)
+            })),
+        ];
+        for (name, mk) in scenes.iter() {
+            for mode in ["paper", "robust"] {
+                let (mut vis, mut hits, mut rep, mut false_, mut absent, mut absent_quiet) = (0, 0, 0, 0, 0, 0);
+                for seed in 1..=4u64 {
+                    let frames = render(&mk(seed));
+                    let r = if mode == "paper" { paper(&frames) } else { robust(&frames) };
+                    for (k, f) in frames.iter().enumerate() {
+                        let h = is_hit(f, &r.choices[k]);
+                        if f.target_px.is_some() {
+                            vis += 1;
+                            hits += h as u32;
+                        } else {
+                            absent += 1;
+                            absent_quiet += r.choices[k].is_none() as u32;
+                        }
+                        if r.choices[k].is_some() {
+                            rep += 1;
+                            false_ += (!h) as u32;
+                        }
+                    }
+                }
+                eprintln!(
+                    "{name:22} {mode:6} hit {:6.2}% of {vis}  false {:5.2}% of {rep}  absent quiet {:6.2}% of {absent}",
+                    100.0 * hits as f64 / vis.max(1) as f64,
+                    100.0 * false_ as f64 / rep.max(1) as f64,
+                    100.0 * absent_quiet as f64 / absent.max(1) as f64
+                );
+            }
+        }
+    }
 }

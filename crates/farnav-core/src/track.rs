@@ -16,8 +16,8 @@
 //! its own constant velocity relative to a fixed inertial direction (camera rotation removed, so
 //! that uncatalogued stars and objects seen through a slew are followed). A common offset of the
 //! star predictions (attitude or mount error) is measured from the linked stars and removed in a
-//! second assignment. Unlinked non-star clusters get a second chance with the wider gate
-//! `dp_fast_px` for fast movers.
+//! second assignment. Optionally, unlinked non-star clusters get a second chance with the wider
+//! gate `dp_fast_px` for fast movers.
 //!
 //! The PSF of the optics is learned online from identified stars: second moments `mxx + myy`
 //! against peak height. A cluster is [`Shape::Sharp`] when it is much narrower than stars of
@@ -73,8 +73,10 @@ pub struct TrackConfig {
     /// Relative size gate: a pair is also allowed when Delta s <= `ds_rel_max * max(s_i, s_j)`,
     /// so bright clusters are not cut by the absolute gate; 0 disables (paper). Default 0.7.
     pub ds_rel_max: f64,
-    /// Gate of the fast-mover pass for clusters left unlinked, pixels; 0 disables (paper).
-    /// Only with `LinkMethod::MotionModel`. Default 24.0.
+    /// Gate of the fast-mover pass for clusters left unlinked, pixels; 0 (or <= `dp_max_px`)
+    /// disables it. Only with `LinkMethod::MotionModel`. Off by default: the target's image motion
+    /// is slow in every pointing mode, and linking fast crossers only makes intruders
+    /// candidates. Default 0.0.
     pub dp_fast_px: f64,
     /// A frame-to-frame image displacement at or below this is "static", pixels. Default 0.05.
     pub static_tol_px: f64,
@@ -108,7 +110,7 @@ impl Default for TrackConfig {
             hot_radius_px: 1.5,
             link: LinkMethod::MotionModel,
             ds_rel_max: 0.7,
-            dp_fast_px: 24.0,
+            dp_fast_px: 0.0,
             static_tol_px: 0.05,
             hot_evidence: 4.0,
             sharp_ratio: 0.3,
@@ -1068,9 +1070,13 @@ pub(crate) mod sim {
         pub centroid_px: f64,
         pub n_stars: usize,
         pub unidentified_frac: f64,
+        /// Chance per frame that star identification misses a catalogued star.
+        pub flicker: f64,
         pub target: Option<Path>,
         pub target_s: f64,
         pub target_m: f64,
+        /// `mxx + myy` of stars and intruders (the optics' PSF), px^2.
+        pub psf_m: f64,
         /// Hot pixels: position, pixel count, `mxx + myy`.
         pub hot: Vec<([f64; 2], u32, f64)>,
         pub intruders: Vec<Path>,
@@ -1091,9 +1097,11 @@ pub(crate) mod sim {
                 centroid_px: 0.03,
                 n_stars: 160,
                 unidentified_frac: 0.1,
+                flicker: 0.0,
                 target: None,
                 target_s: 30.0,
                 target_m: PSF_M,
+                psf_m: PSF_M,
                 hot: Vec::new(),
                 intruders: Vec::new(),
                 cosmic_per_frame: 1,
@@ -1181,20 +1189,23 @@ pub(crate) mod sim {
                 let s = 20.0 * 10f64.powf(-0.4 * (mag - 4.0));
                 let (x, y) = (v.x + sc.centroid_px * rng.gauss(), v.y + sc.centroid_px * rng.gauss());
                 if let Some(tp) = target_px {
-                    if (x - tp[0]).hypot(y - tp[1]) < 2.5 {
-                        // Star and target merge into one cluster, identified as the star.
+                    if (x - tp[0]).hypot(y - tp[1]) < 2.5 && merged_into.is_none() {
+                        // Star and target merge into one cluster; star identification marks it
+                        // when its centre is within a 1.5 px match radius of the star.
                         let st = sc.target_s;
                         let c = psf_cluster((st * tp[0] + s * x) / (st + s), (st * tp[1] + s * y) / (st + s), st + s);
+                        let marked = *ident && (c.x - x).hypot(c.y - y) <= 1.5;
                         merged_into = Some(f.clusters.len());
                         f.clusters.push(c);
-                        f.star.push(Some(*id));
-                        f.star_mag.push(*mag);
+                        f.star.push(if marked { Some(*id) } else { None });
+                        f.star_mag.push(if marked { *mag } else { f64::NAN });
                         continue;
                     }
                 }
-                f.clusters.push(psf_cluster(x, y, s * (1.0 + 0.03 * rng.gauss())));
-                f.star.push(if *ident { Some(*id) } else { None });
-                f.star_mag.push(if *ident { *mag } else { f64::NAN });
+                f.clusters.push(cluster(x, y, s * (1.0 + 0.03 * rng.gauss()), 12, sc.psf_m, PSF_PEAK));
+                let found = *ident && rng.uniform() >= sc.flicker;
+                f.star.push(if found { Some(*id) } else { None });
+                f.star_mag.push(if found { *mag } else { f64::NAN });
             }
             if let Some(tp) = target_px {
                 f.target_px = Some(tp);
@@ -1225,7 +1236,7 @@ pub(crate) mod sim {
             for path in sc.intruders.iter() {
                 if let Some(p) = path(k).and_then(|p| to_true(&q_true, &qc, p)) {
                     f.intruders.push(f.clusters.len());
-                    f.clusters.push(psf_cluster(p[0] + sc.centroid_px * rng.gauss(), p[1] + sc.centroid_px * rng.gauss(), 20.0));
+                    f.clusters.push(cluster(p[0] + sc.centroid_px * rng.gauss(), p[1] + sc.centroid_px * rng.gauss(), 20.0, 12, sc.psf_m, PSF_PEAK));
                     f.star.push(None);
                     f.star_mag.push(f64::NAN);
                 }
@@ -1521,7 +1532,7 @@ mod tests {
     fn test_robust_fast_pass_links_fast_mover_paper_does_not() {
         let cam = CameraModel::vbs();
         let q = Quat::identity();
-        let mut robust = Tracker::new(TrackConfig::default(), 8, 8).unwrap();
+        let mut robust = Tracker::new(TrackConfig { dp_fast_px: 24.0, ..TrackConfig::default() }, 8, 8).unwrap();
         let mut paper = Tracker::new(TrackConfig::paper(), 8, 8).unwrap();
         let mut linked = [0, 0];
         for k in 0..6 {
