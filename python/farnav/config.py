@@ -155,7 +155,7 @@ class DetectConfig(_Section):
         "local", "Background model of \"auto\": \"global\" (one level for the frame) or "
         "\"local\" (a mesh of mesh_px cells, for vignetting and stray light).",
         choices=("global", "local"))
-    mesh_px: int = _param(64, "Mesh cell size of the local background, pixels.", lo=1)
+    mesh_px: int = _param(64, "Mesh cell size of the local background, pixels.", lo=4)
     sample_step: int = _param(4, "Subsampling step of the background estimate, pixels.", lo=1)
     min_pixels: int = _param(1, "Clusters with fewer pixels are dropped, pixels.", lo=1)
     subtract_background: bool = _param(
@@ -181,21 +181,20 @@ class StarIdConfig(_Section):
         "(the paper); \"consensus\": vote for the offset that lands most stars on clusters, then "
         "refine (tolerates a prior attitude off by max_prior_error_deg).",
         choices=("nearest", "consensus"))
-    mag_limit: float = _param(7.5, "Faintest catalog magnitude predicted in the image, Hp mag.",
-                              lo=-2.0, hi=14.0)
+    mag_limit: float = _param(7.5, "Faintest catalog magnitude predicted in the image, Hp mag.")
     match_radius_px: float = _param(3.0, "Match radius of the nearest-neighbour step, pixels.",
                                     lo=0.0, lo_open=True)
     max_prior_error_deg: float = _param(
         1.2, "Largest a-priori attitude error the consensus search tolerates, degrees.",
-        lo=0.0, hi=180.0)
+        lo=0.0, hi=10.0)
     refine_radius_px: float = _param(1.5, "Tight match radius after consensus, pixels.",
                                      lo=0.0, lo_open=True)
     min_consensus: int = _param(4, "Fewest consistent matches to accept a consensus solution.",
-                                lo=1)
+                                lo=2)
     max_anchor_clusters: int = _param(40, "Clusters used as consensus anchors, brightest first.",
-                                      lo=1)
+                                      lo=1, hi=256)
     max_anchor_stars: int = _param(40, "Catalog stars used as consensus anchors, brightest first.",
-                                   lo=1)
+                                   lo=1, hi=256)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -222,11 +221,43 @@ class TrackConfig(_Section):
         choices=("velocity", "evidence", "user_list_only"))
     hot_radius_px: float = _param(1.5, "A cluster within this distance of a hot-pixel map entry "
                                        "is a hot spot, pixels.", lo=0.0)
+    link: str = _param(
+        "motion_model", "Link prediction: \"paper\" (eq. 7: stars propagated with the attitude "
+        "change, all others at their previous centre); \"motion_model\" (per-track constant "
+        "velocity in the image and in rotation-compensated coordinates, star-offset refinement).",
+        choices=("paper", "motion_model"))
+    ds_rel_max: float = _param(
+        0.7, "Relative size gate: a pair may also link when Delta s <= ds_rel_max * max(s_i, s_j), "
+        "so bright clusters are not cut by Delta s_max; 0 disables.", lo=0.0)
+    dp_fast_px: float = _param(
+        0.0, "Gate of a second pass for unlinked fast movers (motion_model only), pixels; 0 (or "
+        "<= dp_max_px) disables it.", lo=0.0)
+    static_tol_px: float = _param(0.05, "A frame-to-frame displacement at or below this is "
+                                        "static, pixels.", lo=0.0)
+    hot_evidence: float = _param(
+        4.0, "Evidence score at which a static cluster is flagged hot (\"evidence\"): +2 per "
+        "static frame when sharper than the PSF, +1 when neither sharp nor PSF-like while the "
+        "stars move; any motion resets it.", lo=0.0, lo_open=True)
+    sharp_ratio: float = _param(
+        0.3, "Sharp when mxx + myy is below this fraction of the stars' at similar peak, (0, 1).",
+        lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    psf_ratio: float = _param(
+        0.6, "PSF-like when mxx + myy is at least this fraction of the stars', [sharp_ratio, 1].",
+        lo=0.0, hi=1.0)
+    inertial_tol_px: float = _param(
+        0.5, "An unidentified track whose displacement relative to where a star would have gone "
+        "stays below this moves like a star, pixels per frame.", lo=0.0)
+    jitter_min_px: float = _param(
+        0.15, "Attitude jitter (change of the predicted star displacement between frames) above "
+        "which a static cluster is evidence of a hot pixel, pixels.", lo=0.0)
 
     @staticmethod
     def _check_together(v: Mapping[str, Any]) -> None:
         if v["w_p"] + v["w_s"] <= 0.0:
-            raise _Invalid("track.w_s", "w_p + w_s must be > 0 (eq. 9 divides by it)")
+            raise _Invalid("track.w_p", "w_p + w_s must be > 0 (eq. 9 divides by it)")
+        if v["psf_ratio"] < v["sharp_ratio"]:
+            raise _Invalid("track.psf_ratio", f"psf_ratio = {v['psf_ratio']!r} must be >= "
+                           f"sharp_ratio = {v['sharp_ratio']!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -238,7 +269,7 @@ class TargetConfig(_Section):
     method: str = _param(
         "track", "\"paper\": eq. 11-13, every frame on its own; \"track\": a confirmed track with "
         "a motion model, coasting and a confidence.", choices=("paper", "track"))
-    confirm_frames: int = _param(3, "Frames a candidate must persist before it is reported.",
+    confirm_frames: int = _param(2, "Frames a candidate must persist before it is reported.",
                                  lo=1)
     coast_frames: int = _param(3, "Frames a confirmed target may be coasted without a cluster.",
                                lo=0)
@@ -247,6 +278,16 @@ class TargetConfig(_Section):
                             lo=0.0, lo_open=True)
     min_confidence: float = _param(0.5, "Reports below this confidence are withheld, [0, 1].",
                                    lo=0.0, hi=1.0)
+    reacquire_frames: int = _param(
+        50, "After the target was lost, a candidate that disagrees with its extrapolated "
+        "position or image speed must persist this many frames, >= confirm_frames.", lo=1)
+
+    @staticmethod
+    def _check_together(v: Mapping[str, Any]) -> None:
+        if v["reacquire_frames"] < v["confirm_frames"]:
+            raise _Invalid("target.reacquire_frames",
+                           f"reacquire_frames = {v['reacquire_frames']} must be >= "
+                           f"confirm_frames = {v['confirm_frames']}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -324,7 +365,8 @@ class PipelineConfig:
             mode="paper",
             detect=DetectConfig(background="global"),
             starid=StarIdConfig(method="nearest"),
-            track=TrackConfig(hotspot_method="velocity"),
+            track=TrackConfig(hotspot_method="velocity", link="paper", ds_rel_max=0.0,
+                              dp_fast_px=0.0),
             target=TargetConfig(method="paper"),
             attitude=AttitudeConfig(n_min=10),
             aberration=AberrationConfig(),
