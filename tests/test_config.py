@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import tomllib
 
+import numpy as np
 import pytest
 
 from farnav.config import (AberrationConfig, AttitudeConfig, DetectConfig, PipelineConfig,
@@ -58,10 +60,66 @@ def test_python_defaults_equal_core_defaults_paper():
     assert PipelineConfig.paper().to_core_dict() == core.default_config("paper")
 
 
-def test_core_accepts_the_python_dict_of_every_example_value():
+def test_example_toml_values_are_the_core_robust_defaults():
     core = _core_or_skip()
     cfg = PipelineConfig.from_dict(tomllib.loads(example_toml()))
     assert core.default_config(cfg.mode) == cfg.to_core_dict()
+
+
+@functools.cache
+def _tiny_catalog(core):
+    # Building the sky index takes ~0.1 s whatever the size: once per test run.
+    return core.StarCatalog(np.array([0.1, 0.2]), np.array([0.0, 0.1]), np.array([3.0, 4.0]),
+                            np.array([1, 2]))
+
+
+def _processor(core, config_dict):
+    return core.FrameProcessor(config_dict, core.CameraModel.vbs(), _tiny_catalog(core),
+                               np.array([0.0, 0.0, 0.0, 1.0]),
+                               {"max_clusters": 16, "max_runs": 256, "max_stars": 16,
+                                "max_hot": 16})
+
+
+def test_core_resolves_a_python_config_to_the_same_values():
+    core = _core_or_skip()
+    cfg = dataclasses.replace(
+        PipelineConfig.paper(),
+        detect=DetectConfig(threshold="fixed", i1=0.02, i2=0.04, mesh_px=32),
+        track=dataclasses.replace(PipelineConfig.paper().track, dp_max_px=5.5, n_min=7),
+        target=TargetConfig(method="paper", confirm_frames=4, reacquire_frames=9),
+        attitude=AttitudeConfig(lambda_=0.75, n_min=6))
+    assert _processor(core, cfg.to_core_dict()).config == cfg.to_core_dict()
+
+
+def _out_of_range_cases():
+    """(dotted key, value) pairs just outside each documented bound."""
+    for cls in SECTIONS:
+        for f in dataclasses.fields(cls):
+            m, key = f.metadata, f"{cls.SECTION}.{f.metadata.get('key') or f.name}"
+            step = 1 if type(f.default) is int else 1e-9
+            if m["lo"] is not None:
+                yield key, m["lo"] if m["lo_open"] else m["lo"] - step
+            if m["hi"] is not None:
+                yield key, m["hi"] if m["hi_open"] else m["hi"] + step
+    yield "detect.i2", 0.04           # < i1 = 0.05
+    yield "detect.k_high", 2.0        # < k_low = 3
+    yield "track.psf_ratio", 0.2      # < sharp_ratio = 0.3
+    yield "target.reacquire_frames", 1  # < confirm_frames = 2
+
+
+@pytest.mark.parametrize("key, value", list(_out_of_range_cases()))
+def test_python_and_core_reject_the_same_out_of_range_values(key, value):
+    table, name = key.split(".")
+    doc = {table: {name: value}}
+    with pytest.raises(ConfigError) as e:
+        PipelineConfig.from_dict(doc)
+    assert e.value.field == key
+    core = _core_or_skip()
+    d = PipelineConfig.robust().to_core_dict()
+    d[table][name] = value
+    with pytest.raises(ConfigError) as e:
+        _processor(core, d)
+    assert key in str(e.value) or e.value.field == key
 
 
 def test_core_dict_uses_rust_names_and_lowercase_enums():
