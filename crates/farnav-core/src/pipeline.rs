@@ -19,9 +19,10 @@
 //! [`PipelineConfig::robust`]. `mode` itself selects two behaviours of the attitude step that only
 //! make sense with consensus identification: in `Robust`, a star whose residual after the q-method
 //! exceeds `max_residual_px` is dropped and the fit repeated (at most [`MAX_OUTLIER_ROUNDS`]
-//! times), and when consensus identification found the prior off by more than
-//! [`ACQUISITION_OFFSET_PX`] the mount filter is reset to the new mount instead of blended
-//! (acquisition), so that a 1 deg mount error is absorbed on the first frame with stars.
+//! times), and when the correction found by consensus identification moves the principal point
+//! or an image corner by more than [`ACQUISITION_OFFSET_PX`] the mount filter is reset to the new
+//! mount instead of blended (acquisition), so that a 1 deg mount error, tilt or roll, is absorbed
+//! on the first frame with stars.
 //!
 //! Attitudes and aberration (see [`crate::aberration`]): the a-priori true camera attitude of a
 //! frame is `q_cam_from_j2000 = q_cam_from_body * q_body_from_j2000` (filtered mount, telemetry);
@@ -46,8 +47,9 @@ use crate::target::{TargetConfig, TargetFrame, TargetMethod, TargetSelector};
 use crate::track::{HotspotMethod, TrackConfig, TrackFrame, TrackStats, Tracker};
 use crate::{Error, Quat, Vec2, Vec3};
 
-/// Robust mode: a consensus offset larger than this (pixels) resets the mount filter to the new
-/// measurement instead of blending it (acquisition of a prior that was far off).
+/// Robust mode: a consensus correction moving the image by more than this (pixels, at the
+/// principal point or a corner) resets the mount filter to the new measurement instead of
+/// blending it (acquisition of a prior that was far off).
 pub const ACQUISITION_OFFSET_PX: f64 = 5.0;
 /// Robust mode: rounds of dropping stars above `max_residual_px` and refitting.
 pub const MAX_OUTLIER_ROUNDS: usize = 2;
@@ -722,8 +724,10 @@ impl FrameProcessor {
         }
         let q_true = q_ab * q_apparent_meas;
         let mount_new = attitude::mount_from_attitudes(&q_true, q_body);
-        let offset = (starid.offset_px[0].powi(2) + starid.offset_px[1].powi(2)).sqrt();
-        if self.config.mode == Mode::Robust && starid.consensus_used && offset > ACQUISITION_OFFSET_PX {
+        if self.config.mode == Mode::Robust
+            && starid.consensus_used
+            && correction_shift_px(&self.camera, &self.identifier.last_correction()) > ACQUISITION_OFFSET_PX
+        {
             self.mount.reset_to(&mount_new);
             self.attitude_stats.reset = true;
         } else {
@@ -777,6 +781,21 @@ impl FrameProcessor {
     pub fn catalog(&self) -> &StarCatalog {
         &self.catalog
     }
+}
+
+/// Largest image displacement caused by the camera-frame correction `q_corr`, over the principal
+/// point and the four image corners, pixels. Unlike the offset at the principal point this also
+/// sees a pure roll about the boresight.
+fn correction_shift_px(camera: &CameraModel, q_corr: &Quat) -> f64 {
+    let (w, h) = (camera.width as f64 - 0.5, camera.height as f64 - 0.5);
+    let mut worst: f64 = 0.0;
+    for p in [Vec2::new(camera.cx, camera.cy), Vec2::new(-0.5, -0.5), Vec2::new(w, -0.5), Vec2::new(-0.5, h), Vec2::new(w, h)] {
+        match camera.project(&(q_corr * camera.unproject(&p))) {
+            Some(q) => worst = worst.max((q - p).norm()),
+            None => return f64::INFINITY,
+        }
+    }
+    worst
 }
 
 /// The quaternion normalised, or `None` if it is not finite or far from unit norm.

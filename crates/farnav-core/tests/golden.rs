@@ -128,16 +128,20 @@ fn test_robust_mode_finds_target_and_converges_mount_from_03_deg_error() {
 
 #[test]
 fn test_robust_mode_absorbs_a_one_degree_mount_error_within_ten_frames() {
-    let sc = Scenario { n_frames: 14, prior_error_deg: 1.0, seed: 99, ..Scenario::default() };
-    let seq = simulate(&sc);
-    let mut fp = processor(&seq, PipelineConfig::robust(), seq.q_cam_from_body_prior);
-    let o = run(&seq, &mut fp);
-    report("robust, 1 deg prior", &o);
-    for (k, f) in o.iter().enumerate().skip(10) {
-        assert!(f.mount_err_arcsec < 10.0, "frame {k}: mount error {:.1} arcsec", f.mount_err_arcsec);
+    // A tilt (41 px at the principal point) and a roll about the boresight (8 px in the corners,
+    // 2 px at the principal point from a small tilt).
+    for (name, tilt, roll) in [("robust, 1 deg tilt prior", 1.0, 0.0), ("robust, 1 deg roll + 0.05 deg tilt prior", 0.05, 1.0)] {
+        let sc = Scenario { n_frames: 14, prior_error_deg: tilt, prior_roll_deg: roll, seed: 99, ..Scenario::default() };
+        let seq = simulate(&sc);
+        let mut fp = processor(&seq, PipelineConfig::robust(), seq.q_cam_from_body_prior);
+        let o = run(&seq, &mut fp);
+        report(name, &o);
+        for (k, f) in o.iter().enumerate().skip(10) {
+            assert!(f.mount_err_arcsec < 10.0, "{name}, frame {k}: mount error {:.1} arcsec", f.mount_err_arcsec);
+        }
+        let hits = o[5..].iter().filter(|f| f.target_err_px.is_some_and(|e| e <= 1.0)).count();
+        assert!(hits + 1 >= o.len() - 5, "{name}: {hits} hits");
     }
-    let hits = o[5..].iter().filter(|f| f.target_err_px.is_some_and(|e| e <= 1.0)).count();
-    assert!(hits >= o.len() - 6, "{hits} hits");
 }
 
 #[test]

@@ -75,6 +75,8 @@ pub struct Scenario {
     pub rate_deg_per_frame: f64,
     /// Error of the a-priori mount: tilt, degrees.
     pub prior_error_deg: f64,
+    /// Error of the a-priori mount: roll about the boresight, degrees.
+    pub prior_roll_deg: f64,
     /// Orbital velocity, J2000, m/s.
     pub v_orbital: Vec3,
     /// Target start pixel and drift per frame, pixels.
@@ -99,6 +101,7 @@ impl Default for Scenario {
             t0_j2000_s: 388_713_600.0, // 2012-04-25
             rate_deg_per_frame: 0.1,
             prior_error_deg: 0.3,
+            prior_roll_deg: 0.0,
             v_orbital: Vec3::new(-3_200.0, 6_100.0, 3_300.0),
             target_xy0: [310.0, 240.0],
             target_drift: [0.45, 0.25],
@@ -195,7 +198,8 @@ pub fn simulate(sc: &Scenario) -> Sequence {
 
     let q_cam_from_body_true = Quat::from_euler_angles(0.02, -0.015, 0.03);
     let tilt_axis = nalgebra::Unit::new_normalize(Vec3::new(0.6, -0.8, 0.0));
-    let q_err = Quat::from_axis_angle(&tilt_axis, sc.prior_error_deg.to_radians());
+    let q_err = Quat::from_axis_angle(&Vec3::z_axis(), sc.prior_roll_deg.to_radians())
+        * Quat::from_axis_angle(&tilt_axis, sc.prior_error_deg.to_radians());
     let q_cam_from_body_prior = q_err * q_cam_from_body_true;
 
     let q_cam0 = Quat::from_euler_angles(0.7, -0.4, 1.9);
