@@ -136,13 +136,13 @@ FEW_STARS_MOUNT_ERROR_DEG = 0.5
 
 
 def few_stars_scenario() -> Scenario:
-    """Orbit-fixed at about 1.5 km, 30 s cadence, 40 frames.
+    """Orbit-fixed at about 1.5 km, 30 s cadence, 50 frames.
 
     The bright target (about mag -2) keeps the exposures at 12-16 ms, so only 1-7 stars are
     above 5 sigma: fewer than the paper's n_min = 10 in every frame. The true mount is 0.5 deg
     off the a-priori one. No hot pixels.
     """
-    return _base("far-3km", 40, 165,
+    return _base("far-3km", 50, 165,
                  relative={"dlambda_m": 1500.0, "de_m": 80.0, "di_m": 100.0},
                  camera={"mount_error_deg": FEW_STARS_MOUNT_ERROR_DEG,
                          "mount_error_axis": (1.0, 1.0, 0.0)},
