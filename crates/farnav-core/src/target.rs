@@ -110,6 +110,7 @@ impl TargetConfig {
         if self.reacquire_frames < self.confirm_frames {
             return bad("target.reacquire_frames", "must be >= confirm_frames");
         }
+
         Ok(())
     }
 }
@@ -168,6 +169,25 @@ const MERGE_MIN_EXCESS: f64 = 0.3;
 const MERGE_MIN_LOG_EXCESS: f64 = 0.3;
 /// Image speed tolerance of re-acquisition: |v - v_lost| <= max(this, |v_lost|), px per frame.
 const REACQ_SPEED_TOL_PX: f64 = 1.5;
+/// Quick confirmation (on the `confirm_frames`-th frame) needs the motion relative to the stars
+/// to exceed this many times the cluster's learned noise; otherwise one more frame must verify
+/// the motion model.
+const QUICK_SNR: f64 = 20.0;
+/// Largest motion-model residual of a slowly confirmed candidate, in units of its noise (and at
+/// least `SLOW_RESID_MIN_PX`).
+const SLOW_RESID_NOISE: f64 = 3.0;
+/// Floor of the slow-confirmation residual, pixels.
+const SLOW_RESID_MIN_PX: f64 = 1.0;
+/// A cluster linked from a star and this much brighter than the target, near the prediction, is
+/// the target merged with that star even when star identification did not mark it.
+const MERGE_BRIGHT_RATIO: f64 = 1.5;
+/// Frames a target must have been followed for its loss to constrain re-acquisition: a track
+/// confirmed briefly and lost says little about what the target looks like.
+const LOST_MIN_AGE: u32 = 10;
+/// A target cluster cut by the image border (detect flag `IMAGE_BORDER`) whose centre lies
+/// closer than this to the outer image edge is tracked but not reported: its centre is pulled
+/// inward and the true one may be outside the image, pixels.
+pub const BORDER_MARGIN_PX: f64 = 2.0;
 
 /// The confirmed target's state.
 #[derive(Debug, Clone, Copy)]
@@ -188,6 +208,9 @@ struct Tgt {
     misses: u32,
     conf: f64,
     dt_frame: f64,
+    /// Cluster measured last frame, and whether it was a star merge.
+    last_cluster: Option<u32>,
+    last_merged: bool,
 }
 
 /// What is remembered of a lost target, for re-acquisition.
@@ -337,7 +360,9 @@ impl TargetSelector {
         core::mem::swap(&mut self.age, &mut self.prev_age);
         self.has_prev = frame.t_j2000_s.is_finite();
         self.prev_t = frame.t_j2000_s;
+        let margin = BORDER_MARGIN_PX;
         out.filter(|c| c.confidence >= self.config.min_confidence)
+            .filter(|c| c.flags & flags::IMAGE_BORDER == 0 || frame.camera.in_image(&Vec2::new(c.x_px, c.y_px), margin))
     }
 
     /// Candidate test of cluster `j` (see module doc).
@@ -388,6 +413,14 @@ impl TargetSelector {
                     continue;
                 }
                 merged = true;
+            } else if tgt.misses == 0 && tr.prev_star && tgt.s > 0.0 && c.weighted_size >= MERGE_BRIGHT_RATIO * tgt.s && {
+                // Continues a star's track and carries the target's light on top of the star's:
+                // it gained the target's flux, or it continues last frame's merged cluster.
+                let gained = c.weighted_size - tr.prev_size >= 0.5 * tgt.s;
+                let continues = tgt.last_merged && tr.prev.is_some() && tr.prev == tgt.last_cluster;
+                gained || continues
+            } {
+                merged = true;
             } else {
                 if tr.inertial_static || tr.shape == Shape::Sharp {
                     continue;
@@ -407,7 +440,8 @@ impl TargetSelector {
                     }
                 }
             }
-            let key = if same { 0.5 * d } else { d };
+            // A merged centre is pulled toward the star: compare it with a looser key.
+            let key = if merged || same { 0.5 * d } else { d };
             if best.map(|b| key < b.1).unwrap_or(true) {
                 best = Some((j, key, d, merged));
             }
@@ -440,34 +474,43 @@ impl TargetSelector {
                 }
                 tgt.q = *q;
                 tgt.t = frame.t_j2000_s;
+                tgt.last_cluster = Some(j as u32);
+                tgt.last_merged = merged;
                 tgt.age = tgt.age.saturating_add(1);
                 tgt.since_acq = tgt.since_acq.saturating_add(1);
                 tgt.misses = 0;
                 let mut fl = cluster_flags(c);
-                let mut conf = conf_age(tgt.age, cfg.confirm_frames) * conf_fit(d, cfg.gate_px) * self.margin_factor(&tgt);
-                if merged {
+                let (mut conf, x, y) = if merged {
+                    // The merged centre is biased toward the star: report the motion model's
+                    // position, which the merged frames did not update.
                     fl |= flags::MERGED_STAR;
-                    conf *= MERGED_FACTOR;
-                }
+                    (conf_age(tgt.age, cfg.confirm_frames) * MERGED_FACTOR * self.margin_factor(&tgt), p_best[0], p_best[1])
+                } else {
+                    (conf_age(tgt.age, cfg.confirm_frames) * conf_fit(d, cfg.gate_px) * self.margin_factor(&tgt), c.x, c.y)
+                };
                 if fl & flags::TRUNCATED != 0 {
                     conf *= TRUNCATED_FACTOR;
                 }
                 tgt.conf = conf;
                 self.target = Some(tgt);
-                Some(TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: conf.clamp(0.0, 1.0), flags: fl })
+                Some(TargetChoice { cluster: Some(j as u32), x_px: x, y_px: y, confidence: conf.clamp(0.0, 1.0), flags: fl })
             }
             None => {
                 tgt.misses = tgt.misses.saturating_add(1);
+                tgt.last_cluster = None;
+                tgt.last_merged = false;
                 let inside = frame.camera.in_image(&Vec2::new(p_best[0], p_best[1]), 0.0);
                 if tgt.misses > cfg.coast_frames || !inside {
-                    self.lost = Some(Lost {
+                    if tgt.age >= LOST_MIN_AGE {
+                        self.lost = Some(Lost {
                         p: p_best,
                         q: *q,
                         t: frame.t_j2000_s,
                         v_img: tgt.v_img,
                         v_in: tgt.v_in,
                         dt_frame: tgt.dt_frame,
-                    });
+                        });
+                    }
                     self.target = None;
                     return None;
                 }
@@ -572,6 +615,15 @@ impl TargetSelector {
             if a < cfg.confirm_frames {
                 return None;
             }
+            let tr = &frame.tracks[j];
+            let quick = tr.noise_px > 0.0 && tr.dp_inertial_px >= QUICK_SNR * tr.noise_px;
+            if !quick {
+                // Verify the motion model once: one more frame, and a tight residual.
+                let tol = SLOW_RESID_MIN_PX.max(SLOW_RESID_NOISE * tr.noise_px);
+                if a < cfg.confirm_frames + 1 || tr.n_linked < 2 || tr.resid_px > tol {
+                    return None;
+                }
+            }
             let sig = match &self.lost {
                 Some(l) if self.agrees_with_lost(frame, j, l) => 1.0,
                 Some(_) if a >= cfg.reacquire_frames => 0.5,
@@ -627,6 +679,8 @@ impl TargetSelector {
             misses: 0,
             conf: 0.0,
             dt_frame: dtf,
+            last_cluster: Some(j as u32),
+            last_merged: false,
         };
         let mut conf = quality * self.margin_factor(&tgt);
         let fl = cluster_flags(c);
@@ -997,6 +1051,94 @@ mod tests {
         let tc = TrackConfig { hotspot_method: HotspotMethod::UserListOnly, ..TrackConfig::default() };
         let r = run(&frames, tc, TargetConfig::default());
         assert_eq!(score(&frames, &r, 1..30), (29, 0));
+    }
+
+    #[test]
+    fn test_robust_slow_merge_reported_at_motion_model_position() {
+        // Inertial pointing, the target creeping 0.6 px per frame past a star as bright as it:
+        // they merge for several frames, the centre pulled halfway toward the star.
+        let frames = render(&Scene {
+            n_frames: 40,
+            omega_rad: 0.0,
+            target: Some(Box::new(|k| Some([300.0 + 0.6 * k as f64, 250.0]))),
+            merge_at: Some(20),
+            merge_mag: 3.5,
+            ..Scene::default()
+        });
+        let merged: Vec<usize> = (0..40).filter(|&k| frames[k].target.map(|t| frames[k].clusters[t].weighted_size > 45.0).unwrap_or(false)).collect();
+        assert!(merged.len() >= 5, "merged frames {merged:?}");
+        let marked = merged.iter().filter(|&&k| frames[k].star[frames[k].target.unwrap()].is_some()).count();
+        assert!(marked >= 3);
+        let p = paper(&frames);
+        assert!(merged.iter().all(|&k| frames[k].star[frames[k].target.unwrap()].is_none() || !is_hit(&frames[k], &p.choices[k])));
+        let r = robust(&frames);
+        // 0.6 px per frame is ~10x its noise: confirmed on the third frame, not the second.
+        assert!(r.choices[1].is_none());
+        assert_eq!(score(&frames, &r, 2..40), (38, 0));
+        for &k in merged.iter() {
+            let c = r.choices[k].unwrap();
+            let t = frames[k].target_px.unwrap();
+            assert!((c.x_px - t[0]).hypot(c.y_px - t[1]) < 1.0, "frame {k}: {c:?} vs {t:?}");
+            if frames[k].star[frames[k].target.unwrap()].is_some() {
+                assert!(c.flags & flags::MERGED_STAR != 0, "frame {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn test_robust_ignores_chance_pair_of_faint_blobs() {
+        // Inertial pointing. Faint noise blobs pop up for two frames, 5 px apart (a chance link
+        // that "moves"); a genuinely moving faint object persists. Stars give the noise scale.
+        let mut frames = render(&Scene { n_frames: 30, omega_rad: 0.0, cosmic_per_frame: 0, ..Scene::default() });
+        let mut rng = Lcg(99);
+        for k in 0..29 {
+            let (x, y) = (40.0 + 650.0 * rng.uniform(), 40.0 + 480.0 * rng.uniform());
+            for (dk, dx) in [(0usize, 0.0), (1, 5.0)] {
+                let f = &mut frames[k + dk];
+                f.clusters.push(cluster(x + dx, y + 1.0, 0.03, 4, 0.8, 0.5));
+                f.star.push(None);
+                f.star_mag.push(f64::NAN);
+            }
+        }
+        let r = robust(&frames);
+        assert!(r.choices.iter().all(|c| c.is_none()), "{:?}", r.choices.iter().flatten().collect::<Vec<_>>());
+        // A faint object (4 times fainter than the faintest star) that keeps moving at 3 px
+        // per frame: not significant on its second frame, so it is reported from its third.
+        for (k, f) in frames.iter_mut().enumerate() {
+            let x = 100.0 + 3.0 * k as f64 + 0.1 * rng.gauss();
+            let y = 400.0 + 0.1 * rng.gauss();
+            f.target = Some(f.clusters.len());
+            f.target_px = Some([x, y]);
+            f.clusters.push(cluster(x, y, 0.2, 5, 0.9, 0.4));
+            f.star.push(None);
+            f.star_mag.push(f64::NAN);
+        }
+        let r = robust(&frames);
+        assert!(r.choices[0].is_none() && r.choices[1].is_none());
+        assert_eq!(score(&frames, &r, 2..30), (28, 0));
+    }
+
+    #[test]
+    fn test_robust_withholds_cluster_cut_by_image_border() {
+        let mut frames = render(&Scene { n_frames: 10, omega_rad: 0.0, target: Some(Box::new(|k| Some([708.0 + 4.0 * k as f64, 300.0]))), ..Scene::default() });
+        let r = robust(&frames);
+        assert_eq!(score(&frames, &r, 1..10), (9, 0));
+        // Frame 9: the target reaches the edge, its blob is cut (centre 1.2 px from the edge,
+        // the true one outside).
+        let f = &mut frames[9];
+        let t = f.target.unwrap();
+        f.clusters[t].x = 749.5 - 1.2;
+        f.clusters[t].flags = dflags::IMAGE_BORDER;
+        f.target_px = None;
+        let r = robust(&frames);
+        assert!(r.choices[9].is_none());
+        // Far enough inside, a border-touching target is reported with the flag.
+        let f = &mut frames[9];
+        f.clusters[t].x = 746.0;
+        f.target_px = Some([746.0, 300.0]);
+        let r = robust(&frames);
+        assert!(is_hit(&frames[9], &r.choices[9]));
+        assert_eq!(r.choices[9].unwrap().flags & flags::IMAGE_BORDER, flags::IMAGE_BORDER);
     }
 
     /// Figures over preset-like 300-frame scenes and several seeds (run with `--ignored`).

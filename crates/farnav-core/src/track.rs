@@ -88,9 +88,10 @@ pub struct TrackConfig {
     pub sharp_ratio: f64,
     /// PSF-like when `mxx + myy` is at least this fraction of the stars'. Default 0.6.
     pub psf_ratio: f64,
-    /// An unidentified track whose displacement relative to where a star would have gone stays
-    /// below this (or 3x the frame's star residual scatter, if larger) moves like a star,
-    /// pixels per frame. Default 0.5.
+    /// An unidentified track whose smoothed displacement relative to where a star would have
+    /// gone stays below this moves like a star, pixels per frame. The tolerance is raised to
+    /// 5x the median link residual of identified stars of comparable flux (learned online, so
+    /// a faint object's centroid noise is not taken for motion). Default 0.5.
     pub inertial_tol_px: f64,
     /// Attitude jitter, as the change of the predicted star displacement between consecutive
     /// frames, above which a static cluster is evidence of a hot pixel, pixels. Default 0.15.
@@ -239,6 +240,13 @@ pub struct ClusterTrack {
     pub inertial_static: bool,
     /// Shape against the learned PSF.
     pub shape: Shape,
+    /// Expected frame-to-frame residual of a star of this cluster's weighted size, learned from
+    /// identified stars (centroid and attitude noise), pixels; 0 when not known yet.
+    pub noise_px: f64,
+    /// The linked previous cluster was identified as a star.
+    pub prev_star: bool,
+    /// Weighted size of the linked previous cluster (0 if unlinked).
+    pub prev_size: f64,
 }
 
 /// One frame's input to the tracker.
@@ -286,6 +294,12 @@ const PSF_MIN_MOMENT: f64 = 0.2;
 /// Reference stars may be at most this much brighter (peak ratio) than the query; fainter ones
 /// are always allowed because their thresholded moments are smaller (conservative for "sharp").
 const PSF_MAX_BRIGHTER: f64 = 4.0;
+/// Ring of (ln weighted size, link residual) of identified stars: the learned centroid noise.
+const NOISE_RING: usize = 256;
+/// Nearest reference stars (in ln weighted size) for the centroid noise.
+const NOISE_K: usize = 9;
+/// "Moves like a star" tolerance in units of the reference median link residual.
+const NOISE_TOL: f64 = 5.0;
 /// Displacement of a fixed inertial direction that counts as "the stars move", pixels.
 const STARS_MOVE_PX: f64 = 0.5;
 /// Residual offset of star predictions that triggers the second assignment, pixels.
@@ -312,6 +326,7 @@ struct State {
     y: f64,
     s: f64,
     star: bool,
+    star_id: Option<u32>,
     has_vel: bool,
     v_img: [f64; 2],
     v_in: [f64; 2],
@@ -358,6 +373,8 @@ pub struct Tracker {
     hot: Vec<HotEntry>,
     psf: Vec<[f64; 2]>,
     psf_next: usize,
+    noise: Vec<[f64; 2]>,
+    noise_next: usize,
     next_id: u32,
     star_offset: [f64; 2],
 }
@@ -440,6 +457,8 @@ impl Tracker {
             hot: Vec::with_capacity(max_hot),
             psf: Vec::with_capacity(PSF_RING),
             psf_next: 0,
+            noise: Vec::with_capacity(NOISE_RING),
+            noise_next: 0,
             next_id: 1,
             star_offset: [0.0, 0.0],
         })
@@ -553,6 +572,42 @@ impl Tracker {
                 *slot = e;
             }
             self.psf_next = (self.psf_next + 1) % PSF_RING;
+        }
+    }
+
+    /// Expected link residual of a star-like object of weighted size `s` (median of the nearest
+    /// identified stars in ln size; a fainter object's residual scaled up by the size ratio, as
+    /// centroid noise grows like 1 / flux against a noise floor). `None` without references.
+    fn noise_ref(&self, s: f64) -> Option<f64> {
+        if !(s > 0.0 && s.is_finite()) {
+            return None;
+        }
+        let ls = s.ln();
+        let mut best_d = [f64::INFINITY; NOISE_K];
+        let mut best_r = [0.0f64; NOISE_K];
+        for e in self.noise.iter() {
+            let d = (e[0] - ls).abs();
+            if d < best_d[NOISE_K - 1] {
+                let r = e[1] * (e[0] - ls).exp().max(1.0);
+                let mut k = NOISE_K - 1;
+                while k > 0 && best_d[k - 1] > d {
+                    best_d[k] = best_d[k - 1];
+                    best_r[k] = best_r[k - 1];
+                    k -= 1;
+                }
+                best_d[k] = d;
+                best_r[k] = r;
+            }
+        }
+        let n = best_d.iter().filter(|d| d.is_finite()).count();
+        if n < PSF_MIN_REF {
+            return None;
+        }
+        let r = median(&mut best_r[..n]);
+        if r.is_finite() {
+            Some(r)
+        } else {
+            None
         }
     }
 
@@ -736,9 +791,11 @@ impl Tracker {
         let off = self.star_offset;
         stats.star_offset_px = off;
 
-        // Scatter of linked stars around their corrected prediction: the noise floor of
-        // "moves like a star".
+        // Residuals of linked stars around their corrected prediction: the noise floor of
+        // "moves like a star", per frame and, for the same star in both frames, learned
+        // against flux.
         self.scratch_x.clear();
+        let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
         for j in 0..n {
             let Some(i) = self.col_to_row[j] else { continue };
             let i = i as usize;
@@ -746,14 +803,27 @@ impl Tracker {
                 continue;
             }
             let pr = self.prop[i];
-            if finite2(pr) && self.scratch_x.len() < self.scratch_x.capacity() {
-                let c = &clusters[j];
-                self.scratch_x.push(dist([c.x, c.y], [pr[0] + off[0], pr[1] + off[1]]));
+            if !finite2(pr) {
+                continue;
+            }
+            let c = &clusters[j];
+            let r = dist([c.x, c.y], [pr[0] + off[0], pr[1] + off[1]]);
+            if self.scratch_x.len() < self.scratch_x.capacity() {
+                self.scratch_x.push(r);
+            }
+            let same = self.prev[i].star_id.is_some() && self.prev[i].star_id == star.get(j).copied().flatten();
+            if same && c.flags & bad == 0 && c.weighted_size > 0.0 && r.is_finite() {
+                let e = [c.weighted_size.ln(), r];
+                if self.noise.len() < NOISE_RING {
+                    self.noise.push(e);
+                } else if let Some(slot) = self.noise.get_mut(self.noise_next) {
+                    *slot = e;
+                }
+                self.noise_next = (self.noise_next + 1) % NOISE_RING;
             }
         }
         let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
-        let inertial_tol = self.config.inertial_tol_px.max(3.0 * star_resid);
 
         // Per-cluster state.
         self.cur.clear();
@@ -764,7 +834,8 @@ impl Tracker {
             let cj = [c.x, c.y];
             let st_j = is_star(j);
             let shape = if st_j { Shape::Unknown } else { self.shape_of(c) };
-            let mut s = State { x: c.x, y: c.y, s: c.weighted_size, star: st_j, ..State::default() };
+            let star_id = star.get(j).copied().flatten();
+            let mut s = State { x: c.x, y: c.y, s: c.weighted_size, star: st_j, star_id, ..State::default() };
             let mut t = ClusterTrack { shape, ..ClusterTrack::default() };
             let mut moving_now = false;
             match self.col_to_row[j] {
@@ -818,7 +889,15 @@ impl Tracker {
                     // Moves like a star?
                     s.n_in = p.n_in.saturating_add(1);
                     s.inertial_avg = if p.n_in == 0 { dpi } else { (1.0 - AVG_GAIN) * p.inertial_avg + AVG_GAIN * dpi };
-                    t.inertial_static = !st_j && s.inertial_avg < inertial_tol;
+                    let noise = self.noise_ref(c.weighted_size);
+                    t.noise_px = noise.unwrap_or(0.0);
+                    let noise_tol = match noise {
+                        Some(r) => NOISE_TOL * r,
+                        None => 3.0 * star_resid,
+                    };
+                    t.inertial_static = !st_j && s.inertial_avg < cfg.inertial_tol_px.max(noise_tol);
+                    t.prev_star = p.star;
+                    t.prev_size = p.s;
 
                     // Hot-pixel evidence.
                     let is_static = dn <= cfg.static_tol_px;
@@ -1081,8 +1160,10 @@ pub(crate) mod sim {
         pub hot: Vec<([f64; 2], u32, f64)>,
         pub intruders: Vec<Path>,
         pub cosmic_per_frame: usize,
-        /// A catalog star passes through the target at this frame.
+        /// A catalog star passes through the target at this frame (0.8 px aside in x).
         pub merge_at: Option<usize>,
+        /// Magnitude of that star (weighted size 20 at mag 4).
+        pub merge_mag: f64,
         pub seed: u64,
     }
 
@@ -1106,6 +1187,7 @@ pub(crate) mod sim {
                 intruders: Vec::new(),
                 cosmic_per_frame: 1,
                 merge_at: None,
+                merge_mag: 5.0,
                 seed: 1,
             }
         }
@@ -1160,7 +1242,7 @@ pub(crate) mod sim {
         if let (Some(km), Some(path)) = (sc.merge_at, sc.target.as_ref()) {
             if let Some(p) = path(km) {
                 let r = q_cmd(km).inverse() * cam.unproject(&Vec2::new(p[0] + 0.8, p[1]));
-                stars.push((r, 5.0, true, sc.n_stars as u32));
+                stars.push((r, sc.merge_mag, true, sc.n_stars as u32));
             }
         }
         let mut frames = Vec::new();
