@@ -8,16 +8,77 @@
 //! (`I - B`, pixels of a cluster only), so the centroid of a PSF on a pedestal is unbiased.
 //! Labelling is iterative (run-length union-find, single pass over the rows), with a documented
 //! capacity of clusters and runs; an overflow is reported in [`DetectStats`], never a crash.
+//!
+//! Per frame:
+//! 1. Background (skipped in `Fixed` mode without background subtraction): a subsample of every
+//!    `sample_step`-th row and column, exact zeros (outside the windows of ROI products) and
+//!    non-finite values excluded. Median and `1.4826 MAD`, once more after clipping the samples
+//!    beyond 5 sigma of the first estimate (stars, hot pixels). Integer-valued data (all of
+//!    u8/u16, and f32 frames holding integers) use a counting histogram with the CDF interpolated
+//!    inside each integer bin; other f32 data use selection. `Local` adds a mesh of `mesh_px`
+//!    cells, each with its own median and MAD from a histogram of bins a quarter of the
+//!    pixel-to-pixel noise wide (exact selection when a cell falls outside it), cells with too few
+//!    non-zero samples taking the global values, then a 3x3 median filter over the mesh; B and
+//!    sigma are bilinear between cell centres. A cell's sigma includes the background structure
+//!    inside the cell (a gradient across it), which makes its thresholds conservative.
+//! 2. Thresholds in raw pixel units per tile (one tile per frame in `Global` and `Fixed`, tiles
+//!    of 32 columns by up to 32 rows in `Local`, evaluated at the tile centre), converted once to
+//!    the pixel type, so the scan of a row is a compare against a per-chunk constant: an integer
+//!    compare for u8/u16. `I > I1` is `value >= first value above I1 * saturation`.
+//! 3. Scan and label: runs of pixels above the low threshold per row, found 32 pixels at a time
+//!    (a chunk entirely below the threshold is skipped after one branch-free, vectorised test),
+//!    union-find over runs with 8-connectivity to the previous row (path halving, bounded).
+//! 4. Hysteresis: a cluster is kept if one of its pixels is above the high threshold of its tile
+//!    (recorded per run during the scan) and it has at least `min_pixels` pixels.
+//! 5. Moments: one visit of the kept clusters' run pixels accumulates the raw sums of `I`, `I x`,
+//!    `I y`, `I x^2`, `I x y`, `I y^2` and the same geometric sums. With B the background at the
+//!    cluster (constant over a cluster: bilinear at its geometric centre), the eq. 1 centroid with
+//!    weights `I - B` is `(sum I x - B sum x) / (sum I - B n)`, and eq. 2 is `sum I - B n`. With
+//!    `subtract_background = false` the weights are `I` as in the paper (biased towards the
+//!    geometric centre of the pixel set on a pedestal). A cluster whose background-subtracted
+//!    weight is not positive (possible with `Fixed` thresholds below B) falls back to raw weights.
+//!    Flags: image border, exact-zero 8-neighbour (ROI window edge), saturation, partial (cut by
+//!    the run capacity).
+//!
+//! Clusters come out in raster order of their first pixel. Pixel coordinates: the centre of
+//! pixel (column, row) is (column, row). Memory is sized in [`Detector::new`]; `detect` does not
+//! allocate.
 
 /// A pixel type the core reads without conversion.
-pub trait Pixel: Copy + Send + Sync + 'static {
+pub trait Pixel: Copy + PartialOrd + Send + Sync + 'static {
+    /// Every value of the type is an integer in 0..=65535 (a counting histogram applies).
+    const IS_INTEGER: bool = false;
     /// The raw value as f32 (no scaling).
     fn to_f32(self) -> f32;
     /// True for exact zero (ROI products are exactly 0 outside their windows).
     fn is_zero(self) -> bool;
+    /// The smallest value of the type strictly above `t` (raw units), `None` if there is none,
+    /// so that `v > t` is `v >= first_above(t)` evaluated in the pixel's own type.
+    fn first_above(t: f64) -> Option<Self>;
+    /// Lossless 32-bit code of the value (per-tile thresholds are stored type-independently).
+    fn to_bits32(self) -> u32;
+    /// Inverse of [`Pixel::to_bits32`].
+    fn from_bits32(bits: u32) -> Self;
+}
+
+/// `floor(t) + 1` clamped below at 0, `None` above `max` (smallest integer strictly above t).
+#[inline]
+fn first_integer_above(t: f64, max: f64) -> Option<f64> {
+    if t.is_nan() {
+        return None;
+    }
+    if t < 0.0 {
+        return Some(0.0);
+    }
+    if t >= max {
+        return None;
+    }
+    // t in [0, max): the cast truncates, which is the floor (f64::floor is a libm call on baseline x86-64).
+    Some((t as u64) as f64 + 1.0)
 }
 
 impl Pixel for u8 {
+    const IS_INTEGER: bool = true;
     #[inline]
     fn to_f32(self) -> f32 {
         self as f32
@@ -25,9 +86,22 @@ impl Pixel for u8 {
     #[inline]
     fn is_zero(self) -> bool {
         self == 0
+    }
+    #[inline]
+    fn first_above(t: f64) -> Option<Self> {
+        first_integer_above(t, u8::MAX as f64).map(|f| f as u8)
+    }
+    #[inline]
+    fn to_bits32(self) -> u32 {
+        self as u32
+    }
+    #[inline]
+    fn from_bits32(bits: u32) -> Self {
+        bits as u8
     }
 }
 impl Pixel for u16 {
+    const IS_INTEGER: bool = true;
     #[inline]
     fn to_f32(self) -> f32 {
         self as f32
@@ -35,6 +109,18 @@ impl Pixel for u16 {
     #[inline]
     fn is_zero(self) -> bool {
         self == 0
+    }
+    #[inline]
+    fn first_above(t: f64) -> Option<Self> {
+        first_integer_above(t, u16::MAX as f64).map(|f| f as u16)
+    }
+    #[inline]
+    fn to_bits32(self) -> u32 {
+        self as u32
+    }
+    #[inline]
+    fn from_bits32(bits: u32) -> Self {
+        bits as u16
     }
 }
 impl Pixel for f32 {
@@ -45,6 +131,42 @@ impl Pixel for f32 {
     #[inline]
     fn is_zero(self) -> bool {
         self == 0.0
+    }
+    fn first_above(t: f64) -> Option<Self> {
+        if t.is_nan() {
+            return None;
+        }
+        let k = t as f32; // nearest, saturating to +-inf
+        let k = if (k as f64) > t { k } else { next_up_f32(k) };
+        if k == f32::INFINITY || k.is_nan() {
+            None
+        } else {
+            Some(k)
+        }
+    }
+    #[inline]
+    fn to_bits32(self) -> u32 {
+        self.to_bits()
+    }
+    #[inline]
+    fn from_bits32(bits: u32) -> Self {
+        f32::from_bits(bits)
+    }
+}
+
+/// The next representable f32 above `k` (`f32::next_up`, kept local for the MSRV).
+fn next_up_f32(k: f32) -> f32 {
+    if k.is_nan() || k == f32::INFINITY {
+        return k;
+    }
+    if k == 0.0 {
+        return f32::from_bits(1);
+    }
+    let bits = k.to_bits();
+    if k > 0.0 {
+        f32::from_bits(bits + 1)
+    } else {
+        f32::from_bits(bits - 1)
     }
 }
 
@@ -251,6 +373,100 @@ pub struct DetectStats {
     pub n_found: usize,
 }
 
+/// Pixels per chunk of the run scan: a chunk entirely below the threshold is skipped after one
+/// branch-free test. Also the width of a threshold tile of the local background.
+const CHUNK: usize = 32;
+/// Rows of a threshold tile of the local background (at most; no more than `mesh_px`).
+const TILE_MAX_H: usize = 32;
+/// MAD to Gaussian sigma.
+const MAD_TO_SIGMA: f64 = 1.482_6;
+/// Samples further than this many sigmas from the first estimate are dropped for the second.
+const CLIP_SIGMAS: f64 = 5.0;
+/// Fewest non-zero samples on the configured grid; below, the frame is sampled at every pixel.
+const MIN_GLOBAL_SAMPLES: usize = 32;
+/// Samples collected at most by the every-pixel fallback (and the least the buffers hold).
+const MIN_SAMPLE_CAPACITY: usize = 4096;
+/// Bins of a cell histogram, each a quarter of the global sigma wide (+-32 sigma).
+const CELL_BINS: usize = 256;
+/// Bins of the counting histogram of integer-valued data.
+const HIST_BINS: usize = 65536;
+/// Value range above which the quantile search of the counting histogram uses a coarse level.
+const COARSE_RANGE: usize = 4096;
+const NONE: u32 = u32::MAX;
+
+/// A run of above-threshold pixels `[x0, x1)` on row `y`; `hot` if one of its pixels is above
+/// the high threshold.
+#[derive(Debug, Clone, Copy, Default)]
+struct Run {
+    x0: u32,
+    x1: u32,
+    y: u32,
+    hot: bool,
+}
+
+/// Thresholds of one tile in the pixel type's 32-bit code (see [`Pixel::first_above`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct TileKeys {
+    lo: u32,
+    hi: u32,
+    lo_on: bool,
+    hi_on: bool,
+}
+
+/// Moments of one cluster, raw pixel units, coordinates relative to `(x_ref, y_ref)` (its first
+/// pixel) to keep the second moments precise.
+#[derive(Debug, Clone, Copy, Default)]
+struct Acc {
+    x_ref: f64,
+    y_ref: f64,
+    s0: f64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+    gx: f64,
+    gy: f64,
+    gxx: f64,
+    gxy: f64,
+    gyy: f64,
+    n: u32,
+    peak_raw: f64,
+    bbox: [u32; 4],
+    flags: u32,
+}
+
+/// What the subsampling found.
+#[derive(Debug, Clone, Copy)]
+struct SampleSummary {
+    n: usize,
+    zeros: usize,
+    invalid: usize,
+    min: f32,
+    max: f32,
+    integer: bool,
+    /// The counting histogram already holds these samples.
+    in_hist: bool,
+}
+
+impl SampleSummary {
+    fn new() -> Self {
+        Self {
+            n: 0,
+            zeros: 0,
+            invalid: 0,
+            min: f32::INFINITY,
+            max: f32::NEG_INFINITY,
+            integer: true,
+            in_hist: false,
+        }
+    }
+    /// Integer-valued within the counting histogram's range.
+    fn is_integer(&self) -> bool {
+        self.integer && self.n > 0 && self.min >= 0.0 && self.max <= (HIST_BINS - 1) as f32
+    }
+}
+
 /// Hysteresis cluster detector with buffers sized at construction.
 #[derive(Debug, Clone)]
 pub struct Detector {
@@ -258,23 +474,1823 @@ pub struct Detector {
     width: usize,
     height: usize,
     capacity: DetectCapacity,
-    // run buffers, union-find, accumulators, background mesh...
+    saturation: f64,
+    /// Background needed by this configuration (Auto, or Fixed with subtraction).
+    estimate_background: bool,
+    /// Local mesh in use (Local background and more than one cell).
+    local: bool,
+    // Sampling grid: columns x_off + j step, rows y_off + i step.
+    step: usize,
+    x_off: usize,
+    y_off: usize,
+    // Background mesh (one cell without `local`); samples stored cell by cell.
+    n_mx: usize,
+    n_my: usize,
+    mesh_col_start: Vec<usize>,
+    mesh_row_start: Vec<usize>,
+    cell_cx: Vec<f64>,
+    cell_cy: Vec<f64>,
+    cell_base: Vec<usize>,
+    cell_cap: Vec<usize>,
+    cell_fill: Vec<usize>,
+    cell_bg: Vec<f64>,
+    cell_sigma: Vec<f64>,
+    mesh_tmp: Vec<f64>,
+    samples: Vec<f32>,
+    scratch: Vec<f32>,
+    work: Vec<f32>,
+    hist: Box<[u32; HIST_BINS]>,
+    coarse: Vec<u32>,
+    // Threshold tiles: CHUNK columns (or the whole row) by tile_h rows.
+    tile_h: usize,
+    n_tx: usize,
+    n_ty: usize,
+    /// Mesh interpolation position of each tile column / row centre (fixed geometry).
+    tile_ix: Vec<(usize, usize, f64)>,
+    tile_iy: Vec<(usize, usize, f64)>,
+    tile_keys: Vec<TileKeys>,
+    /// Tile column of each scan chunk.
+    chunk_tile: Vec<usize>,
+    // This frame's global background and noise, raw units.
+    bg: f64,
+    sigma: f64,
+    // Labelling, all of capacity max_runs.
+    runs: Vec<Run>,
+    parent: Vec<u32>,
+    root_n: Vec<u32>,
+    root_hot: Vec<bool>,
+    slot_of: Vec<u32>,
+    accs: Vec<Acc>,
+    rank: Vec<f64>,
+    rank_tmp: Vec<f64>,
+}
+
+fn config_error(field: &'static str, reason: impl Into<String>) -> crate::Error {
+    crate::Error::Config { field, reason: reason.into() }
+}
+
+/// Median of a slice by selection (upper median for even lengths); reorders the slice.
+fn select_median(buf: &mut [f32]) -> f64 {
+    if buf.is_empty() {
+        return 0.0;
+    }
+    let k = buf.len() / 2;
+    let (_, m, _) = buf.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *m as f64
+}
+
+/// Robust (median, sigma) of `values` by selection, clipped once at 5 sigma; `work` must be at
+/// least as long as `values`.
+fn selection_stats(values: &[f32], work: &mut [f32]) -> (f64, f64) {
+    let n = values.len().min(work.len());
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    work[..n].copy_from_slice(&values[..n]);
+    let m0 = select_median(&mut work[..n]);
+    for v in work[..n].iter_mut() {
+        *v = (*v as f64 - m0).abs() as f32;
+    }
+    let s0 = MAD_TO_SIGMA * select_median(&mut work[..n]);
+    let cut = CLIP_SIGMAS * s0;
+    let mut n2 = 0;
+    for &v in &values[..n] {
+        if (v as f64 - m0).abs() <= cut {
+            work[n2] = v;
+            n2 += 1;
+        }
+    }
+    if n2 == 0 {
+        return (m0, s0);
+    }
+    let m = select_median(&mut work[..n2]);
+    for v in work[..n2].iter_mut() {
+        *v = (*v as f64 - m).abs() as f32;
+    }
+    (m, MAD_TO_SIGMA * select_median(&mut work[..n2]))
+}
+
+/// Median and MAD of histogrammed data, bin `b` covering `[e0 + b w, e0 + (b + 1) w)` with the
+/// counts spread uniformly inside each bin (interpolated CDF). `None` when empty.
+///
+/// The median is found by one scan; the MAD by walking outwards from the median over the bin
+/// edges, where `F(m + d) - F(m - d)` is piecewise linear in `d`.
+fn hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
+    let n: u64 = counts.iter().map(|&c| c as u64).sum();
+    hist_median_mad_n(counts, n, e0, w)
+}
+
+/// [`hist_median_mad`] with the total count `n` known.
+fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f64)> {
+    let nb = counts.len();
+    if n == 0 || nb == 0 {
+        return None;
+    }
+    let half = n as f64 * 0.5;
+    // Median bin: the first with 2 (below + c) >= n, in integers.
+    let mut below = 0u64;
+    let mut b_med = nb - 1;
+    for (b, &c) in counts.iter().enumerate() {
+        let c = c as u64;
+        if c > 0 && 2 * (below + c) >= n {
+            b_med = b;
+            break;
+        }
+        below += c;
+    }
+    let below = below as f64;
+    let c_med = counts[b_med].max(1) as f64;
+    let t = b_med as f64 + ((half - below) / c_med).clamp(0.0, 1.0); // bin units
+    let median = e0 + t * w;
+    // Walk: the right edge of the current right bin is at br + 1, the left edge of the current
+    // left bin at bl; d advances to whichever is nearer.
+    let mut br = b_med as isize;
+    let mut bl = b_med as isize;
+    let mut dr = (br + 1) as f64 - t;
+    let mut dl = t - bl as f64;
+    let mut d = 0.0;
+    let mut g = 0.0;
+    for _ in 0..(2 * nb + 2) {
+        let cr = if br >= 0 && (br as usize) < nb { counts[br as usize] as f64 } else { 0.0 };
+        let cl = if bl >= 0 && (bl as usize) < nb { counts[bl as usize] as f64 } else { 0.0 };
+        let slope = cr + cl;
+        let d_next = dr.min(dl);
+        if !d_next.is_finite() {
+            break;
+        }
+        if slope > 0.0 && g + slope * (d_next - d) >= half {
+            return Some((median, (d + (half - g) / slope) * w));
+        }
+        g += slope * (d_next - d);
+        d = d_next;
+        if dr <= d {
+            br += 1;
+            dr = if (br as usize) < nb { dr + 1.0 } else { f64::INFINITY };
+        }
+        if dl <= d {
+            bl -= 1;
+            dl = if bl >= 0 { dl + 1.0 } else { f64::INFINITY };
+        }
+    }
+    Some((median, d * w))
+}
+
+/// Two-pass robust (median, sigma) from a histogram: clipped to 5 sigma of the first pass.
+/// With `guard_bins`, the first and last bins hold everything outside the range, and `None` is
+/// returned when the estimate reaches them (the histogram does not cover the data).
+fn hist_robust(counts: &[u32], n: u64, e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
+    let nb = counts.len();
+    let (m1, mad1) = hist_median_mad_n(counts, n, e0, w)?;
+    let s1 = MAD_TO_SIGMA * mad1;
+    let (lo_bound, hi_bound) = if guard_bins { (1usize, nb.saturating_sub(2)) } else { (0, nb - 1) };
+    let bin_of = |v: f64| ((v - e0) / w).floor();
+    if guard_bins {
+        let (a, b) = (bin_of(m1 - mad1), bin_of(m1 + mad1));
+        if !(a >= lo_bound as f64 && b <= hi_bound as f64) {
+            return None;
+        }
+    }
+    let b_lo = bin_of(m1 - CLIP_SIGMAS * s1).max(lo_bound as f64) as usize;
+    let b_hi = bin_of(m1 + CLIP_SIGMAS * s1).min(hi_bound as f64) as usize;
+    if b_lo > b_hi {
+        return Some((m1, s1));
+    }
+    match hist_median_mad(&counts[b_lo..=b_hi], e0 + b_lo as f64 * w, w) {
+        Some((m2, mad2)) => Some((m2, MAD_TO_SIGMA * mad2)),
+        None => Some((m1, s1)),
+    }
+}
+
+/// Linear interpolation position on a sorted axis of centres: (i0, i1, t) with
+/// `value = v[i0] (1 - t) + v[i1] t`. Beyond the outermost centres (at most half a cell, to the
+/// image edge) the end pair is extrapolated linearly, so that a gradient holds up to the border.
+fn axis_position(centres: &[f64], x: f64) -> (usize, usize, f64) {
+    let n = centres.len();
+    if n <= 1 || !x.is_finite() {
+        return (0, 0, 0.0);
+    }
+    let i = centres.partition_point(|&c| c <= x).saturating_sub(1).min(n - 2);
+    let span = centres[i + 1] - centres[i];
+    let t = if span > 0.0 { (x - centres[i]) / span } else { 0.0 };
+    (i, i + 1, t.clamp(-1.0, 2.0))
+}
+
+/// Root of `i` with path halving; bounded by the number of runs.
+#[inline]
+fn find_root(parent: &mut [u32], mut i: u32) -> u32 {
+    for _ in 0..parent.len() {
+        let p = parent[i as usize];
+        if p == i {
+            return i;
+        }
+        let gp = parent[p as usize];
+        parent[i as usize] = gp;
+        i = gp;
+    }
+    i
+}
+
+/// Merge the sets of runs `a` and `b`; the smaller index stays root (the first run in raster order).
+#[inline]
+fn union_runs(parent: &mut [u32], a: u32, b: u32) {
+    let ra = find_root(parent, a);
+    let rb = find_root(parent, b);
+    if ra < rb {
+        parent[rb as usize] = ra;
+    } else if rb < ra {
+        parent[ra as usize] = rb;
+    }
+}
+
+/// True if any pixel of the chunk is `>= k`: branch-free over a fixed-size chunk so that it
+/// becomes vector compares (about half an instruction a pixel for u16 on baseline x86-64).
+#[inline(always)]
+fn any_at_least<T: Pixel>(chunk: &[T], k: T) -> bool {
+    let mut any = false;
+    match <&[T; CHUNK]>::try_from(chunk) {
+        Ok(full) => {
+            for &v in full {
+                any |= v >= k;
+            }
+        }
+        Err(_) => {
+            for &v in chunk {
+                any |= v >= k;
+            }
+        }
+    }
+    any
+}
+
+/// Bit `i` set where `chunk[i] >= k` (at most 32 pixels), for the few chunks holding run pixels.
+#[inline]
+fn mask_at_least<T: Pixel>(chunk: &[T], k: T) -> u32 {
+    let mut m = 0u32;
+    for (i, &v) in chunk.iter().take(CHUNK).enumerate() {
+        if v >= k {
+            m |= 1 << i;
+        }
+    }
+    m
+}
+
+/// Bits `[0, n)` set, `n <= 32`.
+#[inline(always)]
+fn bits_below(n: u32) -> u32 {
+    if n >= 32 {
+        u32::MAX
+    } else {
+        (1u32 << n) - 1
+    }
+}
+
+/// Mesh value at (ix, iy), linearly extrapolated by one cell beyond the edges on each axis.
+fn mesh_extended(v: &[f64], nx: usize, ny: usize, ix: isize, iy: isize) -> f64 {
+    let get = |x: usize, y: usize| v.get(y * nx + x).copied().unwrap_or(0.0);
+    let along_x = |y: usize| -> f64 {
+        if ix < 0 {
+            2.0 * get(0, y) - get(1.min(nx - 1), y)
+        } else if ix as usize >= nx {
+            2.0 * get(nx - 1, y) - get(nx.saturating_sub(2), y)
+        } else {
+            get(ix as usize, y)
+        }
+    };
+    if iy < 0 {
+        2.0 * along_x(0) - along_x(1.min(ny - 1))
+    } else if iy as usize >= ny {
+        2.0 * along_x(ny - 1) - along_x(ny.saturating_sub(2))
+    } else {
+        along_x(iy as usize)
+    }
+}
+
+/// Median of f64 values by selection (mean of the two middle values for even lengths).
+fn median_f64(v: &mut [f64]) -> f64 {
+    let n = v.len();
+    if n == 0 {
+        return 0.0;
+    }
+    let (lower, m, _) = v.select_nth_unstable_by(n / 2, |a, b| a.total_cmp(b));
+    let m = *m;
+    if n % 2 == 1 {
+        m
+    } else {
+        let lo = lower.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lo + m)
+    }
 }
 
 impl Detector {
     /// Detector for `width x height` frames with saturation value `saturation`.
-    pub fn new(config: DetectConfig, width: usize, height: usize, saturation: f64, capacity: DetectCapacity) -> crate::Result<Self> {
-        todo!()
+    ///
+    /// Validates the configuration (the error names the field, e.g. `detect.k_low`) and sizes
+    /// every buffer: about `12 * width * height / sample_step^2` bytes of samples (at least
+    /// 48 KiB), 256 KiB of histogram, and about 200 bytes per run of `capacity.max_runs`
+    /// (touched only as runs occur).
+    pub fn new(
+        config: DetectConfig,
+        width: usize,
+        height: usize,
+        saturation: f64,
+        capacity: DetectCapacity,
+    ) -> crate::Result<Self> {
+        let c = &config;
+        if !(c.i1.is_finite() && (0.0..=1.0).contains(&c.i1)) {
+            return Err(config_error("detect.i1", "must be in [0, 1]"));
+        }
+        if !(c.i2.is_finite() && c.i2 >= c.i1 && c.i2 <= 1.0) {
+            return Err(config_error("detect.i2", "must be in [i1, 1]"));
+        }
+        if !(c.k_low.is_finite() && c.k_low > 0.0) {
+            return Err(config_error("detect.k_low", "must be finite and > 0"));
+        }
+        if !(c.k_high.is_finite() && c.k_high >= c.k_low) {
+            return Err(config_error("detect.k_high", "must be finite and >= k_low"));
+        }
+        if c.mesh_px < 4 {
+            return Err(config_error("detect.mesh_px", "must be at least 4"));
+        }
+        if c.sample_step == 0 {
+            return Err(config_error("detect.sample_step", "must be at least 1"));
+        }
+        if c.min_pixels == 0 {
+            return Err(config_error("detect.min_pixels", "must be at least 1"));
+        }
+        if width == 0 || height == 0 || width > 65536 || height > 65536 {
+            return Err(config_error(
+                "camera.width",
+                format!("image {width}x{height} must be 1..=65536 on each side"),
+            ));
+        }
+        if !(saturation.is_finite() && saturation > 0.0) {
+            return Err(config_error(
+                "camera.saturation",
+                format!("must be finite and > 0, got {saturation}"),
+            ));
+        }
+        if capacity.max_clusters == 0 {
+            return Err(config_error("capacities.max_clusters", "must be at least 1"));
+        }
+        if capacity.max_runs == 0 || capacity.max_runs >= NONE as usize {
+            return Err(config_error("capacities.max_runs", "must be in 1..2^32-1"));
+        }
+
+        let estimate_background = c.threshold == ThresholdMode::Auto || c.subtract_background;
+        let step = c.sample_step as usize;
+        let x_off = (step / 2).min(width - 1);
+        let y_off = (step / 2).min(height - 1);
+        let n_sx = (width - x_off).div_ceil(step);
+        let n_sy = (height - y_off).div_ceil(step);
+        let mesh = c.mesh_px as usize;
+        let want_local = c.background == BackgroundMode::Local && estimate_background;
+        let (mesh_w, mesh_h) = if want_local { (mesh, mesh) } else { (width, height) };
+        let n_mx = width.div_ceil(mesh_w);
+        let n_my = height.div_ceil(mesh_h);
+        let local = want_local && n_mx * n_my > 1;
+        // First sampled index at or after a cell edge: ceil((edge - off) / step).
+        let start_of = |edge: usize, off: usize, n: usize| -> usize {
+            if edge <= off {
+                0
+            } else {
+                (edge - off).div_ceil(step).min(n)
+            }
+        };
+        let mesh_col_start: Vec<usize> = (0..=n_mx).map(|cx| start_of(cx * mesh_w, x_off, n_sx)).collect();
+        let mesh_row_start: Vec<usize> = (0..=n_my).map(|cy| start_of(cy * mesh_h, y_off, n_sy)).collect();
+        let centre = |i: usize, size: usize, total: usize| {
+            let a = i * size;
+            (a + ((i + 1) * size).min(total) - 1) as f64 * 0.5
+        };
+        let cell_cx: Vec<f64> = (0..n_mx).map(|i| centre(i, mesh_w, width)).collect();
+        let cell_cy: Vec<f64> = (0..n_my).map(|i| centre(i, mesh_h, height)).collect();
+        let n_cells = n_mx * n_my;
+        let mut cell_base = Vec::with_capacity(n_cells);
+        let mut cell_cap = Vec::with_capacity(n_cells);
+        let mut total = 0;
+        for cy in 0..n_my {
+            for cx in 0..n_mx {
+                let cap = (mesh_col_start[cx + 1] - mesh_col_start[cx])
+                    * (mesh_row_start[cy + 1] - mesh_row_start[cy]);
+                cell_base.push(total);
+                cell_cap.push(cap);
+                total += cap;
+            }
+        }
+        let sample_capacity = total.max(MIN_SAMPLE_CAPACITY);
+        // Local thresholds per CHUNK columns (so a scan chunk never straddles two tiles).
+        let (tile_w, tile_h) = if local { (CHUNK, TILE_MAX_H.min(mesh)) } else { (width, height) };
+        let n_tx = width.div_ceil(tile_w);
+        let n_ty = height.div_ceil(tile_h);
+        let n_tiles = n_tx * n_ty;
+        let tile_ix = (0..n_tx).map(|i| axis_position(&cell_cx, centre(i, tile_w, width))).collect();
+        let tile_iy = (0..n_ty).map(|i| axis_position(&cell_cy, centre(i, tile_h, height))).collect();
+        let chunk_tile = (0..width.div_ceil(CHUNK)).map(|k| ((k * CHUNK) / tile_w).min(n_tx - 1)).collect();
+        let max_runs = capacity.max_runs;
+        // A fixed-size histogram: indexing by a u16 value needs no bounds check.
+        let hist: Box<[u32; HIST_BINS]> = vec![0u32; HIST_BINS]
+            .into_boxed_slice()
+            .try_into()
+            .map_err(|_| config_error("detect", "histogram allocation"))?;
+        Ok(Self {
+            config,
+            width,
+            height,
+            capacity,
+            saturation,
+            estimate_background,
+            local,
+            step,
+            x_off,
+            y_off,
+            n_mx,
+            n_my,
+            mesh_col_start,
+            mesh_row_start,
+            cell_cx,
+            cell_cy,
+            cell_base,
+            cell_cap,
+            cell_fill: vec![0; n_cells],
+            cell_bg: vec![0.0; n_cells],
+            cell_sigma: vec![0.0; n_cells],
+            mesh_tmp: vec![0.0; n_cells],
+            samples: vec![0.0; sample_capacity],
+            scratch: vec![0.0; sample_capacity],
+            work: vec![0.0; sample_capacity],
+            hist,
+            coarse: vec![0; HIST_BINS >> 8],
+            tile_h,
+            n_tx,
+            n_ty,
+            tile_ix,
+            tile_iy,
+            tile_keys: vec![TileKeys::default(); n_tiles],
+            chunk_tile,
+            bg: 0.0,
+            sigma: 0.0,
+            runs: Vec::with_capacity(max_runs),
+            parent: Vec::with_capacity(max_runs),
+            root_n: Vec::with_capacity(max_runs),
+            root_hot: Vec::with_capacity(max_runs),
+            slot_of: Vec::with_capacity(max_runs),
+            accs: Vec::with_capacity(max_runs),
+            rank: Vec::with_capacity(max_runs),
+            rank_tmp: Vec::with_capacity(max_runs),
+        })
     }
 
     /// Detect clusters; clears and fills `out` (never beyond `capacity.max_clusters`; `out`
     /// should be created with that capacity so this does not allocate).
-    pub fn detect<T: Pixel>(&mut self, image: &ImageView<'_, T>, out: &mut Vec<Cluster>) -> Result<DetectStats, ImageError> {
-        todo!()
+    pub fn detect<T: Pixel>(
+        &mut self,
+        image: &ImageView<'_, T>,
+        out: &mut Vec<Cluster>,
+    ) -> Result<DetectStats, ImageError> {
+        if image.width() != self.width || image.height() != self.height {
+            return Err(ImageError::SizeMismatch {
+                width: image.width(),
+                height: image.height(),
+                expected_width: self.width,
+                expected_height: self.height,
+            });
+        }
+        out.clear();
+        let mut stats = DetectStats::default();
+        if self.estimate_background {
+            self.estimate(image, &mut stats);
+        } else {
+            self.bg = 0.0;
+            self.sigma = 0.0;
+        }
+        self.set_thresholds::<T>(&mut stats);
+        let (run_overflow, y_stop) = self.label(image);
+        stats.run_overflow = run_overflow;
+        let n_slots = self.accumulate(image, run_overflow, y_stop);
+        self.emit(n_slots, out, &mut stats);
+        Ok(stats)
     }
 
     /// The configuration.
     pub fn config(&self) -> &DetectConfig {
         &self.config
+    }
+
+    /// The background level B and noise sigma at a pixel position in the last frame, intensity
+    /// (zero when no background is estimated: `Fixed` without subtraction).
+    pub fn background_at(&self, x: f64, y: f64) -> (f64, f64) {
+        let (b, s) = self.background_raw_at(x, y);
+        (b / self.saturation, s / self.saturation)
+    }
+
+    fn background_raw_at(&self, x: f64, y: f64) -> (f64, f64) {
+        if !self.local {
+            return (self.bg, self.sigma);
+        }
+        self.mesh_bilinear(axis_position(&self.cell_cx, x), axis_position(&self.cell_cy, y))
+    }
+
+    /// Bilinear (B, sigma) between cell centres at interpolation positions from [`axis_position`].
+    #[inline]
+    fn mesh_bilinear(
+        &self,
+        (i0, i1, tx): (usize, usize, f64),
+        (j0, j1, ty): (usize, usize, f64),
+    ) -> (f64, f64) {
+        let n = self.n_mx;
+        let at = |v: &[f64], i: usize, j: usize| v.get(j * n + i).copied().unwrap_or(0.0);
+        let bil = |v: &[f64]| {
+            let top = at(v, i0, j0) * (1.0 - tx) + at(v, i1, j0) * tx;
+            let bottom = at(v, i0, j1) * (1.0 - tx) + at(v, i1, j1) * tx;
+            top * (1.0 - ty) + bottom * ty
+        };
+        (bil(&self.cell_bg), bil(&self.cell_sigma))
+    }
+
+    /// Subsample on the grid into the cell-ordered sample buffer; integer pixel types are counted
+    /// into the histogram on the way.
+    fn sample_grid<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> SampleSummary {
+        let mut s = SampleSummary::new();
+        let (step, x_off, y_off, n_mx) = (self.step, self.x_off, self.y_off, self.n_mx);
+        let Self { cell_fill, cell_base, cell_cap, samples, hist, mesh_col_start, mesh_row_start, .. } = self;
+        cell_fill.fill(0);
+        let (mut umin, mut umax) = (u32::MAX, 0u32);
+        let (mut fmin, mut fmax) = (f32::INFINITY, f32::NEG_INFINITY);
+        let (mut zeros, mut invalid) = (0usize, 0usize);
+        let mut integer = true;
+        for cy in 0..mesh_row_start.len().saturating_sub(1) {
+            for i in mesh_row_start[cy]..mesh_row_start[cy + 1] {
+                let row = image.row(y_off + i * step);
+                for cx in 0..n_mx {
+                    let (js, je) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                    let c = cy * n_mx + cx;
+                    let (base, fill, cap) = (cell_base[c], cell_fill[c], cell_cap[c]);
+                    let dst = &mut samples[base + fill..base + cap];
+                    let mut k = 0;
+                    for j in js..je {
+                        let Some(&v) = row.get(x_off + j * step) else { break };
+                        if v.is_zero() {
+                            zeros += 1;
+                            continue;
+                        }
+                        let f = v.to_f32();
+                        if T::IS_INTEGER {
+                            let u = v.to_bits32();
+                            hist[(u & 0xFFFF) as usize] += 1;
+                            umin = umin.min(u);
+                            umax = umax.max(u);
+                        } else {
+                            if !f.is_finite() {
+                                invalid += 1;
+                                continue;
+                            }
+                            fmin = fmin.min(f);
+                            fmax = fmax.max(f);
+                            integer &= f == (f as i32) as f32;
+                        }
+                        if let Some(d) = dst.get_mut(k) {
+                            *d = f;
+                            k += 1;
+                        }
+                    }
+                    cell_fill[c] = fill + k;
+                }
+            }
+        }
+        s.n = cell_fill.iter().sum();
+        s.zeros = zeros;
+        s.invalid = invalid;
+        if T::IS_INTEGER {
+            s.in_hist = true;
+            if s.n > 0 {
+                s.min = umin as f32;
+                s.max = umax as f32;
+            }
+        } else {
+            s.min = fmin;
+            s.max = fmax;
+            s.integer = integer;
+        }
+        s
+    }
+
+    /// Every-pixel fallback for nearly empty (ROI) frames: contiguous samples, up to the buffer.
+    fn sample_dense<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> SampleSummary {
+        let mut s = SampleSummary::new();
+        let cap = self.samples.len();
+        'rows: for y in 0..self.height {
+            for &v in image.row(y) {
+                if s.n >= cap {
+                    break 'rows;
+                }
+                if v.is_zero() {
+                    continue;
+                }
+                let f = v.to_f32();
+                if !f.is_finite() {
+                    continue;
+                }
+                self.samples[s.n] = f;
+                s.n += 1;
+                s.min = s.min.min(f);
+                s.max = s.max.max(f);
+                if !T::IS_INTEGER && f != (f as i32) as f32 {
+                    s.integer = false;
+                }
+            }
+        }
+        s
+    }
+
+    /// Robust global (median, sigma) of the samples: `dense` = contiguous `samples[..n]`, else the
+    /// cell-ordered grid layout.
+    fn global_stats(&mut self, s: &SampleSummary, dense: bool) -> (f64, f64) {
+        if s.n == 0 {
+            return (0.0, 0.0);
+        }
+        if s.is_integer() {
+            return self.integer_stats(s, dense);
+        }
+        // Selection: the values compacted into `scratch` (the grid layout is kept for the
+        // cells), the selection working in `work`.
+        let n = if dense {
+            self.scratch[..s.n].copy_from_slice(&self.samples[..s.n]);
+            s.n
+        } else {
+            let mut k = 0;
+            for c in 0..self.cell_base.len() {
+                let (b, f) = (self.cell_base[c], self.cell_fill[c]);
+                self.scratch[k..k + f].copy_from_slice(&self.samples[b..b + f]);
+                k += f;
+            }
+            k
+        };
+        selection_stats(&self.scratch[..n], &mut self.work[..n])
+    }
+
+    /// Counting-histogram statistics of integer-valued samples; leaves the histogram cleared.
+    fn integer_stats(&mut self, s: &SampleSummary, dense: bool) -> (f64, f64) {
+        let vmin = s.min as usize;
+        let vmax = (s.max as usize).min(HIST_BINS - 1);
+        if !s.in_hist {
+            let hist = &mut self.hist;
+            let mut add = |values: &[f32]| {
+                for &v in values {
+                    hist[(v as usize).min(HIST_BINS - 1)] += 1;
+                }
+            };
+            if dense {
+                add(&self.samples[..s.n]);
+            } else {
+                for c in 0..self.cell_base.len() {
+                    let (b, f) = (self.cell_base[c], self.cell_fill[c]);
+                    add(&self.samples[b..b + f]);
+                }
+            }
+        }
+        let use_coarse = vmax - vmin >= COARSE_RANGE;
+        if use_coarse {
+            for cb in (vmin >> 8)..=(vmax >> 8) {
+                let lo = (cb << 8).max(vmin);
+                let hi = ((cb << 8) + 255).min(vmax);
+                self.coarse[cb] = self.hist[lo..=hi].iter().sum();
+            }
+        }
+        let n = s.n as u64;
+        let kth = |k: u64| -> usize {
+            let mut acc = 0u64;
+            let mut v = vmin;
+            if use_coarse {
+                let mut cb = vmin >> 8;
+                while cb <= (vmax >> 8) {
+                    let c = self.coarse[cb] as u64;
+                    if acc + c > k {
+                        break;
+                    }
+                    acc += c;
+                    cb += 1;
+                }
+                v = (cb << 8).max(vmin);
+            }
+            while v <= vmax {
+                acc += self.hist[v] as u64;
+                if acc > k {
+                    return v;
+                }
+                v += 1;
+            }
+            vmax
+        };
+        // First pass: median and a percentile sigma, robust to any number of bright samples.
+        let m0 = kth(n / 2) as f64;
+        let p16 = kth((0.158_655 * n as f64) as u64) as f64;
+        let p84 = kth(((0.841_345 * n as f64) as u64).min(n - 1)) as f64;
+        let h = (CLIP_SIGMAS * 0.5 * (p84 - p16)).max(3.0);
+        let lo = ((m0 - h).floor().max(vmin as f64)) as usize;
+        let hi = ((m0 + h).ceil().min(vmax as f64)) as usize;
+        // Second pass inside the clip window, the CDF interpolated in each integer bin.
+        let result = match hist_median_mad(&self.hist[lo..=hi], lo as f64 - 0.5, 1.0) {
+            Some((m, mad)) => (m, MAD_TO_SIGMA * mad),
+            None => (m0, 0.5 * (p84 - p16)),
+        };
+        self.hist[vmin..=vmax].fill(0);
+        result
+    }
+
+    /// Background estimate of the frame: global, then the mesh in `Local`.
+    fn estimate<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) {
+        let mut s = self.sample_grid(image);
+        let total = s.n + s.zeros + s.invalid;
+        stats.zero_fraction = if total > 0 { s.zeros as f64 / total as f64 } else { 0.0 };
+        let mut dense = false;
+        if s.n < MIN_GLOBAL_SAMPLES && self.step > 1 {
+            if s.in_hist && s.n > 0 {
+                let (lo, hi) = (s.min as usize, (s.max as usize).min(HIST_BINS - 1));
+                self.hist[lo..=hi].fill(0);
+            }
+            let d = self.sample_dense(image);
+            if d.n > s.n {
+                s = d;
+                dense = true;
+            } else if s.n > 0 && T::IS_INTEGER {
+                s.in_hist = false; // the histogram was cleared, count again
+            }
+        }
+        let (bg, sigma) = self.global_stats(&s, dense);
+        self.bg = if bg.is_finite() { bg } else { 0.0 };
+        self.sigma = if sigma.is_finite() { sigma.max(0.0) } else { 0.0 };
+        let sat = self.saturation;
+        if self.local {
+            if dense {
+                self.cell_bg.fill(self.bg);
+                self.cell_sigma.fill(self.sigma);
+            } else {
+                self.cell_stats(&s);
+                self.median_filter_mesh();
+            }
+            let n_cells = self.cell_bg.len();
+            self.mesh_tmp.copy_from_slice(&self.cell_bg);
+            let b_med = median_f64(&mut self.mesh_tmp[..n_cells]);
+            self.mesh_tmp.copy_from_slice(&self.cell_sigma);
+            let s_med = median_f64(&mut self.mesh_tmp[..n_cells]);
+            stats.background = b_med / sat;
+            stats.noise = s_med / sat;
+        } else {
+            stats.background = self.bg / sat;
+            stats.noise = self.sigma / sat;
+        }
+    }
+
+    /// Per-cell robust statistics from the grid samples: a histogram of each cell's samples in
+    /// bins a quarter of the pixel noise wide (whole counts for integer data), centred on the
+    /// global level; cells whose estimate reaches the histogram's ends use exact selection.
+    fn cell_stats(&mut self, s: &SampleSummary) {
+        let integer = s.is_integer();
+        let (bg, sigma) = (self.bg, self.sigma);
+        // Bin width from the pixel-to-pixel noise (differences of neighbouring samples, every
+        // 8th pair): the global sigma also holds the large-scale structure a mesh is there for.
+        let mut nd = 0;
+        for c in 0..self.cell_base.len() {
+            let (b, f) = (self.cell_base[c], self.cell_fill[c]);
+            let mut k = b;
+            while k + 1 < b + f && nd < self.work.len() {
+                self.work[nd] = (self.samples[k + 1] - self.samples[k]).abs();
+                nd += 1;
+                k += 8;
+            }
+        }
+        let noise = if nd >= 16 {
+            MAD_TO_SIGMA * select_median(&mut self.work[..nd]) * core::f64::consts::FRAC_1_SQRT_2
+        } else {
+            sigma
+        };
+        let noise = if noise > 0.0 { noise } else { sigma };
+        let w = if integer {
+            (noise / 4.0).round().max(1.0)
+        } else if noise > 0.0 {
+            noise / 4.0
+        } else {
+            bg.abs().max(1.0) * 1e-6
+        };
+        let centre = if integer { bg.round() } else { bg };
+        let e0 = centre - (CELL_BINS / 2) as f64 * w - if integer { 0.5 } else { 0.0 };
+        let (e0f, inv_wf) = (e0 as f32, (1.0 / w) as f32);
+        let mut counts = [0u32; CELL_BINS];
+        for c in 0..self.cell_base.len() {
+            let (base, fill, cap) = (self.cell_base[c], self.cell_fill[c], self.cell_cap[c]);
+            if fill < (cap / 2).clamp(4, 16) {
+                // Mostly exact zeros (outside ROI windows) or invalid: no local information.
+                self.cell_bg[c] = bg;
+                self.cell_sigma[c] = sigma;
+                continue;
+            }
+            counts.fill(0);
+            for &v in &self.samples[base..base + fill] {
+                // The saturating cast truncates; offsets below the range land in bin 0.
+                let b = (((v - e0f) * inv_wf) as i32).clamp(0, CELL_BINS as i32 - 1) as usize;
+                counts[b] += 1;
+            }
+            let (m, sd) = match hist_robust(&counts, fill as u64, e0, w, true) {
+                Some(r) => r,
+                // The cell is far from the global level (strong gradient): exact selection.
+                None => selection_stats(&self.samples[base..base + fill], &mut self.work[..fill]),
+            };
+            self.cell_bg[c] = m;
+            self.cell_sigma[c] = sd.max(0.0);
+        }
+    }
+
+    /// 3x3 median filter over the mesh, for B and sigma: a cell dominated by a bright extended
+    /// source takes its neighbours' level. Beyond the mesh edges the neighbours are extrapolated
+    /// linearly (`2 v[0] - v[1]`), so that a gradient passes unchanged up to the border (plain
+    /// reflection or truncation would pull the edge cells towards their inner neighbours).
+    fn median_filter_mesh(&mut self) {
+        let (nx, ny) = (self.n_mx, self.n_my);
+        for pass in 0..2 {
+            let src: &[f64] = if pass == 0 { &self.cell_bg } else { &self.cell_sigma };
+            for cy in 0..ny {
+                for cx in 0..nx {
+                    let mut v = [0.0f64; 9];
+                    let mut k = 0;
+                    for dy in -1isize..=1 {
+                        for dx in -1isize..=1 {
+                            v[k] = mesh_extended(src, nx, ny, cx as isize + dx, cy as isize + dy);
+                            k += 1;
+                        }
+                    }
+                    let v = &mut v[..k];
+                    for a in 1..k {
+                        let mut b = a;
+                        while b > 0 && v[b - 1] > v[b] {
+                            v.swap(b - 1, b);
+                            b -= 1;
+                        }
+                    }
+                    self.mesh_tmp[cy * nx + cx] =
+                        if k % 2 == 1 { v[k / 2] } else { 0.5 * (v[k / 2 - 1] + v[k / 2]) };
+                }
+            }
+            if pass == 0 {
+                self.cell_bg.copy_from_slice(&self.mesh_tmp);
+            } else {
+                self.cell_sigma.copy_from_slice(&self.mesh_tmp);
+            }
+        }
+    }
+
+    /// Low and high thresholds per tile, converted once to the pixel type.
+    fn set_thresholds<T: Pixel>(&mut self, stats: &mut DetectStats) {
+        let c = &self.config;
+        let sat = self.saturation;
+        let auto = c.threshold == ThresholdMode::Auto;
+        // Intensity is clipped at 1: nothing is above a threshold at or beyond saturation.
+        let key = |t: f64| if t < sat { T::first_above(t) } else { None };
+        for ty in 0..self.n_ty {
+            for tx in 0..self.n_tx {
+                let t = ty * self.n_tx + tx;
+                let (lo, hi) = if auto {
+                    let (b, s) = if self.local {
+                        self.mesh_bilinear(self.tile_ix[tx], self.tile_iy[ty])
+                    } else {
+                        (self.bg, self.sigma)
+                    };
+                    (b + c.k_low * s, b + c.k_high * s)
+                } else {
+                    (c.i1 * sat, c.i2 * sat)
+                };
+                let (klo, khi) = (key(lo), key(hi));
+                self.tile_keys[t] = TileKeys {
+                    lo: klo.map_or(0, |k| k.to_bits32()),
+                    hi: khi.map_or(0, |k| k.to_bits32()),
+                    lo_on: klo.is_some(),
+                    hi_on: khi.is_some(),
+                };
+            }
+        }
+        if auto {
+            stats.i1 = stats.background + c.k_low * stats.noise;
+            stats.i2 = stats.background + c.k_high * stats.noise;
+        } else {
+            stats.i1 = c.i1;
+            stats.i2 = c.i2;
+        }
+    }
+
+    /// Runs above the low threshold, union-find over rows. Returns (run overflow, first row not
+    /// labelled).
+    ///
+    /// Each chunk of CHUNK pixels becomes a bit mask of `v >= key` (branch-free, vectorised); runs
+    /// are read off the mask with `trailing_zeros`, and the high-threshold mask is only built for
+    /// chunks that hold run pixels.
+    fn label<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (bool, usize) {
+        let Self { runs, parent, tile_keys, chunk_tile, .. } = self;
+        runs.clear();
+        parent.clear();
+        let max_runs = self.capacity.max_runs.min(runs.capacity());
+        let (w, n_tx, tile_h) = (self.width, self.n_tx, self.tile_h);
+        let mut prev_start = 0usize;
+        for y in 0..self.height {
+            let row = image.row(y);
+            let row_start = runs.len();
+            let tile_row = (y / tile_h) * n_tx;
+            let mut in_run = false;
+            let mut hot = false;
+            let mut start = 0usize;
+            let mut full = false;
+            'chunks: for (ci, chunk) in row.chunks(CHUNK).enumerate() {
+                let x0 = ci * CHUNK;
+                let tile = chunk_tile
+                    .get(ci)
+                    .and_then(|&tx| tile_keys.get(tile_row + tx))
+                    .copied()
+                    .unwrap_or_default();
+                let klo = T::from_bits32(tile.lo);
+                if !in_run && !(tile.lo_on && any_at_least(chunk, klo)) {
+                    continue;
+                }
+                let len = chunk.len();
+                let valid = bits_below(len as u32);
+                let m = if tile.lo_on { mask_at_least(chunk, klo) } else { 0 };
+                let hm =
+                    if tile.hi_on && m != 0 { mask_at_least(chunk, T::from_bits32(tile.hi)) & m } else { 0 };
+                let mut bit = 0u32;
+                for _ in 0..(2 * CHUNK + 2) {
+                    if bit as usize >= len {
+                        break;
+                    }
+                    let from_bit = valid & (u32::MAX << bit);
+                    if in_run {
+                        let zeros = !m & from_bit;
+                        if zeros == 0 {
+                            hot |= hm & from_bit != 0; // the run goes on into the next chunk
+                            break;
+                        }
+                        let end = zeros.trailing_zeros();
+                        hot |= hm & from_bit & bits_below(end) != 0;
+                        if runs.len() >= max_runs {
+                            full = true;
+                            break 'chunks;
+                        }
+                        runs.push(Run { x0: start as u32, x1: (x0 + end as usize) as u32, y: y as u32, hot });
+                        in_run = false;
+                        bit = end;
+                    } else {
+                        let ones = m & from_bit;
+                        if ones == 0 {
+                            break;
+                        }
+                        let s0 = ones.trailing_zeros();
+                        start = x0 + s0 as usize;
+                        in_run = true;
+                        hot = false;
+                        bit = s0;
+                    }
+                }
+            }
+            if !full && in_run {
+                if runs.len() >= max_runs {
+                    full = true;
+                } else {
+                    runs.push(Run { x0: start as u32, x1: w as u32, y: y as u32, hot });
+                }
+            }
+            if full {
+                // Drop this row's runs: labelling stops at the last complete row.
+                runs.truncate(row_start);
+                return (true, y);
+            }
+            let row_end = runs.len();
+            for r in row_start..row_end {
+                parent.push(r as u32);
+            }
+            // 8-connectivity with the previous row's runs (both sorted by x).
+            let mut p = prev_start;
+            for c in row_start..row_end {
+                let (a, b) = (runs[c].x0, runs[c].x1);
+                while p < row_start && runs[p].x1 < a {
+                    p += 1;
+                }
+                let mut q = p;
+                while q < row_start && runs[q].x0 <= b {
+                    union_runs(parent, c as u32, q as u32);
+                    q += 1;
+                }
+            }
+            prev_start = row_start;
+        }
+        (false, self.height)
+    }
+
+    /// Keep the roots that pass hysteresis (a pixel above the high threshold) and `min_pixels`,
+    /// then one visit of their run pixels: moments, peak, bbox and flags. Returns the number of
+    /// clusters (slots), in raster order of their first run.
+    fn accumulate<T: Pixel>(&mut self, image: &ImageView<'_, T>, run_overflow: bool, y_stop: usize) -> usize {
+        let n_runs = self.runs.len();
+        self.root_n.clear();
+        self.root_hot.clear();
+        self.slot_of.clear();
+        self.accs.clear();
+        // Pass A: roots (stored in slot_of for now), pixel counts and hysteresis per root.
+        for r in 0..n_runs {
+            let root = find_root(&mut self.parent, r as u32);
+            self.slot_of.push(root);
+            self.root_n.push(0);
+            self.root_hot.push(false);
+            let run = self.runs[r];
+            let k = root as usize;
+            self.root_n[k] += run.x1 - run.x0;
+            self.root_hot[k] |= run.hot;
+        }
+        // The verdict per root: hysteresis and size.
+        let min_pixels = self.config.min_pixels;
+        for r in 0..n_runs {
+            if self.slot_of[r] as usize == r {
+                self.root_hot[r] = self.root_hot[r] && self.root_n[r] >= min_pixels;
+            }
+        }
+        let (w, h) = (self.width, self.height);
+        let sat = self.saturation;
+        // Pass B: slots for the passing roots (a root precedes its runs), moments of their runs.
+        for r in 0..n_runs {
+            let root = self.slot_of[r] as usize;
+            if !self.root_hot[root] {
+                continue;
+            }
+            let run = self.runs[r];
+            let slot = if root == r {
+                let slot = self.accs.len() as u32;
+                self.accs.push(Acc {
+                    x_ref: run.x0 as f64,
+                    y_ref: run.y as f64,
+                    peak_raw: f64::NEG_INFINITY,
+                    bbox: [run.x0, run.y, run.x1 - 1, run.y],
+                    ..Acc::default()
+                });
+                // root_n of a passing root is no longer needed: it now holds the slot.
+                self.root_n[root] = slot;
+                slot
+            } else {
+                self.root_n[root]
+            };
+            let Some(acc) = self.accs.get_mut(slot as usize) else { continue };
+            let (x0, x1, y) = (run.x0 as usize, run.x1 as usize, run.y as usize);
+            let row = image.row(y);
+            let dy = y as f64 - acc.y_ref;
+            let (mut s0, mut sx, mut sxx, mut gx, mut gxx) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            let mut peak = acc.peak_raw;
+            for (i, &v) in row[x0..x1].iter().enumerate() {
+                let raw = v.to_f32() as f64;
+                let val = raw.clamp(0.0, sat);
+                let dx = (x0 + i) as f64 - acc.x_ref;
+                s0 += val;
+                sx += val * dx;
+                sxx += val * dx * dx;
+                gx += dx;
+                gxx += dx * dx;
+                peak = peak.max(raw);
+            }
+            acc.peak_raw = peak;
+            let len = (x1 - x0) as f64;
+            acc.s0 += s0;
+            acc.sx += sx;
+            acc.sy += dy * s0;
+            acc.sxx += sxx;
+            acc.sxy += dy * sx;
+            acc.syy += dy * dy * s0;
+            acc.gx += gx;
+            acc.gy += dy * len;
+            acc.gxx += gxx;
+            acc.gxy += dy * gx;
+            acc.gyy += dy * dy * len;
+            acc.n += (x1 - x0) as u32;
+            acc.bbox[0] = acc.bbox[0].min(run.x0);
+            acc.bbox[1] = acc.bbox[1].min(run.y);
+            acc.bbox[2] = acc.bbox[2].max(run.x1 - 1);
+            acc.bbox[3] = acc.bbox[3].max(run.y);
+            if x0 == 0 || x1 == w || y == 0 || y + 1 == h {
+                acc.flags |= flags::IMAGE_BORDER;
+            }
+            if acc.flags & flags::ZERO_BORDER == 0 {
+                // 8-neighbours of the run: its two ends and the rows above and below.
+                let xa = x0.saturating_sub(1);
+                let xb = (x1 + 1).min(w);
+                let mut zero = (x0 > 0 && row[x0 - 1].is_zero()) || (x1 < w && row[x1].is_zero());
+                if !zero && y > 0 {
+                    zero = image.row(y - 1)[xa..xb].iter().any(|v| v.is_zero());
+                }
+                if !zero && y + 1 < h {
+                    zero = image.row(y + 1)[xa..xb].iter().any(|v| v.is_zero());
+                }
+                if zero {
+                    acc.flags |= flags::ZERO_BORDER;
+                }
+            }
+            if run_overflow && y + 1 == y_stop {
+                // The cluster may continue in the rows that were not labelled.
+                acc.flags |= flags::PARTIAL;
+            }
+        }
+        self.accs.len()
+    }
+
+    /// The cluster of eq. 1-2 from its moments.
+    fn make_cluster(&self, acc: &Acc) -> Cluster {
+        let sat = self.saturation;
+        let n = acc.n.max(1) as f64;
+        let (gcx, gcy) = (acc.gx / n, acc.gy / n);
+        let b_raw = if self.estimate_background {
+            self.background_raw_at(acc.x_ref + gcx, acc.y_ref + gcy).0
+        } else {
+            0.0
+        };
+        // Weights I - B with a B constant over the cluster: subtract B times the geometric sums.
+        let moments = |b: f64| {
+            (
+                acc.s0 - b * n,
+                acc.sx - b * acc.gx,
+                acc.sy - b * acc.gy,
+                acc.sxx - b * acc.gxx,
+                acc.sxy - b * acc.gxy,
+                acc.syy - b * acc.gyy,
+            )
+        };
+        let mut m = moments(if self.config.subtract_background { b_raw } else { 0.0 });
+        if !(m.0 > 0.0) {
+            m = moments(0.0);
+        }
+        let (wsum, sx, sy, sxx, sxy, syy) = m;
+        let (cx, cy, mxx, myy, mxy, size) = if wsum > 0.0 {
+            let cx = sx / wsum; // eq. 1
+            let cy = sy / wsum;
+            (cx, cy, sxx / wsum - cx * cx, syy / wsum - cy * cy, sxy / wsum - cx * cy, wsum / sat)
+        // eq. 2
+        } else {
+            // All-zero weights: the geometric centre.
+            (gcx, gcy, acc.gxx / n - gcx * gcx, acc.gyy / n - gcy * gcy, acc.gxy / n - gcx * gcy, 0.0)
+        };
+        let mut fl = acc.flags;
+        if acc.peak_raw >= sat {
+            fl |= flags::SATURATED;
+        }
+        let b16 = |v: u32| v.min(u16::MAX as u32) as u16;
+        Cluster {
+            x: acc.x_ref + cx,
+            y: acc.y_ref + cy,
+            weighted_size: size,
+            n_pixels: acc.n,
+            peak: acc.peak_raw.clamp(0.0, sat) / sat,
+            mxx: mxx.max(0.0),
+            myy: myy.max(0.0),
+            mxy,
+            bbox: [b16(acc.bbox[0]), b16(acc.bbox[1]), b16(acc.bbox[2]), b16(acc.bbox[3])],
+            background: b_raw / sat,
+            flags: fl,
+        }
+    }
+
+    /// Emit the clusters in raster order; on overflow only the `max_clusters` largest by eq. 2
+    /// weighted size (ties in raster order).
+    fn emit(&mut self, n_slots: usize, out: &mut Vec<Cluster>, stats: &mut DetectStats) {
+        let max_out = self.capacity.max_clusters;
+        stats.n_found = n_slots;
+        stats.cluster_overflow = n_slots > max_out;
+        if !stats.cluster_overflow {
+            for slot in 0..n_slots {
+                let acc = self.accs[slot];
+                out.push(self.make_cluster(&acc));
+            }
+            return;
+        }
+        self.rank.clear();
+        self.rank_tmp.clear();
+        for slot in 0..n_slots {
+            let acc = self.accs[slot];
+            let size = self.make_cluster(&acc).weighted_size;
+            self.rank.push(size);
+            self.rank_tmp.push(size);
+        }
+        let (_, c, _) = self.rank_tmp.select_nth_unstable_by(max_out - 1, |a, b| b.total_cmp(a));
+        let cut = *c;
+        let above = self.rank.iter().filter(|&&r| r > cut).count();
+        let mut ties = max_out.saturating_sub(above);
+        for slot in 0..n_slots {
+            let r = self.rank[slot];
+            let keep = r > cut || (r == cut && ties > 0);
+            if keep && out.len() < max_out {
+                if r == cut && !(r > cut) {
+                    ties -= 1;
+                }
+                let acc = self.accs[slot];
+                out.push(self.make_cluster(&acc));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::VecDeque;
+
+    /// SplitMix64 with Box-Muller normals, for reproducible synthetic frames.
+    struct Rng(u64);
+    impl Rng {
+        fn next_u64(&mut self) -> u64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^ (z >> 31)
+        }
+        fn uniform(&mut self) -> f64 {
+            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn normal(&mut self) -> f64 {
+            let u1 = self.uniform().max(1e-300);
+            let u2 = self.uniform();
+            (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next_u64() % n as u64) as usize
+        }
+    }
+
+    /// erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7).
+    fn erf(x: f64) -> f64 {
+        let s = x.signum();
+        let x = x.abs();
+        let t = 1.0 / (1.0 + 0.327_591_1 * x);
+        let y = 1.0
+            - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t
+                + 0.254_829_592)
+                * t
+                * (-x * x).exp();
+        s * y
+    }
+
+    /// Fraction of a unit Gaussian of sigma `s` centred at `c` falling in pixel `[p - 0.5, p + 0.5]`.
+    fn pixel_fraction(p: f64, c: f64, s: f64) -> f64 {
+        let k = 1.0 / (s * core::f64::consts::SQRT_2);
+        0.5 * (erf((p + 0.5 - c) * k) - erf((p - 0.5 - c) * k))
+    }
+
+    /// Add a pixel-integrated Gaussian star of total `flux` (raw units) to a float frame.
+    fn add_star(img: &mut [f64], w: usize, h: usize, x0: f64, y0: f64, sigma: f64, flux: f64) {
+        let r = (6.0 * sigma).ceil() as i64;
+        for y in (y0.round() as i64 - r).max(0)..=(y0.round() as i64 + r).min(h as i64 - 1) {
+            let fy = pixel_fraction(y as f64, y0, sigma);
+            for x in (x0.round() as i64 - r).max(0)..=(x0.round() as i64 + r).min(w as i64 - 1) {
+                img[y as usize * w + x as usize] += flux * fy * pixel_fraction(x as f64, x0, sigma);
+            }
+        }
+    }
+
+    fn to_u16(img: &[f64], max: f64) -> Vec<u16> {
+        img.iter().map(|&v| v.round().clamp(0.0, max) as u16).collect()
+    }
+
+    fn run<T: Pixel>(
+        cfg: DetectConfig,
+        img: &[T],
+        w: usize,
+        h: usize,
+        sat: f64,
+    ) -> (Vec<Cluster>, DetectStats) {
+        let cap = DetectCapacity::default();
+        let mut det = Detector::new(cfg, w, h, sat, cap).unwrap();
+        let mut out = Vec::with_capacity(cap.max_clusters);
+        let view = ImageView::new(img, w, h, w).unwrap();
+        let stats = det.detect(&view, &mut out).unwrap();
+        (out, stats)
+    }
+
+    fn fixed(i1: f64, i2: f64, subtract: bool) -> DetectConfig {
+        DetectConfig {
+            threshold: ThresholdMode::Fixed,
+            i1,
+            i2,
+            subtract_background: subtract,
+            ..DetectConfig::default()
+        }
+    }
+
+    /// Independent reference: iterative BFS flood fill with 8-connectivity over pixels > t_lo,
+    /// components kept if max > t_hi and size >= min_pixels, raw weights (no background), in raster
+    /// order of their first pixel. Returns (x, y, sum, n, peak, bbox, flags) per cluster.
+    #[allow(clippy::type_complexity)]
+    fn flood_fill(
+        img: &[f64],
+        w: usize,
+        h: usize,
+        t_lo: f64,
+        t_hi: f64,
+        min_pixels: u32,
+        sat: f64,
+    ) -> Vec<(f64, f64, f64, u32, f64, [u16; 4], u32)> {
+        let mut seen = vec![false; w * h];
+        let mut out = Vec::new();
+        for start in 0..w * h {
+            if seen[start] || !(img[start] > t_lo) {
+                continue;
+            }
+            let mut q = VecDeque::from([start]);
+            seen[start] = true;
+            let (mut s, mut sx, mut sy, mut n, mut peak) = (0.0, 0.0, 0.0, 0u32, f64::NEG_INFINITY);
+            let mut bbox = [u16::MAX, u16::MAX, 0, 0];
+            let mut fl = 0;
+            while let Some(p) = q.pop_front() {
+                let (x, y) = (p % w, p / w);
+                let v = img[p].clamp(0.0, sat);
+                s += v;
+                sx += v * x as f64;
+                sy += v * y as f64;
+                n += 1;
+                peak = peak.max(img[p]);
+                bbox = [
+                    bbox[0].min(x as u16),
+                    bbox[1].min(y as u16),
+                    bbox[2].max(x as u16),
+                    bbox[3].max(y as u16),
+                ];
+                if x == 0 || y == 0 || x + 1 == w || y + 1 == h {
+                    fl |= flags::IMAGE_BORDER;
+                }
+                for dy in -1i64..=1 {
+                    for dx in -1i64..=1 {
+                        let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                        if (dx, dy) == (0, 0) || xx < 0 || yy < 0 || xx >= w as i64 || yy >= h as i64 {
+                            continue;
+                        }
+                        let k = yy as usize * w + xx as usize;
+                        if img[k] == 0.0 {
+                            fl |= flags::ZERO_BORDER;
+                        }
+                        if !seen[k] && img[k] > t_lo {
+                            seen[k] = true;
+                            q.push_back(k);
+                        }
+                    }
+                }
+            }
+            if peak >= sat {
+                fl |= flags::SATURATED;
+            }
+            if peak.min(sat) > t_hi && n >= min_pixels {
+                out.push((sx / s, sy / s, s / sat, n, peak.min(sat) / sat, bbox, fl));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn test_pixel_first_above_is_strictly_above() {
+        assert_eq!(u16::first_above(99.5), Some(100));
+        assert_eq!(u16::first_above(100.0), Some(101));
+        assert_eq!(u16::first_above(-3.0), Some(0));
+        assert_eq!(u16::first_above(65534.5), Some(65535));
+        assert_eq!(u16::first_above(65535.0), None);
+        assert_eq!(u16::first_above(f64::NAN), None);
+        assert_eq!(u8::first_above(254.9), Some(255));
+        assert_eq!(u8::first_above(255.0), None);
+        for t in [0.1, 1.0, 123.456, -2.5, 1e-30, 3.4e38] {
+            let k = f32::first_above(t).unwrap();
+            assert!((k as f64) > t, "{t}");
+            assert!((next_down(k) as f64) <= t, "{t}: {k} is not the first above");
+        }
+        assert_eq!(f32::first_above(f64::INFINITY), None);
+        assert_eq!(f32::first_above(1e39), None);
+    }
+
+    fn next_down(k: f32) -> f32 {
+        -next_up_f32(-k)
+    }
+
+    #[test]
+    fn test_hysteresis_matches_brute_force_flood_fill_on_random_images() {
+        let mut rng = Rng(11);
+        let sat = 1000.0;
+        for trial in 0..60 {
+            let (w, h) = (20 + rng.below(50), 10 + rng.below(40));
+            let mut img = vec![0.0; w * h];
+            for v in img.iter_mut() {
+                // Some exact zeros, a noisy floor, and random bright blobs.
+                *v = if rng.uniform() < 0.05 { 0.0 } else { (rng.uniform() * 100.0).round() };
+            }
+            for _ in 0..(1 + rng.below(12)) {
+                let (x0, y0) = (rng.uniform() * w as f64, rng.uniform() * h as f64);
+                add_star(&mut img, w, h, x0, y0, 0.5 + rng.uniform() * 2.5, 300.0 + rng.uniform() * 8000.0);
+            }
+            for v in img.iter_mut() {
+                *v = v.round().min(1100.0);
+            }
+            let t_lo = 60.0 + (rng.uniform() * 80.0).round() + 0.5 * (trial % 2) as f64;
+            let t_hi = t_lo + rng.uniform() * 300.0;
+            let min_pixels = 1 + (trial % 4) as u32;
+            let cfg = DetectConfig { min_pixels, ..fixed(t_lo / sat, t_hi / sat, false) };
+            let img16 = to_u16(&img, 65535.0);
+            let (got, _) = run(cfg, &img16, w, h, sat);
+            let want = flood_fill(&img, w, h, t_lo, t_hi, min_pixels, sat);
+            assert_eq!(got.len(), want.len(), "trial {trial}: {} clusters vs {}", got.len(), want.len());
+            for (g, e) in got.iter().zip(&want) {
+                assert!(
+                    (g.x - e.0).abs() < 1e-9 && (g.y - e.1).abs() < 1e-9,
+                    "trial {trial}: {g:?} vs {e:?}"
+                );
+                assert!((g.weighted_size - e.2).abs() < 1e-9 * e.2.max(1.0));
+                assert_eq!((g.n_pixels, g.bbox, g.flags), (e.3, e.5, e.6), "trial {trial}");
+                assert!((g.peak - e.4).abs() < 1e-12);
+                assert_eq!(g.background, 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn test_centroid_of_gaussian_on_pedestal_is_unbiased_with_background_subtraction() {
+        let (w, h) = (64, 48);
+        let pedestal = 0.2;
+        let sigma = 1.2;
+        let flux = 5.0; // peak ~0.55 above the pedestal
+        let mut worst_sub: f64 = 0.0;
+        let mut worst_raw: f64 = 0.0;
+        for &(dx, dy) in &[(0.0, 0.0), (0.1, 0.3), (0.25, -0.4), (0.4, 0.45), (0.5, 0.5), (-0.37, 0.12)] {
+            let (x0, y0) = (31.0 + dx, 22.0 + dy);
+            let mut img = vec![pedestal; w * h];
+            add_star(&mut img, w, h, x0, y0, sigma, flux);
+            let img32: Vec<f32> = img.iter().map(|&v| v as f32).collect();
+            // Low threshold just above the pedestal so that the cluster holds ~all the flux.
+            let cfg = DetectConfig {
+                background: BackgroundMode::Global,
+                ..fixed(pedestal + 1e-3, pedestal + 0.05, true)
+            };
+            let (c, st) = run(cfg.clone(), &img32, w, h, 1.0);
+            assert_eq!(c.len(), 1);
+            assert!((st.background - pedestal).abs() < 1e-6, "B {}", st.background);
+            assert!((c[0].background - pedestal).abs() < 1e-6);
+            worst_sub = worst_sub.max((c[0].x - x0).abs()).max((c[0].y - y0).abs());
+            // eq. 2: the weighted size is the flux above the pedestal, summed over the cluster.
+            let in_cluster: f64 = img32
+                .iter()
+                .filter(|&&v| v as f64 > pedestal + 1e-3)
+                .map(|&v| v as f64 - st.background)
+                .sum();
+            assert!((c[0].weighted_size - in_cluster).abs() < 1e-9, "{} vs {in_cluster}", c[0].weighted_size);
+            assert!((c[0].weighted_size - flux).abs() < 0.01 * flux);
+            // Second moments: sigma^2 plus the pixel's 1/12.
+            // (the 0.2 % of the flux below the low threshold, far out, lowers them a little).
+            assert!((c[0].mxx - (sigma * sigma + 1.0 / 12.0)).abs() < 0.05, "mxx {}", c[0].mxx);
+            assert!((c[0].myy - (sigma * sigma + 1.0 / 12.0)).abs() < 0.05, "myy {}", c[0].myy);
+            assert!(c[0].mxy.abs() < 0.01);
+            let (r, _) = run(DetectConfig { subtract_background: false, ..cfg }, &img32, w, h, 1.0);
+            worst_raw = worst_raw.max((r[0].x - x0).abs()).max((r[0].y - y0).abs());
+            // Without subtraction eq. 2 includes the pedestal under every pixel.
+            assert!((r[0].weighted_size - (in_cluster + st.background * r[0].n_pixels as f64)).abs() < 1e-6);
+        }
+        assert!(worst_sub < 0.01, "with subtraction: worst bias {worst_sub} px");
+        assert!(worst_raw > 0.03, "without subtraction the pedestal pulls the centroid: {worst_raw} px");
+    }
+
+    /// 752 x 580 u16 frame: level `bg(x, y)`, Gaussian noise `noise`, and stars.
+    fn frame(rng: &mut Rng, bg: impl Fn(f64, f64) -> f64, noise: f64, stars: &[(f64, f64, f64)]) -> Vec<f64> {
+        let (w, h) = (752, 580);
+        let mut img = vec![0.0; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                img[y * w + x] = bg(x as f64, y as f64) + noise * rng.normal();
+            }
+        }
+        for &(x, y, flux) in stars {
+            add_star(&mut img, w, h, x, y, 1.0, flux);
+        }
+        img
+    }
+
+    #[test]
+    fn test_background_and_noise_estimates_are_robust_to_stars() {
+        let mut rng = Rng(5);
+        let stars: Vec<(f64, f64, f64)> = (0..300)
+            .map(|_| {
+                (10.0 + rng.uniform() * 730.0, 10.0 + rng.uniform() * 560.0, 200.0 + rng.uniform() * 40000.0)
+            })
+            .collect();
+        let img = frame(&mut rng, |_, _| 300.0, 5.0, &stars);
+        let img16 = to_u16(&img, 4095.0);
+        let imgf: Vec<f32> = img.iter().map(|&v| v as f32).collect(); // non-integer: selection path
+        for background in [BackgroundMode::Global, BackgroundMode::Local] {
+            let cfg = DetectConfig { background, ..DetectConfig::default() };
+            let (_, s16) = run(cfg.clone(), &img16, 752, 580, 4095.0);
+            let (_, sf) = run(cfg, &imgf, 752, 580, 4095.0);
+            for (name, s) in [("u16", s16), ("f32", sf)] {
+                let (b, n) = (s.background * 4095.0, s.noise * 4095.0);
+                assert!((b - 300.0).abs() < 0.3, "{background:?} {name}: B = {b}");
+                assert!((n - 5.0).abs() < 0.25, "{background:?} {name}: sigma = {n}");
+                assert!((s.i1 - s.background - 3.0 * s.noise).abs() < 1e-12);
+                assert_eq!(s.zero_fraction, 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn test_flags_image_border_zero_border_and_saturation() {
+        let (w, h) = (80, 60);
+        let mut img = vec![0.0; w * h];
+        // An ROI window [20, 60) x [10, 50) at level 100 and a small one [74, 80) x [0, 6) at the
+        // image corner; everything outside them exactly 0, as in an ROI product.
+        let inside =
+            |x: usize, y: usize| ((20..60).contains(&x) && (10..50).contains(&y)) || (x >= 74 && y < 6);
+        for y in 0..h {
+            for x in 0..w {
+                if inside(x, y) {
+                    img[y * w + x] = 100.0;
+                }
+            }
+        }
+        add_star(&mut img, w, h, 40.0, 30.0, 1.0, 3000.0); // inside the window
+        add_star(&mut img, w, h, 20.5, 40.0, 1.0, 3000.0); // cut by the window edge
+        add_star(&mut img, w, h, 30.0, 20.0, 0.8, 60000.0); // saturated, inside
+        add_star(&mut img, w, h, 79.0, 2.0, 1.0, 3000.0); // on the image border
+        for y in 0..h {
+            for x in 0..w {
+                if !inside(x, y) {
+                    img[y * w + x] = 0.0;
+                }
+            }
+        }
+        let img16 = to_u16(&img, 4095.0);
+        let (c, st) = run(fixed(150.0 / 4095.0, 400.0 / 4095.0, true), &img16, w, h, 4095.0);
+        assert_eq!(c.len(), 4, "{c:?}");
+        let at = |x: f64, y: f64| c.iter().find(|k| (k.x - x).abs() < 1.0 && (k.y - y).abs() < 1.0).unwrap();
+        assert_eq!(at(40.0, 30.0).flags, 0);
+        assert_eq!(at(21.0, 40.0).flags & flags::ZERO_BORDER, flags::ZERO_BORDER);
+        assert_eq!(at(21.0, 40.0).flags & flags::IMAGE_BORDER, 0);
+        assert_eq!(at(21.0, 40.0).bbox[0], 20);
+        assert_eq!(at(30.0, 20.0).flags, flags::SATURATED);
+        assert_eq!(at(30.0, 20.0).peak, 1.0);
+        let edge = c.iter().find(|k| k.x > 77.0).unwrap();
+        assert_eq!(edge.flags & flags::IMAGE_BORDER, flags::IMAGE_BORDER);
+        // The window background is the estimate, zeros excluded.
+        assert!((st.background * 4095.0 - 100.0).abs() < 1.0, "{}", st.background * 4095.0);
+        assert!(st.zero_fraction > 0.5);
+    }
+
+    #[test]
+    fn test_roi_frame_auto_threshold_finds_sources_not_window_edges() {
+        let mut rng = Rng(9);
+        let (w, h) = (752, 580);
+        let mut img = vec![0.0; w * h];
+        let windows = [(40, 30), (300, 100), (600, 400), (100, 500), (500, 250), (700, 20)];
+        let mut truth = Vec::new();
+        for (k, &(x0, y0)) in windows.iter().enumerate() {
+            for y in y0..y0 + 32 {
+                for x in x0..x0 + 32 {
+                    img[y * w + x] = 200.0 + 4.0 * rng.normal();
+                }
+            }
+            if k < 4 {
+                let (sx, sy) =
+                    (x0 as f64 + 12.0 + rng.uniform() * 8.0, y0 as f64 + 12.0 + rng.uniform() * 8.0);
+                truth.push((sx, sy));
+                let star = vec![(sx, sy, 3000.0)];
+                let mut s = vec![0.0; w * h];
+                for &(x, y, f) in &star {
+                    add_star(&mut s, w, h, x, y, 1.0, f);
+                }
+                for (a, b) in img.iter_mut().zip(&s) {
+                    *a += b;
+                }
+            }
+        }
+        let img16 = to_u16(&img, 4095.0);
+        for background in [BackgroundMode::Global, BackgroundMode::Local] {
+            let (c, st) = run(DetectConfig { background, ..DetectConfig::default() }, &img16, w, h, 4095.0);
+            assert_eq!(c.len(), truth.len(), "{background:?}: {c:?}");
+            for (sx, sy) in &truth {
+                let k = c.iter().find(|k| (k.x - sx).abs() < 0.2 && (k.y - sy).abs() < 0.2);
+                assert!(k.is_some(), "{background:?}: star at ({sx}, {sy}) not found");
+                assert_eq!(k.unwrap().flags & flags::ZERO_BORDER, 0);
+            }
+            assert!(
+                (st.background * 4095.0 - 200.0).abs() < 1.0,
+                "{background:?}: B {}",
+                st.background * 4095.0
+            );
+            assert!((st.noise * 4095.0 - 4.0).abs() < 0.6, "{background:?}: sigma {}", st.noise * 4095.0);
+            assert!(st.zero_fraction > 0.95);
+        }
+    }
+
+    #[test]
+    fn test_local_background_finds_faint_stars_in_the_dark_corner_that_global_misses() {
+        let mut rng = Rng(21);
+        // A gradient from 100 DN (left) to 300 DN (right), noise 5 DN.
+        let bg = |x: f64, _y: f64| 100.0 + 200.0 * x / 751.0;
+        let faint: Vec<(f64, f64, f64)> =
+            (0..6).map(|k| (30.0 + 25.0 * k as f64, 40.0 + 60.0 * k as f64, 700.0)).collect();
+        let img = frame(&mut rng, bg, 5.0, &faint);
+        let img16 = to_u16(&img, 4095.0);
+        let (local, sl) = run(DetectConfig::default(), &img16, 752, 580, 4095.0);
+        let (global, sg) = run(
+            DetectConfig { background: BackgroundMode::Global, ..DetectConfig::default() },
+            &img16,
+            752,
+            580,
+            4095.0,
+        );
+        let found = |c: &[Cluster]| {
+            faint
+                .iter()
+                .filter(|(x, y, _)| c.iter().any(|k| (k.x - x).abs() < 0.5 && (k.y - y).abs() < 0.5))
+                .count()
+        };
+        assert_eq!(found(&local), faint.len(), "local found {} of {}", found(&local), faint.len());
+        assert_eq!(local.len(), faint.len(), "local: no false clusters");
+        assert_eq!(found(&global), 0, "global sigma is inflated by the gradient");
+        assert!(sg.noise > 5.0 * sl.noise);
+        // The local background at a star is the gradient there.
+        for k in &local {
+            assert!(
+                (k.background * 4095.0 - bg(k.x, k.y)).abs() < 3.0,
+                "{} vs {}",
+                k.background * 4095.0,
+                bg(k.x, k.y)
+            );
+        }
+    }
+
+    #[test]
+    fn test_cluster_capacity_overflow_keeps_the_brightest() {
+        let mut rng = Rng(3);
+        let stars: Vec<(f64, f64, f64)> = (0..40)
+            .map(|k| {
+                (20.0 + (k % 10) as f64 * 70.0, 30.0 + (k / 10) as f64 * 120.0, 1000.0 + 100.0 * k as f64)
+            })
+            .collect();
+        let img = frame(&mut rng, |_, _| 100.0, 3.0, &stars);
+        let img16 = to_u16(&img, 4095.0);
+        let cap = DetectCapacity { max_clusters: 10, max_runs: 65536 };
+        let mut det = Detector::new(DetectConfig::default(), 752, 580, 4095.0, cap).unwrap();
+        let mut out = Vec::with_capacity(10);
+        let st = det.detect(&ImageView::new(&img16, 752, 580, 752).unwrap(), &mut out).unwrap();
+        assert!(st.cluster_overflow);
+        assert_eq!(st.n_found, 40);
+        assert_eq!(out.len(), 10);
+        assert_eq!(out.capacity(), 10, "no reallocation");
+        // The brightest 10 (stars 30..40) are kept, in raster order.
+        for k in &out {
+            assert!(k.weighted_size * 4095.0 > 3700.0, "{}", k.weighted_size * 4095.0);
+        }
+        for p in out.windows(2) {
+            assert!((p[0].bbox[1], p[0].bbox[0]) <= (p[1].bbox[1], p[1].bbox[0]));
+        }
+        // No overflow with room to spare.
+        let (all, st) = run(DetectConfig::default(), &img16, 752, 580, 4095.0);
+        assert!(!st.cluster_overflow && all.len() == 40 && st.n_found == 40);
+    }
+
+    #[test]
+    fn test_run_capacity_overflow_is_reported_and_partial_clusters_flagged() {
+        let (w, h) = (200, 120);
+        let mut img = vec![100u16; w * h];
+        // A complete small star at the top, then a tall saturated bar (one run per row).
+        for y in 10..13 {
+            for x in 50..53 {
+                img[y * w + x] = 1000;
+            }
+        }
+        for y in 30..90 {
+            for x in 100..105 {
+                img[y * w + x] = 4095;
+            }
+        }
+        let cap = DetectCapacity { max_clusters: 100, max_runs: 20 };
+        let mut det = Detector::new(fixed(150.0 / 4095.0, 300.0 / 4095.0, true), w, h, 4095.0, cap).unwrap();
+        let mut out = Vec::with_capacity(100);
+        let st = det.detect(&ImageView::new(&img, w, h, w).unwrap(), &mut out).unwrap();
+        assert!(st.run_overflow);
+        assert_eq!(out.len(), 2);
+        // 3 runs for the star, then the bar's rows 30..47 fit in the remaining 17.
+        assert_eq!(out[0].flags & flags::PARTIAL, 0);
+        assert_eq!((out[0].x, out[0].y, out[0].n_pixels), (51.0, 11.0, 9));
+        assert_eq!(out[1].flags & flags::PARTIAL, flags::PARTIAL);
+        assert_eq!(out[1].flags & flags::SATURATED, flags::SATURATED);
+        assert_eq!((out[1].bbox[1], out[1].bbox[3]), (30, 46));
+        assert_eq!(out[1].n_pixels, 17 * 5);
+    }
+
+    #[test]
+    fn test_u8_u16_f32_give_the_same_clusters() {
+        let mut rng = Rng(8);
+        let stars: Vec<(f64, f64, f64)> = (0..50)
+            .map(|_| {
+                (5.0 + rng.uniform() * 740.0, 5.0 + rng.uniform() * 570.0, 100.0 + rng.uniform() * 1500.0)
+            })
+            .collect();
+        let img = frame(&mut rng, |x, y| 40.0 + 10.0 * (x + y) / 1332.0, 3.0, &stars);
+        let img8: Vec<u8> = img.iter().map(|&v| v.round().clamp(0.0, 255.0) as u8).collect();
+        let img16: Vec<u16> = img8.iter().map(|&v| v as u16).collect();
+        let img32: Vec<f32> = img8.iter().map(|&v| v as f32).collect();
+        for cfg in [
+            DetectConfig::default(),
+            DetectConfig { background: BackgroundMode::Global, ..DetectConfig::default() },
+            fixed(55.0 / 255.0, 70.0 / 255.0, true),
+        ] {
+            let (a, sa) = run(cfg.clone(), &img8, 752, 580, 255.0);
+            let (b, sb) = run(cfg.clone(), &img16, 752, 580, 255.0);
+            let (c, sc) = run(cfg.clone(), &img32, 752, 580, 255.0);
+            assert!(a.len() > 40, "{}", a.len());
+            assert_eq!(a, b, "{cfg:?}");
+            assert_eq!(a, c, "{cfg:?}");
+            assert_eq!(sa, sb);
+            assert_eq!(sa, sc);
+        }
+    }
+
+    #[test]
+    fn test_size_mismatch_strided_views_and_config_errors() {
+        let mut det =
+            Detector::new(DetectConfig::default(), 40, 30, 4095.0, DetectCapacity::default()).unwrap();
+        let img = vec![100u16; 41 * 30];
+        let mut out = Vec::new();
+        let v = ImageView::new(&img, 41, 30, 41).unwrap();
+        assert_eq!(
+            det.detect(&v, &mut out),
+            Err(ImageError::SizeMismatch { width: 41, height: 30, expected_width: 40, expected_height: 30 })
+        );
+        // A 40 x 30 view with a row pitch of 41: the extra column is never read.
+        let mut img = vec![100u16; 41 * 30];
+        for y in 0..30 {
+            img[y * 41 + 40] = 4000; // outside the view
+        }
+        img[15 * 41 + 20] = 3000;
+        let v = ImageView::new(&img, 40, 30, 41).unwrap();
+        det.detect(&v, &mut out).unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].x, out[0].y), (20.0, 15.0));
+        let bad = |c: DetectConfig| match Detector::new(c, 40, 30, 4095.0, DetectCapacity::default()) {
+            Err(crate::Error::Config { field, .. }) => field,
+            _ => "ok",
+        };
+        let d = DetectConfig::default();
+        assert_eq!(bad(DetectConfig { i1: 1.5, ..d.clone() }), "detect.i1");
+        assert_eq!(bad(DetectConfig { i2: 0.01, ..d.clone() }), "detect.i2");
+        assert_eq!(bad(DetectConfig { k_low: 0.0, ..d.clone() }), "detect.k_low");
+        assert_eq!(bad(DetectConfig { k_high: 1.0, ..d.clone() }), "detect.k_high");
+        assert_eq!(bad(DetectConfig { mesh_px: 2, ..d.clone() }), "detect.mesh_px");
+        assert_eq!(bad(DetectConfig { sample_step: 0, ..d.clone() }), "detect.sample_step");
+        assert_eq!(bad(DetectConfig { min_pixels: 0, ..d.clone() }), "detect.min_pixels");
+        assert!(matches!(
+            Detector::new(d.clone(), 40, 30, f64::NAN, DetectCapacity::default()),
+            Err(crate::Error::Config { field: "camera.saturation", .. })
+        ));
+        assert!(matches!(
+            Detector::new(d, 40, 30, 4095.0, DetectCapacity { max_clusters: 0, max_runs: 10 }),
+            Err(crate::Error::Config { field: "capacities.max_clusters", .. })
+        ));
+    }
+
+    #[test]
+    fn test_empty_all_zero_and_tiny_frames_do_not_fail() {
+        for (w, h) in [(1, 1), (3, 1), (1, 5), (33, 2)] {
+            let img = vec![0u16; w * h];
+            let (c, st) = run(DetectConfig::default(), &img, w, h, 4095.0);
+            assert!(c.is_empty());
+            assert_eq!(st.zero_fraction, 1.0);
+            let img: Vec<f32> = vec![f32::NAN; w * h];
+            let (c, _) = run(DetectConfig::default(), &img, w, h, 1.0);
+            assert!(c.is_empty());
+        }
+        // A nearly empty ROI frame: one tiny window the grid barely sees.
+        let (w, h) = (200, 100);
+        let mut img = vec![0u16; w * h];
+        for y in 50..53 {
+            for x in 101..104 {
+                img[y * w + x] = 100;
+            }
+        }
+        img[51 * w + 102] = 2000;
+        let (c, st) = run(DetectConfig::default(), &img, w, h, 4095.0);
+        assert_eq!(c.len(), 1);
+        assert_eq!((c[0].x, c[0].y), (102.0, 51.0));
+        assert!((st.background * 4095.0 - 100.0).abs() < 1.0);
+    }
+
+    #[test]
+    fn test_detector_reuse_gives_identical_results_without_growing() {
+        let mut rng = Rng(6);
+        let stars: Vec<(f64, f64, f64)> = (0..80)
+            .map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 500.0 + rng.uniform() * 5000.0))
+            .collect();
+        let img16 = to_u16(&frame(&mut rng, |_, _| 150.0, 4.0, &stars), 4095.0);
+        let view = ImageView::new(&img16, 752, 580, 752).unwrap();
+        let mut det =
+            Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
+        let mut out = Vec::with_capacity(1024);
+        let s1 = det.detect(&view, &mut out).unwrap();
+        let first = out.clone();
+        let caps = (det.runs.capacity(), det.accs.capacity(), det.samples.capacity(), out.capacity());
+        let s2 = det.detect(&view, &mut out).unwrap();
+        assert_eq!(first, out);
+        assert_eq!(s1, s2);
+        assert_eq!(caps, (det.runs.capacity(), det.accs.capacity(), det.samples.capacity(), out.capacity()));
+        assert!(det.hist.iter().all(|&c| c == 0), "the histogram is left cleared");
     }
 }
