@@ -199,8 +199,9 @@ def star_counts(t_s: np.ndarray, n_stars: np.ndarray, *, window: int = 100,
 
 def euler_series(t_s: np.ndarray, series: Mapping[str, np.ndarray], *, title: str,
                  styles: Mapping[str, dict] | None = None,
-                 error_arcsec: Mapping[str, np.ndarray] | None = None) -> Figure:
-    """Figs. 8 and 9: Euler 1-2-3 angles (deg) of quaternion series over time.
+                 error_arcsec: Mapping[str, np.ndarray] | None = None,
+                 unit: str = "deg") -> Figure:
+    """Figs. 8 and 9: Euler 1-2-3 angles of quaternion series over time.
 
     Args:
         t_s: seconds since the first frame (n,).
@@ -209,7 +210,9 @@ def euler_series(t_s: np.ndarray, series: Mapping[str, np.ndarray], *, title: st
         title: figure title.
         styles: label -> matplotlib line keywords.
         error_arcsec: label -> angle error (n,), arcsec, drawn in an extra bottom panel.
+        unit: ``"deg"`` or ``"arcsec"`` for the angle panels.
     """
+    scale = {"deg": 1.0, "arcsec": 3600.0}[unit]
     n_panels = 3 + (1 if error_arcsec else 0)
     fig = new_figure(8.0, 1.9 * n_panels + 0.6)
     axes = fig.subplots(n_panels, 1, sharex=True)
@@ -221,9 +224,9 @@ def euler_series(t_s: np.ndarray, series: Mapping[str, np.ndarray], *, title: st
         kw = dict(lw=1.2)
         kw.update(styles.get(label, {}))
         for k in range(3):
-            axes[k].plot(tv, ang[:, k], label=label, **kw)
+            axes[k].plot(tv, ang[:, k] * scale, label=label, **kw)
     for k, name in enumerate(("phi (1: x)", "theta (2: y)", "psi (3: z)")):
-        axes[k].set_ylabel(f"{name}, deg", fontsize=9)
+        axes[k].set_ylabel(f"{name}, {unit}", fontsize=9)
         axes[k].grid(alpha=0.3)
         axes[k].ticklabel_format(axis="y", useOffset=False)
     axes[0].legend(loc="upper right", fontsize=8)

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 from matplotlib.figure import Figure
 from tqdm import tqdm
 
@@ -152,7 +153,22 @@ def _fig7(run: Run, fe: FrameErrors | None) -> Figure | str:
     return plots.star_counts(run.t_s, run.results.n_stars, window=100, n_stars_visible=nsv)
 
 
+def _relative_to(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """``q * q_ref^-1`` for a series ``q`` (n, 4) or a constant (4,), as (n, 4) or (4,)."""
+    q = np.asarray(q, dtype=float)
+    out = np.full(q.shape, np.nan)
+    flat = np.atleast_2d(q)
+    ok = np.isfinite(flat).all(axis=1)
+    rel = np.atleast_2d(out)
+    if ok.any():
+        rel[ok] = (Rotation.from_quat(flat[ok]) * Rotation.from_quat(q_ref).inv()).as_quat()
+    return rel.reshape(q.shape)
+
+
 def _fig8(run: Run, fe: FrameErrors | None) -> Figure | str:
+    # Angles of the mount relative to the a-priori mount: what the calibration changes, free of
+    # the gimbal lock that a boresight 90 deg off a body axis gives Euler 1-2-3 of the mount.
+    q_ref = np.asarray(run.q_cam_from_body_apriori, dtype=float)
     series = {"estimated (reported attitude, telemetry)": run.q_cam_from_body_est()}
     styles = {"estimated (reported attitude, telemetry)": dict(color="#1f77b4", lw=1.0),
               "filter (results q_cam_from_body)": dict(color="#2ca02c", lw=1.4, ls="--"),
@@ -168,9 +184,11 @@ def _fig8(run: Run, fe: FrameErrors | None) -> Figure | str:
         if fe.mount_filter_err_arcsec is not None:
             errors["filter"] = fe.mount_filter_err_arcsec
             styles["filter error"] = dict(color="#2ca02c", ls="--")
-    series["a priori (camera.toml)"] = run.q_cam_from_body_apriori
+    series["a priori (camera.toml)"] = q_ref
+    series = {k: _relative_to(v, q_ref) for k, v in series.items()}
     return plots.euler_series(run.t_s, series, styles=styles, error_arcsec=errors or None,
-                              title="Camera attitude w.r.t. the spacecraft body (Euler 1-2-3)")
+                              unit="arcsec",
+                              title="Camera mount w.r.t. its a-priori value (Euler 1-2-3)")
 
 
 def _fig9(run: Run, fe: FrameErrors | None) -> Figure | str:
@@ -180,7 +198,11 @@ def _fig9(run: Run, fe: FrameErrors | None) -> Figure | str:
     styles = {"correction (results)": dict(color="#1f77b4", lw=1.2),
               "truth": dict(color="#d62728", lw=1.2, ls="--")}
     if run.truth is not None and run.truth.q_aberration_true is not None:
-        series["truth"] = run.truth.q_aberration_true
+        # The truth column is the camera-frame rotation from the geometric to the apparent star
+        # field; the correction undoes it, so the comparable truth is its inverse.
+        q_true = np.asarray(run.truth.q_aberration_true, dtype=float).copy()
+        q_true[:, :3] *= -1.0
+        series["truth"] = q_true
     return plots.euler_series(run.t_s, series, styles=styles,
                               title="Aberration correction angles (Euler 1-2-3)")
 
@@ -309,15 +331,17 @@ def write_report(seq_dir: str | Path, results_path: str | Path | None = None,
         ("fig-7", "Stars per image", "Fig. 7: catalog stars identified per image (red), "
          "their mean over the last 100 images (blue), and stars visible above 5 sigma in "
          "truth (grey) when known.", lambda: _fig7(run, fe)),
-        ("fig-8", "Camera mount", "Fig. 8: camera attitude w.r.t. the spacecraft body as "
-         "Euler 1-2-3 angles (phi about x, then theta about the new y, then psi about the new "
-         "z, turning the body frame into the camera frame). Estimated = reported "
+        ("fig-8", "Camera mount", "Fig. 8: camera attitude w.r.t. the spacecraft body, as "
+         "Euler 1-2-3 angles in arcsec of the mount relative to the a-priori mount of "
+         "camera.toml (phi about x, then theta about the new y, then psi about the new "
+         "z). Estimated = reported "
          "q_cam_from_j2000 times inverse telemetry q_body_from_j2000; the filter's own "
          "q_cam_from_body and the truth when present; bottom: angle error vs truth.",
          lambda: _fig8(run, fe)),
         ("fig-9", "Aberration correction", "Fig. 9: aberration correction angles, Euler "
-         "1-2-3 of q_aberration (eq. 24) from the results, with the exact q_aberration_true "
-         "of truth when present, degrees.", lambda: _fig9(run, fe)),
+         "1-2-3 of q_aberration (eq. 24) from the results, with the exact correction from "
+         "truth (the inverse of q_aberration_true, fitted to erfa.ab directions) when present, "
+         "degrees.", lambda: _fig9(run, fe)),
     ]
     blocks: list[FigureBlock] = []
     with tqdm(total=len(specs) + 1, desc="report", unit="fig", disable=not progress) as bar:
