@@ -169,9 +169,9 @@ const MERGE_MIN_EXCESS: f64 = 0.3;
 const MERGE_MIN_LOG_EXCESS: f64 = 0.3;
 /// Image speed tolerance of re-acquisition: |v - v_lost| <= max(this, |v_lost|), px per frame.
 const REACQ_SPEED_TOL_PX: f64 = 1.5;
-/// Quick confirmation (on the `confirm_frames`-th frame) needs the motion relative to the stars
-/// to exceed this many times the cluster's learned noise; otherwise one more frame must verify
-/// the motion model.
+/// Quick confirmation (on the `confirm_frames`-th frame) needs a PSF-like cluster, at least as
+/// bright as the median identified star, whose motion relative to the stars exceeds this many
+/// times its learned noise; otherwise one more frame must verify the motion model.
 const QUICK_SNR: f64 = 20.0;
 /// Largest motion-model residual of a slowly confirmed candidate, in units of its noise (and at
 /// least `SLOW_RESID_MIN_PX`).
@@ -616,7 +616,10 @@ impl TargetSelector {
                 return None;
             }
             let tr = &frame.tracks[j];
-            let quick = tr.noise_px > 0.0 && tr.dp_inertial_px >= QUICK_SNR * tr.noise_px;
+            let quick = tr.shape == Shape::PsfLike
+                && !tr.faint
+                && tr.noise_px > 0.0
+                && tr.dp_inertial_px >= QUICK_SNR * tr.noise_px;
             if !quick {
                 // Verify the motion model once: one more frame, and a tight residual.
                 let tol = SLOW_RESID_MIN_PX.max(SLOW_RESID_NOISE * tr.noise_px);

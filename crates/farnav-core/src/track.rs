@@ -243,6 +243,10 @@ pub struct ClusterTrack {
     /// Expected frame-to-frame residual of a star of this cluster's weighted size, learned from
     /// identified stars (centroid and attitude noise), pixels; 0 when not known yet.
     pub noise_px: f64,
+    /// Weighted size below the median of recently identified stars (or no stars yet): single-link
+    /// motion of so faint a cluster (often alternating detections of neighbouring faint sources
+    /// near the threshold) is not to be trusted.
+    pub faint: bool,
     /// The linked previous cluster was identified as a star.
     pub prev_star: bool,
     /// Weighted size of the linked previous cluster (0 if unlinked).
@@ -824,6 +828,14 @@ impl Tracker {
         }
         let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
+        // Median ln weighted size of recently identified stars: below it a cluster is "faint".
+        self.scratch_y.clear();
+        for e in self.noise.iter() {
+            if self.scratch_y.len() < self.scratch_y.capacity() {
+                self.scratch_y.push(e[0]);
+            }
+        }
+        let ln_s_median = if self.scratch_y.len() >= PSF_MIN_REF { median(&mut self.scratch_y) } else { f64::INFINITY };
 
         // Per-cluster state.
         self.cur.clear();
@@ -836,7 +848,8 @@ impl Tracker {
             let shape = if st_j { Shape::Unknown } else { self.shape_of(c) };
             let star_id = star.get(j).copied().flatten();
             let mut s = State { x: c.x, y: c.y, s: c.weighted_size, star: st_j, star_id, ..State::default() };
-            let mut t = ClusterTrack { shape, ..ClusterTrack::default() };
+            let faint = !(c.weighted_size > 0.0 && c.weighted_size.ln() >= ln_s_median);
+            let mut t = ClusterTrack { shape, faint, ..ClusterTrack::default() };
             let mut moving_now = false;
             match self.col_to_row[j] {
                 Some(i) => {
