@@ -157,8 +157,9 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def machine_info() -> dict[str, str]:
-    """CPU model, cores, OS, Python and the versions of the libraries compared."""
+def machine_info(build: str | None = None) -> dict[str, str]:
+    """CPU model, cores, OS, Python, the versions of the libraries compared, the farnav commit
+    of the source tree and, when given, a note on how the extension was built."""
     info = {
         "cpu": _cpu_model(),
         "cores": str(os.cpu_count()),
@@ -173,6 +174,16 @@ def machine_info() -> dict[str, str]:
             info[{"cv2": "opencv", "PIL": "pillow"}.get(mod, mod)] = __import__(mod).__version__
         except Exception:  # a missing peer is reported, not fatal
             info[mod] = "missing"
+    root = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = ""
+    if rev:
+        info["farnav commit"] = rev
+    if build:
+        info["farnav._core"] = build
     if os.environ.get("OPENBLAS_CORETYPE"):
         info["OPENBLAS_CORETYPE"] = os.environ["OPENBLAS_CORETYPE"] + " (irrelevant: no BLAS here)"
     return info
@@ -290,10 +301,11 @@ def detect_sep(data_sub: np.ndarray, th: Thresholds) -> dict:
             "n_pixels": o["npix"]}
 
 
-def detect_farnav(frame: np.ndarray, th: Thresholds, core=None) -> dict:
+def detect_farnav(frame: np.ndarray, th: Thresholds, core=None,
+                  capacities: dict | None = None) -> dict:
     """farnav's detection (``_core.detect``) with the same fixed thresholds."""
     core = core or _import_core()
-    clusters, _stats = core.detect(frame, th.saturation, th.core_detect_config())
+    clusters, _stats = core.detect(frame, th.saturation, th.core_detect_config(), capacities)
     return {k: np.asarray(clusters[k]) for k in ("x", "y", "weighted_size", "n_pixels")}
 
 
@@ -361,6 +373,7 @@ class FrameSet:
         v_j2000_mps: orbital velocities (n, 3), m/s, NaN rows when unknown.
         hotspots: known hot pixels (k, 2), px, or None.
         render_s: wall time of the simulator, s (0 when reused).
+        capacities: core capacities for this size (None: the core's defaults).
     """
 
     seq_dir: Path
@@ -372,6 +385,7 @@ class FrameSet:
     v_j2000_mps: np.ndarray
     hotspots: np.ndarray | None
     render_s: float = 0.0
+    capacities: dict | None = None
 
     @property
     def label(self) -> str:
@@ -451,14 +465,30 @@ def load_catalog(mag_limit: float | None, t_j2000_s: float):
     return load_hipparcos(mag_limit=mag_limit, epoch_jyear=julian_epoch_year(t_j2000_s))
 
 
-def capacities_for(n_px: int) -> dict | None:
-    """Core capacities scaled with the image area (the core's defaults at the VBS size)."""
+def capacities_for(n_px: int, n_clusters: int = 0) -> dict | None:
+    """Core capacities for a frame size; None (the core's defaults, as ``farnav track`` uses)
+    at the VBS size.
+
+    The tracker's cost matrix is ``max_clusters ** 2`` doubles, so the cluster capacity follows
+    the clusters actually found (``n_clusters``, next power of two of twice that), not the area.
+    """
     f = n_px / (VBS_SIZE[0] * VBS_SIZE[1])
     if f <= 1.0:
         return None
     k = int(math.ceil(f))
-    return {"max_clusters": 1024 * k, "max_runs": 65536 * k, "max_stars": 1024 * k,
+    max_clusters = 1024
+    while max_clusters < 2 * n_clusters:
+        max_clusters *= 2
+    return {"max_clusters": max_clusters, "max_runs": 65536 * k, "max_stars": 1024 * k,
             "max_hot": 4096}
+
+
+def count_clusters(frame: np.ndarray, saturation: float) -> int:
+    """Clusters the default detector finds on ``frame`` with room for all of them."""
+    core = _import_core()
+    _c, stats = core.detect(frame, saturation, None,
+                            {"max_clusters": 1 << 16, "max_runs": max(65536, frame.size // 4)})
+    return int(stats["n_found"])
 
 
 def make_processor(fs: FrameSet, stars, config: dict | None = None):
@@ -469,8 +499,7 @@ def make_processor(fs: FrameSet, stars, config: dict | None = None):
 
     cfg = config if config is not None else PipelineConfig.robust().to_core_dict()
     fp = core.FrameProcessor(cfg, core_camera(fs.camera), core_catalog(stars),
-                             np.asarray(fs.q_cam_from_body, dtype=np.float64),
-                             capacities_for(fs.n_px))
+                             np.asarray(fs.q_cam_from_body, dtype=np.float64), fs.capacities)
     if fs.hotspots is not None and len(fs.hotspots):
         fp.set_hotspots(np.ascontiguousarray(fs.hotspots, dtype=np.float64).reshape(-1, 2))
     return fp
@@ -535,13 +564,15 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     frames = fs.frames
     n = len(frames)
     det_cfg = th.core_detect_config()
+    caps = fs.capacities
+    det_caps = None if caps is None else {k: caps[k] for k in ("max_clusters", "max_runs")}
     default_det = None  # the core's own defaults: auto thresholds, local background
     sep_data = [sep_input(f, th) for f in frames] if with_peers else []
 
     cases: dict[str, Case] = {
         "L": Case(lambda i: np.count_nonzero(frames[i] > th.t_low)),
-        "D": Case(lambda i: core.detect(frames[i], sat, det_cfg)),
-        "Da": Case(lambda i: core.detect(frames[i], sat, default_det)),
+        "D": Case(lambda i: core.detect(frames[i], sat, det_cfg, det_caps)),
+        "Da": Case(lambda i: core.detect(frames[i], sat, default_det, det_caps)),
     }
     if with_peers:
         import sep
@@ -557,7 +588,7 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
         cases[key] = Case(lambda i, r=runners[key]: r.step())
 
     # The same-job check on this size's first frame, shown in the output.
-    ref = detect_farnav(frames[0], th, core)
+    ref = detect_farnav(frames[0], th, core, det_caps)
     agree: dict[str, float] = {}
     n_iso = 0
     if with_peers:
@@ -577,7 +608,7 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
             n_cl.append(res.n_clusters)
             n_st.append(res.n_stars)
     notes = []
-    _c, dstats = core.detect(frames[0], sat, det_cfg)
+    _c, dstats = core.detect(frames[0], sat, det_cfg, det_caps)
     if dstats.get("cluster_overflow") or dstats.get("run_overflow"):
         notes.append(f"{fs.label}: detect capacity overflow on frame 0 ({dstats})")
     return SizeResult(fs.label, fs.n_px, n, reps, stats,
@@ -597,12 +628,12 @@ class TrackResult:
         n_frames: frames of the sequence.
         track_cli_s: ``farnav -q track SEQ -o OUT`` in a fresh interpreter, end to end
             (start-up, catalog, decoding, pipeline, results file).
-        track_lib_s: ``track_sequence`` called in this process.
-        decode_serial_s: ``Sequence.read_frame`` over every frame, one thread.
+        track_lib_s: ``track_sequence`` called in this process (one run).
+        decode_serial_s: ``Sequence.read_frame`` over every frame, one thread (one run).
         decode_parallel_s: the same with as many threads as ``track_sequence`` decodes with.
         workers: decoder threads of ``track_sequence``.
         core_s: time inside the core during ``track_sequence`` (its own summary).
-        runs: repetitions the medians are taken over.
+        runs: repetitions of the CLI and the parallel decode the medians are taken over.
     """
 
     n_frames: int
@@ -633,16 +664,18 @@ def _decode_all(seq, workers: int) -> None:
 
 def _child_env() -> dict[str, str]:
     env = dict(os.environ)
-    src = str(Path(__file__).resolve().parents[1])
+    # Not resolved: the children import the same farnav (and extension) as this process does.
+    src = str(Path(os.path.abspath(__file__)).parents[1])
     env["PYTHONPATH"] = os.pathsep.join([src] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH")
                                                 else []))
     return env
 
 
 def measure_track(seq_dir: Path, runs: int, work: Path) -> TrackResult:
-    """Median wall times over ``runs`` of: the CLI, the library call, serial and parallel decode.
+    """Wall times of ``farnav track`` (CLI) and of decoding alone with the same threads, median
+    over ``runs`` interleaved repetitions; the in-process call and the 1-thread decode once.
 
-    The four are interleaved run by run, after one untimed decode pass that warms the page cache.
+    One untimed decode pass first warms the page cache, so every case reads from memory.
     """
     from .sequence import Sequence
     from .track import track_sequence
@@ -651,27 +684,24 @@ def measure_track(seq_dir: Path, runs: int, work: Path) -> TrackResult:
     out = work / "bench-results.csv"
     env = _child_env()
     _decode_all(seq, 1)
-    cli, lib, ser, par, core_s = [], [], [], [], []
-    workers = 1
+    t0 = time.perf_counter()
+    summary = track_sequence(seq_dir, results_path=out, progress=False)
+    lib = time.perf_counter() - t0
+    workers = int(summary.workers)
+    t0 = time.perf_counter()
+    _decode_all(seq, 1)
+    ser = time.perf_counter() - t0
+    cli, par = [], []
     for _ in range(runs):
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "farnav", "-q", "track", str(seq_dir), "-o",
                         str(out)], check=True, env=env, stdout=subprocess.DEVNULL)
         cli.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        summary = track_sequence(seq_dir, results_path=out, progress=False)
-        lib.append(time.perf_counter() - t0)
-        workers = int(summary.workers)
-        core_s.append(float(summary.core_time_s))
-        t0 = time.perf_counter()
-        _decode_all(seq, 1)
-        ser.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
         _decode_all(seq, workers)
         par.append(time.perf_counter() - t0)
-    med = lambda v: float(np.median(v))  # noqa: E731
-    return TrackResult(len(seq), med(cli), med(lib), med(ser), med(par), workers, med(core_s),
-                       runs)
+    return TrackResult(len(seq), float(np.median(cli)), lib, ser, float(np.median(par)), workers,
+                       float(summary.core_time_s), runs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -938,10 +968,10 @@ class BenchReport:
         if self.track is not None:
             t = self.track
             out += ["", f"T: {t.n_frames}-frame 752x580 16-bit PNG sequence, median of {t.runs} "
-                    "run(s), wall seconds:", "",
-                    "| farnav track (CLI, end to end) | track_sequence (in process) | "
-                    f"of which in the core | decode only, 1 thread | decode only, {t.workers} "
-                    "threads | T ratio |",
+                    "run(s) of the CLI and the threaded decode, wall seconds:", "",
+                    "| farnav track (CLI, end to end) | track_sequence in process (1 run) | "
+                    f"of which in the core | decode only, 1 thread (1 run) | decode only, "
+                    f"{t.workers} threads | T ratio |",
                     "|---|---|---|---|---|---|",
                     f"| {t.track_cli_s:.2f} | {t.track_lib_s:.2f} | {t.core_s:.2f} | "
                     f"{t.decode_serial_s:.2f} | {t.decode_parallel_s:.2f} | {t.ratio:.2f} |"]
@@ -992,8 +1022,7 @@ def evaluate_targets(sizes: list[SizeResult], track: TrackResult | None,
             f"{_ratio(st, p, 'Da'):.1f}")
     if track is not None:
         add("T", track.ratio, f"{track.n_frames} frames, {track.workers} decoder threads; "
-            f"over 1-thread decode {track.track_cli_s / track.decode_serial_s:.2f}; "
-            f"in process {track.track_lib_s / track.decode_parallel_s:.2f}")
+            f"over 1-thread decode {track.track_cli_s / track.decode_serial_s:.2f}")
     big = [s for s in sizes if s.n_px > base.n_px]
     if big:
         s = big[-1]
@@ -1029,6 +1058,7 @@ class Options:
         sizes: frame sizes (width, height), the VBS size first.
         seed: simulator seed.
         workdir: where sequences are rendered (kept and reused); None is a temporary directory.
+        build: how farnav._core was built, for the header (e.g. "release build of abc123").
     """
 
     quick: bool = False
@@ -1039,6 +1069,7 @@ class Options:
     sizes: tuple[tuple[int, int], ...] = (VBS_SIZE,) + BIG_SIZES
     seed: int = 7
     workdir: Path | None = None
+    build: str | None = None
 
     @classmethod
     def quick_defaults(cls, **kw) -> Options:
@@ -1056,6 +1087,7 @@ def _log(msg: str, verbose: bool) -> None:
 def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
     """Render the frames, time every case, and evaluate the figures to reach."""
     t_start = time.perf_counter()
+    machine = machine_info(opts.build)  # before the run: the commit the run started from
     tmp = None
     if opts.workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="farnav-bench-")
@@ -1074,6 +1106,9 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
             _log(f"rendering {n_frames} frames at {size[0]}x{size[1]}", verbose)
             seq, dt = render(work / f"seq-{size[0]}x{size[1]}", size, n_frames, opts.seed)
             fs = load_frame_set(seq, n_frames, dt)
+            if k > 0:
+                fs.capacities = capacities_for(fs.n_px, count_clusters(fs.frames[0],
+                                                                       fs.camera.saturation))
             catalogs = {"E": load_catalog(None, float(fs.t_j2000_s[0]))}
             if k == 0:
                 catalogs["E6"] = load_catalog(6.0, float(fs.t_j2000_s[0]))
@@ -1100,6 +1135,11 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
             memory = measure_memory(src, opts.memory_frames, 200, work,
                                     with_track=seq_t is not None)
         targets = evaluate_targets(sizes, track, memory)
+        d_over_l = _ratio(sizes[0].stats, "D", "L") if sizes else float("nan")
+        if d_over_l > 5.0:
+            notes.insert(0, f"D is {d_over_l:.0f} x L: farnav._core looks like a debug build "
+                         "(maturin develop without --release); build it with pip install -e . "
+                         "or maturin develop --release before quoting these figures.")
         if os.environ.get("OPENBLAS_CORETYPE"):
             notes.append("OPENBLAS_CORETYPE is set in this environment; no case here uses BLAS.")
         notes.append("Peers are given the background and thresholds, computed outside the timed "
@@ -1108,7 +1148,7 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
         notes.append("Threads: OMP/OpenBLAS/MKL = 1 and cv2.setNumThreads(1); every per-frame "
                      "case runs on one core. T is multi-threaded by design (parallel decode ahead "
                      "of the sequential tracker).")
-        return BenchReport(machine_info(), _dt.datetime.now(_dt.timezone.utc).strftime(
+        return BenchReport(machine, _dt.datetime.now(_dt.timezone.utc).strftime(
             "%Y-%m-%d %H:%M UTC"), opts.quick, sizes, track, memory, targets, notes,
             time.perf_counter() - t_start)
     finally:
@@ -1139,6 +1179,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=7, help="simulator seed")
     p.add_argument("--workdir", type=Path, default=None,
                    help="render sequences here and reuse them on later runs")
+    p.add_argument("--build", default=None,
+                   help="how farnav._core was built, printed in the header")
     p.add_argument("-o", "--output", type=Path, default=None,
                    help="results markdown (default benchmarks/results.md)")
     p.add_argument("--no-write", action="store_true", help="print only")
@@ -1148,7 +1190,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def options_from_args(a: argparse.Namespace) -> Options:
     """Options of a parsed command line."""
-    kw = {"seed": a.seed, "workdir": a.workdir}
+    kw = {"seed": a.seed, "workdir": a.workdir, "build": a.build}
     for name in ("reps", "frames", "track_frames", "memory_frames"):
         if getattr(a, name) is not None:
             kw[name] = getattr(a, name)
