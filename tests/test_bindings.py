@@ -133,82 +133,89 @@ def test_process_frame_refuses_an_image_of_the_wrong_size():
 
 # ---- GIL --------------------------------------------------------------------------------------
 
-def _count_until(event, counter):
-    while not event.is_set():
-        counter[0] += 1
-
-
-def _python_progress_share(fn, args_list, min_total_s=0.3):
-    """Share of its free-running speed a pure-Python loop keeps while ``fn(*args)`` runs on
-    another thread: near 0 if ``fn`` holds the GIL, near 1 if it releases it.
+def _python_progress_share(fn, args_list, min_total_s=0.3, reference_s=0.02, before=None):
+    """How fast a pure-Python loop runs while ``fn(*args)`` runs on another thread, relative to
+    while that thread sleeps (which releases the GIL): near 0 if ``fn`` holds the GIL, near 1
+    if it releases it. The median over calls, each against the sleep just before it, so that
+    the load of a shared machine affects both sides alike.
 
     ``fn`` is called directly (a builtin: no Python frame) between two reads of the loop's
-    counter; the loop's free speed is measured first, alone. The interpreter may still switch
-    threads right after the call returns, which a short switch interval keeps to ~0.2 ms a call.
+    counter; ``before()``, if given, runs before each call, outside the measurement. The
+    interpreter may switch threads right after a call returns (a few ms under load), so calls
+    should last 50 ms or more.
     """
     old_interval = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)
     try:
-        return _progress_share(fn, args_list, min_total_s)
+        return _progress_share(fn, args_list, min_total_s, reference_s, before)
     finally:
         sys.setswitchinterval(old_interval)
 
 
-def _progress_share(fn, args_list, min_total_s):
+def _progress_share(fn, args_list, min_total_s, reference_s, before):
     counter = [0]
-    calibrated = threading.Event()
-    threading.Timer(0.1, calibrated.set).start()
-    t0 = time.perf_counter()
-    _count_until(calibrated, counter)
-    rate = counter[0] / (time.perf_counter() - t0)
-
-    inside = []
+    ratios = []
     done = threading.Event()
 
     def worker():
         try:
             total = 0.0
             for args in args_list:
-                c0 = counter[0]
-                t_start = time.perf_counter()
+                if before is not None:
+                    before()
+                c0, t0 = counter[0], time.perf_counter()
+                time.sleep(reference_s)
+                t1, c1 = time.perf_counter(), counter[0]
+                c2, t2 = counter[0], time.perf_counter()
                 fn(*args)
-                t_end = time.perf_counter()
-                c1 = counter[0]
-                inside.append((c1 - c0, t_end - t_start))
-                total += t_end - t_start
-                if total >= min_total_s:
+                t3, c3 = time.perf_counter(), counter[0]
+                ref_rate = (c1 - c0) / (t1 - t0)
+                if ref_rate > 0:
+                    ratios.append((c3 - c2) / (t3 - t2) / ref_rate)
+                total += t3 - t2
+                if total >= min_total_s and len(ratios) >= 3:
                     break
         finally:
             done.set()
 
     th = threading.Thread(target=worker)
     th.start()
-    _count_until(done, counter)
+    while not done.is_set():
+        counter[0] += 1
     th.join()
-    ticks = sum(c for c, _ in inside)
-    seconds = sum(t for _, t in inside)
-    return ticks / (rate * seconds)
+    return float(np.median(ratios))
 
 
 def test_progress_share_tells_a_gil_holding_call():
     # sorted() of floats runs in C holding the GIL throughout; time.sleep releases it.
-    values = np.random.default_rng(0).normal(size=200_000).tolist()
-    assert _python_progress_share(sorted, [(values,)] * 20, min_total_s=0.2) < 0.15
-    assert _python_progress_share(time.sleep, [(0.02,)] * 20, min_total_s=0.1) > 0.5
+    values = np.random.default_rng(0).normal(size=600_000).tolist()
+    assert _python_progress_share(sorted, [(values,)] * 20, min_total_s=0.3) < 0.15
+    assert _python_progress_share(time.sleep, [(0.05,)] * 20, min_total_s=0.1) > 0.5
+
+
+# A big frame keeps each call long against thread-switch latencies (~30 ms detect, ~0.15 s
+# process_frame in a release build).
+BIG = 3072
 
 
 def test_detect_releases_the_gil():
-    big = np.random.default_rng(0).normal(0.1, 0.01, (2000, 2000)).astype(np.float32)
+    big = np.random.default_rng(0).normal(0.1, 0.01, (BIG, BIG)).astype(np.float32)
     share = _python_progress_share(_core.detect, [(big, 1.0)] * 40)
-    assert share > 0.3, f"Python ran at {share:.0%} of its speed during detect"
+    assert share > 0.2, f"Python ran at {share:.0%} of its speed during detect"
 
 
 def test_process_frame_releases_the_gil():
-    cam = _core.CameraModel(2048, 2048, (1023.5, 1023.5), 20.0, (8.6, 8.6))
-    fp = _processor(camera=cam)
-    img = np.random.default_rng(1).normal(400, 10, (2048, 2048)).clip(0, 4095).astype(np.uint16)
-    share = _python_progress_share(fp.process_frame, [(img, float(t), IDENTITY) for t in range(40)])
-    assert share > 0.3, f"Python ran at {share:.0%} of its speed during process_frame"
+    cam = _core.CameraModel(BIG, BIG, ((BIG - 1) / 2, (BIG - 1) / 2), 20.0, (8.6, 8.6))
+    # Thresholds in the noise: thousands of clusters, so the whole pipeline has work to do.
+    config = {"detect": {"threshold": "fixed", "i1": 410 / 4095, "i2": 420 / 4095,
+                         "subtract_background": False}}
+    fp = _core.FrameProcessor(config, cam, _catalog(), IDENTITY,
+                              {"max_runs": 4_000_000, "max_clusters": 4096})
+    img = np.random.default_rng(1).normal(400, 10, (BIG, BIG)).clip(0, 4095).astype(np.uint16)
+    # reset() before each frame keeps every frame a first frame (no 4096 x 4096 linking).
+    share = _python_progress_share(fp.process_frame, [(img, float(t), IDENTITY) for t in range(40)],
+                                   before=fp.reset)
+    assert share > 0.2, f"Python ran at {share:.0%} of its speed during process_frame"
 
 
 # ---- errors -----------------------------------------------------------------------------------
