@@ -191,7 +191,9 @@ class FrameResult:
 class FrameProcessor:
     """The far range pipeline of the paper's Fig. 1, one frame at a time, with its state.
 
-    Buffers are sized here; ``process_frame`` does not allocate in the core.
+    Buffers are sized here; ``process_frame`` does not allocate in the core. One processor
+    serves one sequence: a call made while another thread's call on the same processor is
+    running raises ``RuntimeError`` (already borrowed) instead of waiting.
 
     Args:
         config: nested dict like :func:`default_config` (or None for the robust defaults);
