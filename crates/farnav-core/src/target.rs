@@ -13,15 +13,28 @@
 //! - A cluster is a *candidate* when it is not a star, not hot, not hot-suspect (static without
 //!   the optics' PSF), not sharper than the PSF, does not move like a star, and follows its own
 //!   motion model; its candidate age counts the consecutive frames it has been one.
-//! - Acquisition: a candidate of age >= `confirm_frames`, ranked by age, motion-model residual
-//!   and a preference for the slower image motion (the target's apparent motion is slow compared
-//!   with crossing objects in every pointing mode); the margin over the runner-up enters the
-//!   confidence. After a target was lost, a candidate must also agree with the lost target's
-//!   extrapolated position and image speed, or else persist `reacquire_frames`.
-//! - Following: the confirmed target keeps its track; when the track breaks, the nearest
-//!   acceptable cluster within `gate_px` of the prediction (constant velocity in image and in
-//!   rotation-compensated coordinates) continues it. Without one it is coasted for
-//!   `coast_frames` frames, then lost.
+//! - Acquisition: a candidate of age >= `confirm_frames`. On that frame only if it is PSF-like,
+//!   at least as bright as the median identified star and moving relative to the stars by 20x
+//!   its learned noise; otherwise one frame later, after its motion model predicted it within
+//!   3x its noise. Ranked by age, residual and a preference for the slower image motion (the
+//!   target's apparent motion is slow next to crossing objects in every pointing mode); the
+//!   margin over the runner-up enters the confidence. After a target followed for 10 frames or
+//!   more was lost, a candidate must also agree with its extrapolated position and image speed,
+//!   or else persist `reacquire_frames` (an intruder crossing during an eclipse is not taken).
+//! - Following: the confirmed target keeps its track (continuity beats a new, brighter object);
+//!   when the track breaks, the nearest acceptable cluster within `gate_px` of the prediction
+//!   (constant velocity in image and in rotation-compensated coordinates) continues it. Without
+//!   one it is coasted for `coast_frames` frames (reported only with `report_coasted`), then lost.
+//! - Star merge: a star-marked cluster near the prediction and brighter than its catalog
+//!   magnitude explains (against the median flux scale of the frame's other stars), or a
+//!   cluster continuing a star's track that gained the target's flux, is the target merged with
+//!   the star. It is reported at the motion model's position (the merged centre is pulled toward
+//!   the star) with [`flags::MERGED_STAR`], and does not update the motion model.
+//! - Confidence: `a / (a + confirm/2)` of the track age `a`, times `1 / (1 + (r / (gate/2))^2)`
+//!   of the distance `r` to the prediction, times the acquisition margin (relaxed to 1 over
+//!   `2 * confirm_frames` frames), times 0.8 when merged, 0.9 when truncated, 0.6 per coasted
+//!   frame. Reports below `min_confidence` are withheld, and so are clusters cut by the image
+//!   border within [`BORDER_MARGIN_PX`] of its edge (their true centre may be outside).
 
 use crate::camera::CameraModel;
 use crate::detect::{flags as dflags, Cluster};

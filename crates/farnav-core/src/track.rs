@@ -19,9 +19,20 @@
 //! second assignment. Optionally, unlinked non-star clusters get a second chance with the wider
 //! gate `dp_fast_px` for fast movers.
 //!
-//! The PSF of the optics is learned online from identified stars: second moments `mxx + myy`
-//! against peak height. A cluster is [`Shape::Sharp`] when it is much narrower than stars of
-//! comparable peak, [`Shape::PsfLike`] when it is as wide as they are.
+//! Two properties of the camera are learned online from identified stars, so that no threshold
+//! depends on one renderer: the PSF (second moments `mxx + myy` against peak height; a cluster
+//! is [`Shape::Sharp`] when much narrower than stars of comparable peak, [`Shape::PsfLike`] when
+//! as wide), and the frame-to-frame noise of a star's position against its weighted size
+//! (centroid, attitude and propagation errors together). An unidentified track whose motion
+//! relative to where a star would have gone is within a few times that noise moves like a star
+//! ([`ClusterTrack::inertial_static`]): an uncatalogued star or background object.
+//!
+//! Hot-pixel evidence ([`HotspotMethod::Evidence`]) accumulates only over consecutive static
+//! frames (image displacement <= `static_tol_px`): a sharp cluster scores 2 per frame, one that
+//! is neither sharp nor PSF-like scores 1 when the stars move or the attitude jitters, a PSF-like
+//! one scores nothing; any motion resets the score. A static cluster whose centroid follows the
+//! attitude jitter therefore moves, and is never flagged. A static cluster not yet flagged and
+//! not PSF-like is [`ClusterTrack::hot_suspect`].
 
 use crate::camera::CameraModel;
 use crate::detect::{flags as dflags, Cluster};
@@ -1133,11 +1144,6 @@ pub(crate) mod sim {
     /// A star- or target-like (PSF-sampled) cluster.
     pub fn psf_cluster(x: f64, y: f64, s: f64) -> Cluster {
         cluster(x, y, s, 12, PSF_M, PSF_PEAK)
-    }
-
-    /// A single hot pixel.
-    pub fn hot_pixel(x: f64, y: f64, s: f64) -> Cluster {
-        cluster(x, y, s, 1, 0.0, 1.0)
     }
 
     /// Camera attitude turned by `angle` about the camera y axis (image x motion).
