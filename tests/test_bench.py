@@ -176,9 +176,11 @@ def test_time_interleaved_measures_every_case_on_every_round():
 
 def test_ping_pong_runner_keeps_attitude_continuous_and_time_increasing():
     n = 4
-    fs = bench.FrameSet(seq_dir=None, camera=bench.Camera(), q_cam_from_body=np.array([0, 0, 0, 1.0]),
+    fs = bench.FrameSet(seq_dir=None, camera=bench.Camera(),
+                        q_cam_from_body=np.array([0, 0, 0, 1.0]),
                         frames=[np.full((2, 2), i, np.uint16) for i in range(n)],
-                        t_j2000_s=np.arange(n) * 30.0, q_body_from_j2000=np.tile([0, 0, 0, 1.0], (n, 1)),
+                        t_j2000_s=np.arange(n) * 30.0,
+                        q_body_from_j2000=np.tile([0, 0, 0, 1.0], (n, 1)),
                         v_j2000_mps=np.full((n, 3), np.nan), hotspots=None)
 
     class Recorder:
@@ -283,8 +285,9 @@ def test_bench_smoke_times_every_case_on_a_small_run(tmp_path):
     """A tiny run through the real pipeline: every row measured, table written."""
     _pipeline_or_skip()
     out = tmp_path / "results.md"
-    rc = bench.main(["--quick", "-q", "--reps", "3", "--frames", "4", "--track-frames", "0",
-                     "--memory-frames", "0", "--workdir", str(tmp_path / "work"), "-o", str(out)])
+    rc = bench.main(["--no-reexec", "--quick", "-q", "--reps", "3", "--frames", "4",
+                     "--track-frames", "0", "--memory-frames", "0",
+                     "--workdir", str(tmp_path / "work"), "-o", str(out)])
     assert rc == 0
     text = out.read_text(encoding="utf-8")
     for key in ("L", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3"):
@@ -296,10 +299,33 @@ def test_bench_quick_full_table(tmp_path):
     """``farnav bench --quick``: every row including T and memory, every target judged."""
     _pipeline_or_skip()
     out = tmp_path / "results.md"
-    rc = bench.main(["--quick", "-q", "--workdir", str(tmp_path / "work"), "-o", str(out)])
+    rc = bench.main(["--no-reexec", "--quick", "-q", "--workdir", str(tmp_path / "work"),
+                     "-o", str(out)])
     assert rc == 0
     text = out.read_text(encoding="utf-8")
     for key, (text_, _op, _lim) in bench.TARGETS.items():
         if key != "scale":
             assert text_ in text, key
     assert "n/a" not in text.split("Figures to reach:")[1].split("Notes:")[0]
+
+
+def test_peers_agree_with_farnav_on_a_simulated_vbs_frame(tmp_path):
+    """The harness's own frames: a far-16km VBS frame (stars, target, hot pixels, cosmic rays)."""
+    core = _pipeline_or_skip()
+    from farnav import simulate
+
+    sc = simulate.override(simulate.preset_scenario(bench.PRESET), n_frames=1)
+    (seq,) = simulate.simulate(sc, tmp_path / "seq", progress=False)
+    fs = bench.load_frame_set(seq, 1)
+    frame, sat = fs.frames[0], fs.camera.saturation
+    th0 = bench.thresholds_for(frame, sat)
+    clusters, stats = core.detect(frame, sat, th0.core_detect_config())
+    th = bench.Thresholds(th0.t_low, th0.t_high, float(stats["background"]) * sat, sat)
+    ref = {k: np.asarray(clusters[k]) for k in ("x", "y", "weighted_size", "n_pixels")}
+    assert len(ref["x"]) >= 50
+    for got in (bench.detect_scipy(frame, th), bench.detect_opencv(frame, th),
+                bench.detect_sep(bench.sep_input(frame, th), th)):
+        worst, n_iso, missing = bench.centroid_agreement(ref, got, frame.shape[1], frame.shape[0])
+        assert n_iso >= 30 and missing == 0
+        assert worst < 0.05
+        assert len(got["x"]) == len(ref["x"])

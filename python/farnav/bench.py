@@ -45,9 +45,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-# Single-threaded kernels: these must be set before numpy, scipy or OpenCV start their pools.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-             "VECLIB_MAXIMUM_THREADS"):
+# Single-threaded kernels. These only take effect before numpy, scipy or OpenCV start their
+# pools, which ``import farnav`` already does: :func:`main` re-executes itself with them set.
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+for _var in _THREAD_VARS:
     os.environ.setdefault(_var, "1")
 
 import numpy as np  # noqa: E402
@@ -327,12 +329,14 @@ def isolated(det: dict, width: int, height: int, min_sep_px: float = 12.0,
     d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
     np.fill_diagonal(d2, np.inf)
     ok = ((d2.min(axis=1) > min_sep_px ** 2) if x.size > 1 else np.ones(1, bool))
-    ok &= (x > border_px) & (x < width - 1 - border_px) & (y > border_px) & (y < height - 1 - border_px)
+    ok &= (x > border_px) & (x < width - 1 - border_px)
+    ok &= (y > border_px) & (y < height - 1 - border_px)
     ok &= np.asarray(det["n_pixels"]) >= min_pixels
     return np.flatnonzero(ok)
 
 
-def centroid_agreement(reference: dict, other: dict, width: int, height: int) -> tuple[float, int, int]:
+def centroid_agreement(reference: dict, other: dict, width: int,
+                       height: int) -> tuple[float, int, int]:
     """Largest centroid difference between ``other`` and ``reference`` on isolated stars.
 
     Returns:
@@ -733,7 +737,7 @@ class MemoryResult:
     Attributes:
         what: what was run.
         n_frames: frames processed.
-        rss_at_1000_kib: VmRSS after frame 1000 (estimated from the time for ``track_sequence``), KiB.
+        rss_at_1000_kib: VmRSS after frame 1000, KiB (placed in time for ``track_sequence``).
         rss_max_after_kib: largest VmRSS sampled after frame 1000, KiB.
         hwm_end_kib: VmHWM (the process's peak RSS) at the end, KiB.
         seconds: wall time of the run, s.
@@ -977,7 +981,8 @@ class BenchReport:
                     f"{t.decode_serial_s:.2f} | {t.decode_parallel_s:.2f} | {t.ratio:.2f} |"]
         if self.memory:
             out += ["", "Memory, each run in a fresh process:", "",
-                    "| run | frames | RSS at frame 1000 | max RSS after | VmHWM at end | ratio | s |",
+                    "| run | frames | RSS at frame 1000 | max RSS after | VmHWM at end | ratio "
+                    "| s |",
                     "|---|---|---|---|---|---|---|"]
             for m in self.memory:
                 out.append(f"| {m.what} | {m.n_frames} | {m.rss_at_1000_kib / 1024:.1f} MiB | "
@@ -1016,19 +1021,43 @@ def evaluate_targets(sizes: list[SizeResult], track: TrackResult | None,
         text, op, limit = TARGETS[key]
         rows.append(TargetRow(key, text, measured, limit, op, note))
 
-    add("E/L", _ratio(st, "E", "L"), f"D/L = {_ratio(st, 'D', 'L'):.2f}")
+    ms = lambda stats, k: stats[k].median_ns / 1e6 if k in stats else float("nan")  # noqa: E731
+    add("E/L", _ratio(st, "E", "L"),
+        f"detection alone (default config) is Da/L = {_ratio(st, 'Da', 'L'):.2f}; "
+        f"E - Da = {ms(st, 'E') - ms(st, 'Da'):.2f} ms a frame is spent after detection "
+        f"({base.clusters_median:.0f} clusters)")
     for p in ("P1", "P2", "P3"):
-        add(f"{p}/D", _ratio(st, p, "D"), f"against Da (auto, local background): "
-            f"{_ratio(st, p, 'Da'):.1f}")
+        note = f"against Da (auto, local background): {_ratio(st, p, 'Da'):.1f}"
+        if p in st and _ratio(st, p, "D") < TARGETS[f"{p}/D"][2]:
+            need = ms(st, p) / TARGETS[f"{p}/D"][2]
+            note += (f"; needs D <= {need:.3f} ms = {need / ms(st, 'L'):.2f} x L "
+                     f"(D is {ms(st, 'D'):.3f} ms)")
+        add(f"{p}/D", _ratio(st, p, "D"), note)
     if track is not None:
-        add("T", track.ratio, f"{track.n_frames} frames, {track.workers} decoder threads; "
-            f"over 1-thread decode {track.track_cli_s / track.decode_serial_s:.2f}")
+        note = (f"{track.n_frames} frames, {track.workers} decoder threads; over 1-thread decode "
+                f"{track.track_cli_s / track.decode_serial_s:.2f}")
+        speedup = track.decode_serial_s / track.decode_parallel_s
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        if "E" in st and speedup > 0.8 * min(track.workers, cores or 1):
+            # Decoding alone keeps every core busy, so the pipeline's CPU time cannot hide.
+            bound = 1.0 + ms(st, "E") * 1e-3 * track.n_frames / track.decode_serial_s
+            note += (f"; decoding alone uses every core ({speedup:.2f}x on {track.workers} "
+                     f"threads), so T >= 1 + core CPU / decode CPU = {bound:.2f} at E = "
+                     f"{ms(st, 'E'):.2f} ms")
+        add("T", track.ratio, note)
     big = [s for s in sizes if s.n_px > base.n_px]
     if big:
         s = big[-1]
         pe = (s.stats["E"].median_ns / s.n_px) / (st["E"].median_ns / base.n_px)
         pd = (s.stats["D"].median_ns / s.n_px) / (st["D"].median_ns / base.n_px)
-        add("scale", pe, f"at {s.label}; D per px ratio {pd:.2f}")
+        pl = (s.stats["L"].median_ns / s.n_px) / (st["L"].median_ns / base.n_px)
+        per_cl = [(ms(x.stats, "E") - ms(x.stats, "Da")) * 1e3 / max(x.clusters_median, 1)
+                  for x in (base, s)]
+        grows = per_cl[0] > 0 and per_cl[1] > 1.3 * per_cl[0]
+        add("scale", pe, f"at {s.label}; per px: D {pd:.2f}, L {pl:.2f}; after detection "
+            f"{per_cl[0]:.1f} -> {per_cl[1]:.1f} us per cluster ({base.clusters_median:.0f} -> "
+            f"{s.clusters_median:.0f} clusters)"
+            + (": the stages after detection are superlinear in the clusters" if grows else ""))
         if s.label != "4096x4096":
             rows[-1].text = f"E per px {s.label} <= 1.3 x 752x580 (4096 skipped)"
     add("E9/E6", _ratio(st, "E9", "E6"))
@@ -1102,7 +1131,7 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
         for k, size in enumerate(opts.sizes):
             f = size[0] * size[1] / base_px
             n_frames = opts.frames if k == 0 else max(3, int(round(opts.frames / math.sqrt(f))))
-            reps = opts.reps if k == 0 else max(5, int(round(opts.reps / f * 2)))
+            reps = opts.reps if k == 0 else max(5, int(round(opts.reps / f * 3)))
             _log(f"rendering {n_frames} frames at {size[0]}x{size[1]}", verbose)
             seq, dt = render(work / f"seq-{size[0]}x{size[1]}", size, n_frames, opts.seed)
             fs = load_frame_set(seq, n_frames, dt)
@@ -1148,6 +1177,10 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
         notes.append("Threads: OMP/OpenBLAS/MKL = 1 and cv2.setNumThreads(1); every per-frame "
                      "case runs on one core. T is multi-threaded by design (parallel decode ahead "
                      "of the sequential tracker).")
+        if os.environ.get("FARNAV_BENCH_SINGLE_THREADED") != "1":
+            notes.append("Run with --no-reexec: numpy was imported before the thread variables "
+                         "were set, so BLAS pools may have several threads (no timed kernel "
+                         "uses BLAS).")
         return BenchReport(machine, _dt.datetime.now(_dt.timezone.utc).strftime(
             "%Y-%m-%d %H:%M UTC"), opts.quick, sizes, track, memory, targets, notes,
             time.perf_counter() - t_start)
@@ -1185,6 +1218,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results markdown (default benchmarks/results.md)")
     p.add_argument("--no-write", action="store_true", help="print only")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--no-reexec", action="store_true",
+                   help="do not restart the interpreter with one BLAS/OpenMP thread (when "
+                        "calling main() from Python)")
     return p
 
 
@@ -1200,9 +1236,27 @@ def options_from_args(a: argparse.Namespace) -> Options:
     return opts
 
 
+def _reexec_single_threaded(argv: Sequence[str]) -> None:
+    """Restart as ``python -m farnav.bench ARGV`` with every thread pool set to one thread,
+    unless this process already started that way."""
+    if os.environ.get("FARNAV_BENCH_SINGLE_THREADED") == "1":
+        return
+    env = _child_env()
+    env.update({v: "1" for v in _THREAD_VARS})
+    env["FARNAV_BENCH_SINGLE_THREADED"] = "1"
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, "-m", "farnav.bench", *argv], env)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``farnav bench`` / ``python -m farnav.bench``; returns the exit status."""
-    a = build_parser().parse_args(list(argv) if argv is not None else None)
+    argv = list(argv) if argv is not None else sys.argv[1:]
+    if argv[:1] == ["--"]:  # ``farnav bench -- --quick``: argparse keeps the separator
+        argv = argv[1:]
+    a = build_parser().parse_args(argv)
+    if not a.no_reexec:
+        _reexec_single_threaded(argv)
     report = run_bench(options_from_args(a), verbose=not a.quiet)
     text = report.format_markdown()
     print(text)

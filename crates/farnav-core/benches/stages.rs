@@ -58,7 +58,11 @@ const T0_J2000_S: f64 = 388_000_000.0; // 2012-04 (ARGON)
 
 /// A synthetic catalog: `n` stars uniform on the sphere, magnitudes with density ~ 10^(0.5 m)
 /// between 1 and `mag_max`.
-fn synthetic_catalog(n: usize, mag_max: f64, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<u32>) {
+fn synthetic_catalog(
+    n: usize,
+    mag_max: f64,
+    seed: u64,
+) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<u32>) {
     let mut rng = Rng::new(seed);
     let (mut ra, mut dec, mut mag, mut id) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (lo, hi) = (10f64.powf(0.5 * 1.0), 10f64.powf(0.5 * mag_max));
@@ -125,13 +129,20 @@ fn build_scene() -> Scene {
                 continue; // > 20 deg off axis: outside the field
             }
             if let Some(p) = camera.project(&(q * r)) {
-                if p.x > -5.0 && p.x < WIDTH as f64 + 5.0 && p.y > -5.0 && p.y < HEIGHT as f64 + 5.0 {
+                if p.x > -5.0 && p.x < WIDTH as f64 + 5.0 && p.y > -5.0 && p.y < HEIGHT as f64 + 5.0
+                {
                     add_gaussian(&mut img, p.x, p.y, star_peak_dn(catalog.mag(i)), 0.9);
                 }
             }
         }
         // The target drifts 1.5 px per frame across the stars.
-        add_gaussian(&mut img, 200.0 + 1.5 * k as f64, 300.0 + 0.7 * k as f64, 1500.0, 1.3);
+        add_gaussian(
+            &mut img,
+            200.0 + 1.5 * k as f64,
+            300.0 + 0.7 * k as f64,
+            1500.0,
+            1.3,
+        );
         let mut pixels = Vec::with_capacity(WIDTH * HEIGHT);
         for v in &img {
             let dn = 30.0 + v + 2.5 * rng.normal();
@@ -141,14 +152,22 @@ fn build_scene() -> Scene {
             pixels[y * WIDTH + x] = level as u16;
         }
         // One cosmic ray per frame: a short streak.
-        let (cx, cy) = ((rng.uniform() * 700.0) as usize + 20, (rng.uniform() * 540.0) as usize + 20);
+        let (cx, cy) = (
+            (rng.uniform() * 700.0) as usize + 20,
+            (rng.uniform() * 540.0) as usize + 20,
+        );
         for d in 0..4 {
             pixels[(cy + d / 2) * WIDTH + cx + d] = 1800;
         }
         frames.push(pixels);
         quats.push(q);
     }
-    Scene { camera, catalog, frames, q_cam_from_j2000: quats }
+    Scene {
+        camera,
+        catalog,
+        frames,
+        q_cam_from_j2000: quats,
+    }
 }
 
 fn view(frame: &[u16]) -> ImageView<'_, u16> {
@@ -156,14 +175,21 @@ fn view(frame: &[u16]) -> ImageView<'_, u16> {
 }
 
 fn detect_all(scene: &Scene) -> Vec<Vec<Cluster>> {
-    let mut det = Detector::new(DetectConfig::default(), WIDTH, HEIGHT, SATURATION, DetectCapacity::default())
-        .expect("default detector");
+    let mut det = Detector::new(
+        DetectConfig::default(),
+        WIDTH,
+        HEIGHT,
+        SATURATION,
+        DetectCapacity::default(),
+    )
+    .expect("default detector");
     scene
         .frames
         .iter()
         .map(|f| {
             let mut out = Vec::with_capacity(DetectCapacity::default().max_clusters);
-            det.detect(&view(f), &mut out).expect("frame fits the detector");
+            det.detect(&view(f), &mut out)
+                .expect("frame fits the detector");
             out
         })
         .collect()
@@ -174,8 +200,22 @@ fn bench_detect(c: &mut Criterion, scene: &Scene) {
     g.throughput(Throughput::Elements((WIDTH * HEIGHT) as u64));
     for (name, cfg) in [
         ("auto_local", DetectConfig::default()),
-        ("auto_global", DetectConfig { background: farnav_core::detect::BackgroundMode::Global, ..DetectConfig::default() }),
-        ("fixed", DetectConfig { threshold: farnav_core::detect::ThresholdMode::Fixed, i1: 45.5 / SATURATION, i2: 53.5 / SATURATION, ..DetectConfig::default() }),
+        (
+            "auto_global",
+            DetectConfig {
+                background: farnav_core::detect::BackgroundMode::Global,
+                ..DetectConfig::default()
+            },
+        ),
+        (
+            "fixed",
+            DetectConfig {
+                threshold: farnav_core::detect::ThresholdMode::Fixed,
+                i1: 45.5 / SATURATION,
+                i2: 53.5 / SATURATION,
+                ..DetectConfig::default()
+            },
+        ),
     ] {
         let cap = DetectCapacity::default();
         let mut det = Detector::new(cfg, WIDTH, HEIGHT, SATURATION, cap).expect("detector");
@@ -184,7 +224,9 @@ fn bench_detect(c: &mut Criterion, scene: &Scene) {
         g.bench_function(BenchmarkId::new("752x580", name), |b| {
             b.iter(|| {
                 k = (k + 1) % scene.frames.len();
-                let stats = det.detect(&view(&scene.frames[k]), &mut out).expect("detect");
+                let stats = det
+                    .detect(&view(&scene.frames[k]), &mut out)
+                    .expect("detect");
                 black_box((stats, out.len()))
             })
         });
@@ -204,7 +246,13 @@ fn bench_starid(c: &mut Criterion, scene: &Scene, clusters: &[Vec<Cluster>]) {
     let mut g = c.benchmark_group("starid");
     for (name, cfg) in [
         ("consensus", StarIdConfig::default()),
-        ("nearest", StarIdConfig { method: farnav_core::starid::StarIdMethod::Nearest, ..StarIdConfig::default() }),
+        (
+            "nearest",
+            StarIdConfig {
+                method: farnav_core::starid::StarIdMethod::Nearest,
+                ..StarIdConfig::default()
+            },
+        ),
     ] {
         let mut id = StarIdentifier::new(cfg, 1024, 1024).expect("identifier");
         let mut out: Vec<StarMatch> = Vec::with_capacity(1024);
@@ -213,7 +261,14 @@ fn bench_starid(c: &mut Criterion, scene: &Scene, clusters: &[Vec<Cluster>]) {
         g.bench_function(BenchmarkId::new("752x580", name), |b| {
             b.iter(|| {
                 k = (k + 1) % scene.frames.len();
-                let s = id.identify(&clusters[k], &skip, &scene.catalog, &scene.camera, &scene.q_cam_from_j2000[k], &mut out);
+                let s = id.identify(
+                    &clusters[k],
+                    &skip,
+                    &scene.catalog,
+                    &scene.camera,
+                    &scene.q_cam_from_j2000[k],
+                    &mut out,
+                );
                 black_box((s, out.len()))
             })
         });
@@ -228,14 +283,28 @@ fn bench_starid(c: &mut Criterion, scene: &Scene, clusters: &[Vec<Cluster>]) {
         b.iter(|| {
             k = (k + 1) % scene.frames.len();
             let q = off * scene.q_cam_from_j2000[k];
-            black_box(id.identify(&clusters[k], &skip, &scene.catalog, &scene.camera, &q, &mut out))
+            black_box(id.identify(
+                &clusters[k],
+                &skip,
+                &scene.catalog,
+                &scene.camera,
+                &q,
+                &mut out,
+            ))
         })
     });
     let mut ids = Vec::with_capacity(4096);
     let axis = scene.q_cam_from_j2000[0].inverse() * Vec3::z();
     for (name, mag) in [("cone_hp6", 6.0), ("cone_hp9", 9.0)] {
         g.bench_function(BenchmarkId::new("catalog", name), |b| {
-            b.iter(|| black_box(scene.catalog.query_cone(&axis, scene.camera.half_diagonal_fov_rad(), mag, &mut ids)))
+            b.iter(|| {
+                black_box(scene.catalog.query_cone(
+                    &axis,
+                    scene.camera.half_diagonal_fov_rad(),
+                    mag,
+                    &mut ids,
+                ))
+            })
         });
     }
     g.finish();
@@ -249,7 +318,14 @@ fn star_lists(scene: &Scene, clusters: &[Vec<Cluster>]) -> Vec<Vec<Option<u32>>>
         .iter()
         .enumerate()
         .map(|(k, cl)| {
-            id.identify(cl, &skip, &scene.catalog, &scene.camera, &scene.q_cam_from_j2000[k], &mut out);
+            id.identify(
+                cl,
+                &skip,
+                &scene.catalog,
+                &scene.camera,
+                &scene.q_cam_from_j2000[k],
+                &mut out,
+            );
             let mut star = vec![None; cl.len()];
             for m in &out {
                 if let Some(s) = star.get_mut(m.cluster as usize) {
@@ -265,7 +341,7 @@ fn bench_track(c: &mut Criterion, scene: &Scene, clusters: &[Vec<Cluster>]) {
     let stars = star_lists(scene, clusters);
     let mut g = c.benchmark_group("track");
     let mut tracker = Tracker::new(TrackConfig::default(), 1024, 4096).expect("tracker");
-    // Time moves forward on every call; frames run in ping-pong order so the scene stays continuous.
+    // Time moves forward on every call; frames run in ping-pong order: the scene stays continuous.
     let order: Vec<usize> = (0..N_FRAMES).chain((1..N_FRAMES - 1).rev()).collect();
     let mut k = 0usize;
     g.bench_function("752x580/update", |b| {
@@ -310,8 +386,9 @@ fn bench_lap(c: &mut Criterion) {
     let mut g = c.benchmark_group("lap");
     for n in [50usize, 150, 400] {
         let mut rng = Rng::new(n as u64);
-        let prev: Vec<Vec2> =
-            (0..n).map(|_| Vec2::new(rng.uniform() * WIDTH as f64, rng.uniform() * HEIGHT as f64)).collect();
+        let prev: Vec<Vec2> = (0..n)
+            .map(|_| Vec2::new(rng.uniform() * WIDTH as f64, rng.uniform() * HEIGHT as f64))
+            .collect();
         let cur: Vec<Vec2> = prev
             .iter()
             .map(|p| p + Vec2::new(0.4 + 0.3 * rng.normal(), 0.1 + 0.3 * rng.normal()))
@@ -339,9 +416,18 @@ fn bench_process_frame(c: &mut Criterion, scene: &Scene) {
     g.throughput(Throughput::Elements((WIDTH * HEIGHT) as u64));
     let order: Vec<usize> = (0..N_FRAMES).chain((1..N_FRAMES - 1).rev()).collect();
     let v = Vec3::new(-5000.0, 4000.0, 3000.0); // LEO-like orbital velocity, m/s
-    for (name, cfg) in [("robust", PipelineConfig::robust()), ("paper", PipelineConfig::paper())] {
-        let mut fp = FrameProcessor::new(cfg, scene.camera.clone(), scene.catalog.clone(), Quat::identity(), Capacities::default())
-            .expect("processor");
+    for (name, cfg) in [
+        ("robust", PipelineConfig::robust()),
+        ("paper", PipelineConfig::paper()),
+    ] {
+        let mut fp = FrameProcessor::new(
+            cfg,
+            scene.camera.clone(),
+            scene.catalog.clone(),
+            Quat::identity(),
+            Capacities::default(),
+        )
+        .expect("processor");
         let mut k = 0usize;
         g.bench_function(BenchmarkId::new("752x580", name), |b| {
             b.iter(|| {
@@ -383,7 +469,10 @@ fn stages(c: &mut Criterion) {
 
 fn config() -> Criterion {
     // Shared 2-core machine: short, many-sample runs; medians are what criterion reports.
-    Criterion::default().sample_size(60).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3))
+    Criterion::default()
+        .sample_size(60)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3))
 }
 
 criterion_group! {
