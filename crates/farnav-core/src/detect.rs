@@ -59,6 +59,35 @@ pub trait Pixel: Copy + PartialOrd + Send + Sync + 'static {
     fn to_bits32(self) -> u32;
     /// Inverse of [`Pixel::to_bits32`].
     fn from_bits32(bits: u32) -> Self;
+    /// True if any of `pixels` is `>= k`. Written branch-free so it vectorises; integer types
+    /// override it with an OR of saturating differences (two vector operations per register).
+    #[inline(always)]
+    fn any_at_least(pixels: &[Self], k: Self) -> bool {
+        let mut any = false;
+        for &v in pixels {
+            any |= v >= k;
+        }
+        any
+    }
+}
+
+/// `v >= k` for some `v` of an unsigned integer slice: with `k > 0`, `v >= k` iff
+/// `v -sat (k - 1) != 0`, so the test is an OR of saturating differences.
+macro_rules! any_at_least_unsigned {
+    ($t:ty) => {
+        #[inline(always)]
+        fn any_at_least(pixels: &[$t], k: $t) -> bool {
+            if k == 0 {
+                return !pixels.is_empty();
+            }
+            let km1 = k - 1;
+            let mut acc: $t = 0;
+            for &v in pixels {
+                acc |= v.saturating_sub(km1);
+            }
+            acc != 0
+        }
+    };
 }
 
 /// `floor(t) + 1` clamped below at 0, `None` above `max` (smallest integer strictly above t).
@@ -99,6 +128,7 @@ impl Pixel for u8 {
     fn from_bits32(bits: u32) -> Self {
         bits as u8
     }
+    any_at_least_unsigned!(u8);
 }
 impl Pixel for u16 {
     const IS_INTEGER: bool = true;
@@ -122,6 +152,7 @@ impl Pixel for u16 {
     fn from_bits32(bits: u32) -> Self {
         bits as u16
     }
+    any_at_least_unsigned!(u16);
 }
 impl Pixel for f32 {
     #[inline]
@@ -373,9 +404,11 @@ pub struct DetectStats {
     pub n_found: usize,
 }
 
-/// Pixels per chunk of the run scan: a chunk entirely below the threshold is skipped after one
+/// Pixels per block of the run scan: a block entirely below the threshold is skipped after one
 /// branch-free test. Also the width of a threshold tile of the local background.
-const CHUNK: usize = 32;
+const BLOCK: usize = 64;
+/// Pixels per part of a partial block (at the end of a row) tested at once.
+const SUB: usize = 16;
 /// Rows of a threshold tile of the local background (at most; no more than `mesh_px`).
 const TILE_MAX_H: usize = 32;
 /// MAD to Gaussian sigma.
@@ -390,8 +423,6 @@ const MIN_SAMPLE_CAPACITY: usize = 4096;
 const CELL_BINS: usize = 256;
 /// Bins of the counting histogram of integer-valued data.
 const HIST_BINS: usize = 65536;
-/// Value range above which the quantile search of the counting histogram uses a coarse level.
-const COARSE_RANGE: usize = 4096;
 const NONE: u32 = u32::MAX;
 
 /// A run of above-threshold pixels `[x0, x1)` on row `y`; `hot` if one of its pixels is above
@@ -490,17 +521,20 @@ pub struct Detector {
     mesh_row_start: Vec<usize>,
     cell_cx: Vec<f64>,
     cell_cy: Vec<f64>,
-    cell_base: Vec<usize>,
+    /// Grid positions per cell.
     cell_cap: Vec<usize>,
-    cell_fill: Vec<usize>,
     cell_bg: Vec<f64>,
     cell_sigma: Vec<f64>,
     mesh_tmp: Vec<f64>,
+    /// The sampling grid, row-major `n_sy x n_sx`, pixel values as [`Pixel::to_bits32`].
+    grid: Vec<u32>,
+    n_sx: usize,
+    n_sy: usize,
     samples: Vec<f32>,
-    scratch: Vec<f32>,
     work: Vec<f32>,
     hist: Box<[u32; HIST_BINS]>,
-    coarse: Vec<u32>,
+    /// Counts per block of 256 histogram bins.
+    coarse: Box<[u32; 256]>,
     // Threshold tiles: CHUNK columns (or the whole row) by tile_h rows.
     tile_h: usize,
     n_tx: usize,
@@ -509,8 +543,8 @@ pub struct Detector {
     tile_ix: Vec<(usize, usize, f64)>,
     tile_iy: Vec<(usize, usize, f64)>,
     tile_keys: Vec<TileKeys>,
-    /// Tile column of each scan chunk.
-    chunk_tile: Vec<usize>,
+    /// Tile column of each scan block.
+    block_tile: Vec<usize>,
     // This frame's global background and noise, raw units.
     bg: f64,
     sigma: f64,
@@ -587,10 +621,20 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
         return None;
     }
     let half = n as f64 * 0.5;
-    // Median bin: the first with 2 (below + c) >= n, in integers.
+    // Median bin: the first with 2 (below + c) >= n, in integers; whole groups of 16 bins are
+    // skipped by their (vectorised) sums first.
     let mut below = 0u64;
+    let mut g0 = 0;
+    for g in counts.chunks(16) {
+        let sum: u32 = g.iter().sum();
+        if 2 * (below + sum as u64) >= n {
+            break;
+        }
+        below += sum as u64;
+        g0 += g.len();
+    }
     let mut b_med = nb - 1;
-    for (b, &c) in counts.iter().enumerate() {
+    for (b, &c) in counts.iter().enumerate().skip(g0) {
         let c = c as u64;
         if c > 0 && 2 * (below + c) >= n {
             b_med = b;
@@ -702,46 +746,26 @@ fn union_runs(parent: &mut [u32], a: u32, b: u32) {
     }
 }
 
-/// True if any pixel of the chunk is `>= k`: branch-free over a fixed-size chunk so that it
-/// becomes vector compares (about half an instruction a pixel for u16 on baseline x86-64).
+/// True if any pixel is `>= k`: branch-free over fixed-size blocks so that it becomes vector
+/// compares (about half an instruction a pixel for u16 on baseline x86-64).
 #[inline(always)]
-fn any_at_least<T: Pixel>(chunk: &[T], k: T) -> bool {
+fn any_at_least<T: Pixel>(pixels: &[T], k: T) -> bool {
+    // Fixed lengths let the compiler unroll into straight vector code.
+    if let Ok(full) = <&[T; BLOCK]>::try_from(pixels) {
+        return T::any_at_least(full, k);
+    }
+    if let Ok(full) = <&[T; 8]>::try_from(pixels) {
+        return T::any_at_least(full, k);
+    }
+    // A partial block (the end of a row): whole SUB-pixel parts, then the rest.
+    let mut parts = pixels.chunks_exact(SUB);
     let mut any = false;
-    match <&[T; CHUNK]>::try_from(chunk) {
-        Ok(full) => {
-            for &v in full {
-                any |= v >= k;
-            }
-        }
-        Err(_) => {
-            for &v in chunk {
-                any |= v >= k;
-            }
+    for part in &mut parts {
+        if let Ok(full) = <&[T; SUB]>::try_from(part) {
+            any |= T::any_at_least(full, k);
         }
     }
-    any
-}
-
-/// Bit `i` set where `chunk[i] >= k` (at most 32 pixels), for the few chunks holding run pixels.
-#[inline]
-fn mask_at_least<T: Pixel>(chunk: &[T], k: T) -> u32 {
-    let mut m = 0u32;
-    for (i, &v) in chunk.iter().take(CHUNK).enumerate() {
-        if v >= k {
-            m |= 1 << i;
-        }
-    }
-    m
-}
-
-/// Bits `[0, n)` set, `n <= 32`.
-#[inline(always)]
-fn bits_below(n: u32) -> u32 {
-    if n >= 32 {
-        u32::MAX
-    } else {
-        (1u32 << n) - 1
-    }
+    any | T::any_at_least(parts.remainder(), k)
 }
 
 /// Mesh value at (ix, iy), linearly extrapolated by one cell beyond the edges on each axis.
@@ -779,6 +803,99 @@ fn median_f64(v: &mut [f64]) -> f64 {
         let lo = lower.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         0.5 * (lo + m)
     }
+}
+
+/// Run-extraction state along one row.
+struct RowScan {
+    in_run: bool,
+    hot: bool,
+    start: usize,
+    y: u32,
+}
+
+/// Push the run in progress, ending before `x1`; false when the run buffer is full.
+#[inline]
+fn end_run(st: &mut RowScan, x1: usize, runs: &mut Vec<Run>, max_runs: usize) -> bool {
+    st.in_run = false;
+    if runs.len() >= max_runs {
+        return false;
+    }
+    runs.push(Run { x0: st.start as u32, x1: x1 as u32, y: st.y, hot: st.hot });
+    true
+}
+
+/// Scan one row block by block (`TILED`: a threshold tile per block, else `keys[0]` for the
+/// row). Returns true when the run buffer filled up.
+#[inline(always)]
+fn scan_row<T: Pixel, const TILED: bool>(
+    row: &[T],
+    keys: &[TileKeys],
+    block_tile: &[usize],
+    st: &mut RowScan,
+    runs: &mut Vec<Run>,
+    max_runs: usize,
+) -> bool {
+    let uniform = keys.first().copied().unwrap_or_default();
+    if !TILED && !uniform.lo_on {
+        return false;
+    }
+    // The state lives in locals inside the loops (not behind `st`, which would be reloaded
+    // around every push).
+    let (mut in_run, mut hot, mut start) = (st.in_run, st.hot, st.start);
+    let y = st.y;
+    let mut full = false;
+    'blocks: for (bi, block) in row.chunks(BLOCK).enumerate() {
+        let tile = if TILED {
+            block_tile.get(bi).and_then(|&tx| keys.get(tx)).copied().unwrap_or_default()
+        } else {
+            uniform
+        };
+        if TILED && !tile.lo_on {
+            // Nothing can be above this tile's threshold: a run in progress ends here.
+            if in_run {
+                in_run = false;
+                if runs.len() >= max_runs {
+                    full = true;
+                    break 'blocks;
+                }
+                runs.push(Run { x0: start as u32, x1: (bi * BLOCK) as u32, y, hot });
+            }
+            continue;
+        }
+        let klo = T::from_bits32(tile.lo);
+        if !in_run && !any_at_least(block, klo) {
+            continue;
+        }
+        let (khi, hi_on) = (T::from_bits32(tile.hi), tile.hi_on);
+        // Octets without run pixels are skipped by one more vector test each.
+        for (oi, oct) in block.chunks(8).enumerate() {
+            if !in_run && !any_at_least(oct, klo) {
+                continue;
+            }
+            let x0 = bi * BLOCK + oi * 8;
+            for (i, &v) in oct.iter().enumerate() {
+                let above = v >= klo;
+                if above != in_run {
+                    if above {
+                        start = x0 + i;
+                        hot = false;
+                    } else {
+                        if runs.len() >= max_runs {
+                            full = true;
+                            break 'blocks;
+                        }
+                        runs.push(Run { x0: start as u32, x1: (x0 + i) as u32, y, hot });
+                    }
+                    in_run = above;
+                }
+                hot |= above && hi_on && v >= khi;
+            }
+        }
+    }
+    st.in_run = in_run;
+    st.hot = hot;
+    st.start = start;
+    full
 }
 
 impl Detector {
@@ -865,27 +982,24 @@ impl Detector {
         let cell_cx: Vec<f64> = (0..n_mx).map(|i| centre(i, mesh_w, width)).collect();
         let cell_cy: Vec<f64> = (0..n_my).map(|i| centre(i, mesh_h, height)).collect();
         let n_cells = n_mx * n_my;
-        let mut cell_base = Vec::with_capacity(n_cells);
         let mut cell_cap = Vec::with_capacity(n_cells);
-        let mut total = 0;
+        let total = n_sx * n_sy;
         for cy in 0..n_my {
             for cx in 0..n_mx {
                 let cap = (mesh_col_start[cx + 1] - mesh_col_start[cx])
                     * (mesh_row_start[cy + 1] - mesh_row_start[cy]);
-                cell_base.push(total);
                 cell_cap.push(cap);
-                total += cap;
             }
         }
         let sample_capacity = total.max(MIN_SAMPLE_CAPACITY);
-        // Local thresholds per CHUNK columns (so a scan chunk never straddles two tiles).
-        let (tile_w, tile_h) = if local { (CHUNK, TILE_MAX_H.min(mesh)) } else { (width, height) };
+        // Local thresholds per BLOCK columns (so a scan block never straddles two tiles).
+        let (tile_w, tile_h) = if local { (BLOCK, TILE_MAX_H.min(mesh)) } else { (width, height) };
         let n_tx = width.div_ceil(tile_w);
         let n_ty = height.div_ceil(tile_h);
         let n_tiles = n_tx * n_ty;
         let tile_ix = (0..n_tx).map(|i| axis_position(&cell_cx, centre(i, tile_w, width))).collect();
         let tile_iy = (0..n_ty).map(|i| axis_position(&cell_cy, centre(i, tile_h, height))).collect();
-        let chunk_tile = (0..width.div_ceil(CHUNK)).map(|k| ((k * CHUNK) / tile_w).min(n_tx - 1)).collect();
+        let block_tile = (0..width.div_ceil(BLOCK)).map(|k| ((k * BLOCK) / tile_w).min(n_tx - 1)).collect();
         let max_runs = capacity.max_runs;
         // A fixed-size histogram: indexing by a u16 value needs no bounds check.
         let hist: Box<[u32; HIST_BINS]> = vec![0u32; HIST_BINS]
@@ -909,24 +1023,24 @@ impl Detector {
             mesh_row_start,
             cell_cx,
             cell_cy,
-            cell_base,
             cell_cap,
-            cell_fill: vec![0; n_cells],
             cell_bg: vec![0.0; n_cells],
             cell_sigma: vec![0.0; n_cells],
             mesh_tmp: vec![0.0; n_cells],
+            grid: vec![0; total],
+            n_sx,
+            n_sy,
             samples: vec![0.0; sample_capacity],
-            scratch: vec![0.0; sample_capacity],
             work: vec![0.0; sample_capacity],
             hist,
-            coarse: vec![0; HIST_BINS >> 8],
+            coarse: Box::new([0; 256]),
             tile_h,
             n_tx,
             n_ty,
             tile_ix,
             tile_iy,
             tile_keys: vec![TileKeys::default(); n_tiles],
-            chunk_tile,
+            block_tile,
             bg: 0.0,
             sigma: 0.0,
             runs: Vec::with_capacity(max_runs),
@@ -1007,71 +1121,76 @@ impl Detector {
         (bil(&self.cell_bg), bil(&self.cell_sigma))
     }
 
-    /// Subsample on the grid into the cell-ordered sample buffer; integer pixel types are counted
-    /// into the histogram on the way.
+    /// Subsample on the grid (row-major, zeros included); integer pixel types are counted into the
+    /// histogram on the way, zeros in bin 0.
     fn sample_grid<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> SampleSummary {
-        let mut s = SampleSummary::new();
-        let (step, x_off, y_off, n_mx) = (self.step, self.x_off, self.y_off, self.n_mx);
-        let Self { cell_fill, cell_base, cell_cap, samples, hist, mesh_col_start, mesh_row_start, .. } = self;
-        cell_fill.fill(0);
-        let (mut umin, mut umax) = (u32::MAX, 0u32);
-        let (mut fmin, mut fmax) = (f32::INFINITY, f32::NEG_INFINITY);
-        let (mut zeros, mut invalid) = (0usize, 0usize);
-        let mut integer = true;
-        for cy in 0..mesh_row_start.len().saturating_sub(1) {
-            for i in mesh_row_start[cy]..mesh_row_start[cy + 1] {
-                let row = image.row(y_off + i * step);
-                for cx in 0..n_mx {
-                    let (js, je) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
-                    let c = cy * n_mx + cx;
-                    let (base, fill, cap) = (cell_base[c], cell_fill[c], cell_cap[c]);
-                    let dst = &mut samples[base + fill..base + cap];
-                    let mut k = 0;
-                    for j in js..je {
-                        let Some(&v) = row.get(x_off + j * step) else { break };
-                        if v.is_zero() {
-                            zeros += 1;
-                            continue;
-                        }
-                        let f = v.to_f32();
-                        if T::IS_INTEGER {
-                            let u = v.to_bits32();
-                            hist[(u & 0xFFFF) as usize] += 1;
-                            umin = umin.min(u);
-                            umax = umax.max(u);
-                        } else {
-                            if !f.is_finite() {
-                                invalid += 1;
-                                continue;
-                            }
-                            fmin = fmin.min(f);
-                            fmax = fmax.max(f);
-                            integer &= f == (f as i32) as f32;
-                        }
-                        if let Some(d) = dst.get_mut(k) {
-                            *d = f;
-                            k += 1;
-                        }
-                    }
-                    cell_fill[c] = fill + k;
+        let (step, x_off, n_sx) = (self.step, self.x_off, self.n_sx);
+        let Self { grid, hist, coarse, .. } = self;
+        for i in 0..self.n_sy {
+            let row = image.row(self.y_off + i * step);
+            let src = row.get(x_off..).unwrap_or(&[]);
+            let dst = &mut grid[i * n_sx..(i + 1) * n_sx];
+            if T::IS_INTEGER {
+                for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step)) {
+                    let u = v.to_bits32() & 0xFFFF;
+                    *d = u;
+                    hist[u as usize] += 1;
+                    coarse[(u >> 8) as usize] += 1;
+                }
+            } else {
+                for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step)) {
+                    *d = v.to_bits32();
                 }
             }
         }
-        s.n = cell_fill.iter().sum();
-        s.zeros = zeros;
-        s.invalid = invalid;
+        let mut s = SampleSummary::new();
         if T::IS_INTEGER {
+            // Zeros are "no data": out of the histogram.
+            s.zeros = hist[0] as usize;
+            coarse[0] -= hist[0];
+            hist[0] = 0;
+            s.n = grid.len() - s.zeros;
             s.in_hist = true;
             if s.n > 0 {
-                s.min = umin as f32;
-                s.max = umax as f32;
+                let first = coarse.iter().position(|&c| c > 0).unwrap_or(0);
+                let last = coarse.iter().rposition(|&c| c > 0).unwrap_or(0);
+                let lo = hist[first << 8..(first << 8) + 256].iter().position(|&c| c > 0).unwrap_or(0);
+                let hi = hist[last << 8..(last << 8) + 256].iter().rposition(|&c| c > 0).unwrap_or(0);
+                s.min = ((first << 8) + lo) as f32;
+                s.max = ((last << 8) + hi) as f32;
             }
         } else {
+            let (mut fmin, mut fmax, mut integer) = (f32::INFINITY, f32::NEG_INFINITY, true);
+            for &u in grid.iter() {
+                let v = T::from_bits32(u);
+                let f = v.to_f32();
+                if v.is_zero() {
+                    s.zeros += 1;
+                } else if !f.is_finite() {
+                    s.invalid += 1;
+                } else {
+                    s.n += 1;
+                    fmin = fmin.min(f);
+                    fmax = fmax.max(f);
+                    integer &= f == (f as i32) as f32;
+                }
+            }
             s.min = fmin;
             s.max = fmax;
             s.integer = integer;
         }
         s
+    }
+
+    /// Clear the counting histogram after use (only the 256-bin blocks that were touched).
+    fn clear_hist(&mut self) {
+        for b in 0..256 {
+            if self.coarse[b] > 0 {
+                self.hist[b << 8..(b << 8) + 256].fill(0);
+                self.coarse[b] = 0;
+            }
+        }
+        self.hist[0..256].fill(0);
     }
 
     /// Every-pixel fallback for nearly empty (ROI) frames: contiguous samples, up to the buffer.
@@ -1102,78 +1221,65 @@ impl Detector {
         s
     }
 
-    /// Robust global (median, sigma) of the samples: `dense` = contiguous `samples[..n]`, else the
-    /// cell-ordered grid layout.
-    fn global_stats(&mut self, s: &SampleSummary, dense: bool) -> (f64, f64) {
+    /// Non-zero finite grid values as f32 into `samples`, returning their count.
+    fn compact_grid<T: Pixel>(&mut self) -> usize {
+        let mut k = 0;
+        for &u in self.grid.iter() {
+            let v = T::from_bits32(u);
+            let f = v.to_f32();
+            if !v.is_zero() && f.is_finite() {
+                if let Some(d) = self.samples.get_mut(k) {
+                    *d = f;
+                    k += 1;
+                }
+            }
+        }
+        k
+    }
+
+    /// Robust global (median, sigma): `dense` = contiguous `samples[..n]`, else the grid.
+    fn global_stats<T: Pixel>(&mut self, s: &SampleSummary, dense: bool) -> (f64, f64) {
         if s.n == 0 {
+            self.clear_hist();
             return (0.0, 0.0);
         }
         if s.is_integer() {
-            return self.integer_stats(s, dense);
-        }
-        // Selection: the values compacted into `scratch` (the grid layout is kept for the
-        // cells), the selection working in `work`.
-        let n = if dense {
-            self.scratch[..s.n].copy_from_slice(&self.samples[..s.n]);
-            s.n
-        } else {
-            let mut k = 0;
-            for c in 0..self.cell_base.len() {
-                let (b, f) = (self.cell_base[c], self.cell_fill[c]);
-                self.scratch[k..k + f].copy_from_slice(&self.samples[b..b + f]);
-                k += f;
+            if !s.in_hist {
+                let n = if dense { s.n } else { self.compact_grid::<T>() };
+                for k in 0..n {
+                    let u = (self.samples[k] as usize).min(HIST_BINS - 1);
+                    self.hist[u] += 1;
+                    self.coarse[u >> 8] += 1;
+                }
             }
-            k
-        };
-        selection_stats(&self.scratch[..n], &mut self.work[..n])
+            let r = self.integer_stats(s);
+            self.clear_hist();
+            return r;
+        }
+        let n = if dense { s.n } else { self.compact_grid::<T>() };
+        selection_stats(&self.samples[..n], &mut self.work[..n])
     }
 
-    /// Counting-histogram statistics of integer-valued samples; leaves the histogram cleared.
-    fn integer_stats(&mut self, s: &SampleSummary, dense: bool) -> (f64, f64) {
+    /// Counting-histogram statistics of integer-valued samples (already in the histogram).
+    fn integer_stats(&mut self, s: &SampleSummary) -> (f64, f64) {
         let vmin = s.min as usize;
         let vmax = (s.max as usize).min(HIST_BINS - 1);
-        if !s.in_hist {
-            let hist = &mut self.hist;
-            let mut add = |values: &[f32]| {
-                for &v in values {
-                    hist[(v as usize).min(HIST_BINS - 1)] += 1;
-                }
-            };
-            if dense {
-                add(&self.samples[..s.n]);
-            } else {
-                for c in 0..self.cell_base.len() {
-                    let (b, f) = (self.cell_base[c], self.cell_fill[c]);
-                    add(&self.samples[b..b + f]);
-                }
-            }
-        }
-        let use_coarse = vmax - vmin >= COARSE_RANGE;
-        if use_coarse {
-            for cb in (vmin >> 8)..=(vmax >> 8) {
-                let lo = (cb << 8).max(vmin);
-                let hi = ((cb << 8) + 255).min(vmax);
-                self.coarse[cb] = self.hist[lo..=hi].iter().sum();
-            }
-        }
         let n = s.n as u64;
+        let (hist, coarse) = (&self.hist, &self.coarse);
         let kth = |k: u64| -> usize {
             let mut acc = 0u64;
-            let mut v = vmin;
-            if use_coarse {
-                let mut cb = vmin >> 8;
-                while cb <= (vmax >> 8) {
-                    let c = self.coarse[cb] as u64;
-                    if acc + c > k {
-                        break;
-                    }
-                    acc += c;
-                    cb += 1;
+            let mut cb = vmin >> 8;
+            while cb < (vmax >> 8) {
+                let c = coarse[cb] as u64;
+                if acc + c > k {
+                    break;
                 }
-                v = (cb << 8).max(vmin);
+                acc += c;
+                cb += 1;
             }
+            let mut v = (cb << 8).max(vmin);
             while v <= vmax {
-                acc += self.hist[v] as u64;
+                acc += hist[v] as u64;
                 if acc > k {
                     return v;
                 }
@@ -1189,12 +1295,10 @@ impl Detector {
         let lo = ((m0 - h).floor().max(vmin as f64)) as usize;
         let hi = ((m0 + h).ceil().min(vmax as f64)) as usize;
         // Second pass inside the clip window, the CDF interpolated in each integer bin.
-        let result = match hist_median_mad(&self.hist[lo..=hi], lo as f64 - 0.5, 1.0) {
+        match hist_median_mad(&self.hist[lo..=hi], lo as f64 - 0.5, 1.0) {
             Some((m, mad)) => (m, MAD_TO_SIGMA * mad),
             None => (m0, 0.5 * (p84 - p16)),
-        };
-        self.hist[vmin..=vmax].fill(0);
-        result
+        }
     }
 
     /// Background estimate of the frame: global, then the mesh in `Local`.
@@ -1204,19 +1308,14 @@ impl Detector {
         stats.zero_fraction = if total > 0 { s.zeros as f64 / total as f64 } else { 0.0 };
         let mut dense = false;
         if s.n < MIN_GLOBAL_SAMPLES && self.step > 1 {
-            if s.in_hist && s.n > 0 {
-                let (lo, hi) = (s.min as usize, (s.max as usize).min(HIST_BINS - 1));
-                self.hist[lo..=hi].fill(0);
-            }
             let d = self.sample_dense(image);
             if d.n > s.n {
+                self.clear_hist();
                 s = d;
                 dense = true;
-            } else if s.n > 0 && T::IS_INTEGER {
-                s.in_hist = false; // the histogram was cleared, count again
             }
         }
-        let (bg, sigma) = self.global_stats(&s, dense);
+        let (bg, sigma) = self.global_stats::<T>(&s, dense);
         self.bg = if bg.is_finite() { bg } else { 0.0 };
         self.sigma = if sigma.is_finite() { sigma.max(0.0) } else { 0.0 };
         let sat = self.saturation;
@@ -1225,7 +1324,7 @@ impl Detector {
                 self.cell_bg.fill(self.bg);
                 self.cell_sigma.fill(self.sigma);
             } else {
-                self.cell_stats(&s);
+                self.cell_stats::<T>(&s);
                 self.median_filter_mesh();
             }
             let n_cells = self.cell_bg.len();
@@ -1244,19 +1343,32 @@ impl Detector {
     /// Per-cell robust statistics from the grid samples: a histogram of each cell's samples in
     /// bins a quarter of the pixel noise wide (whole counts for integer data), centred on the
     /// global level; cells whose estimate reaches the histogram's ends use exact selection.
-    fn cell_stats(&mut self, s: &SampleSummary) {
+    fn cell_stats<T: Pixel>(&mut self, s: &SampleSummary) {
         let integer = s.is_integer();
         let (bg, sigma) = (self.bg, self.sigma);
-        // Bin width from the pixel-to-pixel noise (differences of neighbouring samples, every
-        // 8th pair): the global sigma also holds the large-scale structure a mesh is there for.
+        let (n_sx, n_sy) = (self.n_sx, self.n_sy);
+        let valid = |u: u32| -> Option<f32> {
+            let v = T::from_bits32(u);
+            let f = v.to_f32();
+            if v.is_zero() || !f.is_finite() {
+                None
+            } else {
+                Some(f)
+            }
+        };
+        // Bin width from the pixel-to-pixel noise (differences of grid neighbours, every 8th pair
+        // of every other row): the global sigma also holds the large-scale structure a mesh is
+        // there to follow.
         let mut nd = 0;
-        for c in 0..self.cell_base.len() {
-            let (b, f) = (self.cell_base[c], self.cell_fill[c]);
-            let mut k = b;
-            while k + 1 < b + f && nd < self.work.len() {
-                self.work[nd] = (self.samples[k + 1] - self.samples[k]).abs();
-                nd += 1;
-                k += 8;
+        for i in (0..n_sy).step_by(2) {
+            let row = &self.grid[i * n_sx..(i + 1) * n_sx];
+            for j in (0..n_sx.saturating_sub(1)).step_by(8) {
+                if let (Some(a), Some(b)) = (valid(row[j]), valid(row[j + 1])) {
+                    if let Some(d) = self.work.get_mut(nd) {
+                        *d = (b - a).abs();
+                        nd += 1;
+                    }
+                }
             }
         }
         let noise = if nd >= 16 {
@@ -1275,28 +1387,68 @@ impl Detector {
         let centre = if integer { bg.round() } else { bg };
         let e0 = centre - (CELL_BINS / 2) as f64 * w - if integer { 0.5 } else { 0.0 };
         let (e0f, inv_wf) = (e0 as f32, (1.0 / w) as f32);
+        // Integer pixel types: the grid holds the values themselves, binned in integers. Bin b
+        // holds base + b w ... base + b w + w - 1 (e0 = base - 0.5); m = ceil(2^24 / w) makes
+        // (d m) >> 24 = floor(d / w) exact for d < 2^24 / w >= the 65536 possible values.
+        let int_bins = T::IS_INTEGER && integer;
+        let w_int = w as u64;
+        let base_int = (e0 + 0.5) as i64;
+        let m_int = (1u64 << 24).div_ceil(w_int.max(1));
+        let int_max = (CELL_BINS as i64) * (w_int as i64);
         let mut counts = [0u32; CELL_BINS];
-        for c in 0..self.cell_base.len() {
-            let (base, fill, cap) = (self.cell_base[c], self.cell_fill[c], self.cell_cap[c]);
-            if fill < (cap / 2).clamp(4, 16) {
-                // Mostly exact zeros (outside ROI windows) or invalid: no local information.
-                self.cell_bg[c] = bg;
-                self.cell_sigma[c] = sigma;
-                continue;
+        for cy in 0..self.n_my {
+            let (i0, i1) = (self.mesh_row_start[cy], self.mesh_row_start[cy + 1]);
+            for cx in 0..self.n_mx {
+                let c = cy * self.n_mx + cx;
+                let (j0, j1) = (self.mesh_col_start[cx], self.mesh_col_start[cx + 1]);
+                counts.fill(0);
+                let mut fill = 0usize;
+                for i in i0..i1 {
+                    let cells = &self.grid[i * n_sx + j0..i * n_sx + j1];
+                    if int_bins {
+                        // Whole-count bins in fixed point: bin = (u - base) * m >> 24.
+                        for &u in cells {
+                            let d = (u as i64 - base_int).clamp(0, int_max);
+                            let b = ((d as u64 * m_int) >> 24).min(CELL_BINS as u64 - 1) as usize;
+                            counts[b] += (u != 0) as u32;
+                            fill += (u != 0) as usize;
+                        }
+                    } else {
+                        for &u in cells {
+                            if let Some(f) = valid(u) {
+                                // The saturating cast truncates; offsets below the range go to bin 0.
+                                let b = (((f - e0f) * inv_wf) as i32).clamp(0, CELL_BINS as i32 - 1) as usize;
+                                counts[b] += 1;
+                                fill += 1;
+                            }
+                        }
+                    }
+                }
+                if fill < (self.cell_cap[c] / 2).clamp(4, 16) {
+                    // Mostly exact zeros (outside ROI windows) or invalid: no local information.
+                    self.cell_bg[c] = bg;
+                    self.cell_sigma[c] = sigma;
+                    continue;
+                }
+                let (m, sd) = match hist_robust(&counts, fill as u64, e0, w, true) {
+                    Some(r) => r,
+                    None => {
+                        // The cell is far from the global level (strong gradient): exact selection.
+                        let mut k = 0;
+                        for i in i0..i1 {
+                            for &u in &self.grid[i * n_sx + j0..i * n_sx + j1] {
+                                if let (Some(f), Some(d)) = (valid(u), self.samples.get_mut(k)) {
+                                    *d = f;
+                                    k += 1;
+                                }
+                            }
+                        }
+                        selection_stats(&self.samples[..k], &mut self.work[..k])
+                    }
+                };
+                self.cell_bg[c] = m;
+                self.cell_sigma[c] = sd.max(0.0);
             }
-            counts.fill(0);
-            for &v in &self.samples[base..base + fill] {
-                // The saturating cast truncates; offsets below the range land in bin 0.
-                let b = (((v - e0f) * inv_wf) as i32).clamp(0, CELL_BINS as i32 - 1) as usize;
-                counts[b] += 1;
-            }
-            let (m, sd) = match hist_robust(&counts, fill as u64, e0, w, true) {
-                Some(r) => r,
-                // The cell is far from the global level (strong gradient): exact selection.
-                None => selection_stats(&self.samples[base..base + fill], &mut self.work[..fill]),
-            };
-            self.cell_bg[c] = m;
-            self.cell_sigma[c] = sd.max(0.0);
         }
     }
 
@@ -1379,11 +1531,11 @@ impl Detector {
     /// Runs above the low threshold, union-find over rows. Returns (run overflow, first row not
     /// labelled).
     ///
-    /// Each chunk of CHUNK pixels becomes a bit mask of `v >= key` (branch-free, vectorised); runs
-    /// are read off the mask with `trailing_zeros`, and the high-threshold mask is only built for
-    /// chunks that hold run pixels.
+    /// A block of BLOCK pixels entirely below the threshold costs one vectorised test; in a block
+    /// that is not, each octet is tested again and only those holding run pixels are scanned
+    /// pixel by pixel (the high threshold is checked on run pixels only).
     fn label<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (bool, usize) {
-        let Self { runs, parent, tile_keys, chunk_tile, .. } = self;
+        let Self { runs, parent, tile_keys, block_tile, .. } = self;
         runs.clear();
         parent.clear();
         let max_runs = self.capacity.max_runs.min(runs.capacity());
@@ -1392,67 +1544,15 @@ impl Detector {
         for y in 0..self.height {
             let row = image.row(y);
             let row_start = runs.len();
-            let tile_row = (y / tile_h) * n_tx;
-            let mut in_run = false;
-            let mut hot = false;
-            let mut start = 0usize;
-            let mut full = false;
-            'chunks: for (ci, chunk) in row.chunks(CHUNK).enumerate() {
-                let x0 = ci * CHUNK;
-                let tile = chunk_tile
-                    .get(ci)
-                    .and_then(|&tx| tile_keys.get(tile_row + tx))
-                    .copied()
-                    .unwrap_or_default();
-                let klo = T::from_bits32(tile.lo);
-                if !in_run && !(tile.lo_on && any_at_least(chunk, klo)) {
-                    continue;
-                }
-                let len = chunk.len();
-                let valid = bits_below(len as u32);
-                let m = if tile.lo_on { mask_at_least(chunk, klo) } else { 0 };
-                let hm =
-                    if tile.hi_on && m != 0 { mask_at_least(chunk, T::from_bits32(tile.hi)) & m } else { 0 };
-                let mut bit = 0u32;
-                for _ in 0..(2 * CHUNK + 2) {
-                    if bit as usize >= len {
-                        break;
-                    }
-                    let from_bit = valid & (u32::MAX << bit);
-                    if in_run {
-                        let zeros = !m & from_bit;
-                        if zeros == 0 {
-                            hot |= hm & from_bit != 0; // the run goes on into the next chunk
-                            break;
-                        }
-                        let end = zeros.trailing_zeros();
-                        hot |= hm & from_bit & bits_below(end) != 0;
-                        if runs.len() >= max_runs {
-                            full = true;
-                            break 'chunks;
-                        }
-                        runs.push(Run { x0: start as u32, x1: (x0 + end as usize) as u32, y: y as u32, hot });
-                        in_run = false;
-                        bit = end;
-                    } else {
-                        let ones = m & from_bit;
-                        if ones == 0 {
-                            break;
-                        }
-                        let s0 = ones.trailing_zeros();
-                        start = x0 + s0 as usize;
-                        in_run = true;
-                        hot = false;
-                        bit = s0;
-                    }
-                }
-            }
-            if !full && in_run {
-                if runs.len() >= max_runs {
-                    full = true;
-                } else {
-                    runs.push(Run { x0: start as u32, x1: w as u32, y: y as u32, hot });
-                }
+            let keys = tile_keys.get((y / tile_h) * n_tx..(y / tile_h + 1) * n_tx).unwrap_or(&[]);
+            let mut st = RowScan { in_run: false, hot: false, start: 0, y: y as u32 };
+            let mut full = if n_tx == 1 {
+                scan_row::<T, false>(row, keys, block_tile, &mut st, runs, max_runs)
+            } else {
+                scan_row::<T, true>(row, keys, block_tile, &mut st, runs, max_runs)
+            };
+            if !full && st.in_run {
+                full = !end_run(&mut st, w, runs, max_runs);
             }
             if full {
                 // Drop this row's runs: labelling stops at the last complete row.
@@ -1675,11 +1775,15 @@ impl Detector {
         let mut ties = max_out.saturating_sub(above);
         for slot in 0..n_slots {
             let r = self.rank[slot];
-            let keep = r > cut || (r == cut && ties > 0);
+            let keep = if r > cut {
+                true
+            } else if r == cut && ties > 0 {
+                ties -= 1;
+                true
+            } else {
+                false
+            };
             if keep && out.len() < max_out {
-                if r == cut && !(r > cut) {
-                    ties -= 1;
-                }
                 let acc = self.accs[slot];
                 out.push(self.make_cluster(&acc));
             }
@@ -1774,10 +1878,30 @@ mod tests {
         }
     }
 
+    /// A component of the reference flood fill.
+    struct Component {
+        pixels: Vec<(usize, usize, f64)>,
+        peak: f64,
+        bbox: [u16; 4],
+        flags: u32,
+    }
+
+    impl Component {
+        /// Eq. 1 centroid and eq. 2 size with weights `v - b` (raw units), size in intensity.
+        fn moments(&self, b: f64, sat: f64) -> (f64, f64, f64) {
+            let (mut s, mut sx, mut sy) = (0.0, 0.0, 0.0);
+            for &(x, y, v) in &self.pixels {
+                let wgt = v.clamp(0.0, sat) - b;
+                s += wgt;
+                sx += wgt * x as f64;
+                sy += wgt * y as f64;
+            }
+            (sx / s, sy / s, s / sat)
+        }
+    }
+
     /// Independent reference: iterative BFS flood fill with 8-connectivity over pixels > t_lo,
-    /// components kept if max > t_hi and size >= min_pixels, raw weights (no background), in raster
-    /// order of their first pixel. Returns (x, y, sum, n, peak, bbox, flags) per cluster.
-    #[allow(clippy::type_complexity)]
+    /// components kept if max > t_hi and size >= min_pixels, in raster order of their first pixel.
     fn flood_fill(
         img: &[f64],
         w: usize,
@@ -1786,7 +1910,7 @@ mod tests {
         t_hi: f64,
         min_pixels: u32,
         sat: f64,
-    ) -> Vec<(f64, f64, f64, u32, f64, [u16; 4], u32)> {
+    ) -> Vec<Component> {
         let mut seen = vec![false; w * h];
         let mut out = Vec::new();
         for start in 0..w * h {
@@ -1795,25 +1919,24 @@ mod tests {
             }
             let mut q = VecDeque::from([start]);
             seen[start] = true;
-            let (mut s, mut sx, mut sy, mut n, mut peak) = (0.0, 0.0, 0.0, 0u32, f64::NEG_INFINITY);
-            let mut bbox = [u16::MAX, u16::MAX, 0, 0];
-            let mut fl = 0;
+            let mut c = Component {
+                pixels: Vec::new(),
+                peak: f64::NEG_INFINITY,
+                bbox: [u16::MAX, u16::MAX, 0, 0],
+                flags: 0,
+            };
             while let Some(p) = q.pop_front() {
                 let (x, y) = (p % w, p / w);
-                let v = img[p].clamp(0.0, sat);
-                s += v;
-                sx += v * x as f64;
-                sy += v * y as f64;
-                n += 1;
-                peak = peak.max(img[p]);
-                bbox = [
-                    bbox[0].min(x as u16),
-                    bbox[1].min(y as u16),
-                    bbox[2].max(x as u16),
-                    bbox[3].max(y as u16),
+                c.pixels.push((x, y, img[p]));
+                c.peak = c.peak.max(img[p]);
+                c.bbox = [
+                    c.bbox[0].min(x as u16),
+                    c.bbox[1].min(y as u16),
+                    c.bbox[2].max(x as u16),
+                    c.bbox[3].max(y as u16),
                 ];
                 if x == 0 || y == 0 || x + 1 == w || y + 1 == h {
-                    fl |= flags::IMAGE_BORDER;
+                    c.flags |= flags::IMAGE_BORDER;
                 }
                 for dy in -1i64..=1 {
                     for dx in -1i64..=1 {
@@ -1823,7 +1946,7 @@ mod tests {
                         }
                         let k = yy as usize * w + xx as usize;
                         if img[k] == 0.0 {
-                            fl |= flags::ZERO_BORDER;
+                            c.flags |= flags::ZERO_BORDER;
                         }
                         if !seen[k] && img[k] > t_lo {
                             seen[k] = true;
@@ -1832,11 +1955,11 @@ mod tests {
                     }
                 }
             }
-            if peak >= sat {
-                fl |= flags::SATURATED;
+            if c.peak >= sat {
+                c.flags |= flags::SATURATED;
             }
-            if peak.min(sat) > t_hi && n >= min_pixels {
-                out.push((sx / s, sy / s, s / sat, n, peak.min(sat) / sat, bbox, fl));
+            if c.peak.min(sat) > t_hi && c.pixels.len() as u32 >= min_pixels {
+                out.push(c);
             }
         }
         out
@@ -1870,13 +1993,13 @@ mod tests {
         let mut rng = Rng(11);
         let sat = 1000.0;
         for trial in 0..60 {
-            let (w, h) = (20 + rng.below(50), 10 + rng.below(40));
+            let (w, h) = (20 + rng.below(200), 10 + rng.below(50));
             let mut img = vec![0.0; w * h];
             for v in img.iter_mut() {
                 // Some exact zeros, a noisy floor, and random bright blobs.
                 *v = if rng.uniform() < 0.05 { 0.0 } else { (rng.uniform() * 100.0).round() };
             }
-            for _ in 0..(1 + rng.below(12)) {
+            for _ in 0..(1 + rng.below(20)) {
                 let (x0, y0) = (rng.uniform() * w as f64, rng.uniform() * h as f64);
                 add_star(&mut img, w, h, x0, y0, 0.5 + rng.uniform() * 2.5, 300.0 + rng.uniform() * 8000.0);
             }
@@ -1886,20 +2009,41 @@ mod tests {
             let t_lo = 60.0 + (rng.uniform() * 80.0).round() + 0.5 * (trial % 2) as f64;
             let t_hi = t_lo + rng.uniform() * 300.0;
             let min_pixels = 1 + (trial % 4) as u32;
-            let cfg = DetectConfig { min_pixels, ..fixed(t_lo / sat, t_hi / sat, false) };
-            let img16 = to_u16(&img, 65535.0);
-            let (got, _) = run(cfg, &img16, w, h, sat);
             let want = flood_fill(&img, w, h, t_lo, t_hi, min_pixels, sat);
-            assert_eq!(got.len(), want.len(), "trial {trial}: {} clusters vs {}", got.len(), want.len());
-            for (g, e) in got.iter().zip(&want) {
-                assert!(
-                    (g.x - e.0).abs() < 1e-9 && (g.y - e.1).abs() < 1e-9,
-                    "trial {trial}: {g:?} vs {e:?}"
+            let img16 = to_u16(&img, 65535.0);
+            // The one-tile scan without background, and the tiled scan of a local mesh (tiles of
+            // 64 columns) with background subtraction, at the same fixed thresholds.
+            for local in [false, true] {
+                let cfg = DetectConfig {
+                    min_pixels,
+                    background: BackgroundMode::Local,
+                    mesh_px: 8,
+                    ..fixed(t_lo / sat, t_hi / sat, local)
+                };
+                let (got, _) = run(cfg, &img16, w, h, sat);
+                assert_eq!(
+                    got.len(),
+                    want.len(),
+                    "trial {trial} local {local}: {} clusters vs {}",
+                    got.len(),
+                    want.len()
                 );
-                assert!((g.weighted_size - e.2).abs() < 1e-9 * e.2.max(1.0));
-                assert_eq!((g.n_pixels, g.bbox, g.flags), (e.3, e.5, e.6), "trial {trial}");
-                assert!((g.peak - e.4).abs() < 1e-12);
-                assert_eq!(g.background, 0.0);
+                for (g, e) in got.iter().zip(&want) {
+                    assert_eq!(
+                        (g.n_pixels, g.bbox, g.flags),
+                        (e.pixels.len() as u32, e.bbox, e.flags),
+                        "trial {trial}"
+                    );
+                    assert!((g.peak - e.peak.min(sat) / sat).abs() < 1e-12);
+                    let b = g.background * sat;
+                    assert_eq!(b == 0.0, !local);
+                    let (x, y, size) = e.moments(b, sat);
+                    assert!(
+                        (g.x - x).abs() < 1e-9 && (g.y - y).abs() < 1e-9,
+                        "trial {trial}: {g:?} vs {x}, {y}"
+                    );
+                    assert!((g.weighted_size - size).abs() < 1e-9 * size.abs().max(1.0));
+                }
             }
         }
     }
