@@ -37,6 +37,7 @@ pub mod pipeline;
 pub mod starid;
 pub mod target;
 pub mod track;
+pub mod truncation;
 
 pub use camera::CameraModel;
 pub use catalog::StarCatalog;
