@@ -241,20 +241,49 @@ pub const DEFAULT_LAMBDA: f64 = 0.9;
 /// weight of the past, and the default 0.9 smooths. The new measurement is first moved to the
 /// hemisphere of the previous one (`q` and `-q` are the same rotation).
 ///
+/// Start-up schedule ([`MountFilter::with_startup`], robust mode): with a fixed lambda the
+/// estimate leaves the prior only as `lambda^n` (0.05 deg = 180 arcsec needs about 30 updates
+/// to get under 10 arcsec at 0.9). With the schedule the weight of the past in the k-th update
+/// (k = 0, 1, ...) is `lambda_k = min(lambda, k / (k + 1))`: the first measurement is taken
+/// outright, then the estimate is the running mean of the measurements (the least-squares
+/// estimate of a constant mount from equal-quality measurements, up to the nlerp's
+/// second-order difference from the mean of small rotations), and once `k / (k + 1)` reaches
+/// lambda the fading memory of eq. 16. A measurement may carry a weight `w` in (0, 1]
+/// ([`MountFilter::update_weighted`]); the schedule is then kept on the accumulated weight `W` of
+/// the past, capped at `lambda / (1 - lambda)`: `lambda_k = W / (W + w)`, `W <- min(W + w, cap)`,
+/// which with all weights 1 is exactly `min(lambda, k / (k + 1))`, and in steady state gives a
+/// measurement the gain `w / (cap + w)` instead of `1 - lambda`.
+///
 /// A non-finite `lambda` acts as [`DEFAULT_LAMBDA`]; values outside [0, 1] are clamped (1 freezes
-/// the estimate). A non-finite measurement is ignored and not counted.
+/// the estimate without the schedule, and makes the schedule a running mean forever). A
+/// non-finite measurement is ignored and not counted.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MountFilter {
     /// Weight of the previous estimate, in [0, 1). Default 0.9.
     pub lambda: f64,
     q_cam_from_body: Quat,
     n_updates: u64,
+    /// Start-up schedule on (see the type's doc).
+    startup: bool,
+    /// Accumulated measurement weight of the estimate (start-up schedule); 0 for the prior.
+    past_weight: f64,
 }
 
 impl MountFilter {
-    /// Start from the a-priori mount.
+    /// Start from the a-priori mount; eq. 16 with a fixed lambda from the first update (the paper).
     pub fn new(q_cam_from_body_prior: Quat, lambda: f64) -> Self {
-        Self { lambda, q_cam_from_body: q_cam_from_body_prior, n_updates: 0 }
+        Self { lambda, q_cam_from_body: q_cam_from_body_prior, n_updates: 0, startup: false, past_weight: 0.0 }
+    }
+
+    /// Start from the a-priori mount with the start-up schedule (see the type's doc): the first
+    /// measurement replaces the prior, the next ones are averaged until eq. 16's lambda applies.
+    pub fn with_startup(q_cam_from_body_prior: Quat, lambda: f64) -> Self {
+        Self { startup: true, ..Self::new(q_cam_from_body_prior, lambda) }
+    }
+
+    /// The start-up schedule is on.
+    pub fn has_startup(&self) -> bool {
+        self.startup
     }
 
     /// The lambda actually used (see the type's doc).
@@ -266,8 +295,35 @@ impl MountFilter {
         }
     }
 
-    /// Blend in a new mount measurement (eq. 16a, 16b) with hemisphere alignment.
+    /// Cap of the accumulated weight of the past, `lambda / (1 - lambda)` (infinite at 1).
+    fn weight_cap(&self) -> f64 {
+        let l = self.effective_lambda();
+        if l < 1.0 {
+            l / (1.0 - l)
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// The weight of the past the next update of weight `w` will use: `lambda` without the
+    /// start-up schedule, `W / (W + w)` with it (`min(lambda, k / (k + 1))` for unit weights).
+    pub fn next_lambda(&self, w: f64) -> f64 {
+        if !self.startup {
+            return self.effective_lambda();
+        }
+        let w = sanitise_weight(w);
+        let past = self.past_weight.min(self.weight_cap());
+        past / (past + w)
+    }
+
+    /// Blend in a new mount measurement (eq. 16a, 16b) with hemisphere alignment; unit weight.
     pub fn update(&mut self, q_cam_from_body_new: &Quat) {
+        self.update_weighted(q_cam_from_body_new, 1.0);
+    }
+
+    /// [`MountFilter::update`] with a measurement weight `w` in (0, 1] (clamped; non-finite or
+    /// not positive acts as 1). The weight only matters with the start-up schedule.
+    pub fn update_weighted(&mut self, q_cam_from_body_new: &Quat, w: f64) {
         let prev = self.q_cam_from_body.into_inner();
         let mut new = q_cam_from_body_new.into_inner();
         if !new.coords.iter().all(|v| v.is_finite()) {
@@ -276,19 +332,24 @@ impl MountFilter {
         if prev.coords.dot(&new.coords) < 0.0 {
             new = -new;
         }
-        let lambda = self.effective_lambda();
+        let w = sanitise_weight(w);
+        let lambda = self.next_lambda(w);
         // eq. 16a; after the alignment |q0| >= 1/sqrt(2), so the normalisation of eq. 16b is safe.
         let q0 = prev * lambda + new * (1.0 - lambda);
         let n = q0.norm();
         if n.is_finite() && n > 0.0 {
             self.q_cam_from_body = Quat::new_unchecked(q0 / n);
             self.n_updates += 1;
+            self.past_weight = (self.past_weight + w).min(self.weight_cap());
         }
     }
 
-    /// Replace the estimate outright (e.g. after a consensus acquisition).
+    /// Replace the estimate outright (e.g. after a consensus acquisition). With the start-up
+    /// schedule the new estimate counts as one unit-weight measurement, so the next update
+    /// averages with it equally. Not counted in [`MountFilter::n_updates`].
     pub fn reset_to(&mut self, q_cam_from_body: &Quat) {
         self.q_cam_from_body = *q_cam_from_body;
+        self.past_weight = 1.0f64.min(self.weight_cap());
     }
 
     /// Current mount estimate.
@@ -299,6 +360,15 @@ impl MountFilter {
     /// Number of updates so far.
     pub fn n_updates(&self) -> u64 {
         self.n_updates
+    }
+}
+
+/// A measurement weight in (0, 1]: non-finite or not positive is 1.
+fn sanitise_weight(w: f64) -> f64 {
+    if w.is_finite() && w > 0.0 {
+        w.min(1.0)
+    } else {
+        1.0
     }
 }
 
@@ -566,5 +636,121 @@ mod tests {
         assert_eq!(h.n_updates(), 1);
         h.reset_to(&meas);
         assert_eq!(*h.q_cam_from_body(), meas);
+    }
+
+    /// Rotation about `axis` by `a`, blended with `b` about the same axis by nlerp with weight
+    /// `lambda` of the first: the closed form of eq. 16 for coaxial rotations, rad.
+    fn coaxial_blend(a: f64, b: f64, lambda: f64) -> f64 {
+        2.0 * (lambda * (0.5 * a).sin() + (1.0 - lambda) * (0.5 * b).sin())
+            .atan2(lambda * (0.5 * a).cos() + (1.0 - lambda) * (0.5 * b).cos())
+    }
+
+    #[test]
+    fn test_mount_startup_estimate_is_the_running_mean_of_small_rotations() {
+        let mut rng = Rng(11);
+        let truth = Quat::from_euler_angles(0.4, -0.1, 2.0);
+        let prior = Quat::from_axis_angle(&Vec3::x_axis(), 0.05f64.to_radians()) * truth;
+        let mut f = MountFilter::with_startup(prior, 0.9);
+        assert!(f.has_startup() && !MountFilter::new(prior, 0.9).has_startup());
+        let spread = 1e-4; // rad per axis, about 20 arcsec
+        let mut sum = Vec3::zeros();
+        for k in 1..=9 {
+            let dv = Vec3::new(rng.normal(), rng.normal(), rng.normal()) * spread;
+            let meas = Quat::from_scaled_axis(dv) * truth;
+            f.update(&meas);
+            // The mean of the measurements' rotation vectors about the truth, computed apart.
+            sum += (meas * truth.inverse()).scaled_axis();
+            let mean = Quat::from_scaled_axis(sum / k as f64) * truth;
+            let err = angle_between(f.q_cam_from_body(), &mean);
+            assert!(err < 1e-3 * spread, "k={k}: {err} rad from the mean");
+        }
+        // From the 10th update on, the fading memory of eq. 16.
+        assert!((f.next_lambda(1.0) - 0.9).abs() < 1e-15);
+        f.update(&truth);
+        assert!((f.next_lambda(1.0) - 0.9).abs() < 1e-15);
+        assert_eq!(f.n_updates(), 10);
+    }
+
+    #[test]
+    fn test_mount_startup_schedule_is_min_lambda_k_over_k_plus_one() {
+        let mut f = MountFilter::with_startup(Quat::identity(), 0.75);
+        let expected = [0.0, 0.5, 2.0 / 3.0, 0.75, 0.75, 0.75];
+        for (k, &e) in expected.iter().enumerate() {
+            assert!((f.next_lambda(1.0) - e).abs() < 1e-15, "k={k}: {} vs {e}", f.next_lambda(1.0));
+            f.update(&Quat::identity());
+        }
+        // Without the schedule lambda is fixed from the first update.
+        let g = MountFilter::new(Quat::identity(), 0.75);
+        assert_eq!(g.next_lambda(1.0), 0.75);
+    }
+
+    #[test]
+    fn test_mount_startup_converges_from_a_prior_within_ten_updates() {
+        let mut rng = Rng(12);
+        let truth = Quat::from_euler_angles(-0.3, 0.2, 0.9);
+        let prior = Quat::from_axis_angle(&Vec3::y_axis(), 0.05f64.to_radians()) * truth;
+        let arcsec = 1.0f64.to_radians() / 3600.0;
+        // Noise-free: the first measurement removes the prior's 180 arcsec outright.
+        let mut f = MountFilter::with_startup(prior, 0.9);
+        f.update(&truth);
+        assert!(angle_between(f.q_cam_from_body(), &truth) < 1e-12);
+        // Noisy, 10 arcsec per axis: within 10 updates the error is at the noise of the mean,
+        // where the plain filter still carries 0.9^10 of the prior error (63 arcsec).
+        let mut f = MountFilter::with_startup(prior, 0.9);
+        let mut plain = MountFilter::new(prior, 0.9);
+        for _ in 0..10 {
+            let dv = Vec3::new(rng.normal(), rng.normal(), rng.normal()) * 10.0 * arcsec;
+            let meas = Quat::from_scaled_axis(dv) * truth;
+            f.update(&meas);
+            plain.update(&meas);
+        }
+        let err = angle_between(f.q_cam_from_body(), &truth) / arcsec;
+        let err_plain = angle_between(plain.q_cam_from_body(), &truth) / arcsec;
+        assert!(err < 15.0, "start-up: {err} arcsec");
+        assert!(err_plain > 50.0, "plain: {err_plain} arcsec");
+    }
+
+    #[test]
+    fn test_mount_startup_weights_and_reset() {
+        let axis = Vec3::z_axis();
+        let rot = |a: f64| Quat::from_axis_angle(&axis, a);
+        // First measurement, any weight: outright. Then lambda = W / (W + w).
+        let mut f = MountFilter::with_startup(rot(0.3), 0.9);
+        f.update_weighted(&rot(0.01), 0.25);
+        assert!(angle_between(f.q_cam_from_body(), &rot(0.01)) < 1e-15);
+        f.update_weighted(&rot(0.02), 0.75);
+        let expected = coaxial_blend(0.01, 0.02, 0.25);
+        assert!((f.q_cam_from_body().angle() - expected).abs() < 1e-14);
+        // In steady state (W at the cap 9 for lambda 0.9) a half-weight measurement has the
+        // gain 0.5 / 9.5, a unit one 1 - lambda.
+        for _ in 0..20 {
+            f.update(&rot(0.0));
+        }
+        assert!((f.next_lambda(0.5) - 9.0 / 9.5).abs() < 1e-15);
+        assert!((f.next_lambda(1.0) - 0.9).abs() < 1e-15);
+        let a0 = f.q_cam_from_body().angle();
+        f.update_weighted(&rot(0.01), 0.5);
+        assert!((f.q_cam_from_body().angle() - coaxial_blend(a0, 0.01, 9.0 / 9.5)).abs() < 1e-14);
+        // Bad weights act as 1; weights above 1 are clamped.
+        assert_eq!(f.next_lambda(f64::NAN), f.next_lambda(1.0));
+        assert_eq!(f.next_lambda(-2.0), f.next_lambda(1.0));
+        assert_eq!(f.next_lambda(7.0), f.next_lambda(1.0));
+        // reset_to replaces the estimate; the next measurement is averaged with it equally.
+        let n = f.n_updates();
+        f.reset_to(&rot(0.2));
+        assert_eq!(*f.q_cam_from_body(), rot(0.2));
+        assert_eq!(f.n_updates(), n);
+        f.update(&rot(0.1));
+        assert!((f.q_cam_from_body().angle() - coaxial_blend(0.2, 0.1, 0.5)).abs() < 1e-14);
+        // The paper's filter keeps lambda after a reset.
+        let mut g = MountFilter::new(rot(0.3), 0.9);
+        g.reset_to(&rot(0.2));
+        g.update(&rot(0.1));
+        assert!((g.q_cam_from_body().angle() - coaxial_blend(0.2, 0.1, 0.9)).abs() < 1e-14);
+        // lambda 0 follows every measurement, with or without the schedule.
+        let mut z = MountFilter::with_startup(rot(0.3), 0.0);
+        z.update(&rot(0.1));
+        z.update(&rot(0.2));
+        assert!((z.q_cam_from_body().angle() - 0.2).abs() < 1e-14);
     }
 }
