@@ -10,7 +10,8 @@
 //! capacity of clusters and runs; an overflow is reported in [`DetectStats`], never a crash.
 //!
 //! Per frame:
-//! 1. Background (skipped in `Fixed` mode without background subtraction): a subsample of every
+//! 1. Background (skipped in `Fixed` mode without background subtraction; global only in `Fixed`
+//!    mode, as [`DetectConfig::background`] is the model of `Auto`): a subsample of every
 //!    `sample_step`-th row and column, exact zeros (outside the windows of ROI products) and
 //!    non-finite values excluded. Median and `1.4826 MAD`, once more after clipping the samples
 //!    beyond 5 sigma of the first estimate (stars, hot pixels). Integer-valued data (all of
@@ -867,28 +868,65 @@ fn scan_row<T: Pixel, const TILED: bool>(
             continue;
         }
         let (khi, hi_on) = (T::from_bits32(tile.hi), tile.hi_on);
-        // Octets without run pixels are skipped by one more vector test each.
+        // A block holding run pixels: a 64-bit mask, built branch-free (one vector test per
+        // octet, then pixel masks for the octets with hits only), runs read off with
+        // trailing_zeros. Data-dependent branches would mispredict on every noise pixel.
+        let len = block.len();
+        let mut octs = 0u64;
         for (oi, oct) in block.chunks(8).enumerate() {
-            if !in_run && !any_at_least(oct, klo) {
-                continue;
+            octs |= (any_at_least(oct, klo) as u64) << oi;
+        }
+        let (mut m, mut hm) = (0u64, 0u64);
+        for _ in 0..8 {
+            if octs == 0 {
+                break;
             }
-            let x0 = bi * BLOCK + oi * 8;
-            for (i, &v) in oct.iter().enumerate() {
-                let above = v >= klo;
-                if above != in_run {
-                    if above {
-                        start = x0 + i;
-                        hot = false;
-                    } else {
-                        if runs.len() >= max_runs {
-                            full = true;
-                            break 'blocks;
-                        }
-                        runs.push(Run { x0: start as u32, x1: (x0 + i) as u32, y, hot });
-                    }
-                    in_run = above;
+            let oi = octs.trailing_zeros() as usize;
+            octs &= octs - 1;
+            let (mut m8, mut h8) = (0u64, 0u64);
+            for (i, &v) in block[oi * 8..(oi * 8 + 8).min(len)].iter().enumerate() {
+                m8 |= ((v >= klo) as u64) << i;
+                h8 |= ((v >= khi) as u64) << i;
+            }
+            m |= m8 << (oi * 8);
+            hm |= h8 << (oi * 8);
+        }
+        if !hi_on {
+            hm = 0;
+        }
+        let x0 = bi * BLOCK;
+        let valid = if len >= 64 { u64::MAX } else { (1u64 << len) - 1 };
+        let mut bit = 0u32;
+        for _ in 0..(2 * BLOCK + 2) {
+            if bit as usize >= len {
+                break;
+            }
+            let from_bit = valid & (u64::MAX << bit);
+            if in_run {
+                let zeros = !m & from_bit;
+                if zeros == 0 {
+                    hot |= hm & from_bit != 0; // the run goes on into the next block
+                    break;
                 }
-                hot |= above && hi_on && v >= khi;
+                let end = zeros.trailing_zeros();
+                hot |= hm & from_bit & ((1u64 << end) - 1) != 0;
+                if runs.len() >= max_runs {
+                    full = true;
+                    break 'blocks;
+                }
+                runs.push(Run { x0: start as u32, x1: (x0 + end as usize) as u32, y, hot });
+                in_run = false;
+                bit = end;
+            } else {
+                let ones = m & from_bit;
+                if ones == 0 {
+                    break;
+                }
+                let s0 = ones.trailing_zeros();
+                start = x0 + s0 as usize;
+                in_run = true;
+                hot = false;
+                bit = s0;
             }
         }
     }
@@ -960,7 +998,8 @@ impl Detector {
         let n_sx = (width - x_off).div_ceil(step);
         let n_sy = (height - y_off).div_ceil(step);
         let mesh = c.mesh_px as usize;
-        let want_local = c.background == BackgroundMode::Local && estimate_background;
+        // The mesh serves the thresholds of `Auto`; `Fixed` subtracts the global level.
+        let want_local = c.background == BackgroundMode::Local && c.threshold == ThresholdMode::Auto;
         let (mesh_w, mesh_h) = if want_local { (mesh, mesh) } else { (width, height) };
         let n_mx = width.div_ceil(mesh_w);
         let n_my = height.div_ceil(mesh_h);
@@ -1531,9 +1570,8 @@ impl Detector {
     /// Runs above the low threshold, union-find over rows. Returns (run overflow, first row not
     /// labelled).
     ///
-    /// A block of BLOCK pixels entirely below the threshold costs one vectorised test; in a block
-    /// that is not, each octet is tested again and only those holding run pixels are scanned
-    /// pixel by pixel (the high threshold is checked on run pixels only).
+    /// A block of BLOCK pixels entirely below the threshold costs one vectorised test; a block
+    /// that is not becomes a bit mask (see `scan_row`) from which runs are read.
     fn label<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (bool, usize) {
         let Self { runs, parent, tile_keys, block_tile, .. } = self;
         runs.clear();
@@ -1911,12 +1949,26 @@ mod tests {
         min_pixels: u32,
         sat: f64,
     ) -> Vec<Component> {
+        flood_fill_with(img, w, h, |_, _, v| v > t_lo, |_, _, v| v.min(sat) > t_hi, min_pixels, sat)
+    }
+
+    /// [`flood_fill`] with per-pixel threshold tests `above_lo(x, y, v)` and `above_hi(x, y, v)`.
+    fn flood_fill_with(
+        img: &[f64],
+        w: usize,
+        h: usize,
+        above_lo: impl Fn(usize, usize, f64) -> bool,
+        above_hi: impl Fn(usize, usize, f64) -> bool,
+        min_pixels: u32,
+        sat: f64,
+    ) -> Vec<Component> {
         let mut seen = vec![false; w * h];
         let mut out = Vec::new();
         for start in 0..w * h {
-            if seen[start] || !(img[start] > t_lo) {
+            if seen[start] || !above_lo(start % w, start / w, img[start]) {
                 continue;
             }
+            let mut hot = false;
             let mut q = VecDeque::from([start]);
             seen[start] = true;
             let mut c = Component {
@@ -1929,6 +1981,7 @@ mod tests {
                 let (x, y) = (p % w, p / w);
                 c.pixels.push((x, y, img[p]));
                 c.peak = c.peak.max(img[p]);
+                hot |= above_hi(x, y, img[p]);
                 c.bbox = [
                     c.bbox[0].min(x as u16),
                     c.bbox[1].min(y as u16),
@@ -1948,7 +2001,7 @@ mod tests {
                         if img[k] == 0.0 {
                             c.flags |= flags::ZERO_BORDER;
                         }
-                        if !seen[k] && img[k] > t_lo {
+                        if !seen[k] && above_lo(xx as usize, yy as usize, img[k]) {
                             seen[k] = true;
                             q.push_back(k);
                         }
@@ -1958,7 +2011,7 @@ mod tests {
             if c.peak >= sat {
                 c.flags |= flags::SATURATED;
             }
-            if c.peak.min(sat) > t_hi && c.pixels.len() as u32 >= min_pixels {
+            if hot && c.pixels.len() as u32 >= min_pixels {
                 out.push(c);
             }
         }
@@ -2011,40 +2064,49 @@ mod tests {
             let min_pixels = 1 + (trial % 4) as u32;
             let want = flood_fill(&img, w, h, t_lo, t_hi, min_pixels, sat);
             let img16 = to_u16(&img, 65535.0);
-            // The one-tile scan without background, and the tiled scan of a local mesh (tiles of
-            // 64 columns) with background subtraction, at the same fixed thresholds.
-            for local in [false, true] {
-                let cfg = DetectConfig {
-                    min_pixels,
-                    background: BackgroundMode::Local,
-                    mesh_px: 8,
-                    ..fixed(t_lo / sat, t_hi / sat, local)
-                };
+            // Fixed thresholds without and with (global) background subtraction.
+            for subtract in [false, true] {
+                let cfg = DetectConfig { min_pixels, ..fixed(t_lo / sat, t_hi / sat, subtract) };
                 let (got, _) = run(cfg, &img16, w, h, sat);
-                assert_eq!(
-                    got.len(),
-                    want.len(),
-                    "trial {trial} local {local}: {} clusters vs {}",
-                    got.len(),
-                    want.len()
-                );
-                for (g, e) in got.iter().zip(&want) {
-                    assert_eq!(
-                        (g.n_pixels, g.bbox, g.flags),
-                        (e.pixels.len() as u32, e.bbox, e.flags),
-                        "trial {trial}"
-                    );
-                    assert!((g.peak - e.peak.min(sat) / sat).abs() < 1e-12);
-                    let b = g.background * sat;
-                    assert_eq!(b == 0.0, !local);
-                    let (x, y, size) = e.moments(b, sat);
-                    assert!(
-                        (g.x - x).abs() < 1e-9 && (g.y - y).abs() < 1e-9,
-                        "trial {trial}: {g:?} vs {x}, {y}"
-                    );
-                    assert!((g.weighted_size - size).abs() < 1e-9 * size.abs().max(1.0));
-                }
+                check_against_reference(&got, &want, sat, subtract, trial);
             }
+            // Auto thresholds on a local mesh of 8-pixel cells: the tiled scan (tiles of 64
+            // columns), against a flood fill with the detector's own per-tile thresholds.
+            let cfg = DetectConfig { min_pixels, mesh_px: 8, sample_step: 2, ..DetectConfig::default() };
+            let mut det = Detector::new(cfg, w, h, sat, DetectCapacity::default()).unwrap();
+            let mut got = Vec::new();
+            det.detect(&ImageView::new(&img16, w, h, w).unwrap(), &mut got).unwrap();
+            assert!(det.local);
+            let tile =
+                |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + det.block_tile[x / BLOCK]];
+            let keys: Vec<TileKeys> = det.tile_keys.clone();
+            assert!(keys.windows(2).any(|k| k[0].lo != k[1].lo), "thresholds vary over the tiles");
+            let want = flood_fill_with(
+                &img,
+                w,
+                h,
+                |x, y, v| tile(x, y).lo_on && v as u16 >= u16::from_bits32(tile(x, y).lo),
+                |x, y, v| tile(x, y).hi_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
+                min_pixels,
+                sat,
+            );
+            check_against_reference(&got, &want, sat, true, trial);
+        }
+    }
+
+    fn check_against_reference(got: &[Cluster], want: &[Component], sat: f64, subtract: bool, trial: usize) {
+        assert_eq!(got.len(), want.len(), "trial {trial}: {} clusters vs {}", got.len(), want.len());
+        for (g, e) in got.iter().zip(want) {
+            assert_eq!(
+                (g.n_pixels, g.bbox, g.flags),
+                (e.pixels.len() as u32, e.bbox, e.flags),
+                "trial {trial}"
+            );
+            assert!((g.peak - e.peak.min(sat) / sat).abs() < 1e-12);
+            let b = if subtract { g.background * sat } else { 0.0 };
+            let (x, y, size) = e.moments(b, sat);
+            assert!((g.x - x).abs() < 1e-9 && (g.y - y).abs() < 1e-9, "trial {trial}: {g:?} vs {x}, {y}");
+            assert!((g.weighted_size - size).abs() < 1e-9 * size.abs().max(1.0));
         }
     }
 
