@@ -1038,12 +1038,14 @@ def evaluate_targets(sizes: list[SizeResult], track: TrackResult | None,
                 f"{track.track_cli_s / track.decode_serial_s:.2f}")
         speedup = track.decode_serial_s / track.decode_parallel_s
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        if "E" in st and speedup > 0.8 * min(track.workers, cores or 1):
-            # Decoding alone keeps every core busy, so the pipeline's CPU time cannot hide.
+        if "E" in st and track.workers >= (cores or 1):
+            # When decoding alone keeps every core busy, the pipeline's CPU time cannot hide.
             bound = 1.0 + ms(st, "E") * 1e-3 * track.n_frames / track.decode_serial_s
-            note += (f"; decoding alone uses every core ({speedup:.2f}x on {track.workers} "
-                     f"threads), so T >= 1 + core CPU / decode CPU = {bound:.2f} at E = "
-                     f"{ms(st, 'E'):.2f} ms")
+            note += (f"; decode-only gained {speedup:.2f}x from {track.workers} threads; with "
+                     f"every core decoding, T >= 1 + core CPU / decode CPU = {bound:.2f} at "
+                     f"E = {ms(st, 'E'):.2f} ms")
+            if speedup < 0.8 * track.workers:
+                note += " (other load held the cores in this run: T is optimistic)"
         add("T", track.ratio, note)
     big = [s for s in sizes if s.n_px > base.n_px]
     if big:
