@@ -22,7 +22,13 @@
 //! times), and when the correction found by consensus identification moves the principal point
 //! or an image corner by more than [`ACQUISITION_OFFSET_PX`] the mount filter is reset to the new
 //! mount instead of blended (acquisition), so that a 1 deg mount error, tilt or roll, is absorbed
-//! on the first frame with stars.
+//! on the first frame with stars. Two more robust-mode behaviours: the mount filter starts with
+//! the start-up schedule of [`MountFilter::with_startup`] (first measurement outright, then the
+//! running mean until eq. 16's lambda applies), and the reported centre of a target cluster cut
+//! by an ROI window edge or the image border is estimated from its intact side
+//! ([`crate::truncation`]); the tracker and the target selector keep the eq. 1 centroid, so a
+//! report from the selector's motion model (merged with a star, coasted) gets the offset the
+//! last correction measured while the target stays reported.
 //!
 //! Attitudes and aberration (see [`crate::aberration`]): the a-priori true camera attitude of a
 //! frame is `q_cam_from_j2000 = q_cam_from_body * q_body_from_j2000` (filtered mount, telemetry);
@@ -43,8 +49,10 @@ use crate::detect::{
     Pixel, ThresholdMode,
 };
 use crate::starid::{StarIdConfig, StarIdMethod, StarIdStats, StarIdentifier, StarMatch};
-use crate::target::{TargetConfig, TargetFrame, TargetMethod, TargetSelector};
+use crate::target::{TargetChoice, TargetConfig, TargetFrame, TargetMethod, TargetSelector};
+use crate::target::flags as tflags;
 use crate::track::{HotspotMethod, TrackConfig, TrackFrame, TrackStats, Tracker};
+use crate::truncation::{self, Fallback, TruncationFix};
 use crate::{Error, Quat, Vec2, Vec3};
 
 /// Robust mode: a consensus correction moving the image by more than this (pixels, at the
@@ -423,6 +431,11 @@ pub struct FrameProcessor {
     r_j2000: Vec<Vec3>,
     residual_px: Vec<f64>,
     attitude_stats: AttitudeStats,
+    /// What the truncation correction did on the last frame (`None`: not attempted).
+    truncation: Option<Result<TruncationFix, Fallback>>,
+    /// Corrected minus eq. 1 centre of the last measured target report, while the target keeps
+    /// being reported (applied to reports from the selector's motion model).
+    truncation_offset: Option<[f64; 2]>,
     result: FrameResult,
 }
 
@@ -450,7 +463,7 @@ impl FrameProcessor {
         let identifier = StarIdentifier::new(config.starid.clone(), capacities.max_stars, n)?;
         let tracker = Tracker::new(config.track.clone(), n, capacities.max_hot)?;
         let selector = TargetSelector::new(config.target.clone(), n)?;
-        let mount = MountFilter::new(q_prior, config.attitude.lambda);
+        let mount = new_mount_filter(config.mode, q_prior, config.attitude.lambda);
         Ok(Self {
             config,
             camera,
@@ -472,6 +485,8 @@ impl FrameProcessor {
             r_j2000: Vec::with_capacity(n),
             residual_px: Vec::with_capacity(n),
             attitude_stats: AttitudeStats::default(),
+            truncation: None,
+            truncation_offset: None,
             result: FrameResult::new(n, q_prior),
         })
     }
@@ -572,16 +587,35 @@ impl FrameProcessor {
         // 6. Camera attitude (eq. 14-16).
         let attitude_updated = self.update_attitude(&q_body, &q_ab, &starid_stats, target_cluster);
 
-        // 7. Line of sight (eq. 17) with the filtered mount.
+        // 7. Line of sight (eq. 17) with the filtered mount, from the truncation-corrected centre
+        // in robust mode.
         let q_cam_from_body = *self.mount.q_cam_from_body();
         let q_cam = q_cam_from_body * q_body;
+        self.truncation = None;
         let target = match choice {
             Some(c) if n > 0 && c.x_px.is_finite() && c.y_px.is_finite() => {
-                let r_cam = self.camera.unproject(&Vec2::new(c.x_px, c.y_px));
+                let (x_px, y_px) = if c.flags & (tflags::MERGED_STAR | tflags::COASTED) != 0 {
+                    // The selector's motion model runs on eq. 1 centroids: its position carries
+                    // the truncation bias of the frames before, which the last correction measured.
+                    let d = self.truncation_offset.unwrap_or([0.0, 0.0]);
+                    (c.x_px + d[0], c.y_px + d[1])
+                } else {
+                    match self.truncation_fix(&input.image, &c) {
+                        Some(Ok(fix)) if fix.x_px.is_finite() && fix.y_px.is_finite() => {
+                            self.truncation_offset = Some([fix.x_px - c.x_px, fix.y_px - c.y_px]);
+                            (fix.x_px, fix.y_px)
+                        }
+                        _ => {
+                            self.truncation_offset = None;
+                            (c.x_px, c.y_px)
+                        }
+                    }
+                };
+                let r_cam = self.camera.unproject(&Vec2::new(x_px, y_px));
                 let los = attitude::los_j2000(&q_cam, &r_cam);
                 los.iter().all(|v| v.is_finite()).then_some(TargetReport {
-                    x_px: c.x_px,
-                    y_px: c.y_px,
+                    x_px,
+                    y_px,
                     los_j2000: los,
                     confidence: c.confidence,
                     flags: c.flags,
@@ -590,6 +624,9 @@ impl FrameProcessor {
             }
             _ => None,
         };
+        if target.is_none() {
+            self.truncation_offset = None;
+        }
 
         // The result.
         let tracks = self.tracker.tracks();
@@ -645,6 +682,33 @@ impl FrameProcessor {
         r.starid = starid_stats;
         r.track = track_stats;
         Ok(&self.result)
+    }
+
+    /// Robust mode: the truncation-aware centre ([`crate::truncation`]) of the chosen target when
+    /// its cluster touches exact zeros or the image border and the choice is that cluster's eq. 1
+    /// centroid (not a merged or coasted position); records the outcome. `None` when not tried.
+    fn truncation_fix<T: Pixel>(&mut self, image: &ImageView<'_, T>, choice: &TargetChoice) -> Option<Result<TruncationFix, Fallback>> {
+        if self.config.mode != Mode::Robust
+            || choice.flags & (tflags::TRUNCATED | tflags::IMAGE_BORDER) == 0
+            || choice.flags & (tflags::MERGED_STAR | tflags::COASTED) != 0
+        {
+            return None;
+        }
+        let c = self.clusters.get(choice.cluster? as usize)?;
+        if c.x != choice.x_px || c.y != choice.y_px {
+            return None;
+        }
+        let d = &self.config.detect;
+        let threshold = match d.threshold {
+            ThresholdMode::Fixed => d.i1,
+            ThresholdMode::Auto => {
+                let (b, sigma) = self.detector.background_at(c.x, c.y);
+                b + d.k_low * sigma
+            }
+        };
+        let out = truncation::truncation_centre(image, c, threshold, self.camera.saturation, self.camera.fy / self.camera.fx);
+        self.truncation = Some(out);
+        Some(out)
     }
 
     /// Step 6: q-method on the usable matches (eq. 14), true attitude through the aberration
@@ -742,7 +806,9 @@ impl FrameProcessor {
     pub fn reset(&mut self) {
         self.tracker.reset();
         self.selector.reset();
-        self.mount = MountFilter::new(self.q_cam_from_body_prior, self.config.attitude.lambda);
+        self.mount = new_mount_filter(self.config.mode, self.q_cam_from_body_prior, self.config.attitude.lambda);
+        self.truncation = None;
+        self.truncation_offset = None;
         self.last_t_j2000_s = None;
         self.attitude_stats = AttitudeStats::default();
     }
@@ -767,6 +833,13 @@ impl FrameProcessor {
         self.attitude_stats
     }
 
+    /// What the truncation correction of the reported target did on the last frame: `None` when
+    /// it was not tried (paper mode, no target, target not cut, merged or coasted), else the
+    /// corrected centre or why the eq. 1 centroid was kept.
+    pub fn last_truncation(&self) -> Option<Result<TruncationFix, Fallback>> {
+        self.truncation
+    }
+
     /// Star matches of the last frame.
     pub fn star_matches(&self) -> &[StarMatch] {
         &self.matches
@@ -780,6 +853,15 @@ impl FrameProcessor {
     /// The star catalog.
     pub fn catalog(&self) -> &StarCatalog {
         &self.catalog
+    }
+}
+
+/// The mount filter of a mode: eq. 16 with a fixed lambda in paper mode, with the start-up
+/// schedule in robust mode.
+fn new_mount_filter(mode: Mode, q_prior: Quat, lambda: f64) -> MountFilter {
+    match mode {
+        Mode::Paper => MountFilter::new(q_prior, lambda),
+        Mode::Robust => MountFilter::with_startup(q_prior, lambda),
     }
 }
 

@@ -29,9 +29,11 @@
 //! centroid, which a cut along the other axis does not bias for a symmetric object.
 //!
 //! Any doubt falls back to the eq. 1 centroid ([`Fallback`]): both axes cut, both sides of one
-//! axis cut, no half-maximum crossing inside the profile, the profile maximum on the cut row
-//! (then the centre may lie beyond the cut), a larger cluster than [`MAX_PROFILE_PX`], or a
-//! result that moves the centre away from the cut or far from the profile's peak.
+//! axis cut, no half-maximum crossing inside the profile, the profile's peak beyond the cut (the
+//! maximum sample on the cut row and the parabola through the last three samples peaking more
+//! than [`MAX_PEAK_BEYOND_CUT_PX`] beyond it: then the peak height, and with it the half-maximum
+//! level, is unknown), a larger cluster than [`MAX_PROFILE_PX`], or a result that moves the
+//! centre away from the cut or far from the profile's peak.
 //!
 //! One visit of the bounding box (at most `MAX_PROFILE_PX^2` pixels), fixed-size stack arrays,
 //! no allocation.
@@ -44,9 +46,17 @@ pub const MAX_PROFILE_PX: usize = 64;
 /// this fraction of the profile's maximum. A Gaussian cut at 5 % of its peak (2.45 sigma) has
 /// its centroid moved by only 0.02 sigma, less than the noise of the half-maximum crossings.
 pub const MIN_CUT_FRACTION: f64 = 0.05;
+/// Half width of the cross-section bands, pixels: the profiles that measure the widths and the
+/// intact side sum `2 BAND_HALF_PX + 1` rows or columns through the centre.
+pub const BAND_HALF_PX: usize = 1;
 /// Largest move of the corrected centre away from the cut side, pixels. A cut only moves the
 /// eq. 1 centroid away from the cut, so the correction must go toward it.
 pub const MAX_BACKWARD_PX: f64 = 0.5;
+/// When the cut axis' profile peaks on the cut row itself, the parabola through the three
+/// samples at the cut must put its vertex at most this far beyond the cut row's centre, pixels:
+/// the peak then lies inside the kept pixels and its height, hence the half-maximum level, is
+/// measured (for a Gaussian of sigma 2.7 px the centre comes out within 0.03 px).
+pub const MAX_PEAK_BEYOND_CUT_PX: f64 = 0.5;
 /// Largest distance of the corrected centre from the sub-pixel maximum of the cut axis' profile,
 /// pixels: for a symmetric object the profile peaks at the centre.
 pub const MAX_PEAK_OFFSET_PX: f64 = 1.5;
@@ -93,7 +103,7 @@ pub enum Fallback {
     BothSidesCut,
     /// A profile has no half-maximum crossing where one is needed.
     NoHalfMaximum,
-    /// The cut axis' profile peaks on the cut row or column.
+    /// The cut axis' profile peaks beyond the cut row or column (see [`MAX_PEAK_BEYOND_CUT_PX`]).
     PeakOnCut,
     /// The estimate contradicts the geometry (see [`MAX_BACKWARD_PX`], [`MAX_PEAK_OFFSET_PX`]).
     Implausible,
@@ -138,23 +148,12 @@ pub fn truncation_centre<T: Pixel>(
         return Err(Fallback::BadInput);
     }
 
-    // Profiles of I - B over the pixels above the low threshold.
+    // Row and column sums of I - B over the pixels above the low threshold: which sides are cut.
+    let sums = BandProfiles { image, thr, bg, saturation };
     let mut p = [0.0f64; MAX_PROFILE_PX];
     let mut q = [0.0f64; MAX_PROFILE_PX];
-    for (r, y) in (by0..=by1).enumerate() {
-        let row = &image.row(y)[bx0..=bx1];
-        for (c, v) in row.iter().enumerate() {
-            let raw = v.to_f32() as f64;
-            if !(raw > thr) {
-                continue;
-            }
-            let val = raw.min(saturation) - bg;
-            if val > 0.0 {
-                p[r] += val;
-                q[c] += val;
-            }
-        }
-    }
+    sums.sum((bx0, bx1), (by0, by1), true, &mut p);
+    sums.sum((bx0, bx1), (by0, by1), false, &mut q);
     let (p, q) = (&p[..ny], &q[..nx]);
     let p_max = p.iter().copied().fold(0.0, f64::max);
     let q_max = q.iter().copied().fold(0.0, f64::max);
@@ -213,13 +212,29 @@ pub fn truncation_centre<T: Pixel>(
         return Err(Fallback::BothSidesCut);
     }
 
-    // (cut profile, intact profile, cut at the high end, raw centre along the cut axis relative
-    // to the profile start, cut-axis pixels per intact-axis pixel)
-    let (pc, pu, cut_high, raw_c, scale) = if cut_y != 0 {
-        (p, q, cut_y == sides::BOTTOM, cluster.y - by0 as f64, fy_over_fx)
+    // Cross-section profiles through the centre, BAND_HALF_PX either side: along the cut axis
+    // over the columns (rows) nearest the eq. 1 centre of the intact axis, along the intact axis
+    // over the rows (columns) nearest that profile's peak. For a round object both have the same
+    // shape whatever the cut, where the intact axis' full sums would be those of the cut object.
+    let band = |c: usize, lo: usize, hi: usize| (c.saturating_sub(BAND_HALF_PX).max(lo), (c + BAND_HALF_PX).min(hi));
+    let nearest = |v: f64, lo: usize, hi: usize| (v.round().max(lo as f64).min(hi as f64)) as usize;
+    let profiles = sums;
+    let mut pc = [0.0f64; MAX_PROFILE_PX];
+    let mut pu = [0.0f64; MAX_PROFILE_PX];
+    let (nc, nu, cut_high, raw_c, scale) = if cut_y != 0 {
+        let cols = band(nearest(cluster.x, bx0, bx1), bx0, bx1);
+        profiles.sum(cols, (by0, by1), true, &mut pc);
+        let rows = band(by0 + argmax(&pc[..ny]), by0, by1);
+        profiles.sum((bx0, bx1), rows, false, &mut pu);
+        (ny, nx, cut_y == sides::BOTTOM, cluster.y - by0 as f64, fy_over_fx)
     } else {
-        (q, p, cut_x == sides::RIGHT, cluster.x - bx0 as f64, 1.0 / fy_over_fx)
+        let rows = band(nearest(cluster.y, by0, by1), by0, by1);
+        profiles.sum((bx0, bx1), rows, false, &mut pc);
+        let cols = band(bx0 + argmax(&pc[..nx]), bx0, bx1);
+        profiles.sum(cols, (by0, by1), true, &mut pu);
+        (nx, ny, cut_x == sides::RIGHT, cluster.x - bx0 as f64, 1.0 / fy_over_fx)
     };
+    let (pc, pu) = (&pc[..nc], &pu[..nu]);
 
     // Half width at half maximum along the intact axis.
     let iu = argmax(pu);
@@ -229,13 +244,23 @@ pub fn truncation_centre<T: Pixel>(
     let hi = crossing(pu, iu, half_u, true).ok_or(Fallback::NoHalfMaximum)?;
     let d_u = 0.5 * (hi - lo);
 
-    // The cut axis: its maximum must be intact, its half-maximum crossing on the intact side.
+    // The cut axis: its peak must be intact, its half-maximum crossing on the intact side.
     let ic = argmax(pc);
-    let edge = if cut_high { pc.len() - 1 } else { 0 };
-    if ic == edge {
-        return Err(Fallback::PeakOnCut);
-    }
-    let (pc_peak, pc_peak_pos) = refined_peak(pc, ic);
+    let last = pc.len() - 1;
+    let edge = if cut_high { last } else { 0 };
+    let (pc_peak, pc_peak_pos) = if ic != edge {
+        refined_peak(pc, ic)
+    } else {
+        // The maximum sample is the cut row: the vertex of the parabola through the three
+        // samples at the cut, if it lies within the kept pixels.
+        let mid = if cut_high { last - 1 } else { 1 };
+        let (value, pos) = parabola_vertex(pc, mid).ok_or(Fallback::PeakOnCut)?;
+        let beyond = if cut_high { pos - edge as f64 } else { edge as f64 - pos };
+        if !(beyond <= MAX_PEAK_BEYOND_CUT_PX && value >= pc[ic]) {
+            return Err(Fallback::PeakOnCut);
+        }
+        (value, pos)
+    };
     let c_half = crossing(pc, ic, 0.5 * pc_peak, !cut_high).ok_or(Fallback::NoHalfMaximum)?;
     let d_c = d_u * scale;
     let centre = if cut_high { c_half + d_c } else { c_half - d_c };
@@ -245,6 +270,38 @@ pub fn truncation_centre<T: Pixel>(
     }
     let (x_px, y_px) = if cut_y != 0 { (cluster.x, by0 as f64 + centre) } else { (bx0 as f64 + centre, cluster.y) };
     Ok(TruncationFix { x_px, y_px, cut, half_width_px: d_u })
+}
+
+/// Sums of `I - B` over the pixels above the threshold of a rectangle of an image, raw units.
+struct BandProfiles<'a, 'b, T: Pixel> {
+    image: &'b ImageView<'a, T>,
+    thr: f64,
+    bg: f64,
+    saturation: f64,
+}
+
+impl<T: Pixel> BandProfiles<'_, '_, T> {
+    /// Over columns `xs` and rows `ys` (inclusive, inside the image, at most [`MAX_PROFILE_PX`]
+    /// long along the profile), one sum per row (`per_row`) or per column into `out`, indexed
+    /// from the rectangle's first row or column.
+    fn sum(&self, xs: (usize, usize), ys: (usize, usize), per_row: bool, out: &mut [f64; MAX_PROFILE_PX]) {
+        *out = [0.0; MAX_PROFILE_PX];
+        for (r, y) in (ys.0..=ys.1).enumerate() {
+            let row = &self.image.row(y)[xs.0..=xs.1];
+            for (c, v) in row.iter().enumerate() {
+                let raw = v.to_f32() as f64;
+                if !(raw > self.thr) {
+                    continue;
+                }
+                let val = raw.min(self.saturation) - self.bg;
+                if val > 0.0 {
+                    if let Some(slot) = out.get_mut(if per_row { r } else { c }) {
+                        *slot += val;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Index of the largest value (the first of equal ones); 0 for an empty slice.
@@ -258,20 +315,33 @@ fn argmax(p: &[f64]) -> usize {
     best
 }
 
-/// Peak value and position of the parabola through the samples around `i` (the sample itself at
-/// an end or where the samples are not concave).
+/// Peak value and position of the parabola through the samples around the maximum sample `i`,
+/// the vertex kept within half a sample of it (the sample itself at an end or where the samples
+/// are not concave).
 fn refined_peak(p: &[f64], i: usize) -> (f64, f64) {
-    let b = p[i];
-    if i == 0 || i + 1 >= p.len() {
-        return (b, i as f64);
+    match parabola_vertex(p, i) {
+        Some((_, pos)) => {
+            let delta = (pos - i as f64).clamp(-0.5, 0.5);
+            let (a, b, c) = (p[i - 1], p[i], p[i + 1]);
+            (b - 0.25 * (a - c) * delta, i as f64 + delta)
+        }
+        None => (p[i], i as f64),
     }
-    let (a, c) = (p[i - 1], p[i + 1]);
+}
+
+/// Vertex (value, position) of the parabola through samples `i - 1, i, i + 1`; `None` at an end
+/// or where the samples are not concave.
+fn parabola_vertex(p: &[f64], i: usize) -> Option<(f64, f64)> {
+    if i == 0 || i + 1 >= p.len() {
+        return None;
+    }
+    let (a, b, c) = (p[i - 1], p[i], p[i + 1]);
     let den = a - 2.0 * b + c;
     if !(den < 0.0) {
-        return (b, i as f64);
+        return None;
     }
-    let delta = (0.5 * (a - c) / den).clamp(-0.5, 0.5);
-    (b - 0.25 * (a - c) * delta, i as f64 + delta)
+    let delta = 0.5 * (a - c) / den;
+    Some((b - 0.25 * (a - c) * delta, i as f64 + delta))
 }
 
 /// Sub-pixel position where the profile first falls below `half` walking from its maximum at
@@ -389,6 +459,31 @@ mod tests {
     }
 
     #[test]
+    fn test_peak_on_the_cut_row_is_used_while_it_lies_inside_the_kept_pixels() {
+        // The window's last row is the row nearest the centre: the maximum sample is on the cut
+        // row, and the peak is still inside it for centres up to about 0.2 px beyond its centre.
+        for k in 0..7 {
+            let y0 = 21.6 + 0.1 * k as f64;
+            let full = gaussian_image(W, H, 30.0, y0, 2.7, 2.7, 60_000.0, BG);
+            let img = window(&full, W, 4, 60, 4, 23);
+            let (c, fix) = fix_of(&img, 1.0);
+            let fix = fix.unwrap();
+            assert!(c.y - y0 < -1.4, "raw bias {}", c.y - y0);
+            assert!((fix.y_px - y0).abs() < 0.05, "y0={y0}: {}", fix.y_px);
+        }
+        // Top cut mirrored: first kept row 22, centre 21.9.
+        let full = gaussian_image(W, H, 30.0, 21.9, 2.7, 2.7, 60_000.0, BG);
+        let img = window(&full, W, 4, 60, 22, 44);
+        let fix = fix_of(&img, 1.0).1.unwrap();
+        assert_eq!(fix.cut, sides::TOP);
+        assert!((fix.y_px - 21.9).abs() < 0.05, "{}", fix.y_px);
+        // Centre 0.6 px beyond the cut row's centre: the peak is cut, fall back.
+        let full = gaussian_image(W, H, 30.0, 22.6, 2.7, 2.7, 60_000.0, BG);
+        let img = window(&full, W, 4, 60, 4, 23);
+        assert_eq!(fix_of(&img, 1.0).1, Err(Fallback::PeakOnCut));
+    }
+
+    #[test]
     fn test_top_and_side_cuts_are_mirrored() {
         let full = gaussian_image(W, H, 31.3, 23.6, 2.5, 2.5, 50_000.0, BG);
         // Top cut: rows from one above the peak row.
@@ -425,8 +520,8 @@ mod tests {
         // Intact object: nothing to correct.
         let img = window(&full, W, 0, W, 0, H);
         assert_eq!(fix_of(&img, 1.0).1, Err(Fallback::NotCut));
-        // Cut on the peak row: the centre may lie beyond the cut.
-        let img = window(&full, W, 0, W, 0, 23);
+        // Cut a pixel before the centre row: the peak lies beyond the cut.
+        let img = window(&full, W, 0, W, 0, 22);
         assert_eq!(fix_of(&img, 1.0).1, Err(Fallback::PeakOnCut));
         // Cut below and to the right.
         let img = window(&full, W, 0, 32, 0, 24);
