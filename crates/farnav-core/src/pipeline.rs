@@ -24,7 +24,8 @@
 //! mount instead of blended (acquisition), so that a 1 deg mount error, tilt or roll, is absorbed
 //! on the first frame with stars. Two more robust-mode behaviours: the mount filter starts with
 //! the start-up schedule of [`MountFilter::with_startup`] (first measurement outright, then the
-//! running mean until eq. 16's lambda applies), and the reported centre of a target cluster cut
+//! running mean until eq. 16's lambda applies) with each measurement weighted by its number of
+//! stars ([`MOUNT_WEIGHT_N_REF`]), and the reported centre of a target cluster cut
 //! by an ROI window edge or the image border is estimated from its intact side
 //! ([`crate::truncation`]); the tracker and the target selector keep the eq. 1 centroid, so a
 //! report from the selector's motion model (merged with a star, coasted) gets the offset the
@@ -61,6 +62,13 @@ use crate::{Error, Quat, Vec2, Vec3};
 pub const ACQUISITION_OFFSET_PX: f64 = 5.0;
 /// Robust mode: rounds of dropping stars above `max_residual_px` and refitting.
 pub const MAX_OUTLIER_ROUNDS: usize = 2;
+/// Robust mode: a mount measurement from `n` stars enters the start-up schedule of the mount
+/// filter with the weight `n / (n + MOUNT_WEIGHT_N_REF)`. The variance of a measurement is
+/// about `s^2 / n + f^2`, with `s` the error a single star contributes (centroid noise, ~0.1 px
+/// or 9 arcsec on the VBS) and `f` the floor no number of stars removes (attitude telemetry noise,
+/// a few arcsec), so its inverse is proportional to `n / (n + s^2 / f^2)`: 10 stars count half as
+/// much as 150, 4 stars a third.
+pub const MOUNT_WEIGHT_N_REF: f64 = 10.0;
 /// Largest accepted capacity of any buffer.
 const MAX_CAPACITY: usize = 1 << 24;
 
@@ -80,7 +88,9 @@ pub struct AttitudeConfig {
     pub estimate: bool,
     /// Fewest identified stars for an attitude update (paper n_min = 10). Default 4 (robust).
     pub n_min: u32,
-    /// Weight of the previous mount estimate in eq. 16, [0, 1). Default 0.9 (smooths).
+    /// Weight of the previous mount estimate in eq. 16, [0, 1). Default 0.9 (smooths). Robust
+    /// mode reaches it through the start-up schedule of [`MountFilter::with_startup`], with
+    /// measurements weighted by their number of stars ([`MOUNT_WEIGHT_N_REF`]).
     pub lambda: f64,
     /// Largest star residual after the fit for a solution to be accepted, pixels. Default 2.0.
     pub max_residual_px: f64,
@@ -795,9 +805,21 @@ impl FrameProcessor {
             self.mount.reset_to(&mount_new);
             self.attitude_stats.reset = true;
         } else {
-            self.mount.update(&mount_new);
+            self.mount.update_weighted(&mount_new, self.mount_weight());
         }
         true
+    }
+
+    /// Weight of this frame's mount measurement in the filter: `n / (n + MOUNT_WEIGHT_N_REF)` for
+    /// the `n` stars of the final fit in robust mode, 1 in paper mode (eq. 16 as published).
+    fn mount_weight(&self) -> f64 {
+        match self.config.mode {
+            Mode::Paper => 1.0,
+            Mode::Robust => {
+                let n = self.attitude_stats.n_fit as f64;
+                n / (n + MOUNT_WEIGHT_N_REF)
+            }
+        }
     }
 
     /// Forget the history (tracks, target, mount back to the prior); keeps the hot-pixel map.
@@ -955,6 +977,31 @@ mod tests {
         assert!((q.quaternion().norm() - 1.0).abs() < 1e-15);
         assert!(checked_quat(&Quat::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0))).is_none());
         assert!(checked_quat(&Quat::new_unchecked(nalgebra::Quaternion::new(0.0, 0.0, 0.0, 0.0))).is_none());
+    }
+
+    fn processor(config: PipelineConfig) -> FrameProcessor {
+        let catalog = StarCatalog::new(&[0.1, 0.2], &[0.3, 0.4], &[3.0, 4.0], &[1, 2]).unwrap();
+        FrameProcessor::new(config, CameraModel::vbs(), catalog, Quat::identity(), Capacities::default()).unwrap()
+    }
+
+    #[test]
+    fn test_mount_weight_follows_the_star_count_in_robust_mode_only() {
+        let mut fp = processor(PipelineConfig::robust());
+        assert!(fp.mount.has_startup());
+        for (n, expected) in [(4u32, 4.0 / 14.0), (10, 0.5), (150, 150.0 / 160.0)] {
+            fp.attitude_stats.n_fit = n;
+            assert!((fp.mount_weight() - expected).abs() < 1e-15, "{n}");
+        }
+        let mut fp = processor(PipelineConfig::paper());
+        assert!(!fp.mount.has_startup());
+        fp.attitude_stats.n_fit = 4;
+        assert_eq!(fp.mount_weight(), 1.0);
+        // reset() keeps the mode's filter.
+        fp.reset();
+        assert!(!fp.mount.has_startup());
+        let mut fp = processor(PipelineConfig::robust());
+        fp.reset();
+        assert!(fp.mount.has_startup() && fp.mount.n_updates() == 0);
     }
 
     #[test]
