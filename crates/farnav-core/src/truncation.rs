@@ -7,18 +7,25 @@
 //! moves away from the cut by about a pixel (the paper shows the effect and keeps it). This
 //! module estimates the centre along the cut axis from the intact side instead.
 //!
-//! With the row-sum profile `P(y)` and the column-sum profile `Q(x)` of the cluster (background
-//! subtracted, pixels above the low threshold inside the bounding box), a side counts as cut
-//! when the pixels directly beyond the bounding box edge are exact zeros (or beyond the image)
-//! and the profile at that edge still holds at least [`MIN_CUT_FRACTION`] of its maximum. For a
-//! cut along y only:
-//! - the intact axis gives the half width at half maximum, `d_x = (x_half_right - x_half_left) / 2`
-//!   (half-maximum crossings of `Q` by linear interpolation, the maximum refined by a parabola
-//!   through its three samples);
-//! - the centre along y is the half-maximum crossing of `P` on the intact side, `y_half`, plus the
-//!   half width scaled to the other axis: `y_c = y_half + d_x fy / fx` (bottom cut; minus for a
-//!   top cut). `fy / fx` converts the width to the other axis' pixels (non-square pixels, 8.6 x
-//!   8.3 um on the VBS, so a round object is 3.6 % taller than wide in pixels).
+//! Profiles are sums of `I - B` over the pixels above the cluster's low threshold inside its
+//! bounding box. With the row sums `P(y)` and the column sums `Q(x)`, a side counts as cut when
+//! the pixels directly beyond the bounding box edge are exact zeros (or beyond the image) and the
+//! profile at that edge still holds at least [`MIN_CUT_FRACTION`] of its maximum. For a cut
+//! along y only, two cross-section profiles through the centre, each `2 BAND_HALF_PX + 1` pixels
+//! wide, measure the object:
+//! - `Py(y)`, over the columns nearest the eq. 1 centre x: its half-maximum crossing on the
+//!   intact side, `y_half`;
+//! - `Qx(x)`, over the rows nearest the peak of `Py`: the half width at half maximum,
+//!   `d_x = (x_half_right - x_half_left) / 2`;
+//!
+//! and the centre is `y_c = y_half + d_x fy / fx` (bottom cut; minus for a top cut). Half-maximum
+//! crossings are linear interpolations between samples, the maxima refined by a parabola through
+//! three samples. `fy / fx` converts the width to the other axis' pixels (non-square pixels, 8.6
+//! x 8.3 um on the VBS, so a round object is 3.6 % taller than wide in pixels). Cross-sections
+//! rather than the full sums because the column sums of a cut object are those of what was kept:
+//! for a separable Gaussian the same shape, but for a sphere cut near its centre up to 0.2 px
+//! wider at half maximum; through the centre, a round object's two cross-sections have the same
+//! shape whatever the cut.
 //!
 //! The cut along x is handled the same way with the axes swapped.
 //!
@@ -35,8 +42,8 @@
 //! level, is unknown), a larger cluster than [`MAX_PROFILE_PX`], or a result that moves the
 //! centre away from the cut or far from the profile's peak.
 //!
-//! One visit of the bounding box (at most `MAX_PROFILE_PX^2` pixels), fixed-size stack arrays,
-//! no allocation.
+//! Two visits of the bounding box (at most `MAX_PROFILE_PX^2` pixels each) and two of the bands,
+//! once per frame for the reported target only; fixed-size stack arrays, no allocation.
 
 use crate::detect::{Cluster, ImageView, Pixel};
 

@@ -5,7 +5,7 @@
 //!
 //! The frames are rendered here, without the code under test: a pixel-integrated elliptical
 //! Gaussian (equal angular widths, so `sigma_y = sigma_x fy / fx` on the VBS' 8.6 x 8.3 um
-//! pixels) or a pixel-integrated uniform disc (supersampled, `R_y = R_x fy / fx`) on a noisy
+//! pixels) or a full-phase Lambert sphere (supersampled, `R_y = R_x fy / fx`) on a noisy
 //! pedestal, then an ROI product like the VBS': one window 24 px wide starting 12 rows above the
 //! target's brightest pixel and keeping 14 rows, every other pixel exactly 0. The camera turns
 //! at the orbital rate (orbit-fixed attitude) and the target drifts slowly in the image.
