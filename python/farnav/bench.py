@@ -1045,7 +1045,8 @@ def evaluate_targets(sizes: list[SizeResult], track: TrackResult | None,
                      f"every core decoding, T >= 1 + core CPU / decode CPU = {bound:.2f} at "
                      f"E = {ms(st, 'E'):.2f} ms")
             if speedup < 0.8 * track.workers:
-                note += " (other load held the cores in this run: T is optimistic)"
+                note += (" (decoding did not scale in this run: other load held a core, so the "
+                         "bound does not apply)")
         add("T", track.ratio, note)
     big = [s for s in sizes if s.n_px > base.n_px]
     if big:
