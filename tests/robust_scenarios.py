@@ -104,18 +104,17 @@ def merge_scenario() -> Scenario:
 
 
 def roi_scenario() -> Scenario:
-    """The ROI-truncation preset at about 700 m, 30 frames. The target is about 11 px wide, and
-    its ROI window keeps 14 rows starting 12 rows above its peak, so the target's bottom third
-    is cut.
+    """The ROI-truncation preset at about 2.5 km, 30 frames. The target is about 7 px tall, and
+    its 16 px ROI window keeps the 10 rows starting 8 rows above its peak, so the target's
+    bottom rows are cut.
 
     The true mount equals the a-priori one and the centre of brightness is not offset toward
     the Sun (``cob_offset_frac = 0``). The line-of-sight y error is then the centroid's
-    truncation bias alone, since with 0-2 stars in these short exposures the attitude cannot be
+    truncation bias alone, since with 0-3 stars in these short exposures the attitude cannot be
     refined.
     """
     return _base("roi-truncation", 30, 700, sensor=NO_COSMIC_RAYS,
-                 camera={"mount_error_deg": 0.0}, target={"cob_offset_frac": 0.0},
-                 roi={"max_rows": 14})
+                 camera={"mount_error_deg": 0.0}, target={"cob_offset_frac": 0.0})
 
 
 def uneven_background_scenario() -> Scenario:

@@ -210,7 +210,7 @@ def test_roi_product_is_zero_outside_windows_and_truncated_in_y():
     img, _ = sim.render(1)
     assert (img == 0).mean() > 0.9
     x, y = sim.target_px[1]
-    assert sim.target_radius_px[1] > 4
+    assert sim.target_radius_px[1] > 2  # a resolved disk, ~7 px tall with the PSF
     cols = slice(int(x) - 3, int(x) + 4)
     # The target's window starts size/2 above its brightest pixel and keeps max_rows rows.
     rows_kept = np.flatnonzero(img[:, cols].max(axis=1) > 0)
