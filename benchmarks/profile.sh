@@ -5,7 +5,8 @@
 #   benchmarks/profile.sh detect/752x580/auto_local 3
 #
 # Builds the bench binary (release profile with debug info), runs the benchmarks matching FILTER
-# for SECONDS of profiling time under callgrind, and prints the functions with the most
+# for SECONDS of profiling time under callgrind (counting only the timed iterations, not the
+# scene set-up), and prints the functions with the most
 # instructions. The callgrind.out file is kept in target/profile/ for kcachegrind.
 set -euo pipefail
 filter="${1:-process_frame/752x580/robust}"
@@ -26,6 +27,7 @@ out="$root/target/profile"
 mkdir -p "$out"
 tag="$(echo "$filter" | tr '/ ' '__')"
 valgrind --tool=callgrind --callgrind-out-file="$out/callgrind.$tag.out" \
+  --collect-atstart=no --toggle-collect="*Bencher*iter*" \
   "$bin" --bench --profile-time "$seconds" "$filter" >/dev/null
 callgrind_annotate --inclusive=no "$out/callgrind.$tag.out" 2>/dev/null | head -n 40
 echo "full profile: $out/callgrind.$tag.out"
