@@ -157,15 +157,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, default=2, help="dask worker processes")
     c.set_defaults(func=_cmd_campaign)
 
-    b = sub.add_parser("bench", help="performance harness against peers, in one run")
-    b.add_argument("args", nargs=argparse.REMAINDER, help="arguments of farnav.bench")
-    b.set_defaults(func=_cmd_bench)
+    b = sub.add_parser("bench", add_help=False,
+                       help="performance harness against peers, in one run "
+                            "(farnav bench --help for its options)")
+    b.set_defaults(func=_cmd_bench, args=[])
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``farnav`` command; returns the exit status."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "bench":
+        args.args = extra  # the harness parses its own options
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return int(args.func(args) or 0)
     except FarnavError as exc:
