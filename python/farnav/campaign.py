@@ -25,8 +25,10 @@ TABLE_COLUMNS = (
     ("hit_rate_pct", "hit rate %"),
     ("false_target_of_reported_pct", "false targets % of reported"),
     ("absent_no_report_pct", "absent frames with no report %"),
+    ("x_err_lt_1px_pct", "x < 1 px %"),
+    ("y_err_lt_1px_pct", "y < 1 px %"),
     ("xy_err_lt_1px_pct", "x & y < 1 px %"),
-    ("attitude_err_settled_median_arcsec", "attitude err median arcsec (settled)"),
+    ("attitude_err_settled_median_arcsec", "attitude err, arcsec"),
 )
 
 
