@@ -325,6 +325,11 @@ const OFFSET_MIN_STARS: usize = 3;
 const VEL_GAIN: f64 = 0.5;
 /// Smoothing gain of the residual and inertial-displacement averages.
 const AVG_GAIN: f64 = 0.5;
+/// Capacity of the gated pair list per cluster of capacity; a frame with more allowed pairs
+/// falls back to the dense cost matrix (same result, slower).
+const EDGES_PER_CLUSTER: usize = 32;
+/// No component yet.
+const NO_COMP: u32 = u32::MAX;
 
 /// One entry of the hot-pixel map.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -392,6 +397,25 @@ pub struct Tracker {
     noise_next: usize,
     next_id: u32,
     star_offset: [f64; 2],
+    /// Gated linking (see [`Tracker::link`]): current clusters with a finite centre, sorted by x.
+    col_by_x: Vec<u32>,
+    /// Per current cluster, the last previous cluster that examined it (no pair twice).
+    col_stamp: Vec<u32>,
+    /// Allowed (finite-cost) pairs, row by row: row `i` owns `edge_start[i]..edge_start[i + 1]`.
+    edge_start: Vec<u32>,
+    edge_col: Vec<u32>,
+    edge_cost: Vec<f64>,
+    /// Union-find over rows `0..m` and columns `m..m + n` of the gated graph.
+    uf_parent: Vec<u32>,
+    /// Component of a node's root, then of each row and column; local index within it.
+    comp_of: Vec<u32>,
+    local_of: Vec<u32>,
+    /// Rows and columns per component, then their start offsets into `comp_rows` / `comp_cols`.
+    comp_n_rows: Vec<u32>,
+    comp_n_cols: Vec<u32>,
+    comp_rows: Vec<u32>,
+    comp_cols: Vec<u32>,
+    sub_out: Vec<Option<u32>>,
 }
 
 #[inline]
@@ -416,6 +440,20 @@ pub fn similarity(dp: f64, ds: f64, w_p: f64, w_s: f64, dp_gate: f64, ds_gate: f
     } else {
         f64::INFINITY
     }
+}
+
+/// Eq. 7-9 cost of linking a previous cluster of weighted size `s`, predicted at the first `nh`
+/// of `h`, to the current cluster `c`: the nearer prediction, the absolute or relative size gate.
+#[inline]
+fn pair_cost(cfg: &TrackConfig, s: f64, h: &[[f64; 2]; 2], nh: usize, c: &Cluster) -> f64 {
+    let cj = [c.x, c.y];
+    let mut dp = f64::INFINITY;
+    for hk in h.iter().take(nh) {
+        dp = dp.min(dist(cj, *hk));
+    }
+    let ds = (c.weighted_size - s).abs();
+    let ds_gate = cfg.ds_max.max(cfg.ds_rel_max * c.weighted_size.abs().max(s.abs()));
+    similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_max_px, ds_gate)
 }
 
 /// Median of the first `n` values of `buf` (reordered); NaN when empty.
@@ -446,6 +484,10 @@ impl Tracker {
             field: "max_clusters",
             reason: "too large for the cost matrix".into(),
         })?;
+        if max_clusters > (u32::MAX / 4) as usize {
+            return Err(crate::Error::Config { field: "max_clusters", reason: "too large for u32 indices".into() });
+        }
+        let edge_cap = max_clusters.saturating_mul(EDGES_PER_CLUSTER).min(m2);
         Ok(Self {
             config,
             max_clusters,
@@ -476,6 +518,19 @@ impl Tracker {
             noise_next: 0,
             next_id: 1,
             star_offset: [0.0, 0.0],
+            col_by_x: Vec::with_capacity(max_clusters),
+            col_stamp: vec![u32::MAX; max_clusters],
+            edge_start: Vec::with_capacity(max_clusters + 1),
+            edge_col: Vec::with_capacity(edge_cap),
+            edge_cost: Vec::with_capacity(edge_cap),
+            uf_parent: vec![0; 2 * max_clusters],
+            comp_of: vec![NO_COMP; 2 * max_clusters],
+            local_of: vec![0; 2 * max_clusters],
+            comp_n_rows: Vec::with_capacity(max_clusters + 1),
+            comp_n_cols: Vec::with_capacity(max_clusters + 1),
+            comp_rows: vec![0; max_clusters],
+            comp_cols: vec![0; max_clusters],
+            sub_out: vec![None; max_clusters],
         })
     }
 
@@ -672,26 +727,220 @@ impl Tracker {
         }
     }
 
-    /// Eq. 7-9 costs of all (previous, current) pairs into `cost` (row-major m x n).
+    /// Eq. 7-9 costs of all (previous, current) pairs into `cost` (row-major m x n): the dense
+    /// form, used when the gated pairs overflow their list.
     fn fill_costs(&mut self, clusters: &[Cluster], n: usize) {
         let m = self.prev.len();
         let cfg = &self.config;
         for i in 0..m {
-            let p = self.prev[i];
-            let h = self.hyp[i];
-            let nh = self.n_hyp[i] as usize;
+            let (s, h, nh) = (self.prev[i].s, self.hyp[i], self.n_hyp[i] as usize);
             let row = &mut self.cost[i * n..(i + 1) * n];
-            for (j, slot) in row.iter_mut().enumerate() {
-                let c = &clusters[j];
-                let cj = [c.x, c.y];
-                let mut dp = f64::INFINITY;
-                for hk in h.iter().take(nh) {
-                    dp = dp.min(dist(cj, *hk));
-                }
-                let ds = (c.weighted_size - p.s).abs();
-                let ds_gate = cfg.ds_max.max(cfg.ds_rel_max * c.weighted_size.abs().max(p.s.abs()));
-                *slot = similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_max_px, ds_gate);
+            for (slot, c) in row.iter_mut().zip(clusters.iter()) {
+                *slot = pair_cost(cfg, s, &h, nh, c);
             }
+        }
+    }
+
+    /// The pairs of finite eq. 9 cost, row by row, into `edge_*`: for each hypothesis only the
+    /// current clusters within `dp_max_px` in x (binary search in the x-sorted list) and in y are
+    /// examined, every pair outside can only be gated. The cost of a pair examined is
+    /// [`pair_cost`], as in the dense matrix. False when the list is full.
+    fn fill_sparse(&mut self, clusters: &[Cluster], n: usize) -> bool {
+        let m = self.prev.len();
+        self.col_by_x.clear();
+        for (j, c) in clusters.iter().enumerate().take(n) {
+            if c.x.is_finite() && c.y.is_finite() {
+                self.col_by_x.push(j as u32);
+            }
+        }
+        self.col_by_x.sort_unstable_by(|&a, &b| clusters[a as usize].x.total_cmp(&clusters[b as usize].x));
+        self.col_stamp[..n].fill(u32::MAX);
+        self.edge_start.clear();
+        self.edge_col.clear();
+        self.edge_cost.clear();
+        self.edge_start.push(0);
+        let cfg = &self.config;
+        let gate = cfg.dp_max_px;
+        // Any pair with |dx| or |dy| beyond the gate has hypot > gate; the margin covers rounding.
+        let w = gate + 1e-6 * gate.max(1.0);
+        for i in 0..m {
+            let (s, h, nh) = (self.prev[i].s, self.hyp[i], (self.n_hyp[i] as usize).min(2));
+            for hk in h.iter().take(nh) {
+                let lo_x = hk[0] - w;
+                let start = self.col_by_x.partition_point(|&j| clusters[j as usize].x < lo_x);
+                for &j in self.col_by_x.get(start..).unwrap_or(&[]) {
+                    let c = &clusters[j as usize];
+                    if c.x > hk[0] + w {
+                        break;
+                    }
+                    let stamp = &mut self.col_stamp[j as usize];
+                    if (c.y - hk[1]).abs() > w || *stamp == i as u32 {
+                        continue;
+                    }
+                    *stamp = i as u32;
+                    let cost = pair_cost(cfg, s, &h, nh, c);
+                    if cost.is_finite() {
+                        if self.edge_col.len() >= self.edge_col.capacity() {
+                            return false;
+                        }
+                        self.edge_col.push(j);
+                        self.edge_cost.push(cost);
+                    }
+                }
+            }
+            self.edge_start.push(self.edge_col.len() as u32);
+        }
+        true
+    }
+
+    /// Root of a node of the union-find, with path halving; bounded by the number of nodes.
+    fn uf_find(&mut self, mut a: usize, n_nodes: usize) -> usize {
+        for _ in 0..n_nodes {
+            let p = self.uf_parent[a] as usize;
+            if p == a {
+                break;
+            }
+            let gp = self.uf_parent[p];
+            self.uf_parent[a] = gp;
+            a = gp as usize;
+        }
+        a
+    }
+
+    /// Optimal assignment of the gated pairs in `edge_*`, one connected component of the
+    /// bipartite graph of allowed pairs at a time, into `row_to_col`; false on a solver error
+    /// (every row left unlinked, as the dense solve does).
+    ///
+    /// Exactly the dense solve: the solver maximises the number of allowed pairs, then
+    /// minimises their total cost. A matching of allowed pairs is the disjoint union of one
+    /// matching per component (every allowed pair joins two nodes of the same component, and
+    /// components share no node), its count and cost are the sums of theirs, and the choice in
+    /// one component constrains no other. So a matching is optimal for the whole graph exactly
+    /// when each of its parts is optimal for its component, and solving each component (its
+    /// dense sub-matrix, gated entries infinite) gives the optimum of the dense problem (the
+    /// same one when it is unique). A 1 x 1 component is its single pair.
+    fn solve_sparse(&mut self, m: usize, n: usize) -> bool {
+        for r in self.row_to_col.iter_mut().take(m) {
+            *r = None;
+        }
+        let n_nodes = m + n;
+        for (k, p) in self.uf_parent[..n_nodes].iter_mut().enumerate() {
+            *p = k as u32;
+        }
+        for i in 0..m {
+            let (a, b) = (self.edge_start[i] as usize, self.edge_start[i + 1] as usize);
+            for e in a..b {
+                let j = self.edge_col[e] as usize;
+                let ra = self.uf_find(i, n_nodes);
+                let rb = self.uf_find(m + j, n_nodes);
+                if ra != rb {
+                    self.uf_parent[rb] = ra as u32;
+                }
+            }
+        }
+        // Number the components by their roots, then each row and column within its component.
+        self.comp_of[..n_nodes].fill(NO_COMP);
+        self.comp_n_rows.clear();
+        self.comp_n_cols.clear();
+        for i in 0..m {
+            if self.edge_start[i] == self.edge_start[i + 1] {
+                continue;
+            }
+            // Every union hangs a column's root under a row's root, so the root of a component
+            // is one of its rows; it holds the component's number (its own, too).
+            let r = self.uf_find(i, n_nodes);
+            if self.comp_of[r] == NO_COMP {
+                self.comp_of[r] = self.comp_n_rows.len() as u32;
+                self.comp_n_rows.push(0);
+                self.comp_n_cols.push(0);
+            }
+            let c = self.comp_of[r];
+            self.comp_of[i] = c;
+            self.local_of[i] = self.comp_n_rows[c as usize];
+            self.comp_n_rows[c as usize] += 1;
+        }
+        for i in 0..m {
+            let (a, b) = (self.edge_start[i] as usize, self.edge_start[i + 1] as usize);
+            let c = self.comp_of[i];
+            for e in a..b {
+                let node = m + self.edge_col[e] as usize;
+                if self.comp_of[node] == NO_COMP {
+                    self.comp_of[node] = c;
+                    self.local_of[node] = self.comp_n_cols[c as usize];
+                    self.comp_n_cols[c as usize] += 1;
+                }
+            }
+        }
+        // Counts to start offsets, then the rows and columns of each component in place.
+        let n_comp = self.comp_n_rows.len();
+        let (mut acc_r, mut acc_c) = (0u32, 0u32);
+        for k in 0..n_comp {
+            let (nr, nc) = (self.comp_n_rows[k], self.comp_n_cols[k]);
+            self.comp_n_rows[k] = acc_r;
+            self.comp_n_cols[k] = acc_c;
+            acc_r += nr;
+            acc_c += nc;
+        }
+        self.comp_n_rows.push(acc_r);
+        self.comp_n_cols.push(acc_c);
+        for node in 0..n_nodes {
+            let c = self.comp_of[node];
+            if c == NO_COMP {
+                continue;
+            }
+            if node < m {
+                let slot = (self.comp_n_rows[c as usize] + self.local_of[node]) as usize;
+                self.comp_rows[slot] = node as u32;
+            } else {
+                let slot = (self.comp_n_cols[c as usize] + self.local_of[node]) as usize;
+                self.comp_cols[slot] = (node - m) as u32;
+            }
+        }
+        for k in 0..n_comp {
+            let (r0, r1) = (self.comp_n_rows[k] as usize, self.comp_n_rows[k + 1] as usize);
+            let (c0, c1) = (self.comp_n_cols[k] as usize, self.comp_n_cols[k + 1] as usize);
+            let (rc, cc) = (r1 - r0, c1 - c0);
+            if rc == 1 && cc == 1 {
+                let i = self.comp_rows[r0] as usize;
+                self.row_to_col[i] = Some(self.comp_cols[c0]);
+                continue;
+            }
+            let sub = &mut self.cost[..rc * cc];
+            sub.fill(f64::INFINITY);
+            for &i in &self.comp_rows[r0..r1] {
+                let i = i as usize;
+                let lr = self.local_of[i] as usize;
+                let (a, b) = (self.edge_start[i] as usize, self.edge_start[i + 1] as usize);
+                for e in a..b {
+                    let lc = self.local_of[m + self.edge_col[e] as usize] as usize;
+                    sub[lr * cc + lc] = self.edge_cost[e];
+                }
+            }
+            if self.lap.solve(&self.cost[..rc * cc], rc, cc, &mut self.sub_out[..rc]).is_err() {
+                for r in self.row_to_col.iter_mut().take(m) {
+                    *r = None;
+                }
+                return false;
+            }
+            for a in 0..rc {
+                if let Some(b) = self.sub_out[a] {
+                    let i = self.comp_rows[r0 + a] as usize;
+                    self.row_to_col[i] = Some(self.comp_cols[c0 + b as usize]);
+                }
+            }
+        }
+        true
+    }
+
+    /// Eq. 7-9 costs and the optimal assignment of the previous frame's `m` clusters to the `n`
+    /// current ones into `row_to_col`: gated pairs and per-component solves, or the dense
+    /// matrix when the pair list overflows; false on a solver error.
+    fn link(&mut self, clusters: &[Cluster], m: usize, n: usize) -> bool {
+        if self.fill_sparse(clusters, n) {
+            self.solve_sparse(m, n)
+        } else {
+            self.fill_costs(clusters, n);
+            self.solve(m, n)
         }
     }
 
@@ -773,16 +1022,14 @@ impl Tracker {
         self.star_offset = [0.0, 0.0];
         if m > 0 && n > 0 {
             self.build_hypotheses(dt);
-            self.fill_costs(clusters, n);
-            if !self.solve(m, n) {
+            if !self.link(clusters, m, n) {
                 stats.overflow = true;
             }
             if robust {
                 let star_pairs = self.measure_star_offset(clusters, star, m);
                 if star_pairs >= OFFSET_MIN_STARS && self.star_offset[0].hypot(self.star_offset[1]) > OFFSET_MIN_PX {
                     self.build_hypotheses(dt);
-                    self.fill_costs(clusters, n);
-                    if !self.solve(m, n) {
+                    if !self.link(clusters, m, n) {
                         stats.overflow = true;
                     }
                 } else if star_pairs < OFFSET_MIN_STARS {
@@ -1422,6 +1669,77 @@ mod tests {
         assert_eq!(st.n_linked, 4);
         // Track ids carry over.
         assert!(t[0].track_id >= 1 && t[0].track_id <= 4);
+    }
+
+    /// Random previous states (crowded, some stars, some with a velocity), their predictions and
+    /// current clusters; sparse per-component linking against the dense matrix and solve.
+    fn sparse_vs_dense(cfg: TrackConfig, cap: usize, m: usize, n: usize, span: f64, rng: &mut Lcg) -> (Vec<Option<u32>>, Vec<Option<u32>>, bool) {
+        let mut tr = Tracker::new(cfg, cap, 4).unwrap();
+        tr.prev.clear();
+        tr.prop.clear();
+        tr.prev_tracks.clear();
+        for _ in 0..m {
+            let (x, y) = (300.0 + span * rng.uniform(), 200.0 + span * rng.uniform());
+            let has_vel = rng.uniform() < 0.5;
+            tr.prev.push(State {
+                x,
+                y,
+                s: 2.0 + 10.0 * rng.uniform(),
+                star: rng.uniform() < 0.5,
+                has_vel,
+                v_img: [0.05 * (rng.uniform() - 0.5), 0.05 * (rng.uniform() - 0.5)],
+                v_in: [0.05 * (rng.uniform() - 0.5), 0.05 * (rng.uniform() - 0.5)],
+                ..State::default()
+            });
+            tr.prop.push([x + 6.0 * (rng.uniform() - 0.5), y + 6.0 * (rng.uniform() - 0.5)]);
+            tr.prev_tracks.push(ClusterTrack { inertial_static: rng.uniform() < 0.2, ..ClusterTrack::default() });
+        }
+        tr.star_offset = [0.3, -0.2];
+        let cur: Vec<Cluster> = (0..n)
+            .map(|_| psf_cluster(300.0 + span * rng.uniform(), 200.0 + span * rng.uniform(), 2.0 + 10.0 * rng.uniform()))
+            .collect();
+        tr.build_hypotheses(30.0);
+        let sparse_ok = tr.fill_sparse(&cur, n);
+        let mut sparse = vec![None; m];
+        if sparse_ok {
+            assert!(tr.solve_sparse(m, n));
+            sparse.copy_from_slice(&tr.row_to_col[..m]);
+        }
+        // `link` (sparse or its dense fallback) must equal the dense solve in every case.
+        assert!(tr.link(&cur, m, n));
+        let linked: Vec<Option<u32>> = tr.row_to_col[..m].to_vec();
+        tr.fill_costs(&cur, n);
+        assert!(tr.solve(m, n));
+        let dense: Vec<Option<u32>> = tr.row_to_col[..m].to_vec();
+        assert_eq!(linked, dense);
+        (sparse, dense, sparse_ok)
+    }
+
+    #[test]
+    fn test_track_sparse_component_linking_equals_dense_solve() {
+        let mut rng = Lcg(11);
+        let mut n_links = 0;
+        for trial in 0..300 {
+            let cfg = if trial % 2 == 0 { TrackConfig::paper() } else { TrackConfig::default() };
+            let m = 1 + (rng.uniform() * 40.0) as usize;
+            let n = 1 + (rng.uniform() * 40.0) as usize;
+            // From sparse (mostly 1 x 1 components) to crowded (a few large ones).
+            let span = 10.0 + 190.0 * rng.uniform();
+            let (sparse, dense, ok) = sparse_vs_dense(cfg, 48, m, n, span, &mut rng);
+            assert!(ok, "trial {trial}: the pair list cannot overflow at 48 x 48");
+            assert_eq!(sparse, dense, "trial {trial}: m {m} n {n} span {span}");
+            n_links += dense.iter().filter(|r| r.is_some()).count();
+        }
+        assert!(n_links > 1000, "only {n_links} links checked");
+    }
+
+    #[test]
+    fn test_track_pair_list_overflow_falls_back_to_dense() {
+        // 64 x 64 clusters within 6 px: 4096 allowed pairs against a list of 32 x 64.
+        let mut rng = Lcg(5);
+        let (_, dense, ok) = sparse_vs_dense(TrackConfig::paper(), 64, 64, 64, 6.0, &mut rng);
+        assert!(!ok);
+        assert!(dense.iter().filter(|r| r.is_some()).count() > 30);
     }
 
     #[test]
