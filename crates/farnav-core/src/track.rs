@@ -416,6 +416,12 @@ pub struct Tracker {
     comp_rows: Vec<u32>,
     comp_cols: Vec<u32>,
     sub_out: Vec<Option<u32>>,
+    /// `(ln peak, ring index)` of the PSF ring and `(ln size, ring index)` of the noise ring,
+    /// sorted, for the nearest-reference queries; valid while the flag is set.
+    psf_sorted: Vec<(f64, u16)>,
+    psf_sorted_ok: bool,
+    noise_sorted: Vec<(f64, u16)>,
+    noise_sorted_ok: bool,
 }
 
 #[inline]
@@ -454,6 +460,58 @@ fn pair_cost(cfg: &TrackConfig, s: f64, h: &[[f64; 2]; 2], nh: usize, c: &Cluste
     let ds = (c.weighted_size - s).abs();
     let ds_gate = cfg.ds_max.max(cfg.ds_rel_max * c.weighted_size.abs().max(s.abs()));
     similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_max_px, ds_gate)
+}
+
+/// The ring's first coordinates with their ring index, sorted (value, then index).
+fn sort_ring(ring: &[[f64; 2]], out: &mut Vec<(f64, u16)>) {
+    out.clear();
+    for (k, e) in ring.iter().enumerate() {
+        if out.len() < out.capacity() {
+            out.push((e[0], k as u16));
+        }
+    }
+    out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+}
+
+/// Ring indices, ascending, of every entry of `sorted` (value-sorted, finite query `q`) whose
+/// distance `|v - q|` is at most that of the `k`-th nearest: a superset of the `k` nearest under
+/// any tie rule. A scan of the ring in index order restricted to these entries therefore keeps the
+/// same `k` nearest as a scan of the whole ring (the entries left out are strictly farther than
+/// `k` kept ones). `|v - q|` as computed is monotone on either side of `q`, so the set is one
+/// contiguous range of `sorted`. Returns the count written to `out`.
+fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> usize {
+    let d = |e: &(f64, u16)| (e.0 - q).abs();
+    let pos = sorted.partition_point(|e| e.0 < q);
+    let (mut lo, mut hi) = (pos, pos);
+    let mut dk = f64::NEG_INFINITY;
+    for _ in 0..k {
+        let dl = if lo > 0 { d(&sorted[lo - 1]) } else { f64::INFINITY };
+        let dr = if hi < sorted.len() { d(&sorted[hi]) } else { f64::INFINITY };
+        if lo > 0 && (hi >= sorted.len() || dl <= dr) {
+            lo -= 1;
+            dk = dk.max(dl);
+        } else if hi < sorted.len() {
+            hi += 1;
+            dk = dk.max(dr);
+        } else {
+            break;
+        }
+    }
+    while lo > 0 && d(&sorted[lo - 1]) <= dk {
+        lo -= 1;
+    }
+    while hi < sorted.len() && d(&sorted[hi]) <= dk {
+        hi += 1;
+    }
+    let mut n = 0;
+    for e in &sorted[lo..hi] {
+        if let Some(slot) = out.get_mut(n) {
+            *slot = e.1;
+            n += 1;
+        }
+    }
+    out[..n].sort_unstable();
+    n
 }
 
 /// Median of the first `n` values of `buf` (reordered); NaN when empty.
@@ -531,6 +589,10 @@ impl Tracker {
             comp_rows: vec![0; max_clusters],
             comp_cols: vec![0; max_clusters],
             sub_out: vec![None; max_clusters],
+            psf_sorted: Vec::with_capacity(PSF_RING),
+            psf_sorted_ok: false,
+            noise_sorted: Vec::with_capacity(NOISE_RING),
+            noise_sorted_ok: false,
         })
     }
 
@@ -590,7 +652,18 @@ impl Tracker {
         // K nearest reference stars in ln peak among those not much brighter.
         let mut best_d = [f64::INFINITY; PSF_K];
         let mut best_m = [0.0f64; PSF_K];
-        for e in self.psf.iter() {
+        // Only the entries that can be among the K nearest, in ring order (see knn_candidates).
+        let mut cand = [0u16; PSF_RING];
+        let nc = if self.psf_sorted_ok && self.psf_sorted.len() == self.psf.len() {
+            let lim = self.psf_sorted.partition_point(|e| e.0 <= lmax);
+            knn_candidates(&self.psf_sorted[..lim], lp, PSF_K, &mut cand)
+        } else {
+            for (k, slot) in cand.iter_mut().enumerate().take(self.psf.len()) {
+                *slot = k as u16;
+            }
+            self.psf.len().min(PSF_RING)
+        };
+        for e in cand[..nc].iter().filter_map(|&k| self.psf.get(k as usize)) {
             if e[0] > lmax {
                 continue;
             }
@@ -643,6 +716,8 @@ impl Tracker {
             }
             self.psf_next = (self.psf_next + 1) % PSF_RING;
         }
+        sort_ring(&self.psf, &mut self.psf_sorted);
+        self.psf_sorted_ok = true;
     }
 
     /// Expected link residual of a star-like object of weighted size `s` (median of the nearest
@@ -655,7 +730,16 @@ impl Tracker {
         let ls = s.ln();
         let mut best_d = [f64::INFINITY; NOISE_K];
         let mut best_r = [0.0f64; NOISE_K];
-        for e in self.noise.iter() {
+        let mut cand = [0u16; NOISE_RING];
+        let nc = if self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len() {
+            knn_candidates(&self.noise_sorted, ls, NOISE_K, &mut cand)
+        } else {
+            for (k, slot) in cand.iter_mut().enumerate().take(self.noise.len()) {
+                *slot = k as u16;
+            }
+            self.noise.len().min(NOISE_RING)
+        };
+        for e in cand[..nc].iter().filter_map(|&k| self.noise.get(k as usize)) {
             let d = (e[0] - ls).abs();
             if d < best_d[NOISE_K - 1] {
                 let r = e[1] * (e[0] - ls).exp().max(1.0);
@@ -1084,6 +1168,8 @@ impl Tracker {
                 self.noise_next = (self.noise_next + 1) % NOISE_RING;
             }
         }
+        sort_ring(&self.noise, &mut self.noise_sorted);
+        self.noise_sorted_ok = true;
         let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
         // Median ln weighted size of recently identified stars: below it a cluster is "faint".
@@ -1740,6 +1826,40 @@ mod tests {
         let (_, dense, ok) = sparse_vs_dense(TrackConfig::paper(), 64, 64, 64, 6.0, &mut rng);
         assert!(!ok);
         assert!(dense.iter().filter(|r| r.is_some()).count() > 30);
+    }
+
+    #[test]
+    fn test_nearest_reference_queries_match_full_ring_scan() {
+        // Rings with many exact ties (quantised values): the sorted candidate scan must keep the
+        // same K nearest as the scan of the whole ring, whatever the tie order.
+        let mut rng = Lcg(17);
+        for trial in 0..60 {
+            let mut tr = Tracker::new(TrackConfig::default(), 8, 4).unwrap();
+            let len = [2usize, 5, 9, 40, 256][trial % 5];
+            let q = if trial % 3 == 0 { 0.25 } else { 1e-3 };
+            for _ in 0..len {
+                let v = (6.0 * rng.uniform() / q).round() * q;
+                tr.psf.push([v, 0.1 + 2.0 * rng.uniform()]);
+                tr.noise.push([v - 3.0, 0.01 + rng.uniform()]);
+            }
+            sort_ring(&tr.psf, &mut tr.psf_sorted);
+            sort_ring(&tr.noise, &mut tr.noise_sorted);
+            for _ in 0..40 {
+                let ln_v = 7.0 * rng.uniform() - 0.5;
+                let mut c = psf_cluster(10.0, 10.0, 3.0);
+                c.peak = c.background + ln_v.exp();
+                c.mxx = 2.0 * rng.uniform();
+                c.myy = 0.0;
+                let s = (ln_v - 3.0).exp();
+                tr.psf_sorted_ok = true;
+                tr.noise_sorted_ok = true;
+                let fast = (tr.shape_of(&c), tr.noise_ref(s));
+                tr.psf_sorted_ok = false;
+                tr.noise_sorted_ok = false;
+                let full = (tr.shape_of(&c), tr.noise_ref(s));
+                assert_eq!(fast, full, "trial {trial} len {len} query {ln_v}");
+            }
+        }
     }
 
     #[test]
