@@ -283,6 +283,10 @@ pub struct StarIdentifier {
     /// Correction of the last frame: `q_cam_from_j2000_apparent_corrected = last_correction *
     /// q_cam_from_j2000_apparent` (identity when no consensus correction was applied).
     last_correction: Quat,
+    /// Camera whose [`CameraModel::half_diagonal_fov_rad`] is cached in `fov_half_rad` (it
+    /// unprojects points around the image border: done once per camera, not once per frame).
+    fov_camera: Option<CameraModel>,
+    fov_half_rad: f64,
 }
 
 impl StarIdentifier {
@@ -321,6 +325,8 @@ impl StarIdentifier {
             vote_used: Vec::with_capacity(max_votes),
             candidates: Vec::with_capacity(MAX_CANDIDATES),
             last_correction: Quat::identity(),
+            fov_camera: None,
+            fov_half_rad: f64::NAN,
         })
     }
 
@@ -407,7 +413,11 @@ impl StarIdentifier {
     fn predict(&mut self, catalog: &StarCatalog, camera: &CameraModel, q: &Quat, margin_rad: f64) -> bool {
         self.pred.clear();
         let axis_j2000 = q.inverse() * Vec3::z();
-        let half_angle = camera.half_diagonal_fov_rad() + margin_rad;
+        if self.fov_camera.as_ref() != Some(camera) {
+            self.fov_half_rad = camera.half_diagonal_fov_rad();
+            self.fov_camera = Some(camera.clone());
+        }
+        let half_angle = self.fov_half_rad + margin_rad;
         let margin_px = margin_px(camera, margin_rad);
         let mut mag_limit = self.config.mag_limit;
         let mut overflow = false;
