@@ -55,6 +55,21 @@ def core_catalog(stars: Any) -> Any:
                              np.ascontiguousarray(stars.hip, dtype=np.uint32))
 
 
+# The core's default capacities suit the VBS frame (752 x 580, a few hundred clusters).
+_VBS_PIXELS = 752 * 580
+_DEFAULT_MAX_CLUSTERS = 1024
+# The tracker keeps a max_clusters^2 scratch matrix for crowded assignment components: 4096
+# clusters is 128 MiB.
+_MAX_CLUSTERS_CAP = 4096
+
+
+def capacities_for(camera: Camera) -> dict[str, int]:
+    """Core capacities for a camera: the VBS defaults scaled with the pixel count (capped)."""
+    scale = max(1.0, camera.width * camera.height / _VBS_PIXELS)
+    n = min(_MAX_CLUSTERS_CAP, int(np.ceil(_DEFAULT_MAX_CLUSTERS * scale)))
+    return {"max_clusters": n, "max_runs": max(65536, 64 * n), "max_stars": n}
+
+
 class Pipeline:
     """The far range pipeline over one sequence of frames.
 
@@ -79,6 +94,8 @@ class Pipeline:
         self.config = config
         self.camera = camera
         self.n_catalog_stars = len(stars.hip)
+        if capacities is None:
+            capacities = capacities_for(camera)
         self._fp = _core.FrameProcessor(
             config.to_core_dict(), core_camera(camera), core_catalog(stars),
             np.asarray(q_cam_from_body_prior, dtype=np.float64), capacities)

@@ -56,6 +56,10 @@ use crate::track::{HotspotMethod, TrackConfig, TrackFrame, TrackStats, Tracker};
 use crate::truncation::{self, Fallback, TruncationFix};
 use crate::{Error, Quat, Vec2, Vec3};
 
+/// Robust mode: fewest pixels of a star cluster used in the attitude fit (smaller centroids are
+/// quantised to the pixel grid).
+pub const MIN_FIT_PIXELS: u32 = 3;
+
 /// Robust mode: a consensus correction moving the image by more than this (pixels, at the
 /// principal point or a corner) resets the mount filter to the new measurement instead of
 /// blending it (acquisition of a prior that was far off).
@@ -732,13 +736,16 @@ impl FrameProcessor {
         // Centroids of saturated, truncated (ROI edge or image border) and partial clusters are
         // biased: they identify stars but do not measure the attitude.
         let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
+        // A centroid of one or two pixels sits on the pixel grid (up to 0.5 px off): with the few
+        // faint stars of short exposures such clusters alone can pull the mount by a pixel.
+        let min_pixels = if self.config.mode == Mode::Robust { MIN_FIT_PIXELS } else { 1 };
         self.fit_idx.clear();
         let tracks = self.tracker.tracks();
         for (k, m) in self.matches.iter().enumerate() {
             let j = m.cluster as usize;
             let Some(c) = self.clusters.get(j) else { continue };
             let hot = tracks.get(j).is_some_and(|t| t.hot);
-            if c.flags & bad != 0 || hot || target == Some(m.cluster) {
+            if c.flags & bad != 0 || c.n_pixels < min_pixels || hot || target == Some(m.cluster) {
                 continue;
             }
             self.fit_idx.push(k as u32);
