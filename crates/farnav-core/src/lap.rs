@@ -305,23 +305,7 @@ mod tests {
 
     const INF: f64 = f64::INFINITY;
 
-    /// SplitMix64, for reproducible random test problems.
-    struct Rng(u64);
-    impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn below(&mut self, n: usize) -> usize {
-            (self.next_u64() % n as u64) as usize
-        }
-    }
+    use crate::testutil::Rng;
 
     /// Exact optimum by dynamic programming over rows and the set of used columns (cols <= 12):
     /// maximum number of allowed pairs, then minimum cost. Returns (pairs, cost).

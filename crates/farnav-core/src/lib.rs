@@ -37,6 +37,9 @@ pub mod pipeline;
 pub mod starid;
 pub mod target;
 pub mod track;
+
+#[cfg(test)]
+mod testutil;
 pub mod truncation;
 
 pub use camera::CameraModel;

@@ -38,7 +38,7 @@
 
 use crate::camera::CameraModel;
 use crate::detect::{flags as dflags, Cluster};
-use crate::track::{ClusterTrack, Shape};
+use crate::track::{median, ClusterTrack, Shape};
 use crate::{Quat, Vec2};
 
 /// Bit flags of a target report (also written to results.csv as `target_flags`).
@@ -303,23 +303,6 @@ fn conf_fit(r: f64, gate: f64) -> f64 {
         1.0 / (1.0 + x * x)
     } else {
         0.0
-    }
-}
-
-/// Median of `buf` (reordered); NaN when empty.
-fn median(buf: &mut [f64]) -> f64 {
-    let n = buf.len();
-    if n == 0 {
-        return f64::NAN;
-    }
-    let mid = n / 2;
-    buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    let hi = buf[mid];
-    if n % 2 == 1 {
-        hi
-    } else {
-        let lo = buf[..mid].iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        0.5 * (lo + hi)
     }
 }
 

@@ -515,7 +515,7 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
 }
 
 /// Median of the first `n` values of `buf` (reordered); NaN when empty.
-fn median(buf: &mut [f64]) -> f64 {
+pub(crate) fn median(buf: &mut [f64]) -> f64 {
     let n = buf.len();
     if n == 0 {
         return f64::NAN;
