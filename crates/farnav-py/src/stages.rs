@@ -149,6 +149,26 @@ fn clusters_dict<'py>(py: Python<'py>, cl: &[Cluster]) -> PyResult<Bound<'py, Py
     Ok(d)
 }
 
+/// What a cached [`Detector`] was built for: `detect` reuses it only for the same key.
+#[derive(PartialEq)]
+struct DetectorKey {
+    config: DetectConfig,
+    width: usize,
+    height: usize,
+    saturation: u64,
+    capacity: farnav_core::detect::DetectCapacity,
+}
+
+/// Detectors kept between calls of `detect`.
+const DETECTOR_CACHE_SIZE: usize = 4;
+
+/// The detectors `detect` built last, most recent first, kept so that repeated calls on frames of
+/// one shape and config skip the construction (buffers and a 256 KiB histogram zeroed per call
+/// otherwise). A few entries, so that alternating configs (fixed and auto thresholds) do not evict
+/// each other. The GIL is released during detection, so concurrent callers are possible: the lock
+/// is only tried, and a caller that finds it held builds its own detector.
+static DETECTOR_CACHE: std::sync::Mutex<Vec<(DetectorKey, Detector)>> = std::sync::Mutex::new(Vec::new());
+
 fn run_detect<T: Pixel>(
     py: Python<'_>,
     image: ImageView<'_, T>,
@@ -158,9 +178,28 @@ fn run_detect<T: Pixel>(
 ) -> PyResult<(Vec<Cluster>, DetectStats)> {
     let (w, h) = (image.width(), image.height());
     py.detach(|| -> Result<(Vec<Cluster>, DetectStats), Error> {
-        let mut det = Detector::new(config, w, h, saturation, capacity)?;
         let mut out = Vec::with_capacity(capacity.max_clusters);
-        let stats = det.detect(&image, &mut out).map_err(Error::Image)?;
+        let key = DetectorKey { config, width: w, height: h, saturation: saturation.to_bits(), capacity };
+        let mut guard = match DETECTOR_CACHE.try_lock() {
+            Ok(g) => Some(g),
+            // A detector is out of the cache while in use, so a poisoned lock holds no partial state.
+            Err(std::sync::TryLockError::Poisoned(p)) => Some(p.into_inner()),
+            Err(std::sync::TryLockError::WouldBlock) => None,
+        };
+        let Some(cache) = guard.as_deref_mut() else {
+            let mut det = Detector::new(key.config, w, h, saturation, capacity)?;
+            let stats = det.detect(&image, &mut out).map_err(Error::Image)?;
+            return Ok((out, stats));
+        };
+        // Taken out while in use: a panic during detection leaves no half-updated detector behind.
+        let mut det = match cache.iter().position(|(k, _)| *k == key) {
+            Some(i) => cache.remove(i).1,
+            None => Detector::new(key.config.clone(), w, h, saturation, capacity)?,
+        };
+        let result = det.detect(&image, &mut out);
+        cache.truncate(DETECTOR_CACHE_SIZE - 1);
+        cache.insert(0, (key, det));
+        let stats = result.map_err(Error::Image)?;
         Ok((out, stats))
     })
     .py()
