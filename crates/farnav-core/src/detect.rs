@@ -1165,16 +1165,22 @@ impl Detector {
     fn sample_grid<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> SampleSummary {
         let (step, x_off, n_sx) = (self.step, self.x_off, self.n_sx);
         let Self { grid, hist, coarse, .. } = self;
+        // Smallest non-zero value minus one (zeros wrap to u32::MAX) and largest value, kept in
+        // registers: the coarse block counts are summed from the histogram afterwards, since
+        // counting them here would chain every sample through one memory location (the
+        // background's block) and serialise the loop.
+        let (mut min_m1, mut max) = (u32::MAX, 0u32);
         for i in 0..self.n_sy {
             let row = image.row(self.y_off + i * step);
             let src = row.get(x_off..).unwrap_or(&[]);
-            let dst = &mut grid[i * n_sx..(i + 1) * n_sx];
+            let dst = grid.get_mut(i * n_sx..(i + 1) * n_sx).unwrap_or(&mut []);
             if T::IS_INTEGER {
                 for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step)) {
                     let u = v.to_bits32() & 0xFFFF;
                     *d = u;
                     hist[u as usize] += 1;
-                    coarse[(u >> 8) as usize] += 1;
+                    min_m1 = min_m1.min(u.wrapping_sub(1));
+                    max = max.max(u);
                 }
             } else {
                 for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step)) {
@@ -1186,17 +1192,16 @@ impl Detector {
         if T::IS_INTEGER {
             // Zeros are "no data": out of the histogram.
             s.zeros = hist[0] as usize;
-            coarse[0] -= hist[0];
             hist[0] = 0;
             s.n = grid.len() - s.zeros;
             s.in_hist = true;
             if s.n > 0 {
-                let first = coarse.iter().position(|&c| c > 0).unwrap_or(0);
-                let last = coarse.iter().rposition(|&c| c > 0).unwrap_or(0);
-                let lo = hist[first << 8..(first << 8) + 256].iter().position(|&c| c > 0).unwrap_or(0);
-                let hi = hist[last << 8..(last << 8) + 256].iter().rposition(|&c| c > 0).unwrap_or(0);
-                s.min = ((first << 8) + lo) as f32;
-                s.max = ((last << 8) + hi) as f32;
+                let (vmin, vmax) = ((min_m1 + 1).min(0xFFFF) as usize, (max as usize).min(0xFFFF));
+                for b in vmin >> 8..=vmax >> 8 {
+                    coarse[b] = hist[b << 8..(b << 8) + 256].iter().sum();
+                }
+                s.min = vmin as f32;
+                s.max = vmax as f32;
             }
         } else {
             let (mut fmin, mut fmax, mut integer) = (f32::INFINITY, f32::NEG_INFINITY, true);
