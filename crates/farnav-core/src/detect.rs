@@ -1440,21 +1440,34 @@ impl Detector {
         let m_int = (1u64 << 24).div_ceil(w_int.max(1));
         let int_max = (CELL_BINS as i64) * (w_int as i64);
         let mut counts = [0u32; CELL_BINS];
+        let mut counts_b = [0u32; CELL_BINS];
         for cy in 0..self.n_my {
             let (i0, i1) = (self.mesh_row_start[cy], self.mesh_row_start[cy + 1]);
             for cx in 0..self.n_mx {
                 let c = cy * self.n_mx + cx;
                 let (j0, j1) = (self.mesh_col_start[cx], self.mesh_col_start[cx + 1]);
                 counts.fill(0);
+                counts_b.fill(0);
                 let mut fill = 0usize;
                 for i in i0..i1 {
                     let cells = &self.grid[i * n_sx + j0..i * n_sx + j1];
                     if int_bins {
-                        // Whole-count bins in fixed point: bin = (u - base) * m >> 24.
-                        for &u in cells {
+                        // Whole-count bins in fixed point: bin = (u - base) * m >> 24. Pairs of
+                        // samples count into two histograms (merged below), so that neighbours in
+                        // the same bin do not wait on each other's increment.
+                        let bin = |u: u32| {
                             let d = (u as i64 - base_int).clamp(0, int_max);
-                            let b = ((d as u64 * m_int) >> 24).min(CELL_BINS as u64 - 1) as usize;
-                            counts[b] += (u != 0) as u32;
+                            ((d as u64 * m_int) >> 24).min(CELL_BINS as u64 - 1) as usize
+                        };
+                        let mut pairs = cells.chunks_exact(2);
+                        for p in &mut pairs {
+                            let (u, v) = (p[0], p[1]);
+                            counts[bin(u)] += (u != 0) as u32;
+                            counts_b[bin(v)] += (v != 0) as u32;
+                            fill += (u != 0) as usize + (v != 0) as usize;
+                        }
+                        for &u in pairs.remainder() {
+                            counts[bin(u)] += (u != 0) as u32;
                             fill += (u != 0) as usize;
                         }
                     } else {
@@ -1467,6 +1480,9 @@ impl Detector {
                             }
                         }
                     }
+                }
+                for (a, &b) in counts.iter_mut().zip(counts_b.iter()) {
+                    *a += b;
                 }
                 if fill < (self.cell_cap[c] / 2).clamp(4, 16) {
                     // Mostly exact zeros (outside ROI windows) or invalid: no local information.
