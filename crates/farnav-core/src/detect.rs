@@ -1439,6 +1439,8 @@ impl Detector {
         let base_int = (e0 + 0.5) as i64;
         let m_int = (1u64 << 24).div_ceil(w_int.max(1));
         let int_max = (CELL_BINS as i64) * (w_int as i64);
+        let unit_bins = w_int == 1 && (i32::MIN as i64 / 2..=i32::MAX as i64 / 2).contains(&base_int);
+        let base_i32 = if unit_bins { base_int as i32 } else { 0 };
         let mut counts = [0u32; CELL_BINS];
         let mut counts_b = [0u32; CELL_BINS];
         for cy in 0..self.n_my {
@@ -1456,8 +1458,13 @@ impl Detector {
                         // samples count into two histograms (merged below), so that neighbours in
                         // the same bin do not wait on each other's increment.
                         let bin = |u: u32| {
-                            let d = (u as i64 - base_int).clamp(0, int_max);
-                            ((d as u64 * m_int) >> 24).min(CELL_BINS as u64 - 1) as usize
+                            if unit_bins {
+                                // w = 1 (noise under 6 DN): the same bin without the multiply.
+                                (u as i32 - base_i32).clamp(0, CELL_BINS as i32 - 1) as usize
+                            } else {
+                                let d = (u as i64 - base_int).clamp(0, int_max);
+                                ((d as u64 * m_int) >> 24).min(CELL_BINS as u64 - 1) as usize
+                            }
                         };
                         let mut pairs = cells.chunks_exact(2);
                         for p in &mut pairs {
