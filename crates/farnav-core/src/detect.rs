@@ -527,6 +527,8 @@ pub struct Detector {
     cell_bg: Vec<f64>,
     cell_sigma: Vec<f64>,
     mesh_tmp: Vec<f64>,
+    /// The mesh with a one-cell border of linear extrapolation, `(n_mx + 2) x (n_my + 2)`.
+    mesh_ext: Vec<f64>,
     /// The sampling grid, row-major `n_sy x n_sx`, pixel values as [`Pixel::to_bits32`].
     grid: Vec<u32>,
     n_sx: usize,
@@ -1066,6 +1068,7 @@ impl Detector {
             cell_bg: vec![0.0; n_cells],
             cell_sigma: vec![0.0; n_cells],
             mesh_tmp: vec![0.0; n_cells],
+            mesh_ext: vec![0.0; (n_mx + 2) * (n_my + 2)],
             grid: vec![0; total],
             n_sx,
             n_sy,
@@ -1525,34 +1528,41 @@ impl Detector {
     /// reflection or truncation would pull the edge cells towards their inner neighbours).
     fn median_filter_mesh(&mut self) {
         let (nx, ny) = (self.n_mx, self.n_my);
+        let ex = nx + 2;
+        let Self { cell_bg, cell_sigma, mesh_ext, mesh_tmp, .. } = self;
         for pass in 0..2 {
-            let src: &[f64] = if pass == 0 { &self.cell_bg } else { &self.cell_sigma };
-            for cy in 0..ny {
-                for cx in 0..nx {
-                    let mut v = [0.0f64; 9];
-                    let mut k = 0;
-                    for dy in -1isize..=1 {
-                        for dx in -1isize..=1 {
-                            v[k] = mesh_extended(src, nx, ny, cx as isize + dx, cy as isize + dy);
-                            k += 1;
+            let src: &[f64] = if pass == 0 { cell_bg } else { cell_sigma };
+            // The mesh with its one-cell linear extension, built once so that the 3x3 windows
+            // read it directly.
+            for (iy, ext_row) in mesh_ext.chunks_exact_mut(ex).enumerate().take(ny + 2) {
+                for (ix, e) in ext_row.iter_mut().enumerate() {
+                    *e = mesh_extended(src, nx, ny, ix as isize - 1, iy as isize - 1);
+                }
+            }
+            let ext: &[f64] = mesh_ext;
+            for (cy, out_row) in mesh_tmp.chunks_exact_mut(nx).enumerate().take(ny) {
+                let rows = (
+                    ext.get(cy * ex..(cy + 1) * ex).unwrap_or(&[]),
+                    ext.get((cy + 1) * ex..(cy + 2) * ex).unwrap_or(&[]),
+                    ext.get((cy + 2) * ex..(cy + 3) * ex).unwrap_or(&[]),
+                );
+                let windows = rows.0.windows(3).zip(rows.1.windows(3)).zip(rows.2.windows(3));
+                for (o, ((a, b), c)) in out_row.iter_mut().zip(windows) {
+                    let mut v = [a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]];
+                    for i in 1..9 {
+                        let mut j = i;
+                        while j > 0 && v[j - 1] > v[j] {
+                            v.swap(j - 1, j);
+                            j -= 1;
                         }
                     }
-                    let v = &mut v[..k];
-                    for a in 1..k {
-                        let mut b = a;
-                        while b > 0 && v[b - 1] > v[b] {
-                            v.swap(b - 1, b);
-                            b -= 1;
-                        }
-                    }
-                    self.mesh_tmp[cy * nx + cx] =
-                        if k % 2 == 1 { v[k / 2] } else { 0.5 * (v[k / 2 - 1] + v[k / 2]) };
+                    *o = v[4];
                 }
             }
             if pass == 0 {
-                self.cell_bg.copy_from_slice(&self.mesh_tmp);
+                cell_bg.copy_from_slice(mesh_tmp);
             } else {
-                self.cell_sigma.copy_from_slice(&self.mesh_tmp);
+                cell_sigma.copy_from_slice(mesh_tmp);
             }
         }
     }
