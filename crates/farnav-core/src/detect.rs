@@ -792,6 +792,22 @@ fn mesh_extended(v: &[f64], nx: usize, ny: usize, ix: isize, iy: isize) -> f64 {
     }
 }
 
+/// Median of nine values by a fixed network of 19 compare-exchanges: branch-free, where a sort
+/// by insertion mispredicts on every mesh cell.
+#[inline]
+fn median9(mut p: [f64; 9]) -> f64 {
+    const PAIRS: [(usize, usize); 19] = [
+        (1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3),
+        (5, 8), (4, 7), (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2),
+    ];
+    for (a, b) in PAIRS {
+        let (x, y) = (p[a], p[b]);
+        p[a] = x.min(y);
+        p[b] = x.max(y);
+    }
+    p[4]
+}
+
 /// Median of f64 values by selection (mean of the two middle values for even lengths).
 fn median_f64(v: &mut [f64]) -> f64 {
     let n = v.len();
@@ -1548,15 +1564,7 @@ impl Detector {
                 );
                 let windows = rows.0.windows(3).zip(rows.1.windows(3)).zip(rows.2.windows(3));
                 for (o, ((a, b), c)) in out_row.iter_mut().zip(windows) {
-                    let mut v = [a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]];
-                    for i in 1..9 {
-                        let mut j = i;
-                        while j > 0 && v[j - 1] > v[j] {
-                            v.swap(j - 1, j);
-                            j -= 1;
-                        }
-                    }
-                    *o = v[4];
+                    *o = median9([a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]]);
                 }
             }
             if pass == 0 {
@@ -2494,6 +2502,21 @@ mod tests {
         assert_eq!(c.len(), 1);
         assert_eq!((c[0].x, c[0].y), (102.0, 51.0));
         assert!((st.background * 4095.0 - 100.0).abs() < 1.0);
+    }
+
+    #[test]
+    fn test_median9_network_matches_a_sort() {
+        let mut rng = Rng(17);
+        for trial in 0..5000 {
+            let mut v = [0.0f64; 9];
+            for x in v.iter_mut() {
+                // Few distinct values on every other trial, for ties.
+                *x = if trial % 2 == 0 { (rng.uniform() * 4.0).floor() } else { rng.normal() };
+            }
+            let mut sorted = v;
+            sorted.sort_by(|a, b| a.total_cmp(b));
+            assert_eq!(median9(v), sorted[4], "{v:?}");
+        }
     }
 
     #[test]
