@@ -107,54 +107,39 @@ fn first_integer_above(t: f64, max: f64) -> Option<f64> {
     Some((t as u64) as f64 + 1.0)
 }
 
-impl Pixel for u8 {
-    const IS_INTEGER: bool = true;
-    #[inline]
-    fn to_f32(self) -> f32 {
-        self as f32
-    }
-    #[inline]
-    fn is_zero(self) -> bool {
-        self == 0
-    }
-    #[inline]
-    fn first_above(t: f64) -> Option<Self> {
-        first_integer_above(t, u8::MAX as f64).map(|f| f as u8)
-    }
-    #[inline]
-    fn to_bits32(self) -> u32 {
-        self as u32
-    }
-    #[inline]
-    fn from_bits32(bits: u32) -> Self {
-        bits as u8
-    }
-    any_at_least_unsigned!(u8);
+/// `Pixel` for an unsigned integer type: raw values compare as integers.
+macro_rules! impl_unsigned_pixel {
+    ($t:ty) => {
+        impl Pixel for $t {
+            const IS_INTEGER: bool = true;
+            #[inline]
+            fn to_f32(self) -> f32 {
+                self as f32
+            }
+            #[inline]
+            fn is_zero(self) -> bool {
+                self == 0
+            }
+            #[inline]
+            fn first_above(t: f64) -> Option<Self> {
+                first_integer_above(t, <$t>::MAX as f64).map(|f| f as $t)
+            }
+            #[inline]
+            fn to_bits32(self) -> u32 {
+                self as u32
+            }
+            #[inline]
+            fn from_bits32(bits: u32) -> Self {
+                bits as $t
+            }
+            any_at_least_unsigned!($t);
+        }
+    };
 }
-impl Pixel for u16 {
-    const IS_INTEGER: bool = true;
-    #[inline]
-    fn to_f32(self) -> f32 {
-        self as f32
-    }
-    #[inline]
-    fn is_zero(self) -> bool {
-        self == 0
-    }
-    #[inline]
-    fn first_above(t: f64) -> Option<Self> {
-        first_integer_above(t, u16::MAX as f64).map(|f| f as u16)
-    }
-    #[inline]
-    fn to_bits32(self) -> u32 {
-        self as u32
-    }
-    #[inline]
-    fn from_bits32(bits: u32) -> Self {
-        bits as u16
-    }
-    any_at_least_unsigned!(u16);
-}
+
+impl_unsigned_pixel!(u8);
+impl_unsigned_pixel!(u16);
+
 impl Pixel for f32 {
     #[inline]
     fn to_f32(self) -> f32 {
