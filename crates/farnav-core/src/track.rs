@@ -252,7 +252,9 @@ pub struct ClusterTrack {
     /// Shape against the learned PSF.
     pub shape: Shape,
     /// Expected frame-to-frame residual of a star of this cluster's weighted size, learned from
-    /// identified stars (centroid and attitude noise), pixels; 0 when not known yet.
+    /// identified stars (centroid and attitude noise), pixels; 0 when not known yet, when the
+    /// cluster is not linked, and for identified stars (not computed: only the tests of
+    /// unidentified clusters use it).
     pub noise_px: f64,
     /// Weighted size below the median of recently identified stars (or no stars yet): single-link
     /// motion of so faint a cluster (often alternating detections of neighbouring faint sources
@@ -424,9 +426,17 @@ pub struct Tracker {
     noise_sorted_ok: bool,
 }
 
+/// Length of `(x, y)`: `sqrt(x^2 + y^2)`, within rounding of `hypot` for the pixel-scale values
+/// of the tracker (a fraction of the cost of the libm call; overflow only beyond 1e154 px, where
+/// every use gates the pair anyway).
+#[inline]
+fn norm2(x: f64, y: f64) -> f64 {
+    (x * x + y * y).sqrt()
+}
+
 #[inline]
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    (a[0] - b[0]).hypot(a[1] - b[1])
+    norm2(a[0] - b[0], a[1] - b[1])
 }
 
 #[inline]
@@ -623,7 +633,12 @@ impl Tracker {
             return false;
         }
         let r = self.config.hot_radius_px;
-        self.hot.iter().any(|e| dist([e.x, e.y], [x_px, y_px]) <= r)
+        // Squared distances against the squared radius: no square root per entry.
+        let r2 = r * r;
+        self.hot.iter().any(|e| {
+            let (dx, dy) = (e.x - x_px, e.y - y_px);
+            dx * dx + dy * dy <= r2
+        })
     }
 
     /// Add a learned entry unless one is already within the radius; false when the map is full.
@@ -1069,6 +1084,8 @@ impl Tracker {
 
     /// Link this frame to the previous one and update velocities and hot spots.
     pub fn update(&mut self, frame: &TrackFrame<'_>) -> TrackStats {
+        // The tracks of the last frame are this frame's previous ones (aligned with `prev`).
+        core::mem::swap(&mut self.prev_tracks, &mut self.tracks);
         let mut stats = TrackStats::default();
         let clusters_all = frame.clusters;
         let n = clusters_all.len().min(self.max_clusters);
@@ -1111,7 +1128,7 @@ impl Tracker {
             }
             if robust {
                 let star_pairs = self.measure_star_offset(clusters, star, m);
-                if star_pairs >= OFFSET_MIN_STARS && self.star_offset[0].hypot(self.star_offset[1]) > OFFSET_MIN_PX {
+                if star_pairs >= OFFSET_MIN_STARS && norm2(self.star_offset[0], self.star_offset[1]) > OFFSET_MIN_PX {
                     self.build_hypotheses(dt);
                     if !self.link(clusters, m, n) {
                         stats.overflow = true;
@@ -1211,7 +1228,7 @@ impl Tracker {
                         (nprev * pt.velocity_px_s[1] + d[1] / dt) / (nprev + 1.0),
                     ];
                     // Eq. 11.
-                    let dn = d[0].hypot(d[1]);
+                    let dn = norm2(d[0], d[1]);
                     t.dp_px = dn;
                     let pr = self.prop[iu];
                     let star_at = if finite2(pr) { [pr[0] + off[0], pr[1] + off[1]] } else { [p.x, p.y] };
@@ -1246,7 +1263,9 @@ impl Tracker {
                     // Moves like a star?
                     s.n_in = p.n_in.saturating_add(1);
                     s.inertial_avg = if p.n_in == 0 { dpi } else { (1.0 - AVG_GAIN) * p.inertial_avg + AVG_GAIN * dpi };
-                    let noise = self.noise_ref(c.weighted_size);
+                    // An identified star is never `inertial_static` (nor a target candidate):
+                    // its reference noise is not needed.
+                    let noise = if st_j { None } else { self.noise_ref(c.weighted_size) };
                     t.noise_px = noise.unwrap_or(0.0);
                     let noise_tol = match noise {
                         Some(r) => NOISE_TOL * r,
@@ -1264,11 +1283,11 @@ impl Tracker {
                         t.moved_frames = pt.moved_frames;
                         let jitter = if p.has_da {
                             let r = [(d[0] - a[0]) - (p.d[0] - p.a[0]), (d[1] - a[1]) - (p.d[1] - p.a[1])];
-                            r[0].hypot(r[1])
+                            norm2(r[0], r[1])
                         } else {
                             0.0
                         };
-                        let stars_move = a[0].hypot(a[1]) >= STARS_MOVE_PX;
+                        let stars_move = norm2(a[0], a[1]) >= STARS_MOVE_PX;
                         s.hot_score = match shape {
                             Shape::Sharp => p.hot_score + 2.0,
                             Shape::PsfLike => 0.0,
@@ -1290,7 +1309,7 @@ impl Tracker {
 
                     match cfg.hotspot_method {
                         HotspotMethod::Velocity => {
-                            let v = t.velocity_px_s[0].hypot(t.velocity_px_s[1]);
+                            let v = norm2(t.velocity_px_s[0], t.velocity_px_s[1]);
                             if t.n_linked > cfg.n_min && v < cfg.v_min_px_s {
                                 s.hot_latched = true;
                                 if !self.add_hot(c.x, c.y) {
@@ -1335,10 +1354,8 @@ impl Tracker {
 
         stats.n_hot_map = self.hot.len() as u32;
         core::mem::swap(&mut self.prev, &mut self.cur);
-        core::mem::swap(&mut self.prev_tracks, &mut self.tracks);
-        // `tracks` must describe the frame just processed: copy it back (no allocation).
-        self.tracks.clear();
-        self.tracks.extend_from_slice(&self.prev_tracks);
+        // `tracks` describes the frame just processed; the next update swaps it into
+        // `prev_tracks` first.
         if q_ok && frame.t_j2000_s.is_finite() {
             self.has_prev = true;
             self.prev_q = *q;
