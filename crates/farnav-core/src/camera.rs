@@ -227,25 +227,26 @@ impl CameraModel {
     /// round trip < 1e-3 px over the image). A non-finite pixel gives a non-finite vector; use
     /// [`CameraModel::unproject_checked`] to detect that.
     pub fn unproject(&self, pixel: &Vec2) -> Vec3 {
-        let ((xu, yu), _) = self.undistort(pixel);
-        let v = Vec3::new(xu / self.fx, yu / self.fy, 1.0);
-        v / v.norm()
+        self.unproject_with_status(pixel).0
     }
 
     /// Like [`CameraModel::unproject`], but `None` if the pixel is not finite or the inverse did
     /// not converge.
     pub fn unproject_checked(&self, pixel: &Vec2) -> Option<Vec3> {
-        let ((xu, yu), ok) = self.undistort(pixel);
-        if !ok {
-            return None;
+        match self.unproject_with_status(pixel) {
+            (v, true) => Some(v),
+            _ => None,
         }
+    }
+
+    /// Both answers of one inverse: the direction of [`CameraModel::unproject`] and whether
+    /// [`CameraModel::unproject_checked`] accepts it (`unproject_checked(p) == Some(v)` exactly
+    /// when the flag is set). For stages that share one unprojection per cluster and frame.
+    pub fn unproject_with_status(&self, pixel: &Vec2) -> (Vec3, bool) {
+        let ((xu, yu), ok) = self.undistort(pixel);
         let v = Vec3::new(xu / self.fx, yu / self.fy, 1.0);
         let n = v.norm();
-        if n.is_finite() {
-            Some(v / n)
-        } else {
-            None
-        }
+        (v / n, ok && n.is_finite())
     }
 
     /// True if `pixel` lies on the image at least `margin_px` inside its outer pixel edges.
@@ -437,6 +438,17 @@ mod tests {
         assert!(c.project(&Vec3::new(f64::NAN, 0.0, 1.0)).is_none());
         assert!(c.project(&Vec3::new(0.0, 0.0, f64::NAN)).is_none());
         assert_eq!(c.project(&Vec3::new(0.0, 0.0, 2.0)), Some(Vec2::new(396.0, 289.0)));
+    }
+
+    #[test]
+    fn test_unproject_with_status_agrees_with_unproject_and_checked() {
+        let c = CameraModel { tangential: [3e-6, -2e-6], ..CameraModel::vbs() };
+        for p in [Vec2::new(-0.5, -0.5), Vec2::new(396.0, 289.0), Vec2::new(751.5, 12.25), Vec2::new(f64::NAN, 3.0)] {
+            let (v, ok) = c.unproject_with_status(&p);
+            let u = c.unproject(&p);
+            assert!(v == u || (v.iter().any(|x| x.is_nan()) && u.iter().any(|x| x.is_nan())));
+            assert_eq!(c.unproject_checked(&p), if ok { Some(v) } else { None });
+        }
     }
 
     #[test]

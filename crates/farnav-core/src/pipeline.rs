@@ -435,6 +435,10 @@ pub struct FrameProcessor {
     /// Time of the last accepted frame.
     last_t_j2000_s: Option<f64>,
     clusters: Vec<Cluster>,
+    /// Unit camera direction of each cluster's centre and whether the inverse accepted it
+    /// ([`CameraModel::unproject_with_status`]): one unprojection per cluster and frame, shared
+    /// by identification, tracking and the attitude fit.
+    dirs: Vec<(Vec3, bool)>,
     skip: Vec<bool>,
     matches: Vec<StarMatch>,
     star_of: Vec<Option<u32>>,
@@ -490,6 +494,7 @@ impl FrameProcessor {
             mount,
             last_t_j2000_s: None,
             clusters: Vec::with_capacity(n),
+            dirs: Vec::with_capacity(n),
             skip: Vec::with_capacity(n),
             matches: Vec::with_capacity(n),
             star_of: Vec::with_capacity(n),
@@ -560,11 +565,20 @@ impl FrameProcessor {
 
         // 3. Stars (eq. 3-4), skipping clusters on the hot-pixel map.
         self.skip.clear();
+        self.dirs.clear();
         for c in &self.clusters {
             self.skip.push(self.tracker.is_hot(c.x, c.y));
+            self.dirs.push(self.camera.unproject_with_status(&Vec2::new(c.x, c.y)));
         }
-        let starid_stats =
-            self.identifier.identify(&self.clusters, &self.skip, &self.catalog, &self.camera, &q_apparent, &mut self.matches);
+        let starid_stats = self.identifier.identify_with_dirs(
+            &self.clusters,
+            &self.skip,
+            &self.catalog,
+            &self.camera,
+            &q_apparent,
+            &self.dirs,
+            &mut self.matches,
+        );
         let q_apparent_best = self.identifier.last_correction() * q_apparent;
         self.star_of.clear();
         self.star_of.resize(n, None);
@@ -578,13 +592,16 @@ impl FrameProcessor {
         }
 
         // 4. Tracking (eq. 5-10) and hot spots.
-        let track_stats = self.tracker.update(&TrackFrame {
-            clusters: &self.clusters,
-            star: &self.star_of,
-            q_cam_from_j2000: &q_apparent_best,
-            t_j2000_s: t,
-            camera: &self.camera,
-        });
+        let track_stats = self.tracker.update_with_dirs(
+            &TrackFrame {
+                clusters: &self.clusters,
+                star: &self.star_of,
+                q_cam_from_j2000: &q_apparent_best,
+                t_j2000_s: t,
+                camera: &self.camera,
+            },
+            &self.dirs,
+        );
 
         // 5. Target (eq. 11-13 or track based).
         let choice = self.selector.select(&TargetFrame {
@@ -763,7 +780,7 @@ impl FrameProcessor {
             for &k in &self.fit_idx {
                 let m = &self.matches[k as usize];
                 let c = &self.clusters[m.cluster as usize];
-                self.r_cam.push(self.camera.unproject(&Vec2::new(c.x, c.y)));
+                self.r_cam.push(self.dirs.get(m.cluster as usize).map_or_else(|| self.camera.unproject(&Vec2::new(c.x, c.y)), |d| d.0));
                 self.r_j2000.push(self.catalog.los_j2000(m.star));
             }
             // eq. 14 with unit weights, as in the paper: the apparent attitude.

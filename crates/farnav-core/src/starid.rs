@@ -345,6 +345,23 @@ impl StarIdentifier {
         q_cam_from_j2000_apparent: &Quat,
         out: &mut Vec<StarMatch>,
     ) -> StarIdStats {
+        self.identify_with_dirs(clusters, skip, catalog, camera, q_cam_from_j2000_apparent, &[], out)
+    }
+
+    /// [`StarIdentifier::identify`] with the clusters' directions already computed:
+    /// `dirs[j] == camera.unproject_with_status(centre of cluster j)` (the pipeline unprojects
+    /// each cluster once per frame for all stages). Missing entries are computed.
+    #[allow(clippy::too_many_arguments)]
+    pub fn identify_with_dirs(
+        &mut self,
+        clusters: &[Cluster],
+        skip: &[bool],
+        catalog: &StarCatalog,
+        camera: &CameraModel,
+        q_cam_from_j2000_apparent: &Quat,
+        dirs: &[(Vec3, bool)],
+        out: &mut Vec<StarMatch>,
+    ) -> StarIdStats {
         out.clear();
         self.last_correction = Quat::identity();
         let mut stats = StarIdStats::default();
@@ -355,7 +372,7 @@ impl StarIdentifier {
         self.index_clusters(clusters, skip);
 
         if consensus {
-            self.unproject_clusters(clusters, camera);
+            self.unproject_clusters(clusters, camera, dirs);
             match self.consensus(clusters, camera) {
                 Consensus::Prior => {}
                 Consensus::Corrected(sol) => {
@@ -579,11 +596,17 @@ impl StarIdentifier {
         }
     }
 
-    /// Unit camera directions of all clusters, for the rotation fits.
-    fn unproject_clusters(&mut self, clusters: &[Cluster], camera: &CameraModel) {
+    /// Unit camera directions of all clusters, for the rotation fits (from `dirs` where given).
+    fn unproject_clusters(&mut self, clusters: &[Cluster], camera: &CameraModel, dirs: &[(Vec3, bool)]) {
         self.u_cam.clear();
-        for c in clusters {
-            let u = if c.x.is_finite() && c.y.is_finite() { camera.unproject(&Vec2::new(c.x, c.y)) } else { Vec3::z() };
+        for (j, c) in clusters.iter().enumerate() {
+            let u = if !(c.x.is_finite() && c.y.is_finite()) {
+                Vec3::z()
+            } else if let Some(d) = dirs.get(j) {
+                d.0
+            } else {
+                camera.unproject(&Vec2::new(c.x, c.y))
+            };
             self.u_cam.push(if u.iter().all(|v| v.is_finite()) { u } else { Vec3::z() });
         }
     }

@@ -37,7 +37,7 @@
 use crate::camera::CameraModel;
 use crate::detect::{flags as dflags, Cluster};
 use crate::lap::LapSolver;
-use crate::{Quat, Vec2};
+use crate::{Quat, Vec2, Vec3};
 
 /// How hot spots are recognised.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -346,6 +346,10 @@ struct HotEntry {
 struct State {
     x: f64,
     y: f64,
+    /// Unit camera direction of (x, y) and whether the inverse accepted it
+    /// ([`CameraModel::unproject_with_status`]), reused for the next frame's eq. 5-6.
+    u: Vec3,
+    u_ok: bool,
     s: f64,
     star: bool,
     star_id: Option<u32>,
@@ -377,6 +381,10 @@ pub struct Tracker {
     has_prev: bool,
     prev_q: Quat,
     prev_t: f64,
+    /// Camera of the previous frame: its directions in `prev` are reused while it stays the same.
+    prev_camera: Option<CameraModel>,
+    /// Directions of the current clusters when `update` computes them itself.
+    dirs: Vec<(Vec3, bool)>,
     /// Previous centres propagated as fixed inertial directions (eq. 5-6), NaN when not
     /// projectable; without the star offset.
     prop: Vec<[f64; 2]>,
@@ -567,6 +575,8 @@ impl Tracker {
             has_prev: false,
             prev_q: Quat::identity(),
             prev_t: f64::NAN,
+            prev_camera: None,
+            dirs: Vec::with_capacity(max_clusters),
             prop: Vec::with_capacity(max_clusters),
             hyp: Vec::with_capacity(max_clusters),
             n_hyp: Vec::with_capacity(max_clusters),
@@ -1084,6 +1094,20 @@ impl Tracker {
 
     /// Link this frame to the previous one and update velocities and hot spots.
     pub fn update(&mut self, frame: &TrackFrame<'_>) -> TrackStats {
+        let mut dirs = core::mem::take(&mut self.dirs);
+        dirs.clear();
+        for c in frame.clusters.iter().take(self.max_clusters) {
+            dirs.push(frame.camera.unproject_with_status(&Vec2::new(c.x, c.y)));
+        }
+        let stats = self.update_with_dirs(frame, &dirs);
+        self.dirs = dirs;
+        stats
+    }
+
+    /// [`Tracker::update`] with the clusters' directions already computed:
+    /// `dirs[j] == frame.camera.unproject_with_status(centre of cluster j)` (the pipeline
+    /// unprojects each cluster once per frame for all stages). Missing entries are computed.
+    pub fn update_with_dirs(&mut self, frame: &TrackFrame<'_>, dirs: &[(Vec3, bool)]) -> TrackStats {
         // The tracks of the last frame are this frame's previous ones (aligned with `prev`).
         core::mem::swap(&mut self.prev_tracks, &mut self.tracks);
         let mut stats = TrackStats::default();
@@ -1104,13 +1128,16 @@ impl Tracker {
 
         // Eq. 5-6: previous centres as fixed inertial directions, seen with this frame's attitude.
         let q_rel = if m > 0 { q * self.prev_q.inverse() } else { Quat::identity() };
+        // The previous frame unprojected its centres already; only another camera redoes it.
+        let same_camera = self.prev_camera.as_ref() == Some(cam);
         self.prop.clear();
         for p in self.prev.iter().take(m) {
-            let pr = cam
-                .unproject_checked(&Vec2::new(p.x, p.y))
-                .and_then(|r| cam.project(&(q_rel * r)))
-                .map(|v| [v.x, v.y])
-                .unwrap_or([f64::NAN; 2]);
+            let r = if same_camera {
+                p.u_ok.then_some(p.u)
+            } else {
+                cam.unproject_checked(&Vec2::new(p.x, p.y))
+            };
+            let pr = r.and_then(|r| cam.project(&(q_rel * r))).map(|v| [v.x, v.y]).unwrap_or([f64::NAN; 2]);
             self.prop.push(pr);
         }
 
@@ -1208,7 +1235,11 @@ impl Tracker {
             let st_j = is_star(j);
             let shape = if st_j { Shape::Unknown } else { self.shape_of(c) };
             let star_id = star.get(j).copied().flatten();
-            let mut s = State { x: c.x, y: c.y, s: c.weighted_size, star: st_j, star_id, ..State::default() };
+            let (u, u_ok) = match dirs.get(j) {
+                Some(&d) => d,
+                None => cam.unproject_with_status(&Vec2::new(c.x, c.y)),
+            };
+            let mut s = State { x: c.x, y: c.y, u, u_ok, s: c.weighted_size, star: st_j, star_id, ..State::default() };
             let faint = !(c.weighted_size > 0.0 && c.weighted_size.ln() >= ln_s_median);
             let mut t = ClusterTrack { shape, faint, ..ClusterTrack::default() };
             let mut moving_now = false;
@@ -1360,6 +1391,9 @@ impl Tracker {
             self.has_prev = true;
             self.prev_q = *q;
             self.prev_t = frame.t_j2000_s;
+            if self.prev_camera.as_ref() != Some(cam) {
+                self.prev_camera = Some(cam.clone());
+            }
         } else {
             self.has_prev = false;
         }
