@@ -432,6 +432,8 @@ pub struct Tracker {
     psf_sorted_ok: bool,
     noise_sorted: Vec<(f64, u16)>,
     noise_sorted_ok: bool,
+    /// Integer sort keys of a ring (see `sort_ring`).
+    sort_keys: Vec<u128>,
 }
 
 /// Length of `(x, y)`: `sqrt(x^2 + y^2)`, within rounding of `hypot` for the pixel-scale values
@@ -481,14 +483,24 @@ fn pair_cost(cfg: &TrackConfig, s: f64, h: &[[f64; 2]; 2], nh: usize, c: &Cluste
 }
 
 /// The ring's first coordinates with their ring index, sorted (value, then index).
-fn sort_ring(ring: &[[f64; 2]], out: &mut Vec<(f64, u16)>) {
+///
+/// The order is that of `f64::total_cmp` then the index, sorted as plain integers: the bits of
+/// the value mapped so that unsigned order is `total_cmp` order, above the 16-bit index.
+fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u128>, out: &mut Vec<(f64, u16)>) {
+    keys.clear();
+    for (k, e) in ring.iter().enumerate().take(keys.capacity().min(1 << 16)) {
+        let b = e[0].to_bits();
+        let ordered = if b >> 63 == 1 { !b } else { b | (1 << 63) };
+        keys.push(((ordered as u128) << 16) | k as u128);
+    }
+    keys.sort_unstable();
     out.clear();
-    for (k, e) in ring.iter().enumerate() {
-        if out.len() < out.capacity() {
+    for &key in keys.iter() {
+        let k = (key & 0xffff) as usize;
+        if let (Some(e), true) = (ring.get(k), out.len() < out.capacity()) {
             out.push((e[0], k as u16));
         }
     }
-    out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
 }
 
 /// Ring indices, ascending, of every entry of `sorted` (value-sorted, finite query `q`) whose
@@ -613,6 +625,7 @@ impl Tracker {
             psf_sorted_ok: false,
             noise_sorted: Vec::with_capacity(NOISE_RING),
             noise_sorted_ok: false,
+            sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
         })
     }
 
@@ -679,18 +692,16 @@ impl Tracker {
         let mut best_m = [0.0f64; PSF_K];
         // Only the entries that can be among the K nearest, in ring order (see knn_candidates).
         let mut cand = [0u16; PSF_RING];
-        let nc = if self.psf_sorted_ok && self.psf_sorted.len() == self.psf.len() {
+        let sorted = self.psf_sorted_ok && self.psf_sorted.len() == self.psf.len();
+        let nc = if sorted {
             let lim = self.psf_sorted.partition_point(|e| e.0 <= lmax);
             knn_candidates(&self.psf_sorted[..lim], lp, PSF_K, &mut cand)
         } else {
-            for (k, slot) in cand.iter_mut().enumerate().take(self.psf.len()) {
-                *slot = k as u16;
-            }
-            self.psf.len().min(PSF_RING)
+            0
         };
-        for e in cand[..nc].iter().filter_map(|&k| self.psf.get(k as usize)) {
+        let mut visit = |e: &[f64; 2]| {
             if e[0] > lmax {
-                continue;
+                return;
             }
             let d = (e[0] - lp).abs();
             if d < best_d[PSF_K - 1] {
@@ -703,6 +714,11 @@ impl Tracker {
                 best_d[k] = d;
                 best_m[k] = e[1];
             }
+        };
+        if sorted {
+            cand[..nc].iter().filter_map(|&k| self.psf.get(k as usize)).for_each(&mut visit);
+        } else {
+            self.psf.iter().for_each(&mut visit);
         }
         let n = best_d.iter().filter(|d| d.is_finite()).count();
         if n < PSF_MIN_REF {
@@ -741,7 +757,7 @@ impl Tracker {
             }
             self.psf_next = (self.psf_next + 1) % PSF_RING;
         }
-        sort_ring(&self.psf, &mut self.psf_sorted);
+        sort_ring(&self.psf, &mut self.sort_keys, &mut self.psf_sorted);
         self.psf_sorted_ok = true;
     }
 
@@ -756,15 +772,9 @@ impl Tracker {
         let mut best_d = [f64::INFINITY; NOISE_K];
         let mut best_r = [0.0f64; NOISE_K];
         let mut cand = [0u16; NOISE_RING];
-        let nc = if self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len() {
-            knn_candidates(&self.noise_sorted, ls, NOISE_K, &mut cand)
-        } else {
-            for (k, slot) in cand.iter_mut().enumerate().take(self.noise.len()) {
-                *slot = k as u16;
-            }
-            self.noise.len().min(NOISE_RING)
-        };
-        for e in cand[..nc].iter().filter_map(|&k| self.noise.get(k as usize)) {
+        let sorted = self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len();
+        let nc = if sorted { knn_candidates(&self.noise_sorted, ls, NOISE_K, &mut cand) } else { 0 };
+        let mut visit = |e: &[f64; 2]| {
             let d = (e[0] - ls).abs();
             if d < best_d[NOISE_K - 1] {
                 let r = e[1] * (e[0] - ls).exp().max(1.0);
@@ -777,6 +787,11 @@ impl Tracker {
                 best_d[k] = d;
                 best_r[k] = r;
             }
+        };
+        if sorted {
+            cand[..nc].iter().filter_map(|&k| self.noise.get(k as usize)).for_each(&mut visit);
+        } else {
+            self.noise.iter().for_each(&mut visit);
         }
         let n = best_d.iter().filter(|d| d.is_finite()).count();
         if n < PSF_MIN_REF {
@@ -1212,7 +1227,7 @@ impl Tracker {
                 self.noise_next = (self.noise_next + 1) % NOISE_RING;
             }
         }
-        sort_ring(&self.noise, &mut self.noise_sorted);
+        sort_ring(&self.noise, &mut self.sort_keys, &mut self.noise_sorted);
         self.noise_sorted_ok = true;
         let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
@@ -1893,8 +1908,8 @@ mod tests {
                 tr.psf.push([v, 0.1 + 2.0 * rng.uniform()]);
                 tr.noise.push([v - 3.0, 0.01 + rng.uniform()]);
             }
-            sort_ring(&tr.psf, &mut tr.psf_sorted);
-            sort_ring(&tr.noise, &mut tr.noise_sorted);
+            sort_ring(&tr.psf, &mut tr.sort_keys, &mut tr.psf_sorted);
+            sort_ring(&tr.noise, &mut tr.sort_keys, &mut tr.noise_sorted);
             for _ in 0..40 {
                 let ln_v = 7.0 * rng.uniform() - 0.5;
                 let mut c = psf_cluster(10.0, 10.0, 3.0);
