@@ -261,6 +261,10 @@ pub struct StarIdentifier {
     query: Vec<u32>,
     /// Predicted stars, brightest first.
     pred: Vec<PredictedStar>,
+    /// Predicted stars in sorted order while `pred` is being sorted.
+    pred_sorted: Vec<PredictedStar>,
+    /// Integer sort keys of the predicted stars.
+    sort_keys: Vec<u128>,
     /// Usable cluster indices (not skipped, finite) sorted by x.
     xorder: Vec<u32>,
     /// x of `xorder`.
@@ -311,6 +315,8 @@ impl StarIdentifier {
             max_clusters,
             query: Vec::with_capacity(query_cap),
             pred: Vec::with_capacity(query_cap),
+            pred_sorted: Vec::with_capacity(query_cap),
+            sort_keys: Vec::with_capacity(query_cap),
             xorder: Vec::with_capacity(max_clusters),
             xs: Vec::with_capacity(max_clusters),
             good: Vec::with_capacity(max_clusters),
@@ -470,7 +476,18 @@ impl StarIdentifier {
                 });
             }
         }
-        self.pred.sort_unstable_by(|a, b| a.mag.total_cmp(&b.mag).then(a.star.cmp(&b.star)));
+        // Sorted by (magnitude, catalog index) as integer keys, then permuted once: moving the
+        // keys is cheaper than moving the stars.
+        self.sort_keys.clear();
+        for (k, p) in self.pred.iter().enumerate() {
+            self.sort_keys.push((total_order_bits(p.mag) as u128) << 64 | (p.star as u128) << 32 | k as u128);
+        }
+        self.sort_keys.sort_unstable();
+        self.pred_sorted.clear();
+        for &key in &self.sort_keys {
+            self.pred_sorted.push(self.pred[(key & 0xffff_ffff) as usize]);
+        }
+        core::mem::swap(&mut self.pred, &mut self.pred_sorted);
         if self.pred.len() > self.max_stars {
             self.pred.truncate(self.max_stars);
             overflow = true;
@@ -858,6 +875,17 @@ impl StarIdentifier {
             s += (c.x - p.x).powi(2) + (c.y - p.y).powi(2);
         }
         (s / self.pairs.len() as f64).sqrt()
+    }
+}
+
+/// The bits of `v` mapped so that unsigned order is the order of `f64::total_cmp`.
+#[inline]
+fn total_order_bits(v: f64) -> u64 {
+    let b = v.to_bits();
+    if b >> 63 == 1 {
+        !b
+    } else {
+        b | (1 << 63)
     }
 }
 
