@@ -6,8 +6,8 @@
 //! Intensity is `I = value / saturation` clipped to [0, 1] as in the paper. The background level
 //! B is estimated robustly and subtracted before centroiding and before the weighted size
 //! (`I - B`, pixels of a cluster only), so the centroid of a PSF on a pedestal is unbiased.
-//! Labelling is iterative (run-length union-find, single pass over the rows), with a documented
-//! capacity of clusters and runs; an overflow is reported in [`DetectStats`], never a crash.
+//! Labelling is iterative (seeded scanline fill, no recursion), with a documented capacity of
+//! clusters and runs; an overflow is reported in [`DetectStats`], never a crash.
 //!
 //! Per frame:
 //! 1. Background (skipped in `Fixed` mode without background subtraction; global only in `Fixed`
@@ -23,15 +23,19 @@
 //!    sigma are bilinear between cell centres. A cell's sigma includes the background structure
 //!    inside the cell (a gradient across it), which makes its thresholds conservative.
 //! 2. Thresholds in raw pixel units per tile (one tile per frame in `Global` and `Fixed`, tiles
-//!    of 32 columns by up to 32 rows in `Local`, evaluated at the tile centre), converted once to
-//!    the pixel type, so the scan of a row is a compare against a per-chunk constant: an integer
+//!    of 64 columns by up to 32 rows in `Local`, evaluated at the tile centre), converted once to
+//!    the pixel type, so the scan of a row is a compare against a per-block constant: an integer
 //!    compare for u8/u16. `I > I1` is `value >= first value above I1 * saturation`.
-//! 3. Scan and label: runs of pixels above the low threshold per row, found 32 pixels at a time
-//!    (a chunk entirely below the threshold is skipped after one branch-free, vectorised test),
-//!    union-find over runs with 8-connectivity to the previous row (path halving, bounded).
-//! 4. Hysteresis: a cluster is kept if one of its pixels is above the high threshold of its tile
-//!    (recorded per run during the scan) and it has at least `min_pixels` pixels.
-//! 5. Moments: one visit of the kept clusters' run pixels accumulates the raw sums of `I`, `I x`,
+//! 3. Seeds: the rows are scanned for pixels above the high threshold of their tile, 64 pixels at
+//!    a time (a block with none is passed after one branch-free, vectorised test; a block with
+//!    some gives a bit mask of them by vector compares).
+//! 4. Hysteresis and labelling in one: each seed not yet in a cluster starts a scanline fill of
+//!    its 8-connected set of pixels above the low threshold of their tiles (a stack of pending
+//!    seeds, one bit per pixel marking the pixels taken). A set without a pixel above the high
+//!    threshold is never entered, so the noise above the low threshold costs nothing beyond the
+//!    scan. Fills start a few rows behind the scan, on rows already read. A cluster is kept if
+//!    it has at least `min_pixels` pixels.
+//! 5. Moments: the fill accumulates, run by run, the raw sums of `I`, `I x`,
 //!    `I y`, `I x^2`, `I x y`, `I y^2` and the same geometric sums. With B the background at the
 //!    cluster (constant over a cluster: bilinear at its geometric centre), the eq. 1 centroid with
 //!    weights `I - B` is `(sum I x - B sum x) / (sum I - B n)`, and eq. 2 is `sum I - B n`. With
@@ -70,6 +74,32 @@ pub trait Pixel: Copy + PartialOrd + Send + Sync + 'static {
         }
         any
     }
+    /// Bit `i` set where `block[i] >= k`.
+    #[inline(always)]
+    fn mask_at_least(block: &[Self; BLOCK], k: Self) -> u64 {
+        let mut bytes = [0u8; BLOCK];
+        for (b, &v) in bytes.iter_mut().zip(block.iter()) {
+            *b = (v >= k) as u8;
+        }
+        pack_bits(&bytes)
+    }
+}
+
+/// 64 bytes of 0 or 1 as the bits of a u64 (byte `i` to bit `i`), eight bytes at a time by one
+/// multiply: with bytes `b_j` in {0, 1}, the top byte of `w * 0x0102_0408_1020_4080` is
+/// `sum b_j 2^j`, without carries. The compares that make the bytes vectorise; a bit-per-pixel
+/// loop does not.
+#[inline(always)]
+fn pack_bits(bytes: &[u8; BLOCK]) -> u64 {
+    let mut m = 0u64;
+    for (j, oct) in bytes.chunks_exact(8).enumerate() {
+        let mut w = 0u64;
+        for (i, &b) in oct.iter().enumerate() {
+            w |= (b as u64) << (8 * i);
+        }
+        m |= (w.wrapping_mul(0x0102_0408_1020_4080) >> 56) << (8 * j);
+    }
+    m
 }
 
 /// `v >= k` for some `v` of an unsigned integer slice: with `k > 0`, `v >= k` iff
@@ -359,7 +389,8 @@ pub struct Cluster {
 pub struct DetectCapacity {
     /// Most clusters reported per frame; the brightest are kept on overflow. Default 1024.
     pub max_clusters: usize,
-    /// Most above-threshold runs per frame. Default 65536.
+    /// Most runs (row segments) of cluster pixels per frame; also the most pending fill seeds
+    /// and the most clusters before the `max_clusters` cut. Default 65536.
     pub max_runs: usize,
 }
 
@@ -384,7 +415,8 @@ pub struct DetectStats {
     pub zero_fraction: f64,
     /// More clusters than `max_clusters` were found; the faintest were dropped.
     pub cluster_overflow: bool,
-    /// More runs than `max_runs`; labelling stopped early for the remaining rows.
+    /// More runs (or pending seeds, or clusters) than `max_runs`: labelling stopped; the cluster
+    /// being filled is flagged PARTIAL, clusters not reached by then are missing.
     pub run_overflow: bool,
     /// Clusters found before the capacity cut.
     pub n_found: usize,
@@ -393,6 +425,8 @@ pub struct DetectStats {
 /// Pixels per block of the run scan: a block entirely below the threshold is skipped after one
 /// branch-free test. Also the width of a threshold tile of the local background.
 const BLOCK: usize = 64;
+/// Rows between finding a seed and filling its cluster (see [`Detector::label`]).
+const SEED_LAG: usize = 16;
 /// Pixels per part of a partial block (at the end of a row) tested at once.
 const SUB: usize = 16;
 /// Rows of a threshold tile of the local background (at most; no more than `mesh_px`).
@@ -410,16 +444,6 @@ const CELL_BINS: usize = 256;
 /// Bins of the counting histogram of integer-valued data.
 const HIST_BINS: usize = 65536;
 const NONE: u32 = u32::MAX;
-
-/// A run of above-threshold pixels `[x0, x1)` on row `y`; `hot` if one of its pixels is above
-/// the high threshold.
-#[derive(Debug, Clone, Copy, Default)]
-struct Run {
-    x0: u32,
-    x1: u32,
-    y: u32,
-    hot: bool,
-}
 
 /// Thresholds of one tile in the pixel type's 32-bit code (see [`Pixel::first_above`]).
 #[derive(Debug, Clone, Copy, Default)]
@@ -451,6 +475,8 @@ struct Acc {
     peak_raw: f64,
     bbox: [u32; 4],
     flags: u32,
+    /// `(y << 32) | x` of the cluster's first pixel in raster order (the output order).
+    first_key: u64,
 }
 
 /// What the subsampling found.
@@ -531,17 +557,17 @@ pub struct Detector {
     tile_ix: Vec<(usize, usize, f64)>,
     tile_iy: Vec<(usize, usize, f64)>,
     tile_keys: Vec<TileKeys>,
-    /// Tile column of each scan block.
-    block_tile: Vec<usize>,
     // This frame's global background and noise, raw units.
     bg: f64,
     sigma: f64,
-    // Labelling, all of capacity max_runs.
-    runs: Vec<Run>,
-    parent: Vec<u32>,
-    root_n: Vec<u32>,
-    root_hot: Vec<bool>,
-    slot_of: Vec<u32>,
+    // Labelling: one bit per pixel (rows of `visited_wpr` words) marks the pixels already in
+    // a cluster; pending fill seeds and the clusters found, both of capacity max_runs.
+    visited: Vec<u64>,
+    visited_wpr: usize,
+    stack: Vec<(u32, u32)>,
+    /// Seed masks (pixels above the high threshold) of the last SEED_LAG rows, one word per block.
+    seed_ring: Vec<u64>,
+    seed_any: Vec<bool>,
     accs: Vec<Acc>,
     rank: Vec<f64>,
     rank_tmp: Vec<f64>,
@@ -707,33 +733,6 @@ fn axis_position(centres: &[f64], x: f64) -> (usize, usize, f64) {
     (i, i + 1, t.clamp(-1.0, 2.0))
 }
 
-/// Root of `i` with path halving; bounded by the number of runs.
-#[inline]
-fn find_root(parent: &mut [u32], mut i: u32) -> u32 {
-    for _ in 0..parent.len() {
-        let p = parent[i as usize];
-        if p == i {
-            return i;
-        }
-        let gp = parent[p as usize];
-        parent[i as usize] = gp;
-        i = gp;
-    }
-    i
-}
-
-/// Merge the sets of runs `a` and `b`; the smaller index stays root (the first run in raster order).
-#[inline]
-fn union_runs(parent: &mut [u32], a: u32, b: u32) {
-    let ra = find_root(parent, a);
-    let rb = find_root(parent, b);
-    if ra < rb {
-        parent[rb as usize] = ra;
-    } else if rb < ra {
-        parent[ra as usize] = rb;
-    }
-}
-
 /// True if any pixel is `>= k`: branch-free over fixed-size blocks so that it becomes vector
 /// compares (about half an instruction a pixel for u16 on baseline x86-64).
 #[inline(always)]
@@ -754,6 +753,43 @@ fn any_at_least<T: Pixel>(pixels: &[T], k: T) -> bool {
         }
     }
     any | T::any_at_least(parts.remainder(), k)
+}
+
+/// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS whole-count
+/// bins, alternating, so that neighbours in the same bin do not wait on each other's increment;
+/// returns the number counted. Bin `(u - base) * m >> 24` in fixed point (see `cell_stats`), or
+/// `u - base` with `UNIT` (bins of one count, `base` within i32 range).
+#[inline(always)]
+fn count_cell<const UNIT: bool>(
+    cells: &[u32],
+    counts: &mut [u32; CELL_BINS],
+    counts_b: &mut [u32; CELL_BINS],
+    base: i64,
+    int_max: i64,
+    m: u64,
+) -> usize {
+    let base_i32 = base as i32;
+    let bin = |u: u32| {
+        if UNIT {
+            (u as i32 - base_i32).clamp(0, CELL_BINS as i32 - 1) as usize
+        } else {
+            let d = (u as i64 - base).clamp(0, int_max);
+            ((d as u64 * m) >> 24).min(CELL_BINS as u64 - 1) as usize
+        }
+    };
+    let mut fill = 0usize;
+    let mut pairs = cells.chunks_exact(2);
+    for p in &mut pairs {
+        let (u, v) = (p[0], p[1]);
+        counts[bin(u)] += (u != 0) as u32;
+        counts_b[bin(v)] += (v != 0) as u32;
+        fill += (u != 0) as usize + (v != 0) as usize;
+    }
+    for &u in pairs.remainder() {
+        counts[bin(u)] += (u != 0) as u32;
+        fill += (u != 0) as usize;
+    }
+    fill
 }
 
 /// Mesh value at (ix, iy), linearly extrapolated by one cell beyond the edges on each axis.
@@ -785,10 +821,13 @@ fn median9(mut p: [f64; 9]) -> f64 {
         (1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3),
         (5, 8), (4, 7), (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2),
     ];
+    // Plain compares (one instruction each): mesh values are finite, so the NaN handling of
+    // f64::min and f64::max is not needed.
     for (a, b) in PAIRS {
         let (x, y) = (p[a], p[b]);
-        p[a] = x.min(y);
-        p[b] = x.max(y);
+        let lt = x < y;
+        p[a] = if lt { x } else { y };
+        p[b] = if lt { y } else { x };
     }
     p[4]
 }
@@ -809,134 +848,85 @@ fn median_f64(v: &mut [f64]) -> f64 {
     }
 }
 
-/// Run-extraction state along one row.
-struct RowScan {
-    in_run: bool,
-    hot: bool,
-    start: usize,
-    y: u32,
-}
-
-/// Push the run in progress, ending before `x1`; false when the run buffer is full.
-#[inline]
-fn end_run(st: &mut RowScan, x1: usize, runs: &mut Vec<Run>, max_runs: usize) -> bool {
-    st.in_run = false;
-    if runs.len() >= max_runs {
-        return false;
-    }
-    runs.push(Run { x0: st.start as u32, x1: x1 as u32, y: st.y, hot: st.hot });
-    true
-}
-
-/// Scan one row block by block (`TILED`: a threshold tile per block, else `keys[0]` for the
-/// row). Returns true when the run buffer filled up.
+/// The pixels of a block at or above the high threshold of its tile: the seeds of clusters (the
+/// low threshold never exceeds the high one, so every seed is a cluster pixel).
 #[inline(always)]
-fn scan_row<T: Pixel, const TILED: bool>(
-    row: &[T],
-    keys: &[TileKeys],
-    block_tile: &[usize],
-    st: &mut RowScan,
-    runs: &mut Vec<Run>,
-    max_runs: usize,
-) -> bool {
-    let uniform = keys.first().copied().unwrap_or_default();
-    if !TILED && !uniform.lo_on {
-        return false;
+fn seeds_of<T: Pixel>(block: &[T], tile: TileKeys) -> u64 {
+    let khi = T::from_bits32(tile.hi);
+    if !(tile.hi_on && tile.lo_on) || !any_at_least(block, khi) {
+        return 0;
     }
-    // The state lives in locals inside the loops (not behind `st`, which would be reloaded
-    // around every push).
-    let (mut in_run, mut hot, mut start) = (st.in_run, st.hot, st.start);
-    let y = st.y;
-    let mut full = false;
-    'blocks: for (bi, block) in row.chunks(BLOCK).enumerate() {
-        let tile = if TILED {
-            block_tile.get(bi).and_then(|&tx| keys.get(tx)).copied().unwrap_or_default()
-        } else {
-            uniform
-        };
-        if TILED && !tile.lo_on {
-            // Nothing can be above this tile's threshold: a run in progress ends here.
-            if in_run {
-                in_run = false;
-                if runs.len() >= max_runs {
-                    full = true;
-                    break 'blocks;
-                }
-                runs.push(Run { x0: start as u32, x1: (bi * BLOCK) as u32, y, hot });
+    match <&[T; BLOCK]>::try_from(block) {
+        Ok(full) => T::mask_at_least(full, khi),
+        Err(_) => {
+            // The partial block at the end of a row.
+            let mut m = 0u64;
+            for (i, &v) in block.iter().enumerate().take(BLOCK) {
+                m |= ((v >= khi) as u64) << i;
             }
-            continue;
-        }
-        let klo = T::from_bits32(tile.lo);
-        if !in_run && !any_at_least(block, klo) {
-            continue;
-        }
-        let (khi, hi_on) = (T::from_bits32(tile.hi), tile.hi_on);
-        // A block holding run pixels: a 64-bit mask, built branch-free (one vector test per
-        // octet, then pixel masks for the octets with hits only), runs read off with
-        // trailing_zeros. Data-dependent branches would mispredict on every noise pixel.
-        let len = block.len();
-        let mut octs = 0u64;
-        for (oi, oct) in block.chunks(8).enumerate() {
-            octs |= (any_at_least(oct, klo) as u64) << oi;
-        }
-        let (mut m, mut hm) = (0u64, 0u64);
-        for _ in 0..8 {
-            if octs == 0 {
-                break;
-            }
-            let oi = octs.trailing_zeros() as usize;
-            octs &= octs - 1;
-            let (mut m8, mut h8) = (0u64, 0u64);
-            for (i, &v) in block[oi * 8..(oi * 8 + 8).min(len)].iter().enumerate() {
-                m8 |= ((v >= klo) as u64) << i;
-                h8 |= ((v >= khi) as u64) << i;
-            }
-            m |= m8 << (oi * 8);
-            hm |= h8 << (oi * 8);
-        }
-        if !hi_on {
-            hm = 0;
-        }
-        let x0 = bi * BLOCK;
-        let valid = if len >= 64 { u64::MAX } else { (1u64 << len) - 1 };
-        let mut bit = 0u32;
-        for _ in 0..(2 * BLOCK + 2) {
-            if bit as usize >= len {
-                break;
-            }
-            let from_bit = valid & (u64::MAX << bit);
-            if in_run {
-                let zeros = !m & from_bit;
-                if zeros == 0 {
-                    hot |= hm & from_bit != 0; // the run goes on into the next block
-                    break;
-                }
-                let end = zeros.trailing_zeros();
-                hot |= hm & from_bit & ((1u64 << end) - 1) != 0;
-                if runs.len() >= max_runs {
-                    full = true;
-                    break 'blocks;
-                }
-                runs.push(Run { x0: start as u32, x1: (x0 + end as usize) as u32, y, hot });
-                in_run = false;
-                bit = end;
-            } else {
-                let ones = m & from_bit;
-                if ones == 0 {
-                    break;
-                }
-                let s0 = ones.trailing_zeros();
-                start = x0 + s0 as usize;
-                in_run = true;
-                hot = false;
-                bit = s0;
-            }
+            m
         }
     }
-    st.in_run = in_run;
-    st.hot = hot;
-    st.start = start;
-    full
+}
+
+/// Add the run `[x0, x1)` of row `y` to a cluster's moments, peak, bbox and flags.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn accumulate_run<T: Pixel>(acc: &mut Acc, image: &ImageView<'_, T>, x0: usize, x1: usize, y: usize, w: usize, h: usize, sat: f64) {
+    let row = image.row(y);
+    let dy = y as f64 - acc.y_ref;
+    let (mut s0, mut sx, mut sxx, mut gx, mut gxx) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut peak = acc.peak_raw;
+    for (i, &v) in row.get(x0..x1).unwrap_or(&[]).iter().enumerate() {
+        let raw = v.to_f32() as f64;
+        let val = raw.clamp(0.0, sat);
+        let dx = (x0 + i) as f64 - acc.x_ref;
+        s0 += val;
+        sx += val * dx;
+        sxx += val * dx * dx;
+        gx += dx;
+        gxx += dx * dx;
+        peak = peak.max(raw);
+    }
+    acc.peak_raw = peak;
+    let len = (x1 - x0) as f64;
+    acc.s0 += s0;
+    acc.sx += sx;
+    acc.sy += dy * s0;
+    acc.sxx += sxx;
+    acc.sxy += dy * sx;
+    acc.syy += dy * dy * s0;
+    acc.gx += gx;
+    acc.gy += dy * len;
+    acc.gxx += gxx;
+    acc.gxy += dy * gx;
+    acc.gyy += dy * dy * len;
+    acc.n += (x1 - x0) as u32;
+    let (rx0, rx1, ry) = (x0 as u32, x1 as u32, y as u32);
+    acc.bbox[0] = acc.bbox[0].min(rx0);
+    acc.bbox[1] = acc.bbox[1].min(ry);
+    acc.bbox[2] = acc.bbox[2].max(rx1 - 1);
+    acc.bbox[3] = acc.bbox[3].max(ry);
+    acc.first_key = acc.first_key.min(((y as u64) << 32) | x0 as u64);
+    if x0 == 0 || x1 == w || y == 0 || y + 1 == h {
+        acc.flags |= flags::IMAGE_BORDER;
+    }
+    if acc.flags & flags::ZERO_BORDER == 0 {
+        // 8-neighbours of the run: its two ends and the rows above and below.
+        let xa = x0.saturating_sub(1);
+        let xb = (x1 + 1).min(w);
+        let mut zero = (x0 > 0 && row.get(x0 - 1).is_some_and(|v| v.is_zero()))
+            || (x1 < w && row.get(x1).is_some_and(|v| v.is_zero()));
+        if !zero && y > 0 {
+            zero = image.row(y - 1).get(xa..xb).unwrap_or(&[]).iter().any(|v| v.is_zero());
+        }
+        if !zero && y + 1 < h {
+            zero = image.row(y + 1).get(xa..xb).unwrap_or(&[]).iter().any(|v| v.is_zero());
+        }
+        if zero {
+            acc.flags |= flags::ZERO_BORDER;
+        }
+    }
 }
 
 impl Detector {
@@ -944,8 +934,8 @@ impl Detector {
     ///
     /// Validates the configuration (the error names the field, e.g. `detect.k_low`) and sizes
     /// every buffer: about `12 * width * height / sample_step^2` bytes of samples (at least
-    /// 48 KiB), 256 KiB of histogram, and about 200 bytes per run of `capacity.max_runs`
-    /// (touched only as runs occur).
+    /// 48 KiB), 256 KiB of histogram, one bit per pixel of marks, and about 180 bytes per run of
+    /// `capacity.max_runs` (touched only as clusters occur).
     pub fn new(
         config: DetectConfig,
         width: usize,
@@ -1041,7 +1031,6 @@ impl Detector {
         let n_tiles = n_tx * n_ty;
         let tile_ix = (0..n_tx).map(|i| axis_position(&cell_cx, centre(i, tile_w, width))).collect();
         let tile_iy = (0..n_ty).map(|i| axis_position(&cell_cy, centre(i, tile_h, height))).collect();
-        let block_tile = (0..width.div_ceil(BLOCK)).map(|k| ((k * BLOCK) / tile_w).min(n_tx - 1)).collect();
         let max_runs = capacity.max_runs;
         // A fixed-size histogram: indexing by a u16 value needs no bounds check.
         let hist: Box<[u32; HIST_BINS]> = vec![0u32; HIST_BINS]
@@ -1083,14 +1072,13 @@ impl Detector {
             tile_ix,
             tile_iy,
             tile_keys: vec![TileKeys::default(); n_tiles],
-            block_tile,
             bg: 0.0,
             sigma: 0.0,
-            runs: Vec::with_capacity(max_runs),
-            parent: Vec::with_capacity(max_runs),
-            root_n: Vec::with_capacity(max_runs),
-            root_hot: Vec::with_capacity(max_runs),
-            slot_of: Vec::with_capacity(max_runs),
+            visited: vec![0; width.div_ceil(64) * height],
+            visited_wpr: width.div_ceil(64),
+            stack: Vec::with_capacity(max_runs),
+            seed_ring: vec![0; SEED_LAG * width.div_ceil(BLOCK)],
+            seed_any: vec![false; SEED_LAG],
             accs: Vec::with_capacity(max_runs),
             rank: Vec::with_capacity(max_runs),
             rank_tmp: Vec::with_capacity(max_runs),
@@ -1121,9 +1109,9 @@ impl Detector {
             self.sigma = 0.0;
         }
         self.set_thresholds::<T>(&mut stats);
-        let (run_overflow, y_stop) = self.label(image);
+        let run_overflow = self.label(image);
         stats.run_overflow = run_overflow;
-        let n_slots = self.accumulate(image, run_overflow, y_stop);
+        let n_slots = self.accs.len();
         self.emit(n_slots, out, &mut stats);
         Ok(stats)
     }
@@ -1444,7 +1432,6 @@ impl Detector {
         let m_int = (1u64 << 24).div_ceil(w_int.max(1));
         let int_max = (CELL_BINS as i64) * (w_int as i64);
         let unit_bins = w_int == 1 && (i32::MIN as i64 / 2..=i32::MAX as i64 / 2).contains(&base_int);
-        let base_i32 = if unit_bins { base_int as i32 } else { 0 };
         let mut counts = [0u32; CELL_BINS];
         let mut counts_b = [0u32; CELL_BINS];
         for cy in 0..self.n_my {
@@ -1461,26 +1448,11 @@ impl Detector {
                         // Whole-count bins in fixed point: bin = (u - base) * m >> 24. Pairs of
                         // samples count into two histograms (merged below), so that neighbours in
                         // the same bin do not wait on each other's increment.
-                        let bin = |u: u32| {
-                            if unit_bins {
-                                // w = 1 (noise under 6 DN): the same bin without the multiply.
-                                (u as i32 - base_i32).clamp(0, CELL_BINS as i32 - 1) as usize
-                            } else {
-                                let d = (u as i64 - base_int).clamp(0, int_max);
-                                ((d as u64 * m_int) >> 24).min(CELL_BINS as u64 - 1) as usize
-                            }
+                        fill += if unit_bins {
+                            count_cell::<true>(cells, &mut counts, &mut counts_b, base_int, int_max, m_int)
+                        } else {
+                            count_cell::<false>(cells, &mut counts, &mut counts_b, base_int, int_max, m_int)
                         };
-                        let mut pairs = cells.chunks_exact(2);
-                        for p in &mut pairs {
-                            let (u, v) = (p[0], p[1]);
-                            counts[bin(u)] += (u != 0) as u32;
-                            counts_b[bin(v)] += (v != 0) as u32;
-                            fill += (u != 0) as usize + (v != 0) as usize;
-                        }
-                        for &u in pairs.remainder() {
-                            counts[bin(u)] += (u != 0) as u32;
-                            fill += (u != 0) as usize;
-                        }
                     } else {
                         for &u in cells {
                             if let Some(f) = valid(u) {
@@ -1598,168 +1570,188 @@ impl Detector {
         }
     }
 
-    /// Runs above the low threshold, union-find over rows. Returns (run overflow, first row not
-    /// labelled).
-    ///
-    /// A block of BLOCK pixels entirely below the threshold costs one vectorised test; a block
-    /// that is not becomes a bit mask (see `scan_row`) from which runs are read.
-    fn label<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (bool, usize) {
-        let Self { runs, parent, tile_keys, block_tile, .. } = self;
-        runs.clear();
-        parent.clear();
-        let max_runs = self.capacity.max_runs.min(runs.capacity());
-        let (w, n_tx, tile_h) = (self.width, self.n_tx, self.tile_h);
-        let mut prev_start = 0usize;
-        for y in 0..self.height {
-            let row = image.row(y);
-            let row_start = runs.len();
-            let keys = tile_keys.get((y / tile_h) * n_tx..(y / tile_h + 1) * n_tx).unwrap_or(&[]);
-            let mut st = RowScan { in_run: false, hot: false, start: 0, y: y as u32 };
-            let mut full = if n_tx == 1 {
-                scan_row::<T, false>(row, keys, block_tile, &mut st, runs, max_runs)
-            } else {
-                scan_row::<T, true>(row, keys, block_tile, &mut st, runs, max_runs)
-            };
-            if !full && st.in_run {
-                full = !end_run(&mut st, w, runs, max_runs);
-            }
-            if full {
-                // Drop this row's runs: labelling stops at the last complete row.
-                runs.truncate(row_start);
-                return (true, y);
-            }
-            let row_end = runs.len();
-            for r in row_start..row_end {
-                parent.push(r as u32);
-            }
-            // 8-connectivity with the previous row's runs (both sorted by x).
-            let mut p = prev_start;
-            for c in row_start..row_end {
-                let (a, b) = (runs[c].x0, runs[c].x1);
-                while p < row_start && runs[p].x1 < a {
-                    p += 1;
-                }
-                let mut q = p;
-                while q < row_start && runs[q].x0 <= b {
-                    union_runs(parent, c as u32, q as u32);
-                    q += 1;
-                }
-            }
-            prev_start = row_start;
-        }
-        (false, self.height)
-    }
-
-    /// Keep the roots that pass hysteresis (a pixel above the high threshold) and `min_pixels`,
-    /// then one visit of their run pixels: moments, peak, bbox and flags. Returns the number of
-    /// clusters (slots), in raster order of their first run.
-    fn accumulate<T: Pixel>(&mut self, image: &ImageView<'_, T>, run_overflow: bool, y_stop: usize) -> usize {
-        let n_runs = self.runs.len();
-        self.root_n.clear();
-        self.root_hot.clear();
-        self.slot_of.clear();
+    /// Clusters by seeded fill. The rows are scanned for pixels above the high threshold of their
+    /// tile (a block of BLOCK pixels with none costs one vectorised test); each such pixel not yet
+    /// in a cluster seeds a scanline fill of its 8-connected set of pixels above the low threshold
+    /// of their tiles, whose moments are accumulated run by run. Hysteresis is the seeding itself:
+    /// a set without a pixel above the high threshold is never entered, so the noise above the
+    /// low threshold costs nothing beyond the scan. Leaves in `accs` the clusters of at least
+    /// `min_pixels` pixels in raster order of their first pixel. Returns true on run overflow
+    /// (more runs, pending seeds or clusters than `max_runs`): the cluster being filled is
+    /// flagged PARTIAL and labelling stops there.
+    fn label<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> bool {
         self.accs.clear();
-        // Pass A: roots (stored in slot_of for now), pixel counts and hysteresis per root.
-        for r in 0..n_runs {
-            let root = find_root(&mut self.parent, r as u32);
-            self.slot_of.push(root);
-            self.root_n.push(0);
-            self.root_hot.push(false);
-            let run = self.runs[r];
-            let k = root as usize;
-            self.root_n[k] += run.x1 - run.x0;
-            self.root_hot[k] |= run.hot;
-        }
-        // The verdict per root: hysteresis and size.
-        let min_pixels = self.config.min_pixels;
-        for r in 0..n_runs {
-            if self.slot_of[r] as usize == r {
-                self.root_hot[r] = self.root_hot[r] && self.root_n[r] >= min_pixels;
+        let max_runs = self.capacity.max_runs.min(self.stack.capacity()).min(self.accs.capacity());
+        let h = self.height;
+        let bpr = self.width.div_ceil(BLOCK);
+        let mut n_runs = 0usize;
+        let mut overflow = false;
+        // Seeds wait SEED_LAG rows before their fill, so that the rows a fill walks into have
+        // been read by the scan already (filling at once misses the cache on every new row).
+        for y in 0..h + SEED_LAG - 1 {
+            if y < h {
+                let any = self.scan_seeds(image.row(y), y);
+                if let Some(a) = self.seed_any.get_mut(y % SEED_LAG) {
+                    *a = any;
+                }
             }
-        }
-        let (w, h) = (self.width, self.height);
-        let sat = self.saturation;
-        // Pass B: slots for the passing roots (a root precedes its runs), moments of their runs.
-        for r in 0..n_runs {
-            let root = self.slot_of[r] as usize;
-            if !self.root_hot[root] {
+            if overflow || y + 1 < SEED_LAG {
                 continue;
             }
-            let run = self.runs[r];
-            let slot = if root == r {
-                let slot = self.accs.len() as u32;
-                self.accs.push(Acc {
-                    x_ref: run.x0 as f64,
-                    y_ref: run.y as f64,
-                    peak_raw: f64::NEG_INFINITY,
-                    bbox: [run.x0, run.y, run.x1 - 1, run.y],
-                    ..Acc::default()
-                });
-                // root_n of a passing root is no longer needed: it now holds the slot.
-                self.root_n[root] = slot;
-                slot
-            } else {
-                self.root_n[root]
-            };
-            let Some(acc) = self.accs.get_mut(slot as usize) else { continue };
-            let (x0, x1, y) = (run.x0 as usize, run.x1 as usize, run.y as usize);
-            let row = image.row(y);
-            let dy = y as f64 - acc.y_ref;
-            let (mut s0, mut sx, mut sxx, mut gx, mut gxx) = (0.0, 0.0, 0.0, 0.0, 0.0);
-            let mut peak = acc.peak_raw;
-            for (i, &v) in row[x0..x1].iter().enumerate() {
-                let raw = v.to_f32() as f64;
-                let val = raw.clamp(0.0, sat);
-                let dx = (x0 + i) as f64 - acc.x_ref;
-                s0 += val;
-                sx += val * dx;
-                sxx += val * dx * dx;
-                gx += dx;
-                gxx += dx * dx;
-                peak = peak.max(raw);
+            let yf = y + 1 - SEED_LAG;
+            if !self.seed_any.get(yf % SEED_LAG).copied().unwrap_or(false) {
+                continue;
             }
-            acc.peak_raw = peak;
-            let len = (x1 - x0) as f64;
-            acc.s0 += s0;
-            acc.sx += sx;
-            acc.sy += dy * s0;
-            acc.sxx += sxx;
-            acc.sxy += dy * sx;
-            acc.syy += dy * dy * s0;
-            acc.gx += gx;
-            acc.gy += dy * len;
-            acc.gxx += gxx;
-            acc.gxy += dy * gx;
-            acc.gyy += dy * dy * len;
-            acc.n += (x1 - x0) as u32;
-            acc.bbox[0] = acc.bbox[0].min(run.x0);
-            acc.bbox[1] = acc.bbox[1].min(run.y);
-            acc.bbox[2] = acc.bbox[2].max(run.x1 - 1);
-            acc.bbox[3] = acc.bbox[3].max(run.y);
-            if x0 == 0 || x1 == w || y == 0 || y + 1 == h {
-                acc.flags |= flags::IMAGE_BORDER;
-            }
-            if acc.flags & flags::ZERO_BORDER == 0 {
-                // 8-neighbours of the run: its two ends and the rows above and below.
-                let xa = x0.saturating_sub(1);
-                let xb = (x1 + 1).min(w);
-                let mut zero = (x0 > 0 && row[x0 - 1].is_zero()) || (x1 < w && row[x1].is_zero());
-                if !zero && y > 0 {
-                    zero = image.row(y - 1)[xa..xb].iter().any(|v| v.is_zero());
+            let slot = (yf % SEED_LAG) * bpr;
+            for bi in 0..bpr {
+                let mut seeds = self.seed_ring.get(slot + bi).copied().unwrap_or(0);
+                for _ in 0..BLOCK {
+                    if seeds == 0 {
+                        break;
+                    }
+                    let x = bi * BLOCK + seeds.trailing_zeros() as usize;
+                    seeds &= seeds - 1;
+                    let word = self.visited.get(yf * self.visited_wpr + x / 64).copied().unwrap_or(!0);
+                    if word >> (x % 64) & 1 != 0 {
+                        continue;
+                    }
+                    if self.accs.len() >= max_runs || !self.fill(image, x, yf, &mut n_runs, max_runs) {
+                        overflow = true;
+                        break;
+                    }
                 }
-                if !zero && y + 1 < h {
-                    zero = image.row(y + 1)[xa..xb].iter().any(|v| v.is_zero());
+                if overflow {
+                    break;
                 }
-                if zero {
-                    acc.flags |= flags::ZERO_BORDER;
-                }
-            }
-            if run_overflow && y + 1 == y_stop {
-                // The cluster may continue in the rows that were not labelled.
-                acc.flags |= flags::PARTIAL;
             }
         }
-        self.accs.len()
+        // The marks are needed only within this frame: clear them over each cluster's bbox.
+        let wpr = self.visited_wpr;
+        for acc in &self.accs {
+            let (w0, w1) = (acc.bbox[0] as usize / 64, acc.bbox[2] as usize / 64);
+            for y in acc.bbox[1] as usize..=acc.bbox[3] as usize {
+                if let Some(words) = self.visited.get_mut(y * wpr + w0..=y * wpr + w1) {
+                    words.fill(0);
+                }
+            }
+        }
+        let min_pixels = self.config.min_pixels;
+        self.accs.retain(|a| a.n >= min_pixels);
+        self.accs.sort_unstable_by_key(|a| a.first_key);
+        overflow
+    }
+
+    /// Seed masks of row `y` (pixels above the high threshold of their tile) into its slot of
+    /// the seed ring; true if there is any.
+    #[inline]
+    fn scan_seeds<T: Pixel>(&mut self, row: &[T], y: usize) -> bool {
+        let bpr = self.width.div_ceil(BLOCK);
+        let t0 = (y / self.tile_h) * self.n_tx;
+        let keys = self.tile_keys.get(t0..t0 + self.n_tx).unwrap_or(&[]);
+        let slot = (y % SEED_LAG) * bpr;
+        let ring = self.seed_ring.get_mut(slot..slot + bpr).unwrap_or(&mut []);
+        let mut any = 0u64;
+        if keys.len() == 1 {
+            let tile = keys[0];
+            for (r, block) in ring.iter_mut().zip(row.chunks(BLOCK)) {
+                *r = seeds_of(block, tile);
+                any |= *r;
+            }
+        } else {
+            // Local thresholds: one tile per block.
+            for ((r, block), &tile) in ring.iter_mut().zip(row.chunks(BLOCK)).zip(keys.iter()) {
+                *r = seeds_of(block, tile);
+                any |= *r;
+            }
+        }
+        any != 0
+    }
+
+    /// Scanline fill of the cluster seeded at pixel `(sx, sy)` into a new slot of `accs`. False
+    /// when the runs (`n_runs`, counted over the frame) or the pending seeds reached `max_runs`;
+    /// the cluster is then flagged PARTIAL.
+    ///
+    /// Terminates: every run taken marks at least one new pixel, and adds at most one seed per
+    /// pixel of the rows next to it; a seed already marked is dropped when taken.
+    #[inline(never)]
+    fn fill<T: Pixel>(&mut self, image: &ImageView<'_, T>, sx: usize, sy: usize, n_runs: &mut usize, max_runs: usize) -> bool {
+        let (w, h, sat) = (self.width, self.height, self.saturation);
+        let (n_tx, tile_h, wpr) = (self.n_tx, self.tile_h, self.visited_wpr);
+        let Self { accs, stack, visited, tile_keys, .. } = self;
+        accs.push(Acc {
+            x_ref: sx as f64,
+            y_ref: sy as f64,
+            peak_raw: f64::NEG_INFINITY,
+            bbox: [sx as u32, sy as u32, sx as u32, sy as u32],
+            first_key: u64::MAX,
+            ..Acc::default()
+        });
+        let Some(acc) = accs.last_mut() else { return false };
+        // A pixel above the low threshold of its tile and not yet in a cluster, given its row's
+        // pixels, thresholds and marks (a `Line`, made once per row visited: the tile row is a
+        // division).
+        let last_tx = n_tx.saturating_sub(1);
+        let line = |y: usize| -> (usize, usize) { ((y / tile_h) * n_tx, y * wpr) };
+        let open = |visited: &[u64], row: &[T], (t0, v0): (usize, usize), x: usize| -> bool {
+            let tile = tile_keys.get(t0 + (x / BLOCK).min(last_tx)).copied().unwrap_or_default();
+            let marked = visited.get(v0 + x / 64).map_or(true, |wd| wd >> (x % 64) & 1 != 0);
+            tile.lo_on && !marked && row.get(x).is_some_and(|&v| v >= T::from_bits32(tile.lo))
+        };
+        stack.clear();
+        stack.push((sx as u32, sy as u32));
+        while let Some((x, y)) = stack.pop() {
+            let (x, y) = (x as usize, y as usize);
+            let row = image.row(y);
+            let ln = line(y);
+            if !open(visited, row, ln, x) {
+                continue;
+            }
+            let mut x0 = x;
+            while x0 > 0 && open(visited, row, ln, x0 - 1) {
+                x0 -= 1;
+            }
+            let mut x1 = x + 1;
+            while x1 < w && open(visited, row, ln, x1) {
+                x1 += 1;
+            }
+            if *n_runs >= max_runs {
+                acc.flags |= flags::PARTIAL;
+                return false;
+            }
+            *n_runs += 1;
+            for xm in x0..x1 {
+                if let Some(wd) = visited.get_mut(ln.1 + xm / 64) {
+                    *wd |= 1u64 << (xm % 64);
+                }
+            }
+            accumulate_run(acc, image, x0, x1, y, w, h, sat);
+            // Seeds in the rows above and below, 8-connected: one per stretch of open pixels.
+            for ny in [y.wrapping_sub(1), y + 1] {
+                if ny >= h {
+                    continue;
+                }
+                let nrow = image.row(ny);
+                let nl = line(ny);
+                let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
+                let mut xx = xa;
+                while xx < xb {
+                    if !open(visited, nrow, nl, xx) {
+                        xx += 1;
+                        continue;
+                    }
+                    if stack.len() >= max_runs {
+                        acc.flags |= flags::PARTIAL;
+                        return false;
+                    }
+                    stack.push((xx as u32, ny as u32));
+                    xx += 1;
+                    while xx < xb && open(visited, nrow, nl, xx) {
+                        xx += 1;
+                    }
+                }
+            }
+        }
+        true
     }
 
     /// The cluster of eq. 1-2 from its moments.
@@ -2088,7 +2080,7 @@ mod tests {
             det.detect(&ImageView::new(&img16, w, h, w).unwrap(), &mut got).unwrap();
             assert!(det.local);
             let tile =
-                |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + det.block_tile[x / BLOCK]];
+                |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + (x / BLOCK).min(det.n_tx - 1)];
             let keys: Vec<TileKeys> = det.tile_keys.clone();
             assert!(keys.windows(2).any(|k| k[0].lo != k[1].lo), "thresholds vary over the tiles");
             let want = flood_fill_with(
@@ -2393,6 +2385,38 @@ mod tests {
     }
 
     #[test]
+    fn test_pixels_above_the_low_threshold_only_cost_no_runs() {
+        // 400 isolated pixels above t_low (none above t_high) and one star: with room for only
+        // 8 runs, the star is found whole and nothing overflows, because labelling starts from
+        // pixels above t_high (a run-length labelling of every pixel above t_low would need 403).
+        let (w, h) = (160, 120);
+        let mut img = vec![100u16; w * h];
+        let mut rng = Rng(21);
+        let mut placed = 0;
+        while placed < 400 {
+            let (x, y) = (rng.below(w), rng.below(h));
+            let near_star = x.abs_diff(80) < 4 && y.abs_diff(60) < 4;
+            let lonely = (y.saturating_sub(1)..(y + 2).min(h))
+                .all(|yy| (x.saturating_sub(1)..(x + 2).min(w)).all(|xx| img[yy * w + xx] == 100));
+            if !near_star && lonely {
+                img[y * w + x] = 200;
+                placed += 1;
+            }
+        }
+        for (dy, dx, v) in [(0, 0, 1000), (0, 1, 600), (1, 0, 600), (1, 1, 400)] {
+            img[(60 + dy) * w + 80 + dx] = v;
+        }
+        let cap = DetectCapacity { max_clusters: 10, max_runs: 8 };
+        let mut det = Detector::new(fixed(150.0 / 4095.0, 300.0 / 4095.0, false), w, h, 4095.0, cap).unwrap();
+        let mut out = Vec::with_capacity(10);
+        let st = det.detect(&ImageView::new(&img, w, h, w).unwrap(), &mut out).unwrap();
+        assert!(!st.run_overflow);
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].n_pixels, out[0].flags), (4, 0));
+        assert_eq!(out[0].bbox, [80, 60, 81, 61]);
+    }
+
+    #[test]
     fn test_u8_u16_f32_give_the_same_clusters() {
         let mut rng = Rng(8);
         let stars: Vec<(f64, f64, f64)> = (0..50)
@@ -2517,11 +2541,11 @@ mod tests {
         let mut out = Vec::with_capacity(1024);
         let s1 = det.detect(&view, &mut out).unwrap();
         let first = out.clone();
-        let caps = (det.runs.capacity(), det.accs.capacity(), det.samples.capacity(), out.capacity());
+        let caps = (det.stack.capacity(), det.accs.capacity(), det.samples.capacity(), out.capacity());
         let s2 = det.detect(&view, &mut out).unwrap();
         assert_eq!(first, out);
         assert_eq!(s1, s2);
-        assert_eq!(caps, (det.runs.capacity(), det.accs.capacity(), det.samples.capacity(), out.capacity()));
+        assert_eq!(caps, (det.stack.capacity(), det.accs.capacity(), det.samples.capacity(), out.capacity()));
         assert!(det.hist.iter().all(|&c| c == 0), "the histogram is left cleared");
     }
 }
