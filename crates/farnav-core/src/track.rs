@@ -407,8 +407,11 @@ pub struct Tracker {
     noise_next: usize,
     next_id: u32,
     star_offset: [f64; 2],
-    /// Gated linking (see [`Tracker::link`]): current clusters with a finite centre, sorted by x.
+    /// Gated linking (see [`Tracker::link`]): current clusters with a finite centre, sorted by
+    /// (x, index), their x, and the integer sort keys.
     col_by_x: Vec<u32>,
+    col_x: Vec<f64>,
+    col_keys: Vec<u128>,
     /// Per current cluster, the last previous cluster that examined it (no pair twice).
     col_stamp: Vec<u32>,
     /// Allowed (finite-cost) pairs, row by row: row `i` owns `edge_start[i]..edge_start[i + 1]`.
@@ -434,6 +437,8 @@ pub struct Tracker {
     noise_sorted_ok: bool,
     /// Integer sort keys of a ring (see `sort_ring`).
     sort_keys: Vec<u128>,
+    /// The next sorted list of a ring while it is merged (see `resort_ring`).
+    ring_scratch: Vec<(f64, u16)>,
 }
 
 /// Length of `(x, y)`: `sqrt(x^2 + y^2)`, within rounding of `hypot` for the pixel-scale values
@@ -482,6 +487,82 @@ fn pair_cost(cfg: &TrackConfig, s: f64, h: &[[f64; 2]; 2], nh: usize, c: &Cluste
     similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_max_px, ds_gate)
 }
 
+/// The bits of `v` mapped so that unsigned order is `f64::total_cmp` order.
+#[inline]
+fn ordered_bits(v: f64) -> u64 {
+    let b = v.to_bits();
+    if b >> 63 == 1 {
+        !b
+    } else {
+        b | (1 << 63)
+    }
+}
+
+/// Sort key of a ring entry: (value in `total_cmp` order, ring index) as one integer.
+#[inline]
+fn ring_key(v: f64, k: usize) -> u128 {
+    ((ordered_bits(v) as u128) << 16) | (k & 0xffff) as u128
+}
+
+/// [`sort_ring`] after `count` entries were written at ring positions `next0, next0 + 1, ...`
+/// (modulo `cap`, the ring's capacity) into a ring whose sorted list `out` was valid before
+/// (`out_ok`, and `out` as long as the ring was then, `prev_len`). The same list as a full sort:
+/// the unwritten entries keep their keys and their order, so the new list is the merge of the
+/// old one without the written positions and the sorted keys of the written ones. Falls back
+/// to the full sort when the old list is not valid or every position was written.
+#[allow(clippy::too_many_arguments)]
+fn resort_ring(
+    ring: &[[f64; 2]],
+    cap: usize,
+    next0: usize,
+    count: usize,
+    prev_len: usize,
+    out_ok: bool,
+    keys: &mut Vec<u128>,
+    out: &mut Vec<(f64, u16)>,
+    scratch: &mut Vec<(f64, u16)>,
+) {
+    let fits = ring.len() <= cap && cap <= 1 << 16 && keys.capacity() >= cap && scratch.capacity() >= ring.len();
+    if !out_ok || out.len() != prev_len || count >= cap || !fits {
+        sort_ring(ring, keys, out);
+        return;
+    }
+    if count == 0 {
+        return;
+    }
+    let written = |k: usize| (k + cap - next0) % cap < count;
+    keys.clear();
+    for t in 0..count {
+        let k = (next0 + t) % cap;
+        if let Some(e) = ring.get(k) {
+            keys.push(ring_key(e[0], k));
+        }
+    }
+    keys.sort_unstable();
+    scratch.clear();
+    let mut new = keys.iter().peekable();
+    for &(v, k) in out.iter() {
+        if written(k as usize) {
+            continue;
+        }
+        let key = ring_key(v, k as usize);
+        while let Some(&&nk) = new.peek() {
+            if nk > key {
+                break;
+            }
+            let j = (nk & 0xffff) as usize;
+            scratch.push((ring[j][0], j as u16));
+            new.next();
+        }
+        scratch.push((v, k));
+    }
+    for &nk in new {
+        let j = (nk & 0xffff) as usize;
+        scratch.push((ring[j][0], j as u16));
+    }
+    core::mem::swap(out, scratch);
+}
+
 /// The ring's first coordinates with their ring index, sorted (value, then index).
 ///
 /// The order is that of `f64::total_cmp` then the index, sorted as plain integers: the bits of
@@ -489,9 +570,7 @@ fn pair_cost(cfg: &TrackConfig, s: f64, h: &[[f64; 2]; 2], nh: usize, c: &Cluste
 fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u128>, out: &mut Vec<(f64, u16)>) {
     keys.clear();
     for (k, e) in ring.iter().enumerate().take(keys.capacity().min(1 << 16)) {
-        let b = e[0].to_bits();
-        let ordered = if b >> 63 == 1 { !b } else { b | (1 << 63) };
-        keys.push(((ordered as u128) << 16) | k as u128);
+        keys.push(ring_key(e[0], k));
     }
     keys.sort_unstable();
     out.clear();
@@ -609,6 +688,8 @@ impl Tracker {
             next_id: 1,
             star_offset: [0.0, 0.0],
             col_by_x: Vec::with_capacity(max_clusters),
+            col_x: Vec::with_capacity(max_clusters),
+            col_keys: Vec::with_capacity(max_clusters),
             col_stamp: vec![u32::MAX; max_clusters],
             edge_start: Vec::with_capacity(max_clusters + 1),
             edge_col: Vec::with_capacity(edge_cap),
@@ -626,6 +707,7 @@ impl Tracker {
             noise_sorted: Vec::with_capacity(NOISE_RING),
             noise_sorted_ok: false,
             sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
+            ring_scratch: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
         })
     }
 
@@ -740,6 +822,8 @@ impl Tracker {
     /// Learn the PSF from this frame's identified, clean stars.
     fn learn_psf(&mut self, clusters: &[Cluster], star: &[Option<u32>], n: usize) {
         let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
+        let (next0, len0) = (self.psf_next, self.psf.len());
+        let mut count = 0usize;
         for (j, c) in clusters.iter().enumerate().take(n) {
             if star.get(j).copied().flatten().is_none() || c.flags & bad != 0 {
                 continue;
@@ -756,8 +840,9 @@ impl Tracker {
                 *slot = e;
             }
             self.psf_next = (self.psf_next + 1) % PSF_RING;
+            count += 1;
         }
-        sort_ring(&self.psf, &mut self.sort_keys, &mut self.psf_sorted);
+        resort_ring(&self.psf, PSF_RING, next0, count, len0, self.psf_sorted_ok, &mut self.sort_keys, &mut self.psf_sorted, &mut self.ring_scratch);
         self.psf_sorted_ok = true;
     }
 
@@ -865,19 +950,34 @@ impl Tracker {
         }
     }
 
+    /// The first `n` clusters with a finite centre into `col_by_x`, sorted by (x, index), and
+    /// their x into `col_x`: once per frame for both linking passes. The keys are integers: the
+    /// bits of x mapped so that unsigned order is `total_cmp` order, above the index.
+    fn sort_columns(&mut self, clusters: &[Cluster], n: usize) {
+        self.col_keys.clear();
+        for (j, c) in clusters.iter().enumerate().take(n.min(self.col_keys.capacity())) {
+            if c.x.is_finite() && c.y.is_finite() {
+                self.col_keys.push(((ordered_bits(c.x) as u128) << 32) | j as u128);
+            }
+        }
+        self.col_keys.sort_unstable();
+        self.col_by_x.clear();
+        self.col_x.clear();
+        for &key in &self.col_keys {
+            let j = (key & 0xffff_ffff) as u32;
+            self.col_by_x.push(j);
+            self.col_x.push(clusters[j as usize].x);
+        }
+    }
+
     /// The pairs of finite eq. 9 cost, row by row, into `edge_*`: for each hypothesis only the
     /// current clusters within `dp_max_px` in x (binary search in the x-sorted list) and in y are
     /// examined, every pair outside can only be gated. The cost of a pair examined is
     /// [`pair_cost`], as in the dense matrix. False when the list is full.
+    ///
+    /// Needs the columns of [`Tracker::sort_columns`] for these clusters.
     fn fill_sparse(&mut self, clusters: &[Cluster], n: usize) -> bool {
         let m = self.prev.len();
-        self.col_by_x.clear();
-        for (j, c) in clusters.iter().enumerate().take(n) {
-            if c.x.is_finite() && c.y.is_finite() {
-                self.col_by_x.push(j as u32);
-            }
-        }
-        self.col_by_x.sort_unstable_by(|&a, &b| clusters[a as usize].x.total_cmp(&clusters[b as usize].x));
         self.col_stamp[..n].fill(u32::MAX);
         self.edge_start.clear();
         self.edge_col.clear();
@@ -891,12 +991,12 @@ impl Tracker {
             let (s, h, nh) = (self.prev[i].s, self.hyp[i], (self.n_hyp[i] as usize).min(2));
             for hk in h.iter().take(nh) {
                 let lo_x = hk[0] - w;
-                let start = self.col_by_x.partition_point(|&j| clusters[j as usize].x < lo_x);
-                for &j in self.col_by_x.get(start..).unwrap_or(&[]) {
-                    let c = &clusters[j as usize];
-                    if c.x > hk[0] + w {
+                let start = self.col_x.partition_point(|&x| x < lo_x);
+                for (&j, &x) in self.col_by_x.get(start..).unwrap_or(&[]).iter().zip(self.col_x.get(start..).unwrap_or(&[])) {
+                    if x > hk[0] + w {
                         break;
                     }
+                    let c = &clusters[j as usize];
                     let stamp = &mut self.col_stamp[j as usize];
                     if (c.y - hk[1]).abs() > w || *stamp == i as u32 {
                         continue;
@@ -1164,6 +1264,7 @@ impl Tracker {
         }
         self.star_offset = [0.0, 0.0];
         if m > 0 && n > 0 {
+            self.sort_columns(clusters, n);
             self.build_hypotheses(dt);
             if !self.link(clusters, m, n) {
                 stats.overflow = true;
@@ -1201,6 +1302,8 @@ impl Tracker {
         // against flux.
         self.scratch_x.clear();
         let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
+        let (next0, len0) = (self.noise_next, self.noise.len());
+        let mut count = 0usize;
         for j in 0..n {
             let Some(i) = self.col_to_row[j] else { continue };
             let i = i as usize;
@@ -1225,9 +1328,10 @@ impl Tracker {
                     *slot = e;
                 }
                 self.noise_next = (self.noise_next + 1) % NOISE_RING;
+                count += 1;
             }
         }
-        sort_ring(&self.noise, &mut self.sort_keys, &mut self.noise_sorted);
+        resort_ring(&self.noise, NOISE_RING, next0, count, len0, self.noise_sorted_ok, &mut self.sort_keys, &mut self.noise_sorted, &mut self.ring_scratch);
         self.noise_sorted_ok = true;
         let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
@@ -1851,6 +1955,7 @@ mod tests {
             .map(|_| psf_cluster(300.0 + span * rng.uniform(), 200.0 + span * rng.uniform(), 2.0 + 10.0 * rng.uniform()))
             .collect();
         tr.build_hypotheses(30.0);
+        tr.sort_columns(&cur, n);
         let sparse_ok = tr.fill_sparse(&cur, n);
         let mut sparse = vec![None; m];
         if sparse_ok {
@@ -1925,6 +2030,38 @@ mod tests {
                 let full = (tr.shape_of(&c), tr.noise_ref(s));
                 assert_eq!(fast, full, "trial {trial} len {len} query {ln_v}");
             }
+        }
+    }
+
+    #[test]
+    fn test_incremental_ring_sort_equals_full_sort() {
+        // Rings filling up and wrapping, with ties, batches of every size: the merged list is
+        // the full sort.
+        let mut rng = Lcg(29);
+        let cap = 16;
+        let (mut keys, mut scratch) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+        let (mut out, mut full) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+        let mut ring: Vec<[f64; 2]> = Vec::with_capacity(cap);
+        let mut next = 0usize;
+        let mut ok = false;
+        for step in 0..400 {
+            let (next0, len0) = (next, ring.len());
+            let count = [0usize, 1, 3, 7, 15, 16, 20][step % 7];
+            for _ in 0..count {
+                let v = if rng.uniform() < 0.3 { (4.0 * rng.uniform()).round() } else { rng.gauss() };
+                let v = if rng.uniform() < 0.05 { -0.0 } else { v };
+                if ring.len() < cap {
+                    ring.push([v, 0.0]);
+                } else {
+                    ring[next] = [v, 0.0];
+                }
+                next = (next + 1) % cap;
+            }
+            resort_ring(&ring, cap, next0, count, len0, ok, &mut keys, &mut out, &mut scratch);
+            ok = step % 37 != 36;
+            sort_ring(&ring, &mut keys, &mut full);
+            let bits = |v: &Vec<(f64, u16)>| v.iter().map(|e| (e.0.to_bits(), e.1)).collect::<Vec<_>>();
+            assert_eq!(bits(&out), bits(&full), "step {step}");
         }
     }
 
