@@ -202,9 +202,22 @@ pub struct PredictedStar {
 /// A proposed star-cluster pair of the greedy matching.
 #[derive(Debug, Clone, Copy)]
 struct Proposal {
-    d2: f64,
     pred: u32,
     cluster: u32,
+}
+
+impl Proposal {
+    /// (squared distance in `total_cmp` order, star, cluster) as one integer whose unsigned
+    /// order is that order: the distance bits above the two 32-bit indices.
+    #[inline]
+    fn key(d2: f64, pred: u32, cluster: u32) -> u128 {
+        (total_order_bits(d2) as u128) << 64 | (pred as u128) << 32 | cluster as u128
+    }
+
+    #[inline]
+    fn from_key(key: u128) -> Self {
+        Self { pred: (key >> 32) as u32, cluster: key as u32 }
+    }
 }
 
 /// One cell of the offset vote table.
@@ -269,11 +282,14 @@ pub struct StarIdentifier {
     xorder: Vec<u32>,
     /// x of `xorder`.
     xs: Vec<f64>,
+    /// Integer sort keys of `xorder`.
+    xkeys: Vec<u128>,
     /// Cluster may anchor the consensus and enter rotation fits.
     good: Vec<bool>,
     /// Unit camera directions of the clusters (consensus only).
     u_cam: Vec<Vec3>,
-    proposals: Vec<Proposal>,
+    /// Proposals as [`Proposal::key`]s: sorting them sorts by (distance, star, cluster).
+    proposals: Vec<u128>,
     star_taken: Vec<bool>,
     cluster_taken: Vec<bool>,
     /// Accepted (pred index, cluster index) pairs of the last matching.
@@ -319,6 +335,7 @@ impl StarIdentifier {
             sort_keys: Vec::with_capacity(query_cap),
             xorder: Vec::with_capacity(max_clusters),
             xs: Vec::with_capacity(max_clusters),
+            xkeys: Vec::with_capacity(max_clusters),
             good: Vec::with_capacity(max_clusters),
             u_cam: Vec::with_capacity(max_clusters),
             proposals: Vec::with_capacity(2 * query_cap),
@@ -508,9 +525,17 @@ impl StarIdentifier {
                 self.xorder.push(j as u32);
             }
         }
-        self.xorder.sort_unstable_by(|&a, &b| clusters[a as usize].x.total_cmp(&clusters[b as usize].x).then(a.cmp(&b)));
-        self.xs.clear();
+        // (x, index) order as integer keys: the index below the order bits of x.
+        self.xkeys.clear();
         for &j in &self.xorder {
+            self.xkeys.push((total_order_bits(clusters[j as usize].x) as u128) << 32 | j as u128);
+        }
+        self.xkeys.sort_unstable();
+        self.xorder.clear();
+        self.xs.clear();
+        for &key in &self.xkeys {
+            let j = (key & 0xffff_ffff) as u32;
+            self.xorder.push(j);
             self.xs.push(clusters[j as usize].x);
         }
     }
@@ -545,17 +570,18 @@ impl StarIdentifier {
             }
             for &(d2, j) in &best {
                 if j != u32::MAX && self.proposals.len() < self.proposals.capacity() {
-                    self.proposals.push(Proposal { d2, pred: pi as u32, cluster: j });
+                    self.proposals.push(Proposal::key(d2, pi as u32, j));
                 }
             }
         }
-        self.proposals.sort_unstable_by(|a, b| a.d2.total_cmp(&b.d2).then(a.pred.cmp(&b.pred)).then(a.cluster.cmp(&b.cluster)));
+        self.proposals.sort_unstable();
         self.star_taken.clear();
         self.star_taken.resize(self.pred.len(), false);
         self.cluster_taken.clear();
         self.cluster_taken.resize(clusters.len(), false);
         self.pairs.clear();
-        for prop in &self.proposals {
+        for &key in &self.proposals {
+            let prop = Proposal::from_key(key);
             let (pi, cj) = (prop.pred as usize, prop.cluster as usize);
             if self.star_taken[pi] || self.cluster_taken[cj] || self.pairs.len() == self.pairs.capacity() {
                 continue;
