@@ -530,7 +530,8 @@ fn resort_ring(
     if count == 0 {
         return;
     }
-    let written = |k: usize| (k + cap - next0) % cap < count;
+    // Position `k` was written when its distance after `next0` around the ring is below `count`.
+    let written = |k: usize| if k >= next0 { k - next0 < count } else { k + cap - next0 < count };
     keys.clear();
     for t in 0..count {
         let k = (next0 + t) % cap;
@@ -1336,13 +1337,22 @@ impl Tracker {
         let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
         // Median ln weighted size of recently identified stars: below it a cluster is "faint".
-        self.scratch_y.clear();
-        for e in self.noise.iter() {
-            if self.scratch_y.len() < self.scratch_y.capacity() {
-                self.scratch_y.push(e[0]);
+        // The ring's values are in `noise_sorted`, in order (no NaN: logarithms of positive
+        // sizes), so the median is read there, as `median` of them would compute it.
+        let ln_s_median = if self.noise.len() >= PSF_MIN_REF && self.noise_sorted.len() == self.noise.len() {
+            let (v, mid) = (&self.noise_sorted, self.noise_sorted.len() / 2);
+            if v.len() % 2 == 1 {
+                v[mid].0
+            } else {
+                0.5 * (v[mid - 1].0 + v[mid].0)
             }
-        }
-        let ln_s_median = if self.scratch_y.len() >= PSF_MIN_REF { median(&mut self.scratch_y) } else { f64::INFINITY };
+        } else if self.noise.len() >= PSF_MIN_REF {
+            self.scratch_y.clear();
+            self.scratch_y.extend(self.noise.iter().map(|e| e[0]).take(self.scratch_y.capacity()));
+            median(&mut self.scratch_y)
+        } else {
+            f64::INFINITY
+        };
 
         // Per-cluster state.
         self.cur.clear();
