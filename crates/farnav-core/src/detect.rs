@@ -549,6 +549,9 @@ pub struct Detector {
     hist: Box<[u32; HIST_BINS]>,
     /// Counts per block of 256 histogram bins.
     coarse: Box<[u32; 256]>,
+    /// Cell histograms of one mesh row (two per cell), and their sum over the frame.
+    band_hist: Vec<u32>,
+    global_bins: Vec<u32>,
     // Threshold tiles: CHUNK columns (or the whole row) by tile_h rows.
     tile_h: usize,
     n_tx: usize,
@@ -755,6 +758,42 @@ fn any_at_least<T: Pixel>(pixels: &[T], k: T) -> bool {
     any | T::any_at_least(parts.remainder(), k)
 }
 
+/// [`count_cell`] over every `step`-th pixel of `src` from its first, `n` at most (integer pixel
+/// types); the count is the sum of the histograms.
+#[inline(always)]
+fn count_samples<T: Pixel, const UNIT: bool>(
+    src: &[T],
+    step: usize,
+    n: usize,
+    counts: &mut [u32; CELL_BINS],
+    counts_b: &mut [u32; CELL_BINS],
+    base: i64,
+    int_max: i64,
+    m: u64,
+) {
+    let base_i32 = base as i32;
+    let bin = |u: u32| {
+        if UNIT {
+            (u as i32 - base_i32).clamp(0, CELL_BINS as i32 - 1) as usize
+        } else {
+            let d = (u as i64 - base).clamp(0, int_max);
+            ((d as u64 * m) >> 24).min(CELL_BINS as u64 - 1) as usize
+        }
+    };
+    let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
+    // Two samples a step: 2 step pixels.
+    let mut pairs = src.chunks_exact(2 * step);
+    for p in &mut pairs {
+        let (u, v) = (p[0].to_bits32() & 0xFFFF, p[step].to_bits32() & 0xFFFF);
+        counts[bin(u)] += (u != 0) as u32;
+        counts_b[bin(v)] += (v != 0) as u32;
+    }
+    for c in pairs.remainder().chunks(step) {
+        let u = c[0].to_bits32() & 0xFFFF;
+        counts[bin(u)] += (u != 0) as u32;
+    }
+}
+
 /// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS whole-count
 /// bins, alternating, so that neighbours in the same bin do not wait on each other's increment;
 /// returns the number counted. Bin `(u - base) * m >> 24` in fixed point (see `cell_stats`), or
@@ -821,13 +860,10 @@ fn median9(mut p: [f64; 9]) -> f64 {
         (1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3),
         (5, 8), (4, 7), (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2),
     ];
-    // Plain compares (one instruction each): mesh values are finite, so the NaN handling of
-    // f64::min and f64::max is not needed.
     for (a, b) in PAIRS {
         let (x, y) = (p[a], p[b]);
-        let lt = x < y;
-        p[a] = if lt { x } else { y };
-        p[b] = if lt { y } else { x };
+        p[a] = x.min(y);
+        p[b] = x.max(y);
     }
     p[4]
 }
@@ -1066,6 +1102,8 @@ impl Detector {
             work: vec![0.0; sample_capacity],
             hist,
             coarse: Box::new([0; 256]),
+            band_hist: vec![0; if local { 2 * CELL_BINS * n_mx } else { 0 }],
+            global_bins: vec![0; CELL_BINS],
             tile_h,
             n_tx,
             n_ty,
@@ -1155,7 +1193,7 @@ impl Detector {
     /// Subsample on the grid (row-major, zeros included); integer pixel types are counted into the
     /// histogram on the way, zeros in bin 0.
     fn sample_grid<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> SampleSummary {
-        let (step, x_off, n_sx) = (self.step, self.x_off, self.n_sx);
+        let (step, x_off, n_sx, local) = (self.step, self.x_off, self.n_sx, self.local);
         let Self { grid, hist, coarse, .. } = self;
         // Smallest non-zero value minus one (zeros wrap to u32::MAX) and largest value, kept in
         // registers: the coarse block counts are summed from the histogram afterwards, since
@@ -1166,7 +1204,18 @@ impl Detector {
             let row = image.row(self.y_off + i * step);
             let src = row.get(x_off..).unwrap_or(&[]);
             let dst = grid.get_mut(i * n_sx..(i + 1) * n_sx).unwrap_or(&mut []);
-            if T::IS_INTEGER {
+            if T::IS_INTEGER && !local {
+                // Only the histogram is needed: the grid serves the mesh. (chunks_exact: `chunks`
+                // and `step_by` cost a length check per sample.)
+                let chunks = src.chunks_exact(step);
+                let last = chunks.remainder().first();
+                for &v in chunks.map(|c| &c[0]).chain(last) {
+                    let u = v.to_bits32() & 0xFFFF;
+                    hist[u as usize] += 1;
+                    min_m1 = min_m1.min(u.wrapping_sub(1));
+                    max = max.max(u);
+                }
+            } else if T::IS_INTEGER {
                 for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step)) {
                     let u = v.to_bits32() & 0xFFFF;
                     *d = u;
@@ -1227,6 +1276,15 @@ impl Detector {
             }
         }
         self.hist[0..256].fill(0);
+    }
+
+    /// Clear the counting histogram over values `vmin..=vmax` (nothing when vmin > vmax).
+    fn clear_hist_range(&mut self, vmin: u32, vmax: u32) {
+        if vmin <= vmax {
+            if let Some(h) = self.hist.get_mut(vmin as usize..=(vmax as usize).min(HIST_BINS - 1)) {
+                h.fill(0);
+            }
+        }
     }
 
     /// Every-pixel fallback for nearly empty (ROI) frames: contiguous samples, up to the buffer.
@@ -1339,6 +1397,9 @@ impl Detector {
 
     /// Background estimate of the frame: global, then the mesh in `Local`.
     fn estimate<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) {
+        if self.local && T::IS_INTEGER && self.estimate_local_integer(image, stats) {
+            return;
+        }
         let mut s = self.sample_grid(image);
         let total = s.n + s.zeros + s.invalid;
         stats.zero_fraction = if total > 0 { s.zeros as f64 / total as f64 } else { 0.0 };
@@ -1374,6 +1435,178 @@ impl Detector {
             stats.background = self.bg / sat;
             stats.noise = self.sigma / sat;
         }
+    }
+
+    /// `Local` background of an integer frame in one pass over the sampling grid, each sample
+    /// counted straight into the histogram of its cell (see [`Detector::cell_stats`] for the
+    /// bins), mesh row by mesh row. The bins are centred on a first level from every fourth
+    /// grid row and column; the global level and noise come from the sum of the cell
+    /// histograms. False (nothing set) when the grid holds too few non-zero samples: the
+    /// general path then samples densely.
+    fn estimate_local_integer<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) -> bool {
+        let (step, x_off, y_off, n_sx, n_sy) = (self.step, self.x_off, self.y_off, self.n_sx, self.n_sy);
+        let code = |v: T| v.to_bits32() & 0xFFFF;
+        // First level: a sparse subsample into the counting histogram.
+        let mut pre = SampleSummary::new();
+        let (mut vmin, mut vmax) = (u32::MAX, 0u32);
+        for i in (0..n_sy).step_by(4) {
+            let row = image.row(y_off + i * step);
+            for &v in row.get(x_off..).unwrap_or(&[]).iter().step_by(4 * step) {
+                let u = code(v);
+                if u == 0 {
+                    pre.zeros += 1;
+                    continue;
+                }
+                self.hist[u as usize] += 1;
+                pre.n += 1;
+                vmin = vmin.min(u);
+                vmax = vmax.max(u);
+            }
+        }
+        if pre.n < MIN_GLOBAL_SAMPLES {
+            self.clear_hist_range(vmin, vmax);
+            return false;
+        }
+        for b in vmin >> 8..=vmax >> 8 {
+            self.coarse[b as usize] = self.hist[(b as usize) << 8..((b as usize) << 8) + 256].iter().sum();
+        }
+        pre.min = vmin as f32;
+        pre.max = vmax as f32;
+        pre.in_hist = true;
+        let (c0, s0) = self.integer_stats(&pre);
+        self.clear_hist();
+        // Bin width from the pixel-to-pixel noise (differences of horizontal grid neighbours,
+        // every 8th pair of every other grid row): the global sigma also holds the large-scale
+        // structure a mesh is there to follow.
+        let mut nd = 0;
+        for i in (0..n_sy).step_by(2) {
+            let row = image.row(y_off + i * step);
+            let cols = row.get(x_off..).unwrap_or(&[]);
+            for j in (0..n_sx.saturating_sub(1)).step_by(8) {
+                let (a, b) = (cols.get(j * step).map_or(0, |&v| code(v)), cols.get((j + 1) * step).map_or(0, |&v| code(v)));
+                if a != 0 && b != 0 {
+                    if let Some(d) = self.work.get_mut(nd) {
+                        *d = (b as f32 - a as f32).abs();
+                        nd += 1;
+                    }
+                }
+            }
+        }
+        let noise = if nd >= 16 {
+            MAD_TO_SIGMA * select_median(&mut self.work[..nd]) * core::f64::consts::FRAC_1_SQRT_2
+        } else {
+            s0
+        };
+        let noise = if noise > 0.0 { noise } else { s0 };
+        let w = (noise / 4.0).round().max(1.0);
+        let centre = c0.round();
+        let e0 = centre - (CELL_BINS / 2) as f64 * w - 0.5;
+        let w_int = w as u64;
+        let base_int = (e0 + 0.5) as i64;
+        let m_int = (1u64 << 24).div_ceil(w_int.max(1));
+        let int_max = (CELL_BINS as i64) * (w_int as i64);
+        let unit_bins = w_int == 1 && (i32::MIN as i64 / 2..=i32::MAX as i64 / 2).contains(&base_int);
+        let (n_mx, n_my) = (self.n_mx, self.n_my);
+        // The cells of one mesh row: two interleaved histograms each (even and odd samples, so
+        // that neighbours in one bin do not wait on each other's increment).
+        let Self { band_hist, global_bins, mesh_col_start, mesh_row_start, cell_bg, cell_sigma, cell_cap, .. } = self;
+        global_bins.fill(0);
+        let mut zeros = 0usize;
+        let mut n_total = 0usize;
+        for cy in 0..n_my {
+            band_hist.fill(0);
+            let (i0, i1) = (mesh_row_start[cy], mesh_row_start[cy + 1]);
+            for i in i0..i1 {
+                let row = image.row(y_off + i * step);
+                let cols = row.get(x_off..).unwrap_or(&[]);
+                for cx in 0..n_mx {
+                    let (j0, j1) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                    let Some(hh) = band_hist.get_mut(cx * 2 * CELL_BINS..(cx + 1) * 2 * CELL_BINS) else { continue };
+                    let (ha, hb) = hh.split_at_mut(CELL_BINS);
+                    let (Ok(ha), Ok(hb)) = (<&mut [u32; CELL_BINS]>::try_from(ha), <&mut [u32; CELL_BINS]>::try_from(hb)) else {
+                        continue;
+                    };
+                    let src = cols.get(j0 * step..).unwrap_or(&[]);
+                    if unit_bins {
+                        count_samples::<T, true>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int);
+                    } else {
+                        count_samples::<T, false>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int);
+                    }
+                }
+            }
+            for cx in 0..n_mx {
+                let c = cy * n_mx + cx;
+                let Some(hh) = band_hist.get_mut(cx * 2 * CELL_BINS..(cx + 1) * 2 * CELL_BINS) else { continue };
+                let (ha, hb) = hh.split_at_mut(CELL_BINS);
+                let mut fill = 0u32;
+                for ((a, &b), g) in ha.iter_mut().zip(hb.iter()).zip(global_bins.iter_mut()) {
+                    *a += b;
+                    fill += *a;
+                    *g += *a;
+                }
+                let cap = cell_cap.get(c).copied().unwrap_or(0);
+                n_total += cap;
+                zeros += cap - fill as usize;
+                // NaN marks a cell without local information (mostly exact zeros outside ROI
+                // windows): it takes the global values below. A cell whose estimate reaches the
+                // histogram's ends (far from the first level) is measured by exact selection.
+                let (m, sd) = if (fill as usize) < (cap / 2).clamp(4, 16) {
+                    (f64::NAN, f64::NAN)
+                } else {
+                    match hist_robust(ha, fill as u64, e0, w, true) {
+                        Some(r) => r,
+                        None => {
+                            let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                            let mut k = 0;
+                            for i in i0..i1 {
+                                let row = image.row(y_off + i * step);
+                                let src = row.get(x_off + ja * step..).unwrap_or(&[]).iter().step_by(step).take(jb - ja);
+                                for &v in src {
+                                    let u = code(v);
+                                    if let (true, Some(d)) = (u != 0, self.samples.get_mut(k)) {
+                                        *d = u as f32;
+                                        k += 1;
+                                    }
+                                }
+                            }
+                            selection_stats(&self.samples[..k], &mut self.work[..k])
+                        }
+                    }
+                };
+                if let (Some(b), Some(sg)) = (cell_bg.get_mut(c), cell_sigma.get_mut(c)) {
+                    *b = m;
+                    *sg = sd.max(0.0);
+                    if m.is_nan() {
+                        *sg = f64::NAN;
+                    }
+                }
+            }
+        }
+        let n_valid = n_total - zeros;
+        if n_valid < MIN_GLOBAL_SAMPLES {
+            return false;
+        }
+        // Global level and noise: the same two-pass estimate over all cells' samples.
+        let (bg, sigma) = hist_robust(&self.global_bins, n_valid as u64, e0, w, true).unwrap_or((c0, s0));
+        self.bg = if bg.is_finite() { bg } else { 0.0 };
+        self.sigma = if sigma.is_finite() { sigma.max(0.0) } else { 0.0 };
+        for (b, sg) in self.cell_bg.iter_mut().zip(self.cell_sigma.iter_mut()) {
+            if b.is_nan() {
+                *b = bg;
+                *sg = sigma;
+            }
+        }
+        self.median_filter_mesh();
+        let total = n_total;
+        stats.zero_fraction = if total > 0 { zeros as f64 / total as f64 } else { 0.0 };
+        let n_cells = self.cell_bg.len();
+        self.mesh_tmp.copy_from_slice(&self.cell_bg);
+        let b_med = median_f64(&mut self.mesh_tmp[..n_cells]);
+        self.mesh_tmp.copy_from_slice(&self.cell_sigma);
+        let s_med = median_f64(&mut self.mesh_tmp[..n_cells]);
+        stats.background = b_med / self.saturation;
+        stats.noise = s_med / self.saturation;
+        true
     }
 
     /// Per-cell robust statistics from the grid samples: a histogram of each cell's samples in
