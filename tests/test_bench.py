@@ -199,6 +199,32 @@ def test_ping_pong_runner_keeps_attitude_continuous_and_time_increasing():
     assert all(s[2] is None for s in rec.seen)
 
 
+def test_interleaved_rounds_give_the_pipeline_runner_the_frame_of_the_round():
+    # E steps through the sequence in ping-pong order; with that order, every other case of a
+    # round runs on the same frame (and so in the same cache state), warm-up rounds included.
+    n = 4
+    fs = bench.FrameSet(seq_dir=None, camera=bench.Camera(),
+                        q_cam_from_body=np.array([0, 0, 0, 1.0]),
+                        frames=[np.full((2, 2), i, np.uint16) for i in range(n)],
+                        t_j2000_s=np.arange(n) * 30.0,
+                        q_body_from_j2000=np.tile([0, 0, 0, 1.0], (n, 1)),
+                        v_j2000_mps=np.full((n, 3), np.nan), hotspots=None)
+
+    class Recorder:
+        def __init__(self):
+            self.seen = []
+
+        def process_frame(self, image, t, q, v):
+            self.seen.append(int(image[0, 0]))
+
+    rec = Recorder()
+    runner = bench.SequenceRunner(fs, rec)
+    other = []
+    cases = {"E": bench.Case(lambda i: runner.step()), "L": bench.Case(other.append)}
+    bench.time_interleaved(cases, n, reps=9, warmup=2, order=runner.order)
+    assert rec.seen == other == [runner.order[r % len(runner.order)] for r in range(11)]
+
+
 def _fake_report() -> bench.BenchReport:
     keys = ("L", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3")
     base = {k: bench.Stat(m * 1e5, m * 0.9e5, m * 1.1e5, 10)

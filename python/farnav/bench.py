@@ -113,11 +113,13 @@ class Case:
 
 
 def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
-                     warmup: int) -> dict[str, Stat]:
+                     warmup: int, order: Sequence[int] | None = None) -> dict[str, Stat]:
     """Median time per call of each case, interleaved round by round on the same items.
 
-    Round ``r`` runs every case once on item ``r % n_items``; the order of the cases rotates
-    each round so no case always runs in another's cache shadow.
+    Round ``r`` runs every case once on item ``r % n_items``, or on ``order[r % len(order)]``
+    when an order is given (the ping-pong order of :class:`SequenceRunner`, so that the
+    pipeline cases, which step through the sequence, see the round's frame too); the order of
+    the cases rotates each round so no case always runs in another's cache shadow.
     """
     names = list(cases)
     samples = {k: np.empty(reps, dtype=np.int64) for k in names}
@@ -127,7 +129,7 @@ def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
     gc.disable()
     try:
         for r in range(warmup + reps):
-            i = r % n_items
+            i = order[r % len(order)] if order else r % n_items
             k0 = r % len(names)
             for name in names[k0:] + names[:k0]:
                 case = cases[name]
@@ -602,7 +604,10 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
             worst, n_iso, missing = centroid_agreement(ref, det, fs.camera.width, fs.camera.height)
             agree[k] = worst if missing == 0 else float("inf")
 
-    stats = time_interleaved(cases, n, reps, warmup)
+    # Every case on the frame the pipeline runners are at: each runner is called once a round
+    # from round 0, so its call r processes order[r % len(order)].
+    order = next(iter(runners.values())).order if runners else None
+    stats = time_interleaved(cases, n, reps, warmup, order)
     key_e = "E" if "E" in runners else next(iter(runners), None)
     n_cl, n_st = [], []
     if key_e is not None:
