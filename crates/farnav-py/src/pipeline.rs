@@ -3,7 +3,7 @@
 use farnav_core::detect::{ImageView, Pixel};
 use farnav_core::pipeline::{ClusterClass, FrameStatus};
 use farnav_core::{quat_from_xyzw, quat_to_xyzw, FrameInput, FrameProcessor, FrameResult, Quat, Vec3};
-use numpy::PyArray1;
+use numpy::{PyArray1, PyArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -13,8 +13,27 @@ use crate::config::{capacities_from_dict, capacities_to_dict, pipeline_from_dict
 use crate::errors::{err, IntoPyResult, Kind};
 
 /// A unit quaternion from an (x, y, z, w) array argument named `name`.
+/// [`vector`] without the `numpy.asarray` round trip for the common argument, a 1-D float64
+/// array of length `N` (its values as they are); anything else goes through [`vector`], with
+/// its conversions and messages.
+fn vector_fast<const N: usize>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<[f64; N]> {
+    if let Ok(a) = obj.cast::<PyArray1<f64>>() {
+        if let Ok(ro) = a.try_readonly() {
+            let v = ro.as_array();
+            if v.len() == N {
+                let mut out = [0.0; N];
+                for (o, x) in out.iter_mut().zip(v.iter()) {
+                    *o = *x;
+                }
+                return Ok(out);
+            }
+        }
+    }
+    vector::<N>(obj, name)
+}
+
 pub fn quat_arg(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Quat> {
-    let q = vector::<4>(obj, name)?;
+    let q = vector_fast::<4>(obj, name)?;
     quat_from_xyzw(q).ok_or_else(|| {
         err(Kind::Input, format!("{name} must be a finite, non-zero quaternion (x, y, z, w), got {q:?}"), Some(name))
     })
@@ -80,7 +99,7 @@ impl PyFrameProcessor {
         let q = quat_arg(q_body_from_j2000, "q_body_from_j2000")?;
         let v = match v_j2000_mps.filter(|v| !v.is_none()) {
             Some(v) => {
-                let a = vector::<3>(v, "v_j2000_mps")?;
+                let a = vector_fast::<3>(v, "v_j2000_mps")?;
                 Some(Vec3::new(a[0], a[1], a[2]))
             }
             None => None,
