@@ -64,6 +64,10 @@ pub trait Pixel: Copy + PartialOrd + Send + Sync + 'static {
     fn to_bits32(self) -> u32;
     /// Inverse of [`Pixel::to_bits32`].
     fn from_bits32(bits: u32) -> Self;
+    /// The value as a count of a 65536-bin histogram: `Some` for every u8/u16, and for f32
+    /// values that are integers in 0..=65535 (so that a float frame holding integers is
+    /// estimated exactly like the integer frame).
+    fn as_count(self) -> Option<u32>;
     /// True if any of `pixels` is `>= k`. Written branch-free so it vectorises; integer types
     /// override it with an OR of saturating differences (two vector operations per register).
     #[inline(always)]
@@ -158,6 +162,10 @@ macro_rules! impl_unsigned_pixel {
             fn to_bits32(self) -> u32 {
                 self as u32
             }
+            #[inline(always)]
+            fn as_count(self) -> Option<u32> {
+                Some(self as u32)
+            }
             #[inline]
             fn from_bits32(bits: u32) -> Self {
                 bits as $t
@@ -194,6 +202,12 @@ impl Pixel for f32 {
     #[inline]
     fn to_bits32(self) -> u32 {
         self.to_bits()
+    }
+    #[inline(always)]
+    fn as_count(self) -> Option<u32> {
+        // The cast saturates (NaN to 0): the round trip tells integers in range from the rest.
+        let u = self as u32;
+        (u <= 0xFFFF && u as f32 == self).then_some(u)
     }
     #[inline]
     fn from_bits32(bits: u32) -> Self {
@@ -758,8 +772,8 @@ fn any_at_least<T: Pixel>(pixels: &[T], k: T) -> bool {
     any | T::any_at_least(parts.remainder(), k)
 }
 
-/// [`count_cell`] over every `step`-th pixel of `src` from its first, `n` at most (integer pixel
-/// types); the count is the sum of the histograms.
+/// [`count_cell`] over every `step`-th pixel of `src` from its first, `n` at most; the count is
+/// the sum of the histograms. False if a sample was no count (see [`Pixel::as_count`]).
 #[inline(always)]
 fn count_samples<T: Pixel, const UNIT: bool>(
     src: &[T],
@@ -770,7 +784,7 @@ fn count_samples<T: Pixel, const UNIT: bool>(
     base: i64,
     int_max: i64,
     m: u64,
-) {
+) -> bool {
     let base_i32 = base as i32;
     let bin = |u: u32| {
         if UNIT {
@@ -781,17 +795,25 @@ fn count_samples<T: Pixel, const UNIT: bool>(
         }
     };
     let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
+    // A sample that is no count (possible for f32 only) is counted nowhere and reported.
+    let mut all = true;
+    let mut count = |v: T| {
+        let c = v.as_count();
+        all &= c.is_some();
+        c.unwrap_or(0)
+    };
     // Two samples a step: 2 step pixels.
     let mut pairs = src.chunks_exact(2 * step);
     for p in &mut pairs {
-        let (u, v) = (p[0].to_bits32() & 0xFFFF, p[step].to_bits32() & 0xFFFF);
+        let (u, v) = (count(p[0]), count(p[step]));
         counts[bin(u)] += (u != 0) as u32;
         counts_b[bin(v)] += (v != 0) as u32;
     }
     for c in pairs.remainder().chunks(step) {
-        let u = c[0].to_bits32() & 0xFFFF;
+        let u = count(c[0]);
         counts[bin(u)] += (u != 0) as u32;
     }
+    all
 }
 
 /// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS whole-count
@@ -1397,7 +1419,7 @@ impl Detector {
 
     /// Background estimate of the frame: global, then the mesh in `Local`.
     fn estimate<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) {
-        if self.local && T::IS_INTEGER && self.estimate_local_integer(image, stats) {
+        if self.local && self.estimate_local_integer(image, stats) {
             return;
         }
         let mut s = self.sample_grid(image);
@@ -1437,15 +1459,25 @@ impl Detector {
         }
     }
 
-    /// `Local` background of an integer frame in one pass over the sampling grid, each sample
+    /// `Local` background of a frame of integer counts (every u8/u16 frame, f32 frames holding
+    /// integers) in one pass over the sampling grid, each sample
     /// counted straight into the histogram of its cell (see [`Detector::cell_stats`] for the
     /// bins), mesh row by mesh row. The bins are centred on a first level from every fourth
     /// grid row and column; the global level and noise come from the sum of the cell
-    /// histograms. False (nothing set) when the grid holds too few non-zero samples: the
-    /// general path then samples densely.
+    /// histograms. False when the grid holds too few non-zero samples or a sample that is no
+    /// integer count: the general path then estimates the frame (densely, or by selection).
     fn estimate_local_integer<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) -> bool {
         let (step, x_off, y_off, n_sx, n_sy) = (self.step, self.x_off, self.y_off, self.n_sx, self.n_sy);
-        let code = |v: T| v.to_bits32() & 0xFFFF;
+        // Any sample that is not an integer count (f32 frames) sends the frame to the general
+        // path; `code` then stands in with a value that is counted nowhere.
+        let not_counts = core::cell::Cell::new(false);
+        let code = |v: T| match v.as_count() {
+            Some(u) => u,
+            None => {
+                not_counts.set(true);
+                0
+            }
+        };
         // First level: a sparse subsample into the counting histogram.
         let mut pre = SampleSummary::new();
         let (mut vmin, mut vmax) = (u32::MAX, 0u32);
@@ -1463,7 +1495,7 @@ impl Detector {
                 vmax = vmax.max(u);
             }
         }
-        if pre.n < MIN_GLOBAL_SAMPLES {
+        if pre.n < MIN_GLOBAL_SAMPLES || not_counts.get() {
             self.clear_hist_range(vmin, vmax);
             return false;
         }
@@ -1527,10 +1559,13 @@ impl Detector {
                         continue;
                     };
                     let src = cols.get(j0 * step..).unwrap_or(&[]);
-                    if unit_bins {
-                        count_samples::<T, true>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int);
+                    let all_counts = if unit_bins {
+                        count_samples::<T, true>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int)
                     } else {
-                        count_samples::<T, false>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int);
+                        count_samples::<T, false>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int)
+                    };
+                    if !all_counts {
+                        not_counts.set(true);
                     }
                 }
             }
@@ -1583,7 +1618,7 @@ impl Detector {
             }
         }
         let n_valid = n_total - zeros;
-        if n_valid < MIN_GLOBAL_SAMPLES {
+        if n_valid < MIN_GLOBAL_SAMPLES || not_counts.get() {
             return false;
         }
         // Global level and noise: the same two-pass estimate over all cells' samples.
@@ -2674,6 +2709,17 @@ mod tests {
             assert_eq!(a, c, "{cfg:?}");
             assert_eq!(sa, sb);
             assert_eq!(sa, sc);
+        }
+        // Noise of 30 counts: background bins wider than one count.
+        let bright: Vec<(f64, f64, f64)> = stars.iter().map(|&(x, y, f)| (x, y, 20.0 * f)).collect();
+        let img = frame(&mut rng, |x, y| 1000.0 + 300.0 * (x + y) / 1332.0, 30.0, &bright);
+        let img16: Vec<u16> = img.iter().map(|&v| v.round().clamp(0.0, 65535.0) as u16).collect();
+        let img32: Vec<f32> = img16.iter().map(|&v| v as f32).collect();
+        for cfg in [DetectConfig::default(), DetectConfig { background: BackgroundMode::Global, ..DetectConfig::default() }] {
+            let (b, sb) = run(cfg.clone(), &img16, 752, 580, 65535.0);
+            let (c, sc) = run(cfg.clone(), &img32, 752, 580, 65535.0);
+            assert!(b.len() > 40, "{}", b.len());
+            assert_eq!((b, sb), (c, sc), "{cfg:?}");
         }
     }
 
