@@ -774,6 +774,7 @@ fn any_at_least<T: Pixel>(pixels: &[T], k: T) -> bool {
 
 /// [`count_cell`] over every `step`-th pixel of `src` from its first, `n` at most; the count is
 /// the sum of the histograms. False if a sample was no count (see [`Pixel::as_count`]).
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn count_samples<T: Pixel, const UNIT: bool>(
     src: &[T],
@@ -911,7 +912,7 @@ fn median_f64(v: &mut [f64]) -> f64 {
 #[inline(always)]
 fn seeds_of<T: Pixel>(block: &[T], tile: TileKeys) -> u64 {
     let khi = T::from_bits32(tile.hi);
-    if !(tile.hi_on && tile.lo_on) || !any_at_least(block, khi) {
+    if !(tile.hi_on && tile.lo_on && any_at_least(block, khi)) {
         return 0;
     }
     match <&[T; BLOCK]>::try_from(block) {
@@ -1962,7 +1963,7 @@ impl Detector {
         let line = |y: usize| -> (usize, usize) { ((y / tile_h) * n_tx, y * wpr) };
         let open = |visited: &[u64], row: &[T], (t0, v0): (usize, usize), x: usize| -> bool {
             let tile = tile_keys.get(t0 + (x / BLOCK).min(last_tx)).copied().unwrap_or_default();
-            let marked = visited.get(v0 + x / 64).map_or(true, |wd| wd >> (x % 64) & 1 != 0);
+            let marked = visited.get(v0 + x / 64).is_none_or(|wd| wd >> (x % 64) & 1 != 0);
             tile.lo_on && !marked && row.get(x).is_some_and(|&v| v >= T::from_bits32(tile.lo))
         };
         stack.clear();
