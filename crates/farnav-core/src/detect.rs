@@ -1511,22 +1511,35 @@ impl Detector {
         // Bin width from the pixel-to-pixel noise (differences of horizontal grid neighbours,
         // every 8th pair of every other grid row): the global sigma also holds the large-scale
         // structure a mesh is there to follow.
-        let mut nd = 0;
+        // The differences are counts too: their median from the counting histogram (the same
+        // upper median a selection gives).
+        let mut nd = 0usize;
+        let mut d_max = 0u32;
         for i in (0..n_sy).step_by(2) {
             let row = image.row(y_off + i * step);
             let cols = row.get(x_off..).unwrap_or(&[]);
             for j in (0..n_sx.saturating_sub(1)).step_by(8) {
                 let (a, b) = (cols.get(j * step).map_or(0, |&v| code(v)), cols.get((j + 1) * step).map_or(0, |&v| code(v)));
                 if a != 0 && b != 0 {
-                    if let Some(d) = self.work.get_mut(nd) {
-                        *d = (b as f32 - a as f32).abs();
-                        nd += 1;
-                    }
+                    let d = a.abs_diff(b);
+                    self.hist[d as usize] += 1;
+                    d_max = d_max.max(d);
+                    nd += 1;
                 }
             }
         }
+        let mut d_med = 0u32;
+        let mut below = 0usize;
+        for (d, &c) in self.hist.iter().enumerate().take(d_max as usize + 1) {
+            below += c as usize;
+            if below > nd / 2 {
+                d_med = d as u32;
+                break;
+            }
+        }
+        self.clear_hist_range(0, d_max);
         let noise = if nd >= 16 {
-            MAD_TO_SIGMA * select_median(&mut self.work[..nd]) * core::f64::consts::FRAC_1_SQRT_2
+            MAD_TO_SIGMA * d_med as f64 * core::f64::consts::FRAC_1_SQRT_2
         } else {
             s0
         };
