@@ -459,6 +459,17 @@ const CELL_BINS: usize = 256;
 const HIST_BINS: usize = 65536;
 const NONE: u32 = u32::MAX;
 
+/// A pixel waiting to start a run of a fill, with the run it was found next to (`from_y` row,
+/// columns `px0..px1`; `from_y` NONE for the seed).
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    x: u32,
+    y: u32,
+    from_y: u32,
+    px0: u32,
+    px1: u32,
+}
+
 /// Thresholds of one tile in the pixel type's 32-bit code (see [`Pixel::first_above`]).
 #[derive(Debug, Clone, Copy, Default)]
 struct TileKeys {
@@ -581,7 +592,7 @@ pub struct Detector {
     // a cluster; pending fill seeds and the clusters found, both of capacity max_runs.
     visited: Vec<u64>,
     visited_wpr: usize,
-    stack: Vec<(u32, u32)>,
+    stack: Vec<Pending>,
     /// Seed masks (pixels above the high threshold) of the last SEED_LAG rows, one word per block.
     seed_ring: Vec<u64>,
     seed_any: Vec<bool>,
@@ -1955,6 +1966,7 @@ impl Detector {
     ///
     /// Terminates: every run taken marks at least one new pixel, and adds at most one seed per
     /// pixel of the rows next to it; a seed already marked is dropped when taken.
+    // Kept out of line: inlined, it crowds the seed scan's loop (measured slower).
     #[inline(never)]
     fn fill<T: Pixel>(&mut self, image: &ImageView<'_, T>, sx: usize, sy: usize, n_runs: &mut usize, max_runs: usize) -> bool {
         let (w, h, sat) = (self.width, self.height, self.saturation);
@@ -1980,9 +1992,9 @@ impl Detector {
             tile.lo_on && !marked && row.get(x).is_some_and(|&v| v >= T::from_bits32(tile.lo))
         };
         stack.clear();
-        stack.push((sx as u32, sy as u32));
-        while let Some((x, y)) = stack.pop() {
-            let (x, y) = (x as usize, y as usize);
+        stack.push(Pending { x: sx as u32, y: sy as u32, from_y: NONE, px0: 0, px1: 0 });
+        while let Some(seed) = stack.pop() {
+            let (x, y) = (seed.x as usize, seed.y as usize);
             let row = image.row(y);
             let ln = line(y);
             if !open(visited, row, ln, x) {
@@ -2008,6 +2020,8 @@ impl Detector {
             }
             accumulate_run(acc, image, x0, x1, y, w, h, sat);
             // Seeds in the rows above and below, 8-connected: one per stretch of open pixels.
+            // In the row of the run this one was seeded from, nothing is open next to that run
+            // (it was maximal, and its pixels are taken): that part is not scanned again.
             for ny in [y.wrapping_sub(1), y + 1] {
                 if ny >= h {
                     continue;
@@ -2015,8 +2029,17 @@ impl Detector {
                 let nrow = image.row(ny);
                 let nl = line(ny);
                 let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
+                let (skip0, skip1) = if ny as u32 == seed.from_y {
+                    ((seed.px0 as usize).saturating_sub(1), seed.px1 as usize + 1)
+                } else {
+                    (xb, xb)
+                };
                 let mut xx = xa;
                 while xx < xb {
+                    if xx >= skip0 && xx < skip1 {
+                        xx = skip1;
+                        continue;
+                    }
                     if !open(visited, nrow, nl, xx) {
                         xx += 1;
                         continue;
@@ -2025,7 +2048,7 @@ impl Detector {
                         acc.flags |= flags::PARTIAL;
                         return false;
                     }
-                    stack.push((xx as u32, ny as u32));
+                    stack.push(Pending { x: xx as u32, y: ny as u32, from_y: y as u32, px0: x0 as u32, px1: x1 as u32 });
                     xx += 1;
                     while xx < xb && open(visited, nrow, nl, xx) {
                         xx += 1;
