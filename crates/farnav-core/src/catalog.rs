@@ -134,6 +134,11 @@ pub struct StarCatalog {
     cell_centre: Vec<Vec3>,
     /// (cos r, sin r, r) of the angular radius r of each cell about its centre, radians.
     cell_radius_cs: Vec<(f64, f64, f64)>,
+    /// Brightness rank of each star: its position in the (magnitude in `f64::total_cmp` order,
+    /// index) order of the whole catalog.
+    rank: Vec<u32>,
+    /// Star index of each rank (the inverse of `rank`).
+    by_rank: Vec<u32>,
 }
 
 impl StarCatalog {
@@ -221,7 +226,27 @@ impl StarCatalog {
             }
         }
 
-        Ok(Self { los, mag: mag.to_vec(), id: id.to_vec(), n, cell_start, cell_star, cell_los, cell_mag, cell_centre, cell_radius_cs })
+        let mut by_rank: Vec<u32> = (0..n_stars as u32).collect();
+        by_rank.sort_unstable_by(|&p, &q| mag[p as usize].total_cmp(&mag[q as usize]).then(p.cmp(&q)));
+        let mut rank = vec![0u32; n_stars];
+        for (r, &i) in by_rank.iter().enumerate() {
+            rank[i as usize] = r as u32;
+        }
+
+        Ok(Self {
+            los,
+            mag: mag.to_vec(),
+            id: id.to_vec(),
+            n,
+            cell_start,
+            cell_star,
+            cell_los,
+            cell_mag,
+            cell_centre,
+            cell_radius_cs,
+            rank,
+            by_rank,
+        })
     }
 
     /// Number of stars.
@@ -243,6 +268,17 @@ impl StarCatalog {
     /// Catalog id (HIP) of star `i`; 0 if `i` is out of range.
     pub fn id(&self, i: u32) -> u32 {
         self.id.get(i as usize).copied().unwrap_or(0)
+    }
+    /// Brightness rank of star `i`: its position when the catalog is sorted by magnitude
+    /// (`f64::total_cmp` order), then index; `u32::MAX` if `i` is out of range. Ordering stars by
+    /// rank orders them by (magnitude, index).
+    pub fn rank(&self, i: u32) -> u32 {
+        self.rank.get(i as usize).copied().unwrap_or(u32::MAX)
+    }
+    /// Star index of brightness rank `r` (the inverse of [`StarCatalog::rank`]); `u32::MAX` if
+    /// `r` is out of range.
+    pub fn star_of_rank(&self, r: u32) -> u32 {
+        self.by_rank.get(r as usize).copied().unwrap_or(u32::MAX)
     }
     /// Index cells along each axis of a cube face.
     pub fn cells_per_face(&self) -> usize {
@@ -544,5 +580,23 @@ mod tests {
             assert!(cat.query_cone(&axis, theta, 10.0, &mut out));
             assert!(out.is_empty());
         }
+    }
+
+    #[test]
+    fn test_rank_orders_by_magnitude_then_index() {
+        let (ra, dec, mut mag, id) = random_sky(500, 8.0, 11);
+        // Ties, to exercise the index order.
+        for k in (0..500).step_by(7) {
+            mag[k] = 5.0;
+        }
+        let cat = StarCatalog::new(&ra, &dec, &mag, &id).unwrap();
+        let mut order: Vec<u32> = (0..500).collect();
+        order.sort_by(|&p, &q| mag[p as usize].total_cmp(&mag[q as usize]).then(p.cmp(&q)));
+        for (r, &i) in order.iter().enumerate() {
+            assert_eq!(cat.rank(i), r as u32);
+            assert_eq!(cat.star_of_rank(r as u32), i);
+        }
+        assert_eq!(cat.rank(500), u32::MAX);
+        assert_eq!(cat.star_of_rank(500), u32::MAX);
     }
 }

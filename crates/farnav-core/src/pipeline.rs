@@ -478,7 +478,8 @@ impl FrameProcessor {
             camera.saturation,
             DetectCapacity { max_clusters: n, max_runs: capacities.max_runs },
         )?;
-        let identifier = StarIdentifier::new(config.starid.clone(), capacities.max_stars, n)?;
+        let mut identifier = StarIdentifier::new(config.starid.clone(), capacities.max_stars, n)?;
+        identifier.reserve_catalog(catalog.len());
         let tracker = Tracker::new(config.track.clone(), n, capacities.max_hot)?;
         let selector = TargetSelector::new(config.target.clone(), n)?;
         let mount = new_mount_filter(config.mode, q_prior, config.attitude.lambda);

@@ -307,6 +307,9 @@ pub struct StarIdentifier {
     /// unprojects points around the image border: done once per camera, not once per frame).
     fov_camera: Option<CameraModel>,
     fov_half_rad: f64,
+    /// One bit per catalog star, by brightness rank ([`StarCatalog::rank`]), all clear between
+    /// frames; sized by [`StarIdentifier::reserve_catalog`] (empty: predictions are sorted).
+    rank_bits: Vec<u64>,
 }
 
 impl StarIdentifier {
@@ -350,7 +353,16 @@ impl StarIdentifier {
             last_correction: Quat::identity(),
             fov_camera: None,
             fov_half_rad: f64::NAN,
+            rank_bits: Vec::new(),
         })
+    }
+
+    /// Size the identifier for catalogs of up to `n_stars` stars: their predictions are then
+    /// ordered by brightness rank in one pass over a bit set instead of being sorted (the same
+    /// order). Allocates; call at configuration time. Larger catalogs keep the sort.
+    pub fn reserve_catalog(&mut self, n_stars: usize) {
+        self.rank_bits.clear();
+        self.rank_bits.resize(n_stars.div_ceil(64), 0);
     }
 
     /// Predict the stars with the *apparent* camera attitude `q_cam_from_j2000_apparent` and mark
@@ -468,48 +480,81 @@ impl StarIdentifier {
             overflow = true;
             mag_limit -= 0.5;
         }
-        for &i in &self.query {
-            let r_cam = q * catalog.los_j2000(i);
-            if !(r_cam.z > 1e-6) {
-                continue;
+        // The attitude as a rotation matrix: one product per star instead of the quaternion's.
+        let rot = q.to_rotation_matrix().into_inner();
+        if self.rank_bits.len().saturating_mul(64) >= catalog.len() {
+            // The stars of the cone as bits of their brightness rank, read back in rank order:
+            // the predictions come out sorted by (magnitude, catalog index) without a sort.
+            let (mut lo, mut hi) = (usize::MAX, 0usize);
+            for &i in &self.query {
+                let r = catalog.rank(i) as usize;
+                if let Some(word) = self.rank_bits.get_mut(r >> 6) {
+                    *word |= 1u64 << (r & 63);
+                    lo = lo.min(r >> 6);
+                    hi = hi.max(r >> 6);
+                }
             }
-            let Some(p) = camera.project(&r_cam) else { continue };
-            if !(p.x.is_finite() && p.y.is_finite()) {
-                continue;
+            for w in lo..=hi.min(self.rank_bits.len().saturating_sub(1)) {
+                let mut bits = core::mem::take(&mut self.rank_bits[w]);
+                while bits != 0 {
+                    let b = bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    let i = catalog.star_of_rank((w * 64 + b) as u32);
+                    self.predict_star(catalog, camera, &rot, i, margin_px);
+                }
             }
-            let in_image = camera.in_image(&p, 0.0);
-            let in_region = in_image || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
-            if in_region && self.pred.len() < self.pred.capacity() {
-                self.pred.push(PredictedStar {
-                    star: i,
-                    mag: catalog.mag(i),
-                    r_cam,
-                    x_prior: p.x,
-                    y_prior: p.y,
-                    x: p.x,
-                    y: p.y,
-                    in_image,
-                    in_region,
-                });
+        } else {
+            for k in 0..self.query.len() {
+                let i = self.query[k];
+                self.predict_star(catalog, camera, &rot, i, margin_px);
             }
+            // Sorted by (magnitude, catalog index) as integer keys, then permuted once: moving
+            // the keys is cheaper than moving the stars.
+            self.sort_keys.clear();
+            for (k, p) in self.pred.iter().enumerate() {
+                self.sort_keys.push((total_order_bits(p.mag) as u128) << 64 | (p.star as u128) << 32 | k as u128);
+            }
+            self.sort_keys.sort_unstable();
+            self.pred_sorted.clear();
+            for &key in &self.sort_keys {
+                self.pred_sorted.push(self.pred[(key & 0xffff_ffff) as usize]);
+            }
+            core::mem::swap(&mut self.pred, &mut self.pred_sorted);
         }
-        // Sorted by (magnitude, catalog index) as integer keys, then permuted once: moving the
-        // keys is cheaper than moving the stars.
-        self.sort_keys.clear();
-        for (k, p) in self.pred.iter().enumerate() {
-            self.sort_keys.push((total_order_bits(p.mag) as u128) << 64 | (p.star as u128) << 32 | k as u128);
-        }
-        self.sort_keys.sort_unstable();
-        self.pred_sorted.clear();
-        for &key in &self.sort_keys {
-            self.pred_sorted.push(self.pred[(key & 0xffff_ffff) as usize]);
-        }
-        core::mem::swap(&mut self.pred, &mut self.pred_sorted);
         if self.pred.len() > self.max_stars {
             self.pred.truncate(self.max_stars);
             overflow = true;
         }
         overflow
+    }
+
+    /// Eq. 4 for catalog star `i` (`rot`: the camera attitude as a rotation matrix): appended to `pred` when it lands in the image, or in the
+    /// search region (`margin_px > 0`), while `pred` has room.
+    #[inline]
+    fn predict_star(&mut self, catalog: &StarCatalog, camera: &CameraModel, rot: &Matrix3<f64>, i: u32, margin_px: f64) {
+        let r_cam = rot * catalog.los_j2000(i);
+        if !(r_cam.z > 1e-6) {
+            return;
+        }
+        let Some(p) = camera.project(&r_cam) else { return };
+        if !(p.x.is_finite() && p.y.is_finite()) {
+            return;
+        }
+        let in_image = camera.in_image(&p, 0.0);
+        let in_region = in_image || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
+        if in_region && self.pred.len() < self.pred.capacity() {
+            self.pred.push(PredictedStar {
+                star: i,
+                mag: catalog.mag(i),
+                r_cam,
+                x_prior: p.x,
+                y_prior: p.y,
+                x: p.x,
+                y: p.y,
+                in_image,
+                in_region,
+            });
+        }
     }
 
     /// Sort the usable clusters by x and mark the anchor-quality ones.
@@ -1143,6 +1188,36 @@ mod tests {
         let (correct, wrong, _) = score(&frame, &out);
         assert_eq!(wrong, 0);
         assert!(correct as f64 >= 0.9 * (n - 1) as f64);
+    }
+
+    #[test]
+    fn test_rank_ordered_prediction_equals_sorted_prediction() {
+        // Reserved for the catalog, the predictions come from the rank bit set; otherwise they
+        // are sorted: the same stars in the same order, the same matches, on repeated frames.
+        let cat = random_catalog(23);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let frame = make_frame(&cat, &cam, &q, 5, 0.1, 20);
+        let skip = vec![false; frame.clusters.len()];
+        for method in [StarIdMethod::Nearest, StarIdMethod::Consensus] {
+            for max_stars in [1024, 12] {
+                let config = StarIdConfig { method, ..Default::default() };
+                let mut sorted = StarIdentifier::new(config.clone(), max_stars, 1024).unwrap();
+                let mut ranked = StarIdentifier::new(config, max_stars, 1024).unwrap();
+                ranked.reserve_catalog(cat.len());
+                for tilt in [0.0, 0.5, 0.05] {
+                    let (mut a, mut b) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
+                    let qp = prior(&q, tilt, 0.1);
+                    let sa = sorted.identify(&frame.clusters, &skip, &cat, &cam, &qp, &mut a);
+                    let sb = ranked.identify(&frame.clusters, &skip, &cat, &cam, &qp, &mut b);
+                    assert_eq!(sa, sb);
+                    assert_eq!(a, b);
+                    let stars = |id: &StarIdentifier| id.predicted().iter().map(|p| (p.star, p.in_image, p.in_region)).collect::<Vec<_>>();
+                    assert_eq!(stars(&sorted), stars(&ranked));
+                    assert!(!sorted.predicted().is_empty());
+                }
+            }
+        }
     }
 
     #[test]
