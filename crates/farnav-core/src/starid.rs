@@ -909,18 +909,29 @@ impl StarIdentifier {
         }
         let mut q = *q_start;
         for _ in 0..FIT_ITERATIONS {
-            let mut a = Matrix3::<f64>::zeros();
+            // Normal equations: a = sum (I - r r^T) + damping I, b = sum r x u, with the
+            // symmetric sum of r r^T accumulated as its six entries.
+            let rot = q.to_rotation_matrix().into_inner();
+            let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+            let mut count = 0.0;
             let mut b = Vec3::zeros();
             for &(pi, cj) in &self.pairs {
                 if !use_all && !self.good[cj as usize] {
                     continue;
                 }
-                let r = q * self.pred[pi as usize].r_cam;
+                let r = rot * self.pred[pi as usize].r_cam;
                 let u = self.u_cam[cj as usize];
-                a += Matrix3::identity() - r * r.transpose();
+                sxx += r.x * r.x;
+                sxy += r.x * r.y;
+                sxz += r.x * r.z;
+                syy += r.y * r.y;
+                syz += r.y * r.z;
+                szz += r.z * r.z;
+                count += 1.0;
                 b += r.cross(&u);
             }
-            a += Matrix3::identity() * FIT_DAMPING;
+            let d0 = count + FIT_DAMPING;
+            let a = Matrix3::new(d0 - sxx, -sxy, -sxz, -sxy, d0 - syy, -syz, -sxz, -syz, d0 - szz);
             let det = a.determinant();
             if !(det.is_finite() && det > 1e-12) {
                 return None;
