@@ -439,6 +439,10 @@ pub struct FrameProcessor {
     /// ([`CameraModel::unproject_with_status`]): one unprojection per cluster and frame, shared
     /// by identification, tracking and the attitude fit.
     dirs: Vec<(Vec3, bool)>,
+    /// Clusters with a finite centre sorted by (x, index), and the sort keys: sorted once per
+    /// frame for star identification and the tracker.
+    x_order: Vec<u32>,
+    x_keys: Vec<u128>,
     skip: Vec<bool>,
     matches: Vec<StarMatch>,
     star_of: Vec<Option<u32>>,
@@ -496,6 +500,8 @@ impl FrameProcessor {
             last_t_j2000_s: None,
             clusters: Vec::with_capacity(n),
             dirs: Vec::with_capacity(n),
+            x_order: Vec::with_capacity(n),
+            x_keys: Vec::with_capacity(n),
             skip: Vec::with_capacity(n),
             matches: Vec::with_capacity(n),
             star_of: Vec::with_capacity(n),
@@ -571,6 +577,7 @@ impl FrameProcessor {
             self.skip.push(self.tracker.is_hot(c.x, c.y));
             self.dirs.push(self.camera.unproject_with_status(&Vec2::new(c.x, c.y)));
         }
+        crate::track::clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_order);
         let starid_stats = self.identifier.identify_with_dirs(
             &self.clusters,
             &self.skip,
@@ -578,6 +585,7 @@ impl FrameProcessor {
             &self.camera,
             &q_apparent,
             &self.dirs,
+            &self.x_order,
             &mut self.matches,
         );
         let q_apparent_best = self.identifier.last_correction() * q_apparent;
@@ -602,6 +610,7 @@ impl FrameProcessor {
                 camera: &self.camera,
             },
             &self.dirs,
+            &self.x_order,
         );
 
         // 5. Target (eq. 11-13 or track based).

@@ -380,12 +380,14 @@ impl StarIdentifier {
         q_cam_from_j2000_apparent: &Quat,
         out: &mut Vec<StarMatch>,
     ) -> StarIdStats {
-        self.identify_with_dirs(clusters, skip, catalog, camera, q_cam_from_j2000_apparent, &[], out)
+        self.identify_with_dirs(clusters, skip, catalog, camera, q_cam_from_j2000_apparent, &[], &[], out)
     }
 
     /// [`StarIdentifier::identify`] with the clusters' directions already computed:
     /// `dirs[j] == camera.unproject_with_status(centre of cluster j)` (the pipeline unprojects
-    /// each cluster once per frame for all stages). Missing entries are computed.
+    /// each cluster once per frame for all stages). Missing entries are computed. `x_order`: the
+    /// clusters with a finite centre sorted by (x, index), as [`crate::track::clusters_by_x`]
+    /// gives them (shared with the tracker), or empty to sort them here.
     #[allow(clippy::too_many_arguments)]
     pub fn identify_with_dirs(
         &mut self,
@@ -395,6 +397,7 @@ impl StarIdentifier {
         camera: &CameraModel,
         q_cam_from_j2000_apparent: &Quat,
         dirs: &[(Vec3, bool)],
+        x_order: &[u32],
         out: &mut Vec<StarMatch>,
     ) -> StarIdStats {
         out.clear();
@@ -404,7 +407,7 @@ impl StarIdentifier {
         let consensus = self.config.method == StarIdMethod::Consensus;
         let margin_rad = if consensus { self.config.max_prior_error_deg.to_radians() } else { 0.0 };
         stats.overflow = self.predict(catalog, camera, q_cam_from_j2000_apparent, margin_rad);
-        self.index_clusters(clusters, skip);
+        self.index_clusters(clusters, skip, x_order);
 
         if consensus {
             self.unproject_clusters(clusters, camera, dirs);
@@ -557,18 +560,32 @@ impl StarIdentifier {
         }
     }
 
-    /// Sort the usable clusters by x and mark the anchor-quality ones.
-    fn index_clusters(&mut self, clusters: &[Cluster], skip: &[bool]) {
+    /// Sort the usable clusters by x and mark the anchor-quality ones. `x_order`, when not empty
+    /// and holding valid indices: the clusters with a finite centre sorted by (x, index) (see
+    /// [`StarIdentifier::identify_with_dirs`]), filtered here instead of sorted again.
+    fn index_clusters(&mut self, clusters: &[Cluster], skip: &[bool], x_order: &[u32]) {
         self.xorder.clear();
         self.good.clear();
+        let shared = !x_order.is_empty() && x_order.len() <= clusters.len() && x_order.iter().all(|&j| (j as usize) < clusters.len());
+        let usable = |j: usize, c: &Cluster| !skip.get(j).copied().unwrap_or(false) && c.x.is_finite() && c.y.is_finite();
         for (j, c) in clusters.iter().enumerate() {
-            let skipped = skip.get(j).copied().unwrap_or(false);
-            let usable = !skipped && c.x.is_finite() && c.y.is_finite();
+            let usable = usable(j, c);
             let bad = dflags::SATURATED | dflags::PARTIAL | dflags::ZERO_BORDER;
             self.good.push(usable && c.flags & bad == 0 && c.weighted_size.is_finite());
-            if usable {
+            if usable && !shared {
                 self.xorder.push(j as u32);
             }
+        }
+        self.xs.clear();
+        if shared {
+            for &j in x_order {
+                let c = &clusters[j as usize];
+                if usable(j as usize, c) && self.xorder.len() < self.xorder.capacity() {
+                    self.xorder.push(j);
+                    self.xs.push(c.x);
+                }
+            }
+            return;
         }
         // (x, index) order as integer keys: the index below the order bits of x.
         self.xkeys.clear();
@@ -577,7 +594,6 @@ impl StarIdentifier {
         }
         self.xkeys.sort_unstable();
         self.xorder.clear();
-        self.xs.clear();
         for &key in &self.xkeys {
             let j = (key & 0xffff_ffff) as u32;
             self.xorder.push(j);
@@ -1229,6 +1245,33 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn test_shared_x_order_gives_the_same_identification() {
+        let cat = random_catalog(29);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let mut frame = make_frame(&cat, &cam, &q, 8, 0.1, 25);
+        frame.clusters[3].x = f64::NAN;
+        let skip: Vec<bool> = (0..frame.clusters.len()).map(|j| j % 11 == 4).collect();
+        let (mut keys, mut order) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
+        crate::track::clusters_by_x(&frame.clusters, &mut keys, &mut order);
+        assert_eq!(order.len(), frame.clusters.len() - 1);
+        let config = StarIdConfig::default();
+        let mut a_id = StarIdentifier::new(config.clone(), 1024, 1024).unwrap();
+        let mut b_id = StarIdentifier::new(config, 1024, 1024).unwrap();
+        let (mut a, mut b) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
+        let qp = prior(&q, 0.4, 0.2);
+        let sa = a_id.identify(&frame.clusters, &skip, &cat, &cam, &qp, &mut a);
+        let sb = b_id.identify_with_dirs(&frame.clusters, &skip, &cat, &cam, &qp, &[], &order, &mut b);
+        assert_eq!(sa, sb);
+        assert_eq!(a, b);
+        assert!(a.len() > 10);
+        // An order with a bad index is ignored.
+        let sc = b_id.identify_with_dirs(&frame.clusters, &skip, &cat, &cam, &qp, &[], &[1, 100_000], &mut b);
+        assert_eq!(sa, sc);
+        assert_eq!(a, b);
     }
 
     #[test]

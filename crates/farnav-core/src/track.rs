@@ -624,6 +624,24 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
     n
 }
 
+/// Indices of the clusters with a finite centre, sorted by (x, index), into `out` (cleared;
+/// at most its and `keys`' capacity, which should hold every cluster). The keys are integers:
+/// the bits of x mapped so that unsigned order is `total_cmp` order, above the index.
+pub fn clusters_by_x(clusters: &[Cluster], keys: &mut Vec<u128>, out: &mut Vec<u32>) {
+    keys.clear();
+    let cap = keys.capacity().min(out.capacity());
+    for (j, c) in clusters.iter().enumerate() {
+        if c.x.is_finite() && c.y.is_finite() && keys.len() < cap {
+            keys.push(((ordered_bits(c.x) as u128) << 32) | j as u128);
+        }
+    }
+    keys.sort_unstable();
+    out.clear();
+    for &key in keys.iter() {
+        out.push((key & 0xffff_ffff) as u32);
+    }
+}
+
 /// Median of the first `n` values of `buf` (reordered); NaN when empty.
 pub(crate) fn median(buf: &mut [f64]) -> f64 {
     let n = buf.len();
@@ -952,21 +970,18 @@ impl Tracker {
     }
 
     /// The first `n` clusters with a finite centre into `col_by_x`, sorted by (x, index), and
-    /// their x into `col_x`: once per frame for both linking passes. The keys are integers: the
-    /// bits of x mapped so that unsigned order is `total_cmp` order, above the index.
-    fn sort_columns(&mut self, clusters: &[Cluster], n: usize) {
-        self.col_keys.clear();
-        for (j, c) in clusters.iter().enumerate().take(n.min(self.col_keys.capacity())) {
-            if c.x.is_finite() && c.y.is_finite() {
-                self.col_keys.push(((ordered_bits(c.x) as u128) << 32) | j as u128);
-            }
+    /// their x into `col_x`: once per frame for both linking passes ([`clusters_by_x`], or the
+    /// caller's `x_order` when it holds valid indices).
+    fn sort_columns(&mut self, clusters: &[Cluster], n: usize, x_order: &[u32]) {
+        if x_order.is_empty() || x_order.len() > n || x_order.iter().any(|&j| j as usize >= n) {
+            let clusters = &clusters[..n.min(self.col_keys.capacity())];
+            clusters_by_x(clusters, &mut self.col_keys, &mut self.col_by_x);
+        } else {
+            self.col_by_x.clear();
+            self.col_by_x.extend_from_slice(&x_order[..x_order.len().min(self.col_by_x.capacity())]);
         }
-        self.col_keys.sort_unstable();
-        self.col_by_x.clear();
         self.col_x.clear();
-        for &key in &self.col_keys {
-            let j = (key & 0xffff_ffff) as u32;
-            self.col_by_x.push(j);
+        for &j in &self.col_by_x {
             self.col_x.push(clusters[j as usize].x);
         }
     }
@@ -1215,7 +1230,7 @@ impl Tracker {
         for c in frame.clusters.iter().take(self.max_clusters) {
             dirs.push(frame.camera.unproject_with_status(&Vec2::new(c.x, c.y)));
         }
-        let stats = self.update_with_dirs(frame, &dirs);
+        let stats = self.update_with_dirs(frame, &dirs, &[]);
         self.dirs = dirs;
         stats
     }
@@ -1223,7 +1238,9 @@ impl Tracker {
     /// [`Tracker::update`] with the clusters' directions already computed:
     /// `dirs[j] == frame.camera.unproject_with_status(centre of cluster j)` (the pipeline
     /// unprojects each cluster once per frame for all stages). Missing entries are computed.
-    pub fn update_with_dirs(&mut self, frame: &TrackFrame<'_>, dirs: &[(Vec3, bool)]) -> TrackStats {
+    /// `x_order`: the clusters with a finite centre sorted by (x, index), as [`clusters_by_x`]
+    /// gives them (shared with star identification), or empty to sort them here.
+    pub fn update_with_dirs(&mut self, frame: &TrackFrame<'_>, dirs: &[(Vec3, bool)], x_order: &[u32]) -> TrackStats {
         // The tracks of the last frame are this frame's previous ones (aligned with `prev`).
         core::mem::swap(&mut self.prev_tracks, &mut self.tracks);
         let mut stats = TrackStats::default();
@@ -1265,7 +1282,7 @@ impl Tracker {
         }
         self.star_offset = [0.0, 0.0];
         if m > 0 && n > 0 {
-            self.sort_columns(clusters, n);
+            self.sort_columns(clusters, n, x_order);
             self.build_hypotheses(dt);
             if !self.link(clusters, m, n) {
                 stats.overflow = true;
@@ -1965,7 +1982,7 @@ mod tests {
             .map(|_| psf_cluster(300.0 + span * rng.uniform(), 200.0 + span * rng.uniform(), 2.0 + 10.0 * rng.uniform()))
             .collect();
         tr.build_hypotheses(30.0);
-        tr.sort_columns(&cur, n);
+        tr.sort_columns(&cur, n, &[]);
         let sparse_ok = tr.fill_sparse(&cur, n);
         let mut sparse = vec![None; m];
         if sparse_ok {
