@@ -439,6 +439,8 @@ pub struct Tracker {
     sort_keys: Vec<u128>,
     /// The next sorted list of a ring while it is merged (see `resort_ring`).
     ring_scratch: Vec<(f64, u16)>,
+    /// `ln` of each current cluster's weighted size.
+    ln_size: Vec<f64>,
 }
 
 /// Length of `(x, y)`: `sqrt(x^2 + y^2)`, within rounding of `hypot` for the pixel-scale values
@@ -727,6 +729,7 @@ impl Tracker {
             noise_sorted_ok: false,
             sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
             ring_scratch: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
+            ln_size: Vec::with_capacity(max_clusters),
         })
     }
 
@@ -869,10 +872,14 @@ impl Tracker {
     /// identified stars in ln size; a fainter object's residual scaled up by the size ratio, as
     /// centroid noise grows like 1 / flux against a noise floor). `None` without references.
     fn noise_ref(&self, s: f64) -> Option<f64> {
+        self.noise_ref_ln(s, s.ln())
+    }
+
+    /// [`Tracker::noise_ref`] with `ls == s.ln()` already computed.
+    fn noise_ref_ln(&self, s: f64, ls: f64) -> Option<f64> {
         if !(s > 0.0 && s.is_finite()) {
             return None;
         }
-        let ls = s.ln();
         let mut best_d = [f64::INFINITY; NOISE_K];
         let mut best_r = [0.0f64; NOISE_K];
         let mut cand = [0u16; NOISE_RING];
@@ -1275,6 +1282,9 @@ impl Tracker {
         }
 
         self.learn_psf(clusters, star, n);
+        // ln of each weighted size, once per frame (noise ring, faint test, reference noise).
+        self.ln_size.clear();
+        self.ln_size.extend(clusters.iter().map(|c| c.weighted_size.ln()));
 
         // Assignment (rows: previous clusters, columns: current clusters).
         for r in self.row_to_col.iter_mut() {
@@ -1339,7 +1349,7 @@ impl Tracker {
             }
             let same = self.prev[i].star_id.is_some() && self.prev[i].star_id == star.get(j).copied().flatten();
             if same && c.flags & bad == 0 && c.weighted_size > 0.0 && r.is_finite() {
-                let e = [c.weighted_size.ln(), r];
+                let e = [self.ln_size[j], r];
                 if self.noise.len() < NOISE_RING {
                     self.noise.push(e);
                 } else if let Some(slot) = self.noise.get_mut(self.noise_next) {
@@ -1386,7 +1396,7 @@ impl Tracker {
                 None => cam.unproject_with_status(&Vec2::new(c.x, c.y)),
             };
             let mut s = State { x: c.x, y: c.y, u, u_ok, s: c.weighted_size, star: st_j, star_id, ..State::default() };
-            let faint = !(c.weighted_size > 0.0 && c.weighted_size.ln() >= ln_s_median);
+            let faint = !(c.weighted_size > 0.0 && self.ln_size[j] >= ln_s_median);
             let mut t = ClusterTrack { shape, faint, ..ClusterTrack::default() };
             let mut moving_now = false;
             match self.col_to_row[j] {
@@ -1442,7 +1452,7 @@ impl Tracker {
                     s.inertial_avg = if p.n_in == 0 { dpi } else { (1.0 - AVG_GAIN) * p.inertial_avg + AVG_GAIN * dpi };
                     // An identified star is never `inertial_static` (nor a target candidate):
                     // its reference noise is not needed.
-                    let noise = if st_j { None } else { self.noise_ref(c.weighted_size) };
+                    let noise = if st_j { None } else { self.noise_ref_ln(c.weighted_size, self.ln_size[j]) };
                     t.noise_px = noise.unwrap_or(0.0);
                     let noise_tol = match noise {
                         Some(r) => NOISE_TOL * r,
