@@ -199,6 +199,16 @@ def test_ping_pong_runner_keeps_attitude_continuous_and_time_increasing():
     assert all(s[2] is None for s in rec.seen)
 
 
+def test_interleaved_rounds_vary_which_case_runs_before_which():
+    # A fixed cyclic order would put every case always after the same other case (in its cache
+    # shadow); random orders give every case every predecessor.
+    seq = []
+    cases = {k: bench.Case(lambda i, k=k: seq.append(k)) for k in "abcd"}
+    bench.time_interleaved(cases, n_items=1, reps=60, warmup=0)
+    pairs = {(a, b) for a, b in zip(seq, seq[1:])}
+    assert all((a, b) in pairs for a in "abcd" for b in "abcd" if a != b)
+
+
 def test_interleaved_rounds_give_the_pipeline_runner_the_frame_of_the_round():
     # E steps through the sequence in ping-pong order; with that order, every other case of a
     # round runs on the same frame (and so in the same cache state), warm-up rounds included.

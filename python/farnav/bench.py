@@ -118,8 +118,9 @@ def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
 
     Round ``r`` runs every case once on item ``r % n_items``, or on ``order[r % len(order)]``
     when an order is given (the ping-pong order of :class:`SequenceRunner`, so that the
-    pipeline cases, which step through the sequence, see the round's frame too); the order of
-    the cases rotates each round so no case always runs in another's cache shadow.
+    pipeline cases, which step through the sequence, see the round's frame too). The cases run
+    in a new random order each round (seeded, reproducible): with a fixed cyclic order, each
+    case would always follow the same case and run in its cache shadow (E after SEP, say).
     """
     names = list(cases)
     samples = {k: np.empty(reps, dtype=np.int64) for k in names}
@@ -128,10 +129,11 @@ def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
     gc.collect()
     gc.disable()
     try:
+        rng = np.random.default_rng(20261214)
         for r in range(warmup + reps):
             i = order[r % len(order)] if order else r % n_items
-            k0 = r % len(names)
-            for name in names[k0:] + names[:k0]:
+            for k in rng.permutation(len(names)):
+                name = names[k]
                 case = cases[name]
                 if case.prepare is not None:
                     case.prepare(i)
