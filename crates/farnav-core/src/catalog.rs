@@ -111,6 +111,20 @@ fn face_of(p: &Vec3) -> usize {
     }
 }
 
+/// What a field-of-view query and star identification read of one star, stored in index order
+/// ([`StarCatalog::cell_stars`]) so that the stars of a field are a few contiguous runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CellStar {
+    /// Unit J2000 direction.
+    pub los: Vec3,
+    /// Magnitude.
+    pub mag: f64,
+    /// Catalog (input-order) index.
+    pub star: u32,
+    /// Brightness rank ([`StarCatalog::rank`]).
+    pub rank: u32,
+}
+
 /// Catalog of unit directions with a sky index.
 #[derive(Debug, Clone)]
 pub struct StarCatalog {
@@ -122,14 +136,10 @@ pub struct StarCatalog {
     id: Vec<u32>,
     /// Cells per face axis.
     n: usize,
-    /// CSR start of each cell in `cell_star`, `6 n^2 + 1` entries.
+    /// CSR start of each cell in `cells`, `6 n^2 + 1` entries.
     cell_start: Vec<u32>,
-    /// Catalog index of each star, grouped by cell, each cell sorted by magnitude.
-    cell_star: Vec<u32>,
-    /// Directions in `cell_star` order (contiguous reads during a query).
-    cell_los: Vec<Vec3>,
-    /// Magnitudes in `cell_star` order.
-    cell_mag: Vec<f64>,
+    /// The stars grouped by cell, each cell sorted by (magnitude, index), i.e. by rank.
+    cells: Vec<CellStar>,
     /// Unit centre of each cell.
     cell_centre: Vec<Vec3>,
     /// (cos r, sin r, r) of the angular radius r of each cell about its centre, radians.
@@ -203,8 +213,6 @@ impl StarCatalog {
             let (a, b) = (cell_start[c] as usize, cell_start[c + 1] as usize);
             cell_star[a..b].sort_unstable_by(|&p, &q| mag[p as usize].total_cmp(&mag[q as usize]).then(p.cmp(&q)));
         }
-        let cell_los: Vec<Vec3> = cell_star.iter().map(|&i| los[i as usize]).collect();
-        let cell_mag: Vec<f64> = cell_star.iter().map(|&i| mag[i as usize]).collect();
 
         let mut cell_centre = Vec::with_capacity(n_cells);
         let mut cell_radius_cs = Vec::with_capacity(n_cells);
@@ -232,6 +240,10 @@ impl StarCatalog {
         for (r, &i) in by_rank.iter().enumerate() {
             rank[i as usize] = r as u32;
         }
+        let cells: Vec<CellStar> = cell_star
+            .iter()
+            .map(|&i| CellStar { los: los[i as usize], mag: mag[i as usize], star: i, rank: rank[i as usize] })
+            .collect();
 
         Ok(Self {
             los,
@@ -239,9 +251,7 @@ impl StarCatalog {
             id: id.to_vec(),
             n,
             cell_start,
-            cell_star,
-            cell_los,
-            cell_mag,
+            cells,
             cell_centre,
             cell_radius_cs,
             rank,
@@ -285,6 +295,12 @@ impl StarCatalog {
         self.n
     }
 
+    /// The stars in index order: grouped by index cell, by (magnitude, index) within a cell.
+    /// [`StarCatalog::query_cone_positions`] gives positions into this slice.
+    pub fn cell_stars(&self) -> &[CellStar] {
+        &self.cells
+    }
+
     /// Stars within `half_angle_rad` of `axis_j2000` with magnitude <= `mag_limit`, pushed into
     /// `out` (cleared first) up to its capacity; returns `false` if some did not fit.
     ///
@@ -296,6 +312,19 @@ impl StarCatalog {
 
     /// [`StarCatalog::query_cone`] that also reports the work done.
     pub fn query_cone_stats(&self, axis_j2000: &Vec3, half_angle_rad: f64, mag_limit: f64, out: &mut Vec<u32>) -> QueryStats {
+        self.cone(axis_j2000, half_angle_rad, mag_limit, out, false)
+    }
+
+    /// [`StarCatalog::query_cone`] giving the stars' positions in [`StarCatalog::cell_stars`]
+    /// instead of their catalog indices (same stars, same order): their data is then read from
+    /// a few contiguous runs.
+    pub fn query_cone_positions(&self, axis_j2000: &Vec3, half_angle_rad: f64, mag_limit: f64, out: &mut Vec<u32>) -> bool {
+        !self.cone(axis_j2000, half_angle_rad, mag_limit, out, true).overflow
+    }
+
+    /// The cone query; `out` receives positions in `cells` when `positions`, catalog indices
+    /// otherwise.
+    fn cone(&self, axis_j2000: &Vec3, half_angle_rad: f64, mag_limit: f64, out: &mut Vec<u32>, positions: bool) -> QueryStats {
         out.clear();
         let mut stats = QueryStats::default();
         let norm = axis_j2000.norm();
@@ -336,14 +365,14 @@ impl StarCatalog {
                     }
                     stats.cells_visited += 1;
                     let (s0, s1) = (self.cell_start[c] as usize, self.cell_start[c + 1] as usize);
-                    for k in s0..s1 {
+                    for (k, s) in self.cells[s0..s1].iter().enumerate() {
                         stats.stars_examined += 1;
-                        if self.cell_mag[k] > mag_limit {
+                        if s.mag > mag_limit {
                             break;
                         }
-                        if a.dot(&self.cell_los[k]) >= cos_t {
+                        if a.dot(&s.los) >= cos_t {
                             if out.len() < cap {
-                                out.push(self.cell_star[k]);
+                                out.push(if positions { (s0 + k) as u32 } else { s.star });
                                 stats.stars_found += 1;
                             } else {
                                 stats.overflow = true;
@@ -490,6 +519,33 @@ mod tests {
             got.sort_unstable();
             let want = brute(&cat, &axis, theta, mag_limit);
             assert!(got == want, "trial {trial} theta {theta}: {} found, {} expected", got.len(), want.len());
+        }
+    }
+
+    #[test]
+    fn test_query_positions_give_the_same_stars_in_the_same_order() {
+        let (ra, dec, mag, id) = random_sky(5_000, 8.0, 13);
+        let cat = StarCatalog::new(&ra, &dec, &mag, &id).unwrap();
+        let cells = cat.cell_stars();
+        assert_eq!(cells.len(), cat.len());
+        let mut seen = vec![false; cat.len()];
+        for s in cells {
+            assert!(!seen[s.star as usize], "each star once");
+            seen[s.star as usize] = true;
+            assert_eq!(s.los, cat.los_j2000(s.star));
+            assert_eq!(s.mag.to_bits(), cat.mag(s.star).to_bits());
+            assert_eq!(s.rank, cat.rank(s.star));
+        }
+        let mut rng = Lcg(21);
+        let (mut by_index, mut by_pos) = (Vec::with_capacity(600), Vec::with_capacity(600));
+        for _ in 0..50 {
+            let axis = Vec3::new(rng.next_f64() - 0.5, rng.next_f64() - 0.5, rng.next_f64() - 0.5);
+            let theta = 0.05 + 0.4 * rng.next_f64();
+            let a = cat.query_cone(&axis, theta, 7.5, &mut by_index);
+            let b = cat.query_cone_positions(&axis, theta, 7.5, &mut by_pos);
+            assert_eq!(a, b);
+            let mapped: Vec<u32> = by_pos.iter().map(|&k| cells[k as usize].star).collect();
+            assert_eq!(mapped, by_index);
         }
     }
 

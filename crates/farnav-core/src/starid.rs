@@ -46,7 +46,7 @@
 //! allocated by [`StarIdentifier::identify`].
 
 use crate::camera::CameraModel;
-use crate::catalog::StarCatalog;
+use crate::catalog::{CellStar, StarCatalog};
 use crate::detect::{flags as dflags, Cluster};
 use crate::{Quat, Vec2, Vec3};
 use nalgebra::Matrix3;
@@ -270,14 +270,15 @@ pub struct StarIdentifier {
     config: StarIdConfig,
     max_stars: usize,
     max_clusters: usize,
-    /// Cone query output (catalog indices), larger than `max_stars` so the faintest are cut.
+    /// Cone query output (positions in [`StarCatalog::cell_stars`]), larger than `max_stars` so
+    /// the faintest are cut.
     query: Vec<u32>,
+    /// The positions of `query` in brightness-rank order.
+    order: Vec<u32>,
     /// Predicted stars, brightest first.
     pred: Vec<PredictedStar>,
-    /// Predicted stars in sorted order while `pred` is being sorted.
-    pred_sorted: Vec<PredictedStar>,
-    /// Integer sort keys of the predicted stars.
-    sort_keys: Vec<u128>,
+    /// Integer sort keys (rank, position) of the query, when the rank bit set is not sized.
+    sort_keys: Vec<u64>,
     /// Usable cluster indices (not skipped, finite) sorted by x.
     xorder: Vec<u32>,
     /// x of `xorder`.
@@ -310,6 +311,8 @@ pub struct StarIdentifier {
     /// One bit per catalog star, by brightness rank ([`StarCatalog::rank`]), all clear between
     /// frames; sized by [`StarIdentifier::reserve_catalog`] (empty: predictions are sorted).
     rank_bits: Vec<u64>,
+    /// Set bits of `rank_bits` before each word (valid for the words of the last frame's stars).
+    rank_prefix: Vec<u32>,
 }
 
 impl StarIdentifier {
@@ -333,8 +336,8 @@ impl StarIdentifier {
             max_stars,
             max_clusters,
             query: Vec::with_capacity(query_cap),
+            order: Vec::with_capacity(query_cap),
             pred: Vec::with_capacity(query_cap),
-            pred_sorted: Vec::with_capacity(query_cap),
             sort_keys: Vec::with_capacity(query_cap),
             xorder: Vec::with_capacity(max_clusters),
             xs: Vec::with_capacity(max_clusters),
@@ -354,6 +357,7 @@ impl StarIdentifier {
             fov_camera: None,
             fov_half_rad: f64::NAN,
             rank_bits: Vec::new(),
+            rank_prefix: Vec::new(),
         })
     }
 
@@ -363,6 +367,8 @@ impl StarIdentifier {
     pub fn reserve_catalog(&mut self, n_stars: usize) {
         self.rank_bits.clear();
         self.rank_bits.resize(n_stars.div_ceil(64), 0);
+        self.rank_prefix.clear();
+        self.rank_prefix.resize(n_stars.div_ceil(64), 0);
     }
 
     /// Predict the stars with the *apparent* camera attitude `q_cam_from_j2000_apparent` and mark
@@ -477,7 +483,7 @@ impl StarIdentifier {
         let mut mag_limit = self.config.mag_limit;
         let mut overflow = false;
         for _ in 0..MAG_RETRIES {
-            if catalog.query_cone(&axis_j2000, half_angle, mag_limit, &mut self.query) {
+            if catalog.query_cone_positions(&axis_j2000, half_angle, mag_limit, &mut self.query) {
                 break;
             }
             overflow = true;
@@ -485,44 +491,61 @@ impl StarIdentifier {
         }
         // The attitude as a rotation matrix: one product per star instead of the quaternion's.
         let rot = q.to_rotation_matrix().into_inner();
-        if self.rank_bits.len().saturating_mul(64) >= catalog.len() {
-            // The stars of the cone as bits of their brightness rank, read back in rank order:
-            // the predictions come out sorted by (magnitude, catalog index) without a sort.
+        // The stars of the cone are read in index order (a few contiguous runs of the catalog's
+        // cell records) and predicted in brightness-rank order, i.e. by (magnitude, catalog
+        // index).
+        let cells = catalog.cell_stars();
+        self.order.clear();
+        if self.rank_bits.len().saturating_mul(64) >= catalog.len() && self.rank_prefix.len() == self.rank_bits.len() {
+            // The ranks of the cone's stars as bits: a star's place in rank order is the number
+            // of bits below its own (set bits before its word, plus those below it in the word),
+            // without a sort.
             let (mut lo, mut hi) = (usize::MAX, 0usize);
-            for &i in &self.query {
-                let r = catalog.rank(i) as usize;
+            for &k in &self.query {
+                let Some(s) = cells.get(k as usize) else { continue };
+                let r = s.rank as usize;
                 if let Some(word) = self.rank_bits.get_mut(r >> 6) {
                     *word |= 1u64 << (r & 63);
                     lo = lo.min(r >> 6);
                     hi = hi.max(r >> 6);
                 }
             }
-            for w in lo..=hi.min(self.rank_bits.len().saturating_sub(1)) {
-                let mut bits = core::mem::take(&mut self.rank_bits[w]);
-                while bits != 0 {
-                    let b = bits.trailing_zeros() as usize;
-                    bits &= bits - 1;
-                    let i = catalog.star_of_rank((w * 64 + b) as u32);
-                    self.predict_star(catalog, camera, &rot, i, margin_px);
+            if lo <= hi {
+                let mut total = 0u32;
+                for w in lo..=hi {
+                    self.rank_prefix[w] = total;
+                    total += self.rank_bits[w].count_ones();
                 }
+                self.order.resize((total as usize).min(self.order.capacity()), u32::MAX);
+                for &k in &self.query {
+                    let Some(s) = cells.get(k as usize) else { continue };
+                    let r = s.rank as usize;
+                    if let (Some(&word), Some(&before)) = (self.rank_bits.get(r >> 6), self.rank_prefix.get(r >> 6)) {
+                        let slot = before + (word & ((1u64 << (r & 63)) - 1)).count_ones();
+                        if let Some(o) = self.order.get_mut(slot as usize) {
+                            *o = k;
+                        }
+                    }
+                }
+                self.rank_bits[lo..=hi].fill(0);
             }
         } else {
-            for k in 0..self.query.len() {
-                let i = self.query[k];
-                self.predict_star(catalog, camera, &rot, i, margin_px);
-            }
-            // Sorted by (magnitude, catalog index) as integer keys, then permuted once: moving
-            // the keys is cheaper than moving the stars.
+            // (rank, position) as integer keys.
             self.sort_keys.clear();
-            for (k, p) in self.pred.iter().enumerate() {
-                self.sort_keys.push((total_order_bits(p.mag) as u128) << 64 | (p.star as u128) << 32 | k as u128);
+            for &k in &self.query {
+                if let Some(s) = cells.get(k as usize) {
+                    self.sort_keys.push((s.rank as u64) << 32 | k as u64);
+                }
             }
             self.sort_keys.sort_unstable();
-            self.pred_sorted.clear();
             for &key in &self.sort_keys {
-                self.pred_sorted.push(self.pred[(key & 0xffff_ffff) as usize]);
+                self.order.push(key as u32);
             }
-            core::mem::swap(&mut self.pred, &mut self.pred_sorted);
+        }
+        for o in 0..self.order.len() {
+            if let Some(s) = cells.get(self.order[o] as usize) {
+                self.predict_star(camera, &rot, s, margin_px);
+            }
         }
         if self.pred.len() > self.max_stars {
             self.pred.truncate(self.max_stars);
@@ -531,11 +554,12 @@ impl StarIdentifier {
         overflow
     }
 
-    /// Eq. 4 for catalog star `i` (`rot`: the camera attitude as a rotation matrix): appended to `pred` when it lands in the image, or in the
-    /// search region (`margin_px > 0`), while `pred` has room.
+    /// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): appended to
+    /// `pred` when it lands in the image, or in the search region (`margin_px > 0`), while `pred`
+    /// has room.
     #[inline]
-    fn predict_star(&mut self, catalog: &StarCatalog, camera: &CameraModel, rot: &Matrix3<f64>, i: u32, margin_px: f64) {
-        let r_cam = rot * catalog.los_j2000(i);
+    fn predict_star(&mut self, camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64) {
+        let r_cam = rot * s.los;
         if !(r_cam.z > 1e-6) {
             return;
         }
@@ -547,8 +571,8 @@ impl StarIdentifier {
         let in_region = in_image || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
         if in_region && self.pred.len() < self.pred.capacity() {
             self.pred.push(PredictedStar {
-                star: i,
-                mag: catalog.mag(i),
+                star: s.star,
+                mag: s.mag,
                 r_cam,
                 x_prior: p.x,
                 y_prior: p.y,
