@@ -548,7 +548,12 @@ class SequenceRunner:
 
 @dataclass
 class SizeResult:
-    """Medians of every per-frame case at one frame size."""
+    """Medians of every per-frame case at one frame size.
+
+    ``stats`` holds the pipeline group (L, D, Da, E, E6, E9, interleaved together) and the
+    peers P1-P3; ``peer_stats`` the peer group (L, D, Da, P1, P2, P3, interleaved together),
+    from which the P ratios are taken (None: the P ratios come from ``stats``).
+    """
 
     label: str
     n_px: int
@@ -560,6 +565,11 @@ class SizeResult:
     centroid_max_px: dict[str, float] = field(default_factory=dict)
     centroid_n: int = 0
     notes: list[str] = field(default_factory=list)
+    peer_stats: dict[str, Stat] | None = None
+
+    def ratio_stats(self, num: str) -> dict[str, Stat]:
+        """The group a ratio with numerator ``num`` is taken in."""
+        return self.peer_stats if num.startswith("P") and self.peer_stats else self.stats
 
 
 def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, object],
@@ -577,19 +587,26 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     default_det = None  # the core's own defaults: auto thresholds, local background
     sep_data = [sep_input(f, th) for f in frames] if with_peers else []
 
-    cases: dict[str, Case] = {
+    # Two groups, each interleaved round by round on the same frames: the pipeline with the
+    # floor and farnav's detection, and the peers with the same. The pipeline processes a
+    # sequence, its state warm from one frame to the next, as in `farnav track` or on board;
+    # timed between the peers' calls (SEP's 14 ms of allocations and passes), its per-frame
+    # state would start cold every frame, a cost no sequence sees.
+    base_cases = {
         "L": Case(lambda i: np.count_nonzero(frames[i] > th.t_low)),
         "D": Case(lambda i: core.detect(frames[i], sat, det_cfg, det_caps)),
         "Da": Case(lambda i: core.detect(frames[i], sat, default_det, det_caps)),
     }
+    cases: dict[str, Case] = dict(base_cases)
+    peer_cases: dict[str, Case] = dict(base_cases)
     if with_peers:
         import sep
 
         sep.set_extract_pixstack(max(300_000, fs.n_px // 4))
         sep.set_sub_object_limit(max(1024, fs.n_px // 256))
-        cases["P1"] = Case(lambda i: detect_scipy(frames[i], th))
-        cases["P2"] = Case(lambda i: detect_opencv(frames[i], th))
-        cases["P3"] = Case(lambda i: detect_sep(sep_data[i], th))
+        peer_cases["P1"] = Case(lambda i: detect_scipy(frames[i], th))
+        peer_cases["P2"] = Case(lambda i: detect_opencv(frames[i], th))
+        peer_cases["P3"] = Case(lambda i: detect_sep(sep_data[i], th))
     runners: dict[str, SequenceRunner] = {}
     for key, stars in catalogs.items():
         runners[key] = SequenceRunner(fs, make_processor(fs, stars))
@@ -610,6 +627,10 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     # from round 0, so its call r processes order[r % len(order)].
     order = next(iter(runners.values())).order if runners else None
     stats = time_interleaved(cases, n, reps, warmup, order)
+    peer_stats = None
+    if with_peers:
+        peer_stats = time_interleaved(peer_cases, n, reps, warmup, order)
+        stats.update({k: v for k, v in peer_stats.items() if k.startswith("P")})
     key_e = "E" if "E" in runners else next(iter(runners), None)
     n_cl, n_st = [], []
     if key_e is not None:
@@ -624,7 +645,8 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
         notes.append(f"{fs.label}: detect capacity overflow on frame 0 ({dstats})")
     return SizeResult(fs.label, fs.n_px, n, reps, stats,
                       float(np.median(n_cl)) if n_cl else float("nan"),
-                      float(np.median(n_st)) if n_st else float("nan"), agree, n_iso, notes)
+                      float(np.median(n_st)) if n_st else float("nan"), agree, n_iso, notes,
+                      peer_stats)
 
 
 # --------------------------------------------------------------------------------------------
@@ -935,8 +957,10 @@ class BenchReport:
                    f"{self.seconds:.0f} s in all. Machine: " + ", ".join(
                        f"{k} {v}" for k, v in self.machine.items()) + ".")
         out.append("")
-        out.append("Per-frame medians (IQR) in ms, one core, interleaved on the same frames; "
-                   "ns/px in brackets.")
+        out.append("Per-frame medians (IQR) in ms, one core, ns/px in brackets. Two groups, each "
+                   "interleaved on the same frames in a random order every round: the pipeline "
+                   "group (L, D, Da, E, E6, E9) and the peer group (L*, D*, Da*, P1, P2, P3); "
+                   "E/L is taken in the first, the P ratios in the second.")
         out.append("")
         head = "| row | what | " + " | ".join(s.label for s in self.sizes) + " |"
         out += [head, "|" + "---|" * (2 + len(self.sizes))]
@@ -951,10 +975,13 @@ class BenchReport:
             "P2": "OpenCV connectedComponentsWithStats + same",
             "P3": "sep.extract (no filter, no deblend, no clean)",
         }
+        what.update({"L*": "L timed in the peer group", "D*": "D timed in the peer group",
+                     "Da*": "Da timed in the peer group"})
         for key, text in what.items():
             cells = []
             for s in self.sizes:
-                st = s.stats.get(key)
+                group = s.peer_stats if key.endswith("*") else s.stats
+                st = (group or {}).get(key.rstrip("*"))
                 cells.append("-" if st is None else
                              f"{st.median_ns / 1e6:.3f} ({st.iqr_ns / 1e6:.3f}) "
                              f"[{st.median_ns / s.n_px:.2f}]")
@@ -973,7 +1000,7 @@ class BenchReport:
                 "|" + "---|" * (1 + len(self.sizes))]
         for num, den in (("E", "L"), ("D", "L"), ("P1", "D"), ("P2", "D"), ("P3", "D"),
                          ("P1", "Da"), ("P2", "Da"), ("P3", "Da"), ("E9", "E6")):
-            cells = [_fmt_ratio(s.stats, num, den) for s in self.sizes]
+            cells = [_fmt_ratio(s.ratio_stats(num), num, den) for s in self.sizes]
             if any(c != "-" for c in cells):
                 out.append(f"| {num}/{den} | " + " | ".join(cells) + " |")
         if self.track is not None:
@@ -1034,12 +1061,13 @@ def evaluate_targets(sizes: list[SizeResult], track: TrackResult | None,
         f"E - Da = {ms(st, 'E') - ms(st, 'Da'):.2f} ms a frame is spent after detection "
         f"({base.clusters_median:.0f} clusters)")
     for p in ("P1", "P2", "P3"):
-        note = f"against Da (auto, local background): {_ratio(st, p, 'Da'):.1f}"
-        if p in st and _ratio(st, p, "D") < TARGETS[f"{p}/D"][2]:
-            need = ms(st, p) / TARGETS[f"{p}/D"][2]
-            note += (f"; needs D <= {need:.3f} ms = {need / ms(st, 'L'):.2f} x L "
-                     f"(D is {ms(st, 'D'):.3f} ms)")
-        add(f"{p}/D", _ratio(st, p, "D"), note)
+        sp = base.ratio_stats(p)
+        note = f"against Da (auto, local background): {_ratio(sp, p, 'Da'):.1f}"
+        if p in sp and _ratio(sp, p, "D") < TARGETS[f"{p}/D"][2]:
+            need = ms(sp, p) / TARGETS[f"{p}/D"][2]
+            note += (f"; needs D <= {need:.3f} ms = {need / ms(sp, 'L'):.2f} x L "
+                     f"(D is {ms(sp, 'D'):.3f} ms)")
+        add(f"{p}/D", _ratio(sp, p, "D"), note)
     if track is not None:
         note = (f"{track.n_frames} frames, {track.workers} decoder threads; over 1-thread decode "
                 f"{track.track_cli_s / track.decode_serial_s:.2f}")
