@@ -982,16 +982,18 @@ fn accumulate_run<T: Pixel>(acc: &mut Acc, image: &ImageView<'_, T>, x0: usize, 
         acc.flags |= flags::IMAGE_BORDER;
     }
     if acc.flags & flags::ZERO_BORDER == 0 {
-        // 8-neighbours of the run: its two ends and the rows above and below.
+        // 8-neighbours of the run: its two ends and the rows above and below, without early
+        // exits (they would mispredict once per run; exact zeros are rare).
         let xa = x0.saturating_sub(1);
         let xb = (x1 + 1).min(w);
         let mut zero = (x0 > 0 && row.get(x0 - 1).is_some_and(|v| v.is_zero()))
-            || (x1 < w && row.get(x1).is_some_and(|v| v.is_zero()));
-        if !zero && y > 0 {
-            zero = image.row(y - 1).get(xa..xb).unwrap_or(&[]).iter().any(|v| v.is_zero());
+            | (x1 < w && row.get(x1).is_some_and(|v| v.is_zero()));
+        let any_zero = |r: &[T]| r.get(xa..xb).unwrap_or(&[]).iter().fold(false, |z, v| z | v.is_zero());
+        if y > 0 {
+            zero |= any_zero(image.row(y - 1));
         }
-        if !zero && y + 1 < h {
-            zero = image.row(y + 1).get(xa..xb).unwrap_or(&[]).iter().any(|v| v.is_zero());
+        if y + 1 < h {
+            zero |= any_zero(image.row(y + 1));
         }
         if zero {
             acc.flags |= flags::ZERO_BORDER;
