@@ -871,6 +871,7 @@ impl Tracker {
     /// Expected link residual of a star-like object of weighted size `s` (median of the nearest
     /// identified stars in ln size; a fainter object's residual scaled up by the size ratio, as
     /// centroid noise grows like 1 / flux against a noise floor). `None` without references.
+    #[cfg(test)]
     fn noise_ref(&self, s: f64) -> Option<f64> {
         self.noise_ref_ln(s, s.ln())
     }
