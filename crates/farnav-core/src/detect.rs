@@ -439,6 +439,8 @@ pub struct DetectStats {
 /// Pixels per block of the run scan: a block entirely below the threshold is skipped after one
 /// branch-free test. Also the width of a threshold tile of the local background.
 const BLOCK: usize = 64;
+// A block's seeds and a word of the marks line up (see `Detector::label`).
+const _: () = assert!(BLOCK == 64);
 /// Rows between finding a seed and filling its cluster (see [`Detector::label`]).
 const SEED_LAG: usize = 16;
 /// Pixels per part of a partial block (at the end of a row) tested at once.
@@ -1899,21 +1901,21 @@ impl Detector {
             }
             let slot = (yf % SEED_LAG) * bpr;
             for bi in 0..bpr {
-                let mut seeds = self.seed_ring.get(slot + bi).copied().unwrap_or(0);
+                // A block is one word of marks (BLOCK = 64): seeds already in a cluster, by fills
+                // from above or from this block, drop out as a whole.
+                let marks_at = yf * self.visited_wpr + bi;
+                let marked = |v: &[u64]| v.get(marks_at).copied().unwrap_or(!0);
+                let mut seeds = self.seed_ring.get(slot + bi).copied().unwrap_or(0) & !marked(&self.visited);
                 for _ in 0..BLOCK {
                     if seeds == 0 {
                         break;
                     }
                     let x = bi * BLOCK + seeds.trailing_zeros() as usize;
-                    seeds &= seeds - 1;
-                    let word = self.visited.get(yf * self.visited_wpr + x / 64).copied().unwrap_or(!0);
-                    if word >> (x % 64) & 1 != 0 {
-                        continue;
-                    }
                     if self.accs.len() >= max_runs || !self.fill(image, x, yf, &mut n_runs, max_runs) {
                         overflow = true;
                         break;
                     }
+                    seeds &= !marked(&self.visited);
                 }
                 if overflow {
                     break;

@@ -876,7 +876,7 @@ impl Tracker {
         self.noise_ref_ln(s, s.ln())
     }
 
-    /// [`Tracker::noise_ref`] with `ls == s.ln()` already computed.
+    /// The reference noise of weighted size `s` with `ls == s.ln()` already computed.
     fn noise_ref_ln(&self, s: f64, ls: f64) -> Option<f64> {
         if !(s > 0.0 && s.is_finite()) {
             return None;
