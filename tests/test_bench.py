@@ -174,24 +174,29 @@ def test_time_interleaved_measures_every_case_on_every_round():
     assert calls["a"] == [r % 3 for r in range(9)] == calls["b"]
 
 
+def _numbered_frames(n: int) -> bench.FrameSet:
+    """n 2x2 frames whose pixels hold their index, 30 s apart, constant attitude."""
+    return bench.FrameSet(seq_dir=None, camera=bench.Camera(),
+                          q_cam_from_body=np.array([0, 0, 0, 1.0]),
+                          frames=[np.full((2, 2), i, np.uint16) for i in range(n)],
+                          t_j2000_s=np.arange(n) * 30.0,
+                          q_body_from_j2000=np.tile([0, 0, 0, 1.0], (n, 1)),
+                          v_j2000_mps=np.full((n, 3), np.nan), hotspots=None)
+
+
+class _Recorder:
+    """Stands in for a FrameProcessor: records (frame index, time, velocity) of each call."""
+
+    def __init__(self):
+        self.seen = []
+
+    def process_frame(self, image, t, q, v):
+        self.seen.append((int(image[0, 0]), t, v))
+
+
 def test_ping_pong_runner_keeps_attitude_continuous_and_time_increasing():
-    n = 4
-    fs = bench.FrameSet(seq_dir=None, camera=bench.Camera(),
-                        q_cam_from_body=np.array([0, 0, 0, 1.0]),
-                        frames=[np.full((2, 2), i, np.uint16) for i in range(n)],
-                        t_j2000_s=np.arange(n) * 30.0,
-                        q_body_from_j2000=np.tile([0, 0, 0, 1.0], (n, 1)),
-                        v_j2000_mps=np.full((n, 3), np.nan), hotspots=None)
-
-    class Recorder:
-        def __init__(self):
-            self.seen = []
-
-        def process_frame(self, image, t, q, v):
-            self.seen.append((int(image[0, 0]), t, v))
-
-    rec = Recorder()
-    runner = bench.SequenceRunner(fs, rec)
+    rec = _Recorder()
+    runner = bench.SequenceRunner(_numbered_frames(4), rec)
     for _ in range(9):
         runner.step()
     assert [s[0] for s in rec.seen] == [0, 1, 2, 3, 2, 1, 0, 1, 2]
@@ -213,26 +218,14 @@ def test_interleaved_rounds_give_the_pipeline_runner_the_frame_of_the_round():
     # E steps through the sequence in ping-pong order; with that order, every other case of a
     # round runs on the same frame (and so in the same cache state), warm-up rounds included.
     n = 4
-    fs = bench.FrameSet(seq_dir=None, camera=bench.Camera(),
-                        q_cam_from_body=np.array([0, 0, 0, 1.0]),
-                        frames=[np.full((2, 2), i, np.uint16) for i in range(n)],
-                        t_j2000_s=np.arange(n) * 30.0,
-                        q_body_from_j2000=np.tile([0, 0, 0, 1.0], (n, 1)),
-                        v_j2000_mps=np.full((n, 3), np.nan), hotspots=None)
-
-    class Recorder:
-        def __init__(self):
-            self.seen = []
-
-        def process_frame(self, image, t, q, v):
-            self.seen.append(int(image[0, 0]))
-
-    rec = Recorder()
+    fs = _numbered_frames(n)
+    rec = _Recorder()
     runner = bench.SequenceRunner(fs, rec)
     other = []
     cases = {"E": bench.Case(lambda i: runner.step()), "L": bench.Case(other.append)}
     bench.time_interleaved(cases, n, reps=9, warmup=2, order=runner.order)
-    assert rec.seen == other == [runner.order[r % len(runner.order)] for r in range(11)]
+    assert [s[0] for s in rec.seen] == other == [runner.order[r % len(runner.order)]
+                                                  for r in range(11)]
 
 
 def _fake_report() -> bench.BenchReport:

@@ -785,9 +785,30 @@ fn any_at_least<T: Pixel>(pixels: &[T], k: T) -> bool {
     any | T::any_at_least(parts.remainder(), k)
 }
 
+/// Whole-count cell bins of integer samples: bin `(u - base) * m >> 24` in fixed point (see
+/// `cell_stats`), or `u - base` with `UNIT` (bins of one count, `base` within i32 range), clamped
+/// to the histogram's ends.
+#[derive(Debug, Clone, Copy)]
+struct IntBins {
+    base: i64,
+    int_max: i64,
+    m: u64,
+}
+
+impl IntBins {
+    #[inline(always)]
+    fn bin<const UNIT: bool>(&self, u: u32) -> usize {
+        if UNIT {
+            (u as i32 - self.base as i32).clamp(0, CELL_BINS as i32 - 1) as usize
+        } else {
+            let d = (u as i64 - self.base).clamp(0, self.int_max);
+            ((d as u64 * self.m) >> 24).min(CELL_BINS as u64 - 1) as usize
+        }
+    }
+}
+
 /// [`count_cell`] over every `step`-th pixel of `src` from its first, `n` at most; the count is
 /// the sum of the histograms. False if a sample was no count (see [`Pixel::as_count`]).
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn count_samples<T: Pixel, const UNIT: bool>(
     src: &[T],
@@ -795,19 +816,8 @@ fn count_samples<T: Pixel, const UNIT: bool>(
     n: usize,
     counts: &mut [u32; CELL_BINS],
     counts_b: &mut [u32; CELL_BINS],
-    base: i64,
-    int_max: i64,
-    m: u64,
+    bins: IntBins,
 ) -> bool {
-    let base_i32 = base as i32;
-    let bin = |u: u32| {
-        if UNIT {
-            (u as i32 - base_i32).clamp(0, CELL_BINS as i32 - 1) as usize
-        } else {
-            let d = (u as i64 - base).clamp(0, int_max);
-            ((d as u64 * m) >> 24).min(CELL_BINS as u64 - 1) as usize
-        }
-    };
     let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
     // A sample that is no count (possible for f32 only) is counted nowhere and reported.
     let mut all = true;
@@ -820,48 +830,31 @@ fn count_samples<T: Pixel, const UNIT: bool>(
     let mut pairs = src.chunks_exact(2 * step);
     for p in &mut pairs {
         let (u, v) = (count(p[0]), count(p[step]));
-        counts[bin(u)] += (u != 0) as u32;
-        counts_b[bin(v)] += (v != 0) as u32;
+        counts[bins.bin::<UNIT>(u)] += (u != 0) as u32;
+        counts_b[bins.bin::<UNIT>(v)] += (v != 0) as u32;
     }
     for c in pairs.remainder().chunks(step) {
         let u = count(c[0]);
-        counts[bin(u)] += (u != 0) as u32;
+        counts[bins.bin::<UNIT>(u)] += (u != 0) as u32;
     }
     all
 }
 
-/// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS whole-count
-/// bins, alternating, so that neighbours in the same bin do not wait on each other's increment;
-/// returns the number counted. Bin `(u - base) * m >> 24` in fixed point (see `cell_stats`), or
-/// `u - base` with `UNIT` (bins of one count, `base` within i32 range).
+/// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS bins,
+/// alternating, so that neighbours in the same bin do not wait on each other's increment;
+/// returns the number counted.
 #[inline(always)]
-fn count_cell<const UNIT: bool>(
-    cells: &[u32],
-    counts: &mut [u32; CELL_BINS],
-    counts_b: &mut [u32; CELL_BINS],
-    base: i64,
-    int_max: i64,
-    m: u64,
-) -> usize {
-    let base_i32 = base as i32;
-    let bin = |u: u32| {
-        if UNIT {
-            (u as i32 - base_i32).clamp(0, CELL_BINS as i32 - 1) as usize
-        } else {
-            let d = (u as i64 - base).clamp(0, int_max);
-            ((d as u64 * m) >> 24).min(CELL_BINS as u64 - 1) as usize
-        }
-    };
+fn count_cell<const UNIT: bool>(cells: &[u32], counts: &mut [u32; CELL_BINS], counts_b: &mut [u32; CELL_BINS], bins: IntBins) -> usize {
     let mut fill = 0usize;
     let mut pairs = cells.chunks_exact(2);
     for p in &mut pairs {
         let (u, v) = (p[0], p[1]);
-        counts[bin(u)] += (u != 0) as u32;
-        counts_b[bin(v)] += (v != 0) as u32;
+        counts[bins.bin::<UNIT>(u)] += (u != 0) as u32;
+        counts_b[bins.bin::<UNIT>(v)] += (v != 0) as u32;
         fill += (u != 0) as usize + (v != 0) as usize;
     }
     for &u in pairs.remainder() {
-        counts[bin(u)] += (u != 0) as u32;
+        counts[bins.bin::<UNIT>(u)] += (u != 0) as u32;
         fill += (u != 0) as usize;
     }
     fill
@@ -1567,6 +1560,7 @@ impl Detector {
         let m_int = (1u64 << 24).div_ceil(w_int.max(1));
         let int_max = (CELL_BINS as i64) * (w_int as i64);
         let unit_bins = w_int == 1 && (i32::MIN as i64 / 2..=i32::MAX as i64 / 2).contains(&base_int);
+        let bins = IntBins { base: base_int, int_max, m: m_int };
         let (n_mx, n_my) = (self.n_mx, self.n_my);
         // The cells of one mesh row: two interleaved histograms each (even and odd samples, so
         // that neighbours in one bin do not wait on each other's increment).
@@ -1589,9 +1583,9 @@ impl Detector {
                     };
                     let src = cols.get(j0 * step..).unwrap_or(&[]);
                     let all_counts = if unit_bins {
-                        count_samples::<T, true>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int)
+                        count_samples::<T, true>(src, step, j1 - j0, ha, hb, bins)
                     } else {
-                        count_samples::<T, false>(src, step, j1 - j0, ha, hb, base_int, int_max, m_int)
+                        count_samples::<T, false>(src, step, j1 - j0, ha, hb, bins)
                     };
                     if !all_counts {
                         not_counts.set(true);
@@ -1745,10 +1739,11 @@ impl Detector {
                         // Whole-count bins in fixed point: bin = (u - base) * m >> 24. Pairs of
                         // samples count into two histograms (merged below), so that neighbours in
                         // the same bin do not wait on each other's increment.
+                        let bins = IntBins { base: base_int, int_max, m: m_int };
                         fill += if unit_bins {
-                            count_cell::<true>(cells, &mut counts, &mut counts_b, base_int, int_max, m_int)
+                            count_cell::<true>(cells, &mut counts, &mut counts_b, bins)
                         } else {
-                            count_cell::<false>(cells, &mut counts, &mut counts_b, base_int, int_max, m_int)
+                            count_cell::<false>(cells, &mut counts, &mut counts_b, bins)
                         };
                     } else {
                         for &u in cells {

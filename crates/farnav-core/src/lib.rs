@@ -110,3 +110,15 @@ pub fn quat_to_xyzw(q: &Quat) -> [f64; 4] {
     let c = q.quaternion().coords; // nalgebra stores (i, j, k, w)
     [c[0], c[1], c[2], c[3]]
 }
+
+/// The bits of `v` mapped so that unsigned order is the order of `f64::total_cmp` (sort keys
+/// of floats as integers).
+#[inline]
+pub(crate) fn total_order_bits(v: f64) -> u64 {
+    let b = v.to_bits();
+    if b >> 63 == 1 {
+        !b
+    } else {
+        b | (1 << 63)
+    }
+}

@@ -48,7 +48,7 @@
 use crate::camera::CameraModel;
 use crate::catalog::{CellStar, StarCatalog};
 use crate::detect::{flags as dflags, Cluster};
-use crate::{Quat, Vec2, Vec3};
+use crate::{total_order_bits, Quat, Vec2, Vec3};
 use nalgebra::Matrix3;
 
 /// Star identification method.
@@ -1000,16 +1000,6 @@ impl StarIdentifier {
     }
 }
 
-/// The bits of `v` mapped so that unsigned order is the order of `f64::total_cmp`.
-#[inline]
-fn total_order_bits(v: f64) -> u64 {
-    let b = v.to_bits();
-    if b >> 63 == 1 {
-        !b
-    } else {
-        b | (1 << 63)
-    }
-}
 
 /// Pixel margin of the consensus search region for a prior error of `margin_rad`.
 fn margin_px(camera: &CameraModel, margin_rad: f64) -> f64 {

@@ -37,7 +37,7 @@
 use crate::camera::CameraModel;
 use crate::detect::{flags as dflags, Cluster};
 use crate::lap::LapSolver;
-use crate::{Quat, Vec2, Vec3};
+use crate::{total_order_bits, Quat, Vec2, Vec3};
 
 /// How hot spots are recognised.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -489,21 +489,11 @@ fn pair_cost(cfg: &TrackConfig, s: f64, h: &[[f64; 2]; 2], nh: usize, c: &Cluste
     similarity(dp, ds, cfg.w_p, cfg.w_s, cfg.dp_max_px, ds_gate)
 }
 
-/// The bits of `v` mapped so that unsigned order is `f64::total_cmp` order.
-#[inline]
-fn ordered_bits(v: f64) -> u64 {
-    let b = v.to_bits();
-    if b >> 63 == 1 {
-        !b
-    } else {
-        b | (1 << 63)
-    }
-}
 
 /// Sort key of a ring entry: (value in `total_cmp` order, ring index) as one integer.
 #[inline]
 fn ring_key(v: f64, k: usize) -> u128 {
-    ((ordered_bits(v) as u128) << 16) | (k & 0xffff) as u128
+    ((total_order_bits(v) as u128) << 16) | (k & 0xffff) as u128
 }
 
 /// [`sort_ring`] after `count` entries were written at ring positions `next0, next0 + 1, ...`
@@ -634,7 +624,7 @@ pub fn clusters_by_x(clusters: &[Cluster], keys: &mut Vec<u128>, out: &mut Vec<u
     let cap = keys.capacity().min(out.capacity());
     for (j, c) in clusters.iter().enumerate() {
         if c.x.is_finite() && c.y.is_finite() && keys.len() < cap {
-            keys.push(((ordered_bits(c.x) as u128) << 32) | j as u128);
+            keys.push(((total_order_bits(c.x) as u128) << 32) | j as u128);
         }
     }
     keys.sort_unstable();
