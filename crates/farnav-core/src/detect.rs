@@ -1922,8 +1922,25 @@ impl Detector {
         for acc in &self.accs {
             let (w0, w1) = (acc.bbox[0] as usize / 64, acc.bbox[2] as usize / 64);
             for y in acc.bbox[1] as usize..=acc.bbox[3] as usize {
-                if let Some(words) = self.visited.get_mut(y * wpr + w0..=y * wpr + w1) {
-                    words.fill(0);
+                // Mostly one or two words a row: stores, not a memset call each.
+                let i = y * wpr + w0;
+                match w1 - w0 {
+                    0 => {
+                        if let Some(wd) = self.visited.get_mut(i) {
+                            *wd = 0;
+                        }
+                    }
+                    1 => {
+                        if let Some([a, b]) = self.visited.get_mut(i..i + 2).and_then(|s| <&mut [u64; 2]>::try_from(s).ok()) {
+                            *a = 0;
+                            *b = 0;
+                        }
+                    }
+                    n => {
+                        if let Some(words) = self.visited.get_mut(i..=i + n) {
+                            words.fill(0);
+                        }
+                    }
                 }
             }
         }
