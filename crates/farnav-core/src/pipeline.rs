@@ -204,7 +204,8 @@ impl PipelineConfig {
 pub struct Capacities {
     /// Most clusters per frame. Default 1024.
     pub max_clusters: usize,
-    /// Most above-threshold runs per frame. Default 65536.
+    /// Most runs (row segments) of cluster pixels per frame, also the most pending fill seeds
+    /// and clusters before the `max_clusters` cut (see `DetectCapacity::max_runs`). Default 65536.
     pub max_runs: usize,
     /// Most catalog stars predicted per frame. Default 1024.
     pub max_stars: usize,
