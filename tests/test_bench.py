@@ -214,6 +214,22 @@ def test_interleaved_rounds_vary_which_case_runs_before_which():
     assert all((a, b) in pairs for a in "abcd" for b in "abcd" if a != b)
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.float32])
+def test_floor_in_the_frames_dtype_counts_what_a_float_threshold_counts(dtype):
+    # L compares in the frame's own dtype (one compare a pixel, no conversion to float64); the
+    # count must be the float comparison's, for half-integer, integer and out-of-range thresholds.
+    rng = np.random.default_rng(7)
+    info = np.iinfo(dtype) if np.issubdtype(dtype, np.integer) else None
+    lo, hi = (info.min, info.max) if info else (-300, 3000)
+    frame = rng.integers(lo, hi, size=(37, 53), endpoint=True).astype(dtype)
+    frame.flat[:4] = [lo, hi, lo + 1, hi - 1]
+    for t in (52.5, 53.0, -0.5, lo - 10.5, lo + 0.5, hi - 0.5, hi + 0.0, hi + 7.5, 0.0):
+        k = bench.native_threshold(frame, t)
+        assert k is None or k.dtype == frame.dtype
+        assert bench.count_above(frame, t) == np.count_nonzero(frame.astype(np.float64) > t), t
+        assert np.array_equal(bench._above(frame, t), frame.astype(np.float64) > t), t
+
+
 def test_interleaved_rounds_give_the_pipeline_runner_the_frame_of_the_round():
     # E steps through the sequence in ping-pong order; with that order, every other case of a
     # round runs on the same frame (and so in the same cache state), warm-up rounds included.
@@ -229,9 +245,9 @@ def test_interleaved_rounds_give_the_pipeline_runner_the_frame_of_the_round():
 
 
 def _fake_report() -> bench.BenchReport:
-    keys = ("L", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3")
+    keys = ("L", "Lf", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3")
     base = {k: bench.Stat(m * 1e5, m * 0.9e5, m * 1.1e5, 10)
-            for k, m in zip(keys, (1, 2, 3, 1.4, 1.3, 1.4, 30, 14, 40))}
+            for k, m in zip(keys, (1, 2.5, 2, 3, 1.4, 1.3, 1.4, 30, 14, 40))}
     big = {k: bench.Stat(s.median_ns * 40, s.q1_ns * 40, s.q3_ns * 40, 5) for k, s in base.items()}
     sizes = [bench.SizeResult("752x580", 752 * 580, 8, 10, base, 150, 40, {"P1": 1e-6, "P2": 1e-6,
                                                                              "P3": 2e-6}, 90),
@@ -247,9 +263,9 @@ def _fake_report() -> bench.BenchReport:
 def test_report_table_is_well_formed_with_every_row_and_target():
     text = _fake_report().format_markdown()
     lines = text.splitlines()
-    for key in ("L", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3"):
+    for key in ("L", "Lf", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3"):
         assert any(line.startswith(f"| {key} | ") for line in lines), key
-    for ratio in ("E/L", "P1/D", "P2/D", "P3/D", "E9/E6"):
+    for ratio in ("E/L", "E/Lf", "Lf/L", "P1/D", "P2/D", "P3/D", "E9/E6"):
         assert any(line.startswith(f"| {ratio} | ") for line in lines), ratio
     for key, (text_, _op, _lim) in bench.TARGETS.items():
         if key == "scale":

@@ -9,7 +9,11 @@ the area).
 
 Rows (per frame, one core):
 
-- ``L``  the memory-pass floor: ``np.count_nonzero(frame > t)`` on the same array.
+- ``L``  the memory-pass floor: ``np.count_nonzero(frame > t)`` on the same array, with ``t`` a
+  scalar of the frame's own dtype (:func:`native_threshold`), so that the pass is one compare a
+  pixel.
+- ``Lf`` the same with ``t`` a Python float, as earlier runs timed it: NumPy then converts every
+  pixel to float64 before comparing, which makes the "floor" 2-3 times slower than a pass.
 - ``D``  ``farnav._core.detect`` with fixed thresholds: hysteresis labelling, centroids, sizes.
 - ``Da`` ``farnav._core.detect`` with the default config (auto thresholds, local background).
 - ``E``  ``FrameProcessor.process_frame`` over the sequence (the whole per-frame pipeline).
@@ -19,8 +23,9 @@ Rows (per frame, one core):
 - ``P3`` ``sep.extract`` at the same threshold (no filter, no deblending, no cleaning).
 - ``T``  ``farnav track`` on a PNG sequence end to end, against decoding the frames alone.
 
-Cases are interleaved (round ``r`` calls each case once on frame ``r mod n``, in a rotating
-order) with the garbage collector off, so slow phases of a shared machine hit every case alike.
+Cases are interleaved (round ``r`` calls each case once on the round's frame, in a new random
+order each round) with the garbage collector off, so slow phases of a shared machine hit every
+case alike.
 Peers get their background and thresholds computed outside the timed region, which only favours
 them. Run ``python -m farnav.bench --help`` for the options.
 """
@@ -247,13 +252,39 @@ def thresholds_for(frame: np.ndarray, saturation: float) -> Thresholds:
                       b, float(saturation))
 
 
+def native_threshold(frame: np.ndarray, t: float):
+    """``t`` as a scalar of ``frame``'s dtype, giving ``frame > result`` the same mask as ``frame > t``.
+
+    With a Python float, NumPy compares an integer frame in float64 and converts every pixel
+    first. For integer frames ``v > t`` is ``v > floor(t)`` (clipped to the dtype's range); for
+    float frames the threshold is rounded to the dtype (exact for the half-integer thresholds of
+    :func:`thresholds_for` below 2**23).
+    """
+    dt = frame.dtype
+    if np.issubdtype(dt, np.integer):
+        info = np.iinfo(dt)
+        return dt.type(min(max(math.floor(t), info.min), info.max)) if t >= info.min else None
+    return dt.type(t)
+
+
+def count_above(frame: np.ndarray, t: float) -> int:
+    """Pixels of ``frame`` above ``t``: the memory-pass floor L, one compare a pixel."""
+    k = native_threshold(frame, t)
+    return int(frame.size) if k is None else int(np.count_nonzero(frame > k))
+
+
+def _above(frame: np.ndarray, t: float) -> np.ndarray:
+    k = native_threshold(frame, t)
+    return np.ones(frame.shape, dtype=bool) if k is None else frame > k
+
+
 def _moments(frame: np.ndarray, labels: np.ndarray, n_labels: int, th: Thresholds) -> dict:
     """Hysteresis by label maximum and bincount moments over a label image (0 = background)."""
     flat_lab = labels.ravel()
     flat_img = frame.ravel()
     # A label whose maximum exceeds t_high is exactly a label owning a pixel above t_high.
     keep = np.zeros(n_labels + 1, dtype=bool)
-    keep[flat_lab[np.flatnonzero(flat_img > th.t_high)]] = True
+    keep[flat_lab[np.flatnonzero(_above(flat_img, th.t_high))]] = True
     keep[0] = False
     idx = np.flatnonzero(flat_lab)
     lab = flat_lab[idx]
@@ -272,7 +303,7 @@ def detect_scipy(frame: np.ndarray, th: Thresholds) -> dict:
     """Peer P1: ``scipy.ndimage.label`` (8-connected), hysteresis by label max, bincount moments."""
     from scipy import ndimage
 
-    labels, n = ndimage.label(frame > th.t_low, structure=_EIGHT)
+    labels, n = ndimage.label(_above(frame, th.t_low), structure=_EIGHT)
     return _moments(frame, labels, n, th)
 
 
@@ -280,7 +311,7 @@ def detect_opencv(frame: np.ndarray, th: Thresholds) -> dict:
     """Peer P2: OpenCV ``connectedComponentsWithStats`` (8-connected) and the same moments."""
     import cv2
 
-    mask = (frame > th.t_low).view(np.uint8)
+    mask = _above(frame, th.t_low).view(np.uint8)
     n, labels, _stats, _centroids = cv2.connectedComponentsWithStats(mask, connectivity=8,
                                                                      ltype=cv2.CV_32S)
     return _moments(frame, labels, n - 1, th)
@@ -593,11 +624,14 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     # timed between the peers' calls (SEP's 14 ms of allocations and passes), its per-frame
     # state would start cold every frame, a cost no sequence sees.
     base_cases = {
-        "L": Case(lambda i: np.count_nonzero(frames[i] > th.t_low)),
+        "L": Case(lambda i: count_above(frames[i], th.t_low)),
         "D": Case(lambda i: core.detect(frames[i], sat, det_cfg, det_caps)),
         "Da": Case(lambda i: core.detect(frames[i], sat, default_det, det_caps)),
     }
     cases: dict[str, Case] = dict(base_cases)
+    # The floor as runs before 2026-12-14 timed it (a float threshold: NumPy converts every pixel
+    # to float64 first), kept for comparison with those results.
+    cases["Lf"] = Case(lambda i: np.count_nonzero(frames[i] > float(th.t_low)))
     peer_cases: dict[str, Case] = dict(base_cases)
     if with_peers:
         import sep
@@ -959,13 +993,15 @@ class BenchReport:
         out.append("")
         out.append("Per-frame medians (IQR) in ms, one core, ns/px in brackets. Two groups, each "
                    "interleaved on the same frames in a random order every round: the pipeline "
-                   "group (L, D, Da, E, E6, E9) and the peer group (L*, D*, Da*, P1, P2, P3); "
+                   "group (L, Lf, D, Da, E, E6, E9) and the peer group (L*, D*, Da*, P1, P2, P3); "
                    "E/L is taken in the first, the P ratios in the second.")
         out.append("")
         head = "| row | what | " + " | ".join(s.label for s in self.sizes) + " |"
         out += [head, "|" + "---|" * (2 + len(self.sizes))]
         what = {
-            "L": "floor: np.count_nonzero(frame > t)",
+            "L": "floor: np.count_nonzero(frame > t), t of the frame's dtype (one compare a pixel)",
+            "Lf": "L with t a Python float (NumPy converts each pixel to float64 first; "
+                  "the L of runs before 2026-12-14)",
             "D": "farnav _core.detect, fixed thresholds (same job as peers)",
             "Da": "farnav _core.detect, default config (auto, local background)",
             "E": "farnav FrameProcessor.process_frame (whole pipeline)",
@@ -998,7 +1034,8 @@ class BenchReport:
         out.append("")
         out += ["| ratio | " + " | ".join(s.label for s in self.sizes) + " |",
                 "|" + "---|" * (1 + len(self.sizes))]
-        for num, den in (("E", "L"), ("D", "L"), ("P1", "D"), ("P2", "D"), ("P3", "D"),
+        for num, den in (("E", "L"), ("E", "Lf"), ("D", "L"), ("Lf", "L"), ("P1", "D"),
+                         ("P2", "D"), ("P3", "D"),
                          ("P1", "Da"), ("P2", "Da"), ("P3", "Da"), ("E9", "E6")):
             cells = [_fmt_ratio(s.ratio_stats(num), num, den) for s in self.sizes]
             if any(c != "-" for c in cells):
@@ -1059,7 +1096,8 @@ def evaluate_targets(sizes: list[SizeResult], track: TrackResult | None,
     add("E/L", _ratio(st, "E", "L"),
         f"detection alone (default config) is Da/L = {_ratio(st, 'Da', 'L'):.2f}; "
         f"E - Da = {ms(st, 'E') - ms(st, 'Da'):.2f} ms a frame is spent after detection "
-        f"({base.clusters_median:.0f} clusters)")
+        f"({base.clusters_median:.0f} clusters); against Lf (a float threshold, the L of "
+        f"earlier runs) E/Lf = {_ratio(st, 'E', 'Lf'):.2f}")
     for p in ("P1", "P2", "P3"):
         sp = base.ratio_stats(p)
         note = f"against Da (auto, local background): {_ratio(sp, p, 'Da'):.1f}"
