@@ -459,6 +459,8 @@ const MIN_SAMPLE_CAPACITY: usize = 4096;
 const CELL_BINS: usize = 256;
 /// Bins of the counting histogram of integer-valued data.
 const HIST_BINS: usize = 65536;
+/// Slots of a cell histogram of the one-pass local background: the bins, then the exact zeros.
+const CELL_SLOTS: usize = CELL_BINS + 1;
 const NONE: u32 = u32::MAX;
 
 /// A pixel waiting to start a run of a fill, with the run it was found next to (`from_y` row,
@@ -576,9 +578,14 @@ pub struct Detector {
     hist: Box<[u32; HIST_BINS]>,
     /// Counts per block of 256 histogram bins.
     coarse: Box<[u32; 256]>,
-    /// Cell histograms of one mesh row (two per cell), and their sum over the frame.
-    band_hist: Vec<u32>,
+    /// Cell histograms of one mesh row (two per cell, zero between cells), and the sum of the
+    /// cells' bins over the frame.
+    band_hist: Vec<[u32; CELL_SLOTS]>,
     global_bins: Vec<u32>,
+    /// Slot of every count in a cell histogram of the one-pass local background (zero to the
+    /// zeros' slot), for the bins `bin_key` (base, width).
+    bin_slot: Box<[u16; HIST_BINS]>,
+    bin_key: Option<(i64, u64)>,
     // Threshold tiles: CHUNK columns (or the whole row) by tile_h rows.
     tile_h: usize,
     n_tx: usize,
@@ -807,35 +814,40 @@ impl IntBins {
     }
 }
 
-/// [`count_cell`] over every `step`-th pixel of `src` from its first, `n` at most; the count is
-/// the sum of the histograms. False if a sample was no count (see [`Pixel::as_count`]).
+/// Count every `step`-th pixel of `src` from its first, `n` at most, into two cell histograms by
+/// the slot table (samples alternating, so that neighbours in the same bin do not wait on each
+/// other's increment). `STEP` > 0 fixes the step at compile time (a shift, not a division, per
+/// call). False if a sample was no count (see [`Pixel::as_count`]).
 #[inline(always)]
-fn count_samples<T: Pixel, const UNIT: bool>(
+fn count_samples<T: Pixel, const STEP: usize>(
     src: &[T],
     step: usize,
     n: usize,
-    counts: &mut [u32; CELL_BINS],
-    counts_b: &mut [u32; CELL_BINS],
-    bins: IntBins,
+    slot: &[u16; HIST_BINS],
+    ha: &mut [u32; CELL_SLOTS],
+    hb: &mut [u32; CELL_SLOTS],
 ) -> bool {
+    let step = if STEP > 0 { STEP } else { step };
     let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
-    // A sample that is no count (possible for f32 only) is counted nowhere and reported.
+    // A sample that is no count (possible for f32 only) is counted as a zero and reported.
     let mut all = true;
-    let mut count = |v: T| {
+    let mut slot_of = |v: T| {
         let c = v.as_count();
         all &= c.is_some();
-        c.unwrap_or(0)
+        slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
     };
-    // Two samples a step: 2 step pixels.
     let mut pairs = src.chunks_exact(2 * step);
     for p in &mut pairs {
-        let (u, v) = (count(p[0]), count(p[step]));
-        counts[bins.bin::<UNIT>(u)] += (u != 0) as u32;
-        counts_b[bins.bin::<UNIT>(v)] += (v != 0) as u32;
+        let (a, b) = (slot_of(p[0]), slot_of(p[step]));
+        if let (Some(ca), Some(cb)) = (ha.get_mut(a), hb.get_mut(b)) {
+            *ca += 1;
+            *cb += 1;
+        }
     }
     for c in pairs.remainder().chunks(step) {
-        let u = count(c[0]);
-        counts[bins.bin::<UNIT>(u)] += (u != 0) as u32;
+        if let Some(ca) = ha.get_mut(slot_of(c[0])) {
+            *ca += 1;
+        }
     }
     all
 }
@@ -860,41 +872,23 @@ fn count_cell<const UNIT: bool>(cells: &[u32], counts: &mut [u32; CELL_BINS], co
     fill
 }
 
-/// Mesh value at (ix, iy), linearly extrapolated by one cell beyond the edges on each axis.
-fn mesh_extended(v: &[f64], nx: usize, ny: usize, ix: isize, iy: isize) -> f64 {
-    let get = |x: usize, y: usize| v.get(y * nx + x).copied().unwrap_or(0.0);
-    let along_x = |y: usize| -> f64 {
-        if ix < 0 {
-            2.0 * get(0, y) - get(1.min(nx - 1), y)
-        } else if ix as usize >= nx {
-            2.0 * get(nx - 1, y) - get(nx.saturating_sub(2), y)
-        } else {
-            get(ix as usize, y)
-        }
-    };
-    if iy < 0 {
-        2.0 * along_x(0) - along_x(1.min(ny - 1))
-    } else if iy as usize >= ny {
-        2.0 * along_x(ny - 1) - along_x(ny.saturating_sub(2))
-    } else {
-        along_x(iy as usize)
-    }
-}
-
 /// Median of nine values by a fixed network of 19 compare-exchanges: branch-free, where a sort
-/// by insertion mispredicts on every mesh cell.
+/// by insertion mispredicts on every mesh cell; written out so that the values stay in registers.
+// Only p4 is read at the end: the other outputs of the last exchanges are unused.
+#[allow(unused_assignments)]
 #[inline]
-fn median9(mut p: [f64; 9]) -> f64 {
-    const PAIRS: [(usize, usize); 19] = [
-        (1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3),
-        (5, 8), (4, 7), (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2),
-    ];
-    for (a, b) in PAIRS {
-        let (x, y) = (p[a], p[b]);
-        p[a] = x.min(y);
-        p[b] = x.max(y);
+fn median9(p: [f64; 9]) -> f64 {
+    let [mut p0, mut p1, mut p2, mut p3, mut p4, mut p5, mut p6, mut p7, mut p8] = p;
+    macro_rules! ce {
+        ($($a:ident $b:ident),*) => {$(
+            let (x, y) = ($a, $b);
+            $a = x.min(y);
+            $b = x.max(y);
+        )*};
     }
-    p[4]
+    ce!(p1 p2, p4 p5, p7 p8, p0 p1, p3 p4, p6 p7, p1 p2, p4 p5, p7 p8, p0 p3);
+    ce!(p5 p8, p4 p7, p3 p6, p1 p4, p2 p5, p4 p7, p4 p2, p6 p4, p4 p2);
+    p4
 }
 
 /// Median of f64 values by selection (mean of the two middle values for even lengths).
@@ -1001,8 +995,8 @@ impl Detector {
     ///
     /// Validates the configuration (the error names the field, e.g. `detect.k_low`) and sizes
     /// every buffer: about `12 * width * height / sample_step^2` bytes of samples (at least
-    /// 48 KiB), 256 KiB of histogram, one bit per pixel of marks, and about 180 bytes per run of
-    /// `capacity.max_runs` (touched only as clusters occur).
+    /// 48 KiB), 256 KiB of histogram, 128 KiB of cell bin slots, one bit per pixel of marks, and
+    /// about 180 bytes per run of `capacity.max_runs` (touched only as clusters occur).
     pub fn new(
         config: DetectConfig,
         width: usize,
@@ -1104,6 +1098,11 @@ impl Detector {
             .into_boxed_slice()
             .try_into()
             .map_err(|_| config_error("detect", "histogram allocation"))?;
+        let mut bin_slot: Box<[u16; HIST_BINS]> = vec![0u16; HIST_BINS]
+            .into_boxed_slice()
+            .try_into()
+            .map_err(|_| config_error("detect", "histogram allocation"))?;
+        bin_slot[0] = CELL_BINS as u16;
         Ok(Self {
             config,
             width,
@@ -1133,8 +1132,10 @@ impl Detector {
             work: vec![0.0; sample_capacity],
             hist,
             coarse: Box::new([0; 256]),
-            band_hist: vec![0; if local { 2 * CELL_BINS * n_mx } else { 0 }],
+            band_hist: vec![[0; CELL_SLOTS]; if local { 2 * n_mx } else { 0 }],
             global_bins: vec![0; CELL_BINS],
+            bin_slot,
+            bin_key: None,
             tile_h,
             n_tx,
             n_ty,
@@ -1468,10 +1469,41 @@ impl Detector {
         }
     }
 
+    /// Point the slot table at the cell bins `bins` (whole counts `w` wide). Below the bins'
+    /// span every count takes bin 0, above it the last bin, whatever the bins: only the counts
+    /// in the span of the previous or the new bins are rewritten (none for unchanged bins).
+    fn set_bin_slots(&mut self, bins: IntBins, w: u64) {
+        let key = (bins.base, w);
+        let span = |(base, w): (i64, u64)| (base, base.saturating_add((CELL_BINS as i64).saturating_mul(w as i64)));
+        let (lo, hi) = match self.bin_key {
+            Some(old) if old == key => return,
+            Some(old) => {
+                let (a, b) = (span(old), span(key));
+                (a.0.min(b.0), a.1.max(b.1))
+            }
+            None => (1, HIST_BINS as i64 - 1),
+        };
+        let top = HIST_BINS as i64 - 1;
+        let (lo, hi) = (lo.clamp(1, top), hi.clamp(1, top));
+        let (s0, s1) = span(key);
+        let (mid_lo, mid_hi) = (s0.clamp(lo, hi + 1), s1.clamp(lo, hi + 1).max(s0.clamp(lo, hi + 1)));
+        let (lo, mid_lo, mid_hi, hi) = (lo as usize, mid_lo as usize, mid_hi as usize, hi as usize);
+        if let Some(t) = self.bin_slot.get_mut(lo..=hi) {
+            let (below, rest) = t.split_at_mut(mid_lo - lo);
+            let (inside, above) = rest.split_at_mut(mid_hi - mid_lo);
+            below.fill(0);
+            for (u, s) in inside.iter_mut().enumerate() {
+                *s = bins.bin::<false>((mid_lo + u) as u32) as u16;
+            }
+            above.fill(CELL_BINS as u16 - 1);
+        }
+        self.bin_key = Some(key);
+    }
+
     /// `Local` background of a frame of integer counts (every u8/u16 frame, f32 frames holding
-    /// integers) in one pass over the sampling grid, each sample
-    /// counted straight into the histogram of its cell (see [`Detector::cell_stats`] for the
-    /// bins), mesh row by mesh row. The bins are centred on a first level from every fourth
+    /// integers) in one pass over the sampling grid, each sample counted straight into the
+    /// histogram of its cell (see [`Detector::cell_stats`] for the bins) at the slot a table gives
+    /// its count, mesh row by mesh row. The bins are centred on a first level from every fourth
     /// grid row and column; the global level and noise come from the sum of the cell
     /// histograms. False when the grid holds too few non-zero samples or a sample that is no
     /// integer count: the general path then estimates the frame (densely, or by selection).
@@ -1559,49 +1591,49 @@ impl Detector {
         let base_int = (e0 + 0.5) as i64;
         let m_int = (1u64 << 24).div_ceil(w_int.max(1));
         let int_max = (CELL_BINS as i64) * (w_int as i64);
-        let unit_bins = w_int == 1 && (i32::MIN as i64 / 2..=i32::MAX as i64 / 2).contains(&base_int);
-        let bins = IntBins { base: base_int, int_max, m: m_int };
+        self.set_bin_slots(IntBins { base: base_int, int_max, m: m_int }, w_int);
         let (n_mx, n_my) = (self.n_mx, self.n_my);
         // The cells of one mesh row: two interleaved histograms each (even and odd samples, so
-        // that neighbours in one bin do not wait on each other's increment).
-        let Self { band_hist, global_bins, mesh_col_start, mesh_row_start, cell_bg, cell_sigma, cell_cap, .. } = self;
+        // that neighbours in one bin do not wait on each other's increment), emptied as they are
+        // merged.
+        let Self { band_hist, global_bins, mesh_col_start, mesh_row_start, cell_bg, cell_sigma, cell_cap, bin_slot, .. } = self;
+        let slot: &[u16; HIST_BINS] = bin_slot;
         global_bins.fill(0);
+        let mut counts = [0u32; CELL_BINS];
         let mut zeros = 0usize;
         let mut n_total = 0usize;
         for cy in 0..n_my {
-            band_hist.fill(0);
             let (i0, i1) = (mesh_row_start[cy], mesh_row_start[cy + 1]);
             for i in i0..i1 {
                 let row = image.row(y_off + i * step);
                 let cols = row.get(x_off..).unwrap_or(&[]);
-                for cx in 0..n_mx {
+                for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
                     let (j0, j1) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
-                    let Some(hh) = band_hist.get_mut(cx * 2 * CELL_BINS..(cx + 1) * 2 * CELL_BINS) else { continue };
-                    let (ha, hb) = hh.split_at_mut(CELL_BINS);
-                    let (Ok(ha), Ok(hb)) = (<&mut [u32; CELL_BINS]>::try_from(ha), <&mut [u32; CELL_BINS]>::try_from(hb)) else {
-                        continue;
-                    };
+                    let [ha, hb] = hh else { continue };
                     let src = cols.get(j0 * step..).unwrap_or(&[]);
-                    let all_counts = if unit_bins {
-                        count_samples::<T, true>(src, step, j1 - j0, ha, hb, bins)
+                    let all_counts = if step == 4 {
+                        count_samples::<T, 4>(src, step, j1 - j0, slot, ha, hb)
                     } else {
-                        count_samples::<T, false>(src, step, j1 - j0, ha, hb, bins)
+                        count_samples::<T, 0>(src, step, j1 - j0, slot, ha, hb)
                     };
                     if !all_counts {
                         not_counts.set(true);
                     }
                 }
             }
-            for cx in 0..n_mx {
+            for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
                 let c = cy * n_mx + cx;
-                let Some(hh) = band_hist.get_mut(cx * 2 * CELL_BINS..(cx + 1) * 2 * CELL_BINS) else { continue };
-                let (ha, hb) = hh.split_at_mut(CELL_BINS);
+                let [ha, hb] = hh else { continue };
                 let mut fill = 0u32;
-                for ((a, &b), g) in ha.iter_mut().zip(hb.iter()).zip(global_bins.iter_mut()) {
-                    *a += b;
-                    fill += *a;
-                    *g += *a;
+                for (((k, a), b), g) in counts.iter_mut().zip(ha.iter_mut()).zip(hb.iter_mut()).zip(global_bins.iter_mut()) {
+                    *k = *a + *b;
+                    *a = 0;
+                    *b = 0;
+                    fill += *k;
+                    *g += *k;
                 }
+                ha[CELL_BINS] = 0;
+                hb[CELL_BINS] = 0;
                 let cap = cell_cap.get(c).copied().unwrap_or(0);
                 n_total += cap;
                 zeros += cap - fill as usize;
@@ -1611,7 +1643,7 @@ impl Detector {
                 let (m, sd) = if (fill as usize) < (cap / 2).clamp(4, 16) {
                     (f64::NAN, f64::NAN)
                 } else {
-                    match hist_robust(ha, fill as u64, e0, w, true) {
+                    match hist_robust(&counts, fill as u64, e0, w, true) {
                         Some(r) => r,
                         None => {
                             let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
@@ -1795,23 +1827,37 @@ impl Detector {
         let (nx, ny) = (self.n_mx, self.n_my);
         let ex = nx + 2;
         let Self { cell_bg, cell_sigma, mesh_ext, mesh_tmp, .. } = self;
+        if nx == 0 || ny == 0 || mesh_ext.len() != ex * (ny + 2) || cell_bg.len() != nx * ny {
+            return;
+        }
+        // Neighbours used by the extrapolation at each end of an axis (the cell itself when the
+        // axis has one cell).
+        let (x1, xm) = (1.min(nx - 1), nx.saturating_sub(2));
+        let (y1, ym) = (1.min(ny - 1), ny.saturating_sub(2));
         for pass in 0..2 {
             let src: &[f64] = if pass == 0 { cell_bg } else { cell_sigma };
             // The mesh with its one-cell linear extension, built once so that the 3x3 windows
-            // read it directly.
-            for (iy, ext_row) in mesh_ext.chunks_exact_mut(ex).enumerate().take(ny + 2) {
-                for (ix, e) in ext_row.iter_mut().enumerate() {
-                    *e = mesh_extended(src, nx, ny, ix as isize - 1, iy as isize - 1);
-                }
+            // read it directly: rows extended along x, then the first and last rows along y
+            // from the extended rows (corners included).
+            for (e, s) in mesh_ext.chunks_exact_mut(ex).skip(1).zip(src.chunks_exact(nx)) {
+                e[1..=nx].copy_from_slice(s);
+                e[0] = 2.0 * s[0] - s[x1];
+                e[nx + 1] = 2.0 * s[nx - 1] - s[xm];
+            }
+            let (top, rest) = mesh_ext.split_at_mut(ex);
+            let (inner, bottom) = rest.split_at_mut(ny * ex);
+            let row = |k: usize| &inner[k * ex..(k + 1) * ex];
+            for ((t, &a), &b) in top.iter_mut().zip(row(0)).zip(row(y1)) {
+                *t = 2.0 * a - b;
+            }
+            for ((t, &a), &b) in bottom.iter_mut().zip(row(ny - 1)).zip(row(ym)) {
+                *t = 2.0 * a - b;
             }
             let ext: &[f64] = mesh_ext;
-            for (cy, out_row) in mesh_tmp.chunks_exact_mut(nx).enumerate().take(ny) {
-                let rows = (
-                    ext.get(cy * ex..(cy + 1) * ex).unwrap_or(&[]),
-                    ext.get((cy + 1) * ex..(cy + 2) * ex).unwrap_or(&[]),
-                    ext.get((cy + 2) * ex..(cy + 3) * ex).unwrap_or(&[]),
-                );
-                let windows = rows.0.windows(3).zip(rows.1.windows(3)).zip(rows.2.windows(3));
+            for (out_row, rows) in mesh_tmp.chunks_exact_mut(nx).zip(ext.windows(3 * ex).step_by(ex)) {
+                let (r0, r12) = rows.split_at(ex);
+                let (r1, r2) = r12.split_at(ex);
+                let windows = r0.windows(3).zip(r1.windows(3)).zip(r2.windows(3));
                 for (o, ((a, b), c)) in out_row.iter_mut().zip(windows) {
                     *o = median9([a[0], a[1], a[2], b[0], b[1], b[2], c[0], c[1], c[2]]);
                 }
