@@ -673,16 +673,16 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     }
     let half = n as f64 * 0.5;
     // Median bin: the first with 2 (below + c) >= n, in integers; whole groups of 16 bins are
-    // skipped by their (vectorised) sums first.
+    // skipped by their (vectorised, fixed-length) sums first, the rest scanned bin by bin.
     let mut below = 0u64;
     let mut g0 = 0;
-    for g in counts.chunks(16) {
+    for g in counts.chunks_exact(16) {
         let sum: u32 = g.iter().sum();
         if 2 * (below + sum as u64) >= n {
             break;
         }
         below += sum as u64;
-        g0 += g.len();
+        g0 += 16;
     }
     let mut b_med = nb - 1;
     for (b, &c) in counts.iter().enumerate().skip(g0) {
@@ -705,18 +705,21 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     let mut dl = t - bl as f64;
     let mut d = 0.0;
     let mut g = 0.0;
+    // A bin beyond either end (a negative index wraps past the end) holds nothing.
+    let count_at = |b: isize| counts.get(b as usize).map_or(0.0, |&c| c as f64);
     for _ in 0..(2 * nb + 2) {
-        let cr = if br >= 0 && (br as usize) < nb { counts[br as usize] as f64 } else { 0.0 };
-        let cl = if bl >= 0 && (bl as usize) < nb { counts[bl as usize] as f64 } else { 0.0 };
-        let slope = cr + cl;
-        let d_next = dr.min(dl);
+        let slope = count_at(br) + count_at(bl);
+        // dr and dl are never NaN nor -0: a plain select is `min`.
+        let d_next = if dl < dr { dl } else { dr };
         if !d_next.is_finite() {
             break;
         }
-        if slope > 0.0 && g + slope * (d_next - d) >= half {
+        // g < half on entry, so an empty step (slope 0) never ends the walk.
+        let g_next = g + slope * (d_next - d);
+        if g_next >= half {
             return Some((median, (d + (half - g) / slope) * w));
         }
-        g += slope * (d_next - d);
+        g = g_next;
         d = d_next;
         if dr <= d {
             br += 1;
