@@ -36,7 +36,8 @@
 //!    scan. Fills start a few rows behind the scan, on rows already read. A cluster is kept if
 //!    it has at least `min_pixels` pixels.
 //! 5. Moments: the fill accumulates, run by run, the raw sums of `I`, `I x`,
-//!    `I y`, `I x^2`, `I x y`, `I y^2` and the same geometric sums. With B the background at the
+//!    `I y`, `I x^2`, `I x y`, `I y^2` and the same geometric sums (in exact integers for
+//!    integer pixels when no sum can reach 2^53, which gives the f64 sums bit for bit). With B the background at the
 //!    cluster (constant over a cluster: bilinear at its geometric centre), the eq. 1 centroid with
 //!    weights `I - B` is `(sum I x - B sum x) / (sum I - B n)`, and eq. 2 is `sum I - B n`. With
 //!    `subtract_background = false` the weights are `I` as in the paper (biased towards the
@@ -594,6 +595,8 @@ pub struct Detector {
     // a cluster; pending fill seeds and the clusters found, both of capacity max_runs.
     visited: Vec<u64>,
     visited_wpr: usize,
+    /// First tile of each row's tile row (`(y / tile_h) * n_tx`).
+    tile_row: Vec<usize>,
     stack: Vec<Pending>,
     /// Seed masks (pixels above the high threshold) of the last SEED_LAG rows, one word per block.
     seed_ring: Vec<u64>,
@@ -934,11 +937,92 @@ fn seeds_of<T: Pixel>(block: &[T], tile: TileKeys) -> u64 {
     }
 }
 
-/// Add the run `[x0, x1)` of row `y` to a cluster's moments, peak, bbox and flags.
-#[allow(clippy::too_many_arguments)]
+/// A cluster's moments in exact integers, for integer pixels on frames small enough that no sum
+/// reaches 2^53 (see [`int_saturation`]): the f64 sums of the same integers would be exact too,
+/// so the result is the same, without a conversion and four multiplies per pixel in floating
+/// point. Offsets from the cluster's first seed, as in [`Acc`].
+#[derive(Debug, Clone, Copy, Default)]
+struct IntSums {
+    /// Sums of `I`, `I dx`, `I dy`, `I dx^2`, `I dx dy`, `I dy^2`.
+    s: [i64; 6],
+    /// Sums of `dx`, `dy`, `dx^2`, `dx dy`, `dy^2`.
+    g: [i64; 5],
+    /// Largest raw value, -1 before the first pixel.
+    peak: i64,
+}
+
+impl IntSums {
+    /// Add the run `[x0, x1)` of `row` at offsets `dx0` (of `x0`) and `dy`, values clipped at `cap`.
+    #[inline(always)]
+    fn add_run<T: Pixel>(&mut self, row: &[T], x0: usize, x1: usize, dx0: i64, dy: i64, cap: u32) {
+        let (mut s0, mut sx, mut sxx, mut peak) = (0i64, 0i64, 0i64, self.peak);
+        for (dx, &v) in (dx0..).zip(row.get(x0..x1).unwrap_or(&[])) {
+            let raw = v.to_bits32();
+            peak = peak.max(raw as i64);
+            let val = raw.min(cap) as i64;
+            s0 += val;
+            sx += val * dx;
+            sxx += val * dx * dx;
+        }
+        self.peak = peak;
+        // Geometric sums of the run in closed form.
+        let n = (x1 - x0) as i64;
+        let gx = n * dx0 + n * (n - 1) / 2;
+        let gxx = n * dx0 * dx0 + dx0 * n * (n - 1) + (n - 1) * n * (2 * n - 1) / 6;
+        let [a0, ax, ay, axx, axy, ayy] = &mut self.s;
+        *a0 += s0;
+        *ax += sx;
+        *ay += dy * s0;
+        *axx += sxx;
+        *axy += dy * sx;
+        *ayy += dy * dy * s0;
+        let [bx, by, bxx, bxy, byy] = &mut self.g;
+        *bx += gx;
+        *by += dy * n;
+        *bxx += gxx;
+        *bxy += dy * gx;
+        *byy += dy * dy * n;
+    }
+
+    /// The sums into `acc` (exact conversions: every sum is below 2^53).
+    fn store(&self, acc: &mut Acc) {
+        let f = |v: i64| v as f64;
+        let [s0, sx, sy, sxx, sxy, syy] = self.s.map(f);
+        let [gx, gy, gxx, gxy, gyy] = self.g.map(f);
+        (acc.s0, acc.sx, acc.sy, acc.sxx, acc.sxy, acc.syy) = (s0, sx, sy, sxx, sxy, syy);
+        (acc.gx, acc.gy, acc.gxx, acc.gxy, acc.gyy) = (gx, gy, gxx, gxy, gyy);
+        acc.peak_raw = if self.peak < 0 { f64::NEG_INFINITY } else { self.peak as f64 };
+    }
+}
+
+/// The value at which integer pixels clip (`u32::MAX`: never) if a cluster's moments may be
+/// summed in integers ([`IntSums`]) with the same result as in f64: integer pixel type, clipped
+/// values integers too (integer `sat`, or none reaching it), and a frame small enough that
+/// no sum over any set of its pixels reaches 2^53 (65535 times the largest of the sums of
+/// `dx^2`, `dy^2`, `|dx dy|` and 1 over a whole frame, offsets from any pixel); 752x580 needs
+/// 2^52.3.
+fn int_saturation<T: Pixel>(w: usize, h: usize, sat: f64) -> Option<u32> {
+    if !T::IS_INTEGER {
+        return None;
+    }
+    let cap = if sat >= 65535.0 {
+        u32::MAX
+    } else if (sat as u32) as f64 == sat {
+        sat as u32
+    } else {
+        return None;
+    };
+    let (w, h) = (w as f64, h as f64);
+    let sq = |n: f64| (n - 1.0) * n * (2.0 * n - 1.0) / 6.0;
+    let tri = |n: f64| n * (n - 1.0) / 2.0;
+    let bound = (h * sq(w)).max(w * sq(h)).max(tri(w) * tri(h)).max(w * h);
+    // A margin for the rounding of this bound.
+    (65535.0 * bound < 0.99 * 9_007_199_254_740_992.0).then_some(cap)
+}
+
+/// Add the run `[x0, x1)` of row `y` to a cluster's moments and peak in floating point.
 #[inline]
-fn accumulate_run<T: Pixel>(acc: &mut Acc, image: &ImageView<'_, T>, x0: usize, x1: usize, y: usize, w: usize, h: usize, sat: f64) {
-    let row = image.row(y);
+fn accumulate_run<T: Pixel>(acc: &mut Acc, row: &[T], x0: usize, x1: usize, y: usize, sat: f64) {
     let dy = y as f64 - acc.y_ref;
     let (mut s0, mut sx, mut sxx, mut gx, mut gxx) = (0.0, 0.0, 0.0, 0.0, 0.0);
     let mut peak = acc.peak_raw;
@@ -966,34 +1050,6 @@ fn accumulate_run<T: Pixel>(acc: &mut Acc, image: &ImageView<'_, T>, x0: usize, 
     acc.gxx += gxx;
     acc.gxy += dy * gx;
     acc.gyy += dy * dy * len;
-    acc.n += (x1 - x0) as u32;
-    let (rx0, rx1, ry) = (x0 as u32, x1 as u32, y as u32);
-    acc.bbox[0] = acc.bbox[0].min(rx0);
-    acc.bbox[1] = acc.bbox[1].min(ry);
-    acc.bbox[2] = acc.bbox[2].max(rx1 - 1);
-    acc.bbox[3] = acc.bbox[3].max(ry);
-    acc.first_key = acc.first_key.min(((y as u64) << 32) | x0 as u64);
-    if x0 == 0 || x1 == w || y == 0 || y + 1 == h {
-        acc.flags |= flags::IMAGE_BORDER;
-    }
-    if acc.flags & flags::ZERO_BORDER == 0 {
-        // 8-neighbours of the run: its two ends and the rows above and below, without early
-        // exits (they would mispredict once per run; exact zeros are rare).
-        let xa = x0.saturating_sub(1);
-        let xb = (x1 + 1).min(w);
-        let mut zero = (x0 > 0 && row.get(x0 - 1).is_some_and(|v| v.is_zero()))
-            | (x1 < w && row.get(x1).is_some_and(|v| v.is_zero()));
-        let any_zero = |r: &[T]| r.get(xa..xb).unwrap_or(&[]).iter().fold(false, |z, v| z | v.is_zero());
-        if y > 0 {
-            zero |= any_zero(image.row(y - 1));
-        }
-        if y + 1 < h {
-            zero |= any_zero(image.row(y + 1));
-        }
-        if zero {
-            acc.flags |= flags::ZERO_BORDER;
-        }
-    }
 }
 
 impl Detector {
@@ -1145,6 +1201,7 @@ impl Detector {
             sigma: 0.0,
             visited: vec![0; width.div_ceil(64) * height],
             visited_wpr: width.div_ceil(64),
+            tile_row: (0..height).map(|y| (y / tile_h) * n_tx).collect(),
             stack: Vec::with_capacity(max_runs),
             seed_ring: vec![0; SEED_LAG * width.div_ceil(BLOCK)],
             seed_any: vec![false; SEED_LAG],
@@ -1878,6 +1935,9 @@ impl Detector {
         let bpr = self.width.div_ceil(BLOCK);
         let mut n_runs = 0usize;
         let mut overflow = false;
+        let int_sat = int_saturation::<T>(self.width, h, self.saturation);
+        let zero = T::from_bits32(0);
+        let zero_below = self.tile_keys.iter().all(|k| !(k.lo_on && zero >= T::from_bits32(k.lo)));
         // Seeds wait SEED_LAG rows before their fill, so that the rows a fill walks into have
         // been read by the scan already (filling at once misses the cache on every new row).
         for y in 0..h + SEED_LAG - 1 {
@@ -1906,7 +1966,7 @@ impl Detector {
                         break;
                     }
                     let x = bi * BLOCK + seeds.trailing_zeros() as usize;
-                    if self.accs.len() >= max_runs || !self.fill(image, x, yf, &mut n_runs, max_runs) {
+                    if self.accs.len() >= max_runs || !self.fill(image, x, yf, &mut n_runs, max_runs, int_sat, zero_below) {
                         overflow = true;
                         break;
                     }
@@ -1978,16 +2038,32 @@ impl Detector {
 
     /// Scanline fill of the cluster seeded at pixel `(sx, sy)` into a new slot of `accs`. False
     /// when the runs (`n_runs`, counted over the frame) or the pending seeds reached `max_runs`;
-    /// the cluster is then flagged PARTIAL.
+    /// the cluster is then flagged PARTIAL. `int_sat`: see [`int_saturation`]; `zero_below`:
+    /// no low threshold admits an exact zero.
+    ///
+    /// A row's stretches of pixels above the low threshold are marked whole or not at all: the
+    /// first run taken in a stretch is all of it (by induction: its seed is unmarked, so the
+    /// whole stretch is). So runs grow by the threshold test alone, and a stretch next to a run
+    /// is tested for a mark once, at its first pixel.
     ///
     /// Terminates: every run taken marks at least one new pixel, and adds at most one seed per
     /// pixel of the rows next to it; a seed already marked is dropped when taken.
     // Kept out of line: inlined, it crowds the seed scan's loop (measured slower).
     #[inline(never)]
-    fn fill<T: Pixel>(&mut self, image: &ImageView<'_, T>, sx: usize, sy: usize, n_runs: &mut usize, max_runs: usize) -> bool {
-        let (w, h, sat) = (self.width, self.height, self.saturation);
-        let (n_tx, tile_h, wpr) = (self.n_tx, self.tile_h, self.visited_wpr);
-        let Self { accs, stack, visited, tile_keys, .. } = self;
+    #[allow(clippy::too_many_arguments)]
+    fn fill<T: Pixel>(
+        &mut self,
+        image: &ImageView<'_, T>,
+        sx: usize,
+        sy: usize,
+        n_runs: &mut usize,
+        max_runs: usize,
+        int_sat: Option<u32>,
+        zero_below: bool,
+    ) -> bool {
+        let (w, h, sat, wpr) = (self.width, self.height, self.saturation, self.visited_wpr);
+        let n_tx = self.n_tx;
+        let Self { accs, stack, visited, tile_keys, tile_row, .. } = self;
         accs.push(Acc {
             x_ref: sx as f64,
             y_ref: sy as f64,
@@ -1997,82 +2073,135 @@ impl Detector {
             ..Acc::default()
         });
         let Some(acc) = accs.last_mut() else { return false };
-        // A pixel above the low threshold of its tile and not yet in a cluster, given its row's
-        // pixels, thresholds and marks (a `Line`, made once per row visited: the tile row is a
-        // division).
-        let last_tx = n_tx.saturating_sub(1);
-        let line = |y: usize| -> (usize, usize) { ((y / tile_h) * n_tx, y * wpr) };
-        let open = |visited: &[u64], row: &[T], (t0, v0): (usize, usize), x: usize| -> bool {
-            let tile = tile_keys.get(t0 + (x / BLOCK).min(last_tx)).copied().unwrap_or_default();
-            let marked = visited.get(v0 + x / 64).is_none_or(|wd| wd >> (x % 64) & 1 != 0);
-            tile.lo_on && !marked && row.get(x).is_some_and(|&v| v >= T::from_bits32(tile.lo))
+        // A row's pixels and the thresholds of its tiles.
+        let line = |y: usize| -> (&[T], &[TileKeys]) {
+            let t0 = tile_row.get(y).copied().unwrap_or(0);
+            (image.row(y), tile_keys.get(t0..t0 + n_tx).unwrap_or(&[]))
         };
+        let above = |(row, keys): (&[T], &[TileKeys]), x: usize| -> bool {
+            let tile = keys.get((x / BLOCK).min(n_tx - 1)).copied().unwrap_or_default();
+            tile.lo_on && row.get(x).is_some_and(|&v| v >= T::from_bits32(tile.lo))
+        };
+        let marked = |visited: &[u64], x: usize, y: usize| -> bool {
+            visited.get(y * wpr + x / 64).is_none_or(|wd| wd >> (x % 64) & 1 != 0)
+        };
+        let is_zero = |row: &[T], x: usize| row.get(x).is_some_and(|v| v.is_zero());
+        // Exact zeros among the 8-neighbours of the run [x0, x1) of row y.
+        let zeros_around = |x0: usize, x1: usize, y: usize| -> bool {
+            let row = image.row(y);
+            let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
+            let mut zero = (x0 > 0 && is_zero(row, x0 - 1)) | (x1 < w && is_zero(row, x1));
+            let any_zero = |r: &[T]| r.get(xa..xb).unwrap_or(&[]).iter().fold(false, |z, v| z | v.is_zero());
+            if y > 0 {
+                zero |= any_zero(image.row(y - 1));
+            }
+            if y + 1 < h {
+                zero |= any_zero(image.row(y + 1));
+            }
+            zero
+        };
+        let mut sums = IntSums { peak: -1, ..IntSums::default() };
+        let mut ok = true;
         stack.clear();
         stack.push(Pending { x: sx as u32, y: sy as u32, from_y: NONE, px0: 0, px1: 0 });
-        while let Some(seed) = stack.pop() {
+        'fill: while let Some(seed) = stack.pop() {
             let (x, y) = (seed.x as usize, seed.y as usize);
-            let row = image.row(y);
             let ln = line(y);
-            if !open(visited, row, ln, x) {
+            if marked(visited, x, y) || !above(ln, x) {
                 continue;
             }
             let mut x0 = x;
-            while x0 > 0 && open(visited, row, ln, x0 - 1) {
+            while x0 > 0 && above(ln, x0 - 1) {
                 x0 -= 1;
             }
             let mut x1 = x + 1;
-            while x1 < w && open(visited, row, ln, x1) {
+            while x1 < w && above(ln, x1) {
                 x1 += 1;
             }
             if *n_runs >= max_runs {
                 acc.flags |= flags::PARTIAL;
-                return false;
+                ok = false;
+                break;
             }
             *n_runs += 1;
-            for xm in x0..x1 {
-                if let Some(wd) = visited.get_mut(ln.1 + xm / 64) {
-                    *wd |= 1u64 << (xm % 64);
+            for wi in x0 / 64..x1.div_ceil(64) {
+                if let Some(wd) = visited.get_mut(y * wpr + wi) {
+                    let (a, b) = (x0.max(wi * 64) - wi * 64, x1.min(wi * 64 + 64) - wi * 64);
+                    *wd |= (!0u64 >> (64 - (b - a))) << a;
                 }
             }
-            accumulate_run(acc, image, x0, x1, y, w, h, sat);
-            // Seeds in the rows above and below, 8-connected: one per stretch of open pixels.
-            // In the row of the run this one was seeded from, nothing is open next to that run
-            // (it was maximal, and its pixels are taken): that part is not scanned again.
+            let row = ln.0;
+            match int_sat {
+                Some(cap) => sums.add_run(row, x0, x1, x0 as i64 - sx as i64, y as i64 - sy as i64, cap),
+                None => accumulate_run(acc, row, x0, x1, y, sat),
+            }
+            acc.n += (x1 - x0) as u32;
+            let (rx0, rx1, ry) = (x0 as u32, x1 as u32, y as u32);
+            acc.bbox[0] = acc.bbox[0].min(rx0);
+            acc.bbox[1] = acc.bbox[1].min(ry);
+            acc.bbox[2] = acc.bbox[2].max(rx1 - 1);
+            acc.bbox[3] = acc.bbox[3].max(ry);
+            acc.first_key = acc.first_key.min(((y as u64) << 32) | x0 as u64);
+            if x0 == 0 || x1 == w || y == 0 || y + 1 == h {
+                acc.flags |= flags::IMAGE_BORDER;
+            }
+            // Exact zeros next to the run. With `zero_below`, a zero is never above a threshold,
+            // so the scans below see every one that matters: the pixels they pass over are above
+            // the threshold, and the ends of the run this one was seeded from were tested with it.
+            let mut zero = if zero_below {
+                (x0 > 0 && is_zero(row, x0 - 1)) | (x1 < w && is_zero(row, x1))
+            } else {
+                zeros_around(x0, x1, y)
+            };
+            // Seeds in the rows above and below, 8-connected: one per unmarked stretch. In the row
+            // of the run this one was seeded from, nothing is open next to that run (it was a
+            // whole stretch, and its ends are below the threshold): that part is not scanned.
+            let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
             for ny in [y.wrapping_sub(1), y + 1] {
                 if ny >= h {
                     continue;
                 }
-                let nrow = image.row(ny);
                 let nl = line(ny);
-                let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
                 let (skip0, skip1) = if ny as u32 == seed.from_y {
-                    ((seed.px0 as usize).saturating_sub(1), seed.px1 as usize + 1)
+                    ((seed.px0 as usize).saturating_sub(1).min(xb), seed.px1 as usize + 1)
                 } else {
                     (xb, xb)
                 };
-                let mut xx = xa;
-                while xx < xb {
-                    if xx >= skip0 && xx < skip1 {
-                        xx = skip1;
-                        continue;
-                    }
-                    if !open(visited, nrow, nl, xx) {
+                for (a, b) in [(xa, skip0), (skip1.max(xa), xb)] {
+                    let mut xx = a;
+                    while xx < b {
+                        if !above(nl, xx) {
+                            zero |= zero_below && is_zero(nl.0, xx);
+                            xx += 1;
+                            continue;
+                        }
+                        if !marked(visited, xx, ny) {
+                            if stack.len() >= max_runs {
+                                // The run's zero neighbours count before the cut, as in full.
+                                if zero || zeros_around(x0, x1, y) {
+                                    acc.flags |= flags::ZERO_BORDER;
+                                }
+                                acc.flags |= flags::PARTIAL;
+                                ok = false;
+                                break 'fill;
+                            }
+                            stack.push(Pending { x: xx as u32, y: ny as u32, from_y: y as u32, px0: x0 as u32, px1: x1 as u32 });
+                        }
                         xx += 1;
-                        continue;
-                    }
-                    if stack.len() >= max_runs {
-                        acc.flags |= flags::PARTIAL;
-                        return false;
-                    }
-                    stack.push(Pending { x: xx as u32, y: ny as u32, from_y: y as u32, px0: x0 as u32, px1: x1 as u32 });
-                    xx += 1;
-                    while xx < xb && open(visited, nrow, nl, xx) {
-                        xx += 1;
+                        while xx < b && above(nl, xx) {
+                            xx += 1;
+                        }
                     }
                 }
             }
+            if zero {
+                acc.flags |= flags::ZERO_BORDER;
+            }
         }
-        true
+        if int_sat.is_some() {
+            sums.store(acc);
+        }
+        ok
     }
 
     /// The cluster of eq. 1-2 from its moments.
