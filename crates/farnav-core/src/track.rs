@@ -408,19 +408,28 @@ pub struct Tracker {
     next_id: u32,
     star_offset: [f64; 2],
     /// Gated linking (see [`Tracker::link`]): current clusters with a finite centre, sorted by
-    /// (x, index), their x, and the integer sort keys.
+    /// (x, index), their centres in that order, and the integer sort keys.
     col_by_x: Vec<u32>,
-    col_x: Vec<f64>,
+    col_xy: Vec<[f64; 2]>,
     col_keys: Vec<u128>,
+    /// Buckets of equal width over the x range of `col_xy`: entry `b` is the first column whose
+    /// bucket is `b` or later (see [`Tracker::sort_columns`]); `col_x0`, `col_inv_bw` map an x to
+    /// its bucket, `col_nb` is the last bucket.
+    col_bucket: Vec<u32>,
+    col_x0: f64,
+    col_inv_bw: f64,
+    col_nb: usize,
     /// Per current cluster, the last previous cluster that examined it (no pair twice).
     col_stamp: Vec<u32>,
     /// Allowed (finite-cost) pairs, row by row: row `i` owns `edge_start[i]..edge_start[i + 1]`.
     edge_start: Vec<u32>,
     edge_col: Vec<u32>,
     edge_cost: Vec<f64>,
-    /// Union-find over rows `0..m` and columns `m..m + n` of the gated graph.
+    /// Union-find over rows `0..m` and columns `m..m + n` of the gated graph (set each frame
+    /// only for the nodes outside 1 x 1 components).
     uf_parent: Vec<u32>,
-    /// Component of a node's root, then of each row and column; local index within it.
+    /// Component of a node's root, then of each row and column; local index within it (same
+    /// nodes).
     comp_of: Vec<u32>,
     local_of: Vec<u32>,
     /// Rows and columns per component, then their start offsets into `comp_rows` / `comp_cols`.
@@ -429,6 +438,11 @@ pub struct Tracker {
     comp_rows: Vec<u32>,
     comp_cols: Vec<u32>,
     sub_out: Vec<Option<u32>>,
+    /// Pairs per column, and the rows (ascending) and columns (first pair first) outside the
+    /// 1 x 1 components (see [`Tracker::solve_sparse`]).
+    col_deg: Vec<u32>,
+    act_rows: Vec<u32>,
+    act_cols: Vec<u32>,
     /// `(ln peak, ring index)` of the PSF ring and `(ln size, ring index)` of the noise ring,
     /// sorted, for the nearest-reference queries; valid while the flag is set.
     psf_sorted: Vec<(f64, u16)>,
@@ -436,7 +450,7 @@ pub struct Tracker {
     noise_sorted: Vec<(f64, u16)>,
     noise_sorted_ok: bool,
     /// Integer sort keys of a ring (see `sort_ring`).
-    sort_keys: Vec<u128>,
+    sort_keys: Vec<u64>,
     /// The next sorted list of a ring while it is merged (see `resort_ring`).
     ring_scratch: Vec<(f64, u16)>,
     /// `ln` of each current cluster's weighted size.
@@ -496,6 +510,40 @@ fn ring_key(v: f64, k: usize) -> u128 {
     ((total_order_bits(v) as u128) << 16) | (k & 0xffff) as u128
 }
 
+/// Short sort key of a ring entry: the top 48 of the 64 order bits of `ring_key`, then the
+/// 16-bit index, in one `u64` (a sort of these is several times cheaper than one of `u128`).
+#[inline]
+fn short_key(v: f64, k: usize) -> u64 {
+    (total_order_bits(v) & !0xffff) | (k & 0xffff) as u64
+}
+
+/// Sort short keys of entries of `ring` into the order of their full keys (`ring_key`).
+///
+/// Sorted short keys are in full order except within a run of equal top bits, which they order
+/// by index instead of by the value's low bits: each such run (adjacent, and rare: values
+/// within a relative 1e-11) is then sorted by the full key.
+fn sort_short_keys(ring: &[[f64; 2]], keys: &mut [u64]) {
+    keys.sort_unstable();
+    let full = |c: u64| {
+        let k = (c & 0xffff) as usize;
+        ring_key(ring.get(k).map_or(f64::NAN, |e| e[0]), k)
+    };
+    let mut t = 1;
+    while t < keys.len() {
+        if keys[t - 1] >> 16 != keys[t] >> 16 {
+            t += 1;
+            continue;
+        }
+        let g0 = t - 1;
+        let mut g1 = t + 1;
+        while g1 < keys.len() && keys[g1] >> 16 == keys[g0] >> 16 {
+            g1 += 1;
+        }
+        keys[g0..g1].sort_unstable_by_key(|&c| full(c));
+        t = g1;
+    }
+}
+
 /// [`sort_ring`] after `count` entries were written at ring positions `next0, next0 + 1, ...`
 /// (modulo `cap`, the ring's capacity) into a ring whose sorted list `out` was valid before
 /// (`out_ok`, and `out` as long as the ring was then, `prev_len`). The same list as a full sort:
@@ -510,7 +558,7 @@ fn resort_ring(
     count: usize,
     prev_len: usize,
     out_ok: bool,
-    keys: &mut Vec<u128>,
+    keys: &mut Vec<u64>,
     out: &mut Vec<(f64, u16)>,
     scratch: &mut Vec<(f64, u16)>,
 ) {
@@ -522,35 +570,44 @@ fn resort_ring(
     if count == 0 {
         return;
     }
-    // Position `k` was written when its distance after `next0` around the ring is below `count`.
-    let written = |k: usize| if k >= next0 { k - next0 < count } else { k + cap - next0 < count };
     keys.clear();
+    // `(next0 + t) % cap` by one conditional subtraction (t < count < cap): no division per entry.
+    let n0 = next0 % cap;
     for t in 0..count {
-        let k = (next0 + t) % cap;
+        let k = if n0 + t >= cap { n0 + t - cap } else { n0 + t };
         if let Some(e) = ring.get(k) {
-            keys.push(ring_key(e[0], k));
+            keys.push(short_key(e[0], k));
         }
     }
-    keys.sort_unstable();
+    sort_short_keys(ring, keys);
+    // Full key of the a-th new entry; past the end one above every key (they use 80 bits).
+    let new_key = |a: usize| {
+        keys.get(a).map_or(u128::MAX, |&c| {
+            let j = (c & 0xffff) as usize;
+            ring_key(ring.get(j).map_or(f64::NAN, |e| e[0]), j)
+        })
+    };
     scratch.clear();
-    let mut new = keys.iter().peekable();
+    let (mut a, mut nk) = (0usize, new_key(0));
     for &(v, k) in out.iter() {
-        if written(k as usize) {
+        // Position `k` was written when its distance after `next0` around the ring is below
+        // `count`.
+        let k = k as usize;
+        let d = if k >= next0 { k - next0 } else { k + cap - next0 };
+        if d < count {
             continue;
         }
-        let key = ring_key(v, k as usize);
-        while let Some(&&nk) = new.peek() {
-            if nk > key {
-                break;
-            }
-            let j = (nk & 0xffff) as usize;
+        let key = ring_key(v, k);
+        while nk <= key {
+            let j = (keys[a] & 0xffff) as usize;
             scratch.push((ring[j][0], j as u16));
-            new.next();
+            a += 1;
+            nk = new_key(a);
         }
-        scratch.push((v, k));
+        scratch.push((v, k as u16));
     }
-    for &nk in new {
-        let j = (nk & 0xffff) as usize;
+    for &c in keys.get(a..).unwrap_or(&[]) {
+        let j = (c & 0xffff) as usize;
         scratch.push((ring[j][0], j as u16));
     }
     core::mem::swap(out, scratch);
@@ -559,13 +616,14 @@ fn resort_ring(
 /// The ring's first coordinates with their ring index, sorted (value, then index).
 ///
 /// The order is that of `f64::total_cmp` then the index, sorted as plain integers: the bits of
-/// the value mapped so that unsigned order is `total_cmp` order, above the 16-bit index.
-fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u128>, out: &mut Vec<(f64, u16)>) {
+/// the value mapped so that unsigned order is `total_cmp` order, above the 16-bit index (short
+/// keys, see [`sort_short_keys`]).
+fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u64>, out: &mut Vec<(f64, u16)>) {
     keys.clear();
     for (k, e) in ring.iter().enumerate().take(keys.capacity().min(1 << 16)) {
-        keys.push(ring_key(e[0], k));
+        keys.push(short_key(e[0], k));
     }
-    keys.sort_unstable();
+    sort_short_keys(ring, keys);
     out.clear();
     for &key in keys.iter() {
         let k = (key & 0xffff) as usize;
@@ -614,6 +672,13 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
     }
     out[..n].sort_unstable();
     n
+}
+
+/// Bucket of `x` in the column index of [`Tracker::sort_columns`]: `(x - x0) * inv` rounded
+/// down, within `0..=nb` (the cast saturates, NaN gives 0).
+#[inline]
+fn col_bucket_of(x: f64, x0: f64, inv: f64, nb: usize) -> usize {
+    (((x - x0) * inv) as usize).min(nb)
 }
 
 /// Indices of the clusters with a finite centre, sorted by (x, index), into `out` (cleared;
@@ -699,8 +764,12 @@ impl Tracker {
             next_id: 1,
             star_offset: [0.0, 0.0],
             col_by_x: Vec::with_capacity(max_clusters),
-            col_x: Vec::with_capacity(max_clusters),
+            col_xy: Vec::with_capacity(max_clusters),
             col_keys: Vec::with_capacity(max_clusters),
+            col_bucket: vec![0; max_clusters + 1],
+            col_x0: 0.0,
+            col_inv_bw: 0.0,
+            col_nb: 0,
             col_stamp: vec![u32::MAX; max_clusters],
             edge_start: Vec::with_capacity(max_clusters + 1),
             edge_col: Vec::with_capacity(edge_cap),
@@ -713,6 +782,9 @@ impl Tracker {
             comp_rows: vec![0; max_clusters],
             comp_cols: vec![0; max_clusters],
             sub_out: vec![None; max_clusters],
+            col_deg: vec![0; max_clusters],
+            act_rows: Vec::with_capacity(max_clusters),
+            act_cols: Vec::with_capacity(max_clusters),
             psf_sorted: Vec::with_capacity(PSF_RING),
             psf_sorted_ok: false,
             noise_sorted: Vec::with_capacity(NOISE_RING),
@@ -968,8 +1040,10 @@ impl Tracker {
     }
 
     /// The first `n` clusters with a finite centre into `col_by_x`, sorted by (x, index), and
-    /// their x into `col_x`: once per frame for both linking passes ([`clusters_by_x`], or the
-    /// caller's `x_order` when it holds valid indices).
+    /// their centres into `col_xy`: once per frame for both linking passes ([`clusters_by_x`], or
+    /// the caller's `x_order` when it holds valid indices). Then the bucket index of the x range
+    /// (about one column per bucket), so that [`Tracker::fill_sparse`] finds the first column
+    /// at or beyond an x without a binary search.
     fn sort_columns(&mut self, clusters: &[Cluster], n: usize, x_order: &[u32]) {
         if x_order.is_empty() || x_order.len() > n || x_order.iter().any(|&j| j as usize >= n) {
             let clusters = &clusters[..n.min(self.col_keys.capacity())];
@@ -978,16 +1052,42 @@ impl Tracker {
             self.col_by_x.clear();
             self.col_by_x.extend_from_slice(&x_order[..x_order.len().min(self.col_by_x.capacity())]);
         }
-        self.col_x.clear();
+        self.col_xy.clear();
         for &j in &self.col_by_x {
-            self.col_x.push(clusters[j as usize].x);
+            let c = &clusters[j as usize];
+            self.col_xy.push([c.x, c.y]);
+        }
+        let len = self.col_xy.len();
+        let nb = len.min(self.col_bucket.len().saturating_sub(1));
+        let (x0, x1) = match (self.col_xy.first(), self.col_xy.last()) {
+            (Some(a), Some(b)) => (a[0], b[0]),
+            _ => (0.0, 0.0),
+        };
+        let inv = nb as f64 / (x1 - x0);
+        // A zero or non-finite width puts every column into bucket 0: a plain scan, still exact.
+        let inv = if inv.is_finite() && inv > 0.0 { inv } else { 0.0 };
+        (self.col_x0, self.col_inv_bw, self.col_nb) = (x0, inv, nb);
+        // `bucket` is monotone in x (each rounding step is), so every column before
+        // `col_bucket[bucket(x)]` lies below x: the lookup never skips a column at or beyond x.
+        let mut b = 0usize;
+        for (k, p) in self.col_xy.iter().enumerate() {
+            let bk = col_bucket_of(p[0], x0, inv, nb);
+            while b <= bk {
+                self.col_bucket[b] = k as u32;
+                b += 1;
+            }
+        }
+        while b <= nb {
+            self.col_bucket[b] = len as u32;
+            b += 1;
         }
     }
 
     /// The pairs of finite eq. 9 cost, row by row, into `edge_*`: for each hypothesis only the
-    /// current clusters within `dp_max_px` in x (binary search in the x-sorted list) and in y are
-    /// examined, every pair outside can only be gated. The cost of a pair examined is
-    /// [`pair_cost`], as in the dense matrix. False when the list is full.
+    /// current clusters within `dp_max_px` in x (from the bucket of its lower bound, then a
+    /// short scan to the first column at or beyond it, as a binary search in the x-sorted list
+    /// would find) and in y are examined, every pair outside can only be gated. The cost of a
+    /// pair examined is [`pair_cost`], as in the dense matrix. False when the list is full.
     ///
     /// Needs the columns of [`Tracker::sort_columns`] for these clusters.
     fn fill_sparse(&mut self, clusters: &[Cluster], n: usize) -> bool {
@@ -1001,22 +1101,34 @@ impl Tracker {
         let gate = cfg.dp_max_px;
         // Any pair with |dx| or |dy| beyond the gate has hypot > gate; the margin covers rounding.
         let w = gate + 1e-6 * gate.max(1.0);
+        let (xy, by_x) = (&self.col_xy[..], &self.col_by_x[..]);
+        let len = xy.len().min(by_x.len());
+        let (x0, inv, nb) = (self.col_x0, self.col_inv_bw, self.col_nb);
         for i in 0..m {
             let (s, h, nh) = (self.prev[i].s, self.hyp[i], (self.n_hyp[i] as usize).min(2));
             for hk in h.iter().take(nh) {
-                let lo_x = hk[0] - w;
-                let start = self.col_x.partition_point(|&x| x < lo_x);
-                for (&j, &x) in self.col_by_x.get(start..).unwrap_or(&[]).iter().zip(self.col_x.get(start..).unwrap_or(&[])) {
-                    if x > hk[0] + w {
+                let (lo_x, hi_x) = (hk[0] - w, hk[0] + w);
+                let b = col_bucket_of(lo_x, x0, inv, nb);
+                let mut k = self.col_bucket.get(b).map_or(0, |&v| v as usize);
+                while k < len && xy[k][0] < lo_x {
+                    k += 1;
+                }
+                while k < len {
+                    let p = xy[k];
+                    if p[0] > hi_x {
                         break;
                     }
-                    let c = &clusters[j as usize];
+                    k += 1;
+                    if (p[1] - hk[1]).abs() > w {
+                        continue;
+                    }
+                    let j = by_x[k - 1];
                     let stamp = &mut self.col_stamp[j as usize];
-                    if (c.y - hk[1]).abs() > w || *stamp == i as u32 {
+                    if *stamp == i as u32 {
                         continue;
                     }
                     *stamp = i as u32;
-                    let cost = pair_cost(cfg, s, &h, nh, c);
+                    let cost = pair_cost(cfg, s, &h, nh, &clusters[j as usize]);
                     if cost.is_finite() {
                         if self.edge_col.len() >= self.edge_col.capacity() {
                             return false;
@@ -1061,11 +1173,42 @@ impl Tracker {
         for r in self.row_to_col.iter_mut().take(m) {
             *r = None;
         }
-        let n_nodes = m + n;
-        for (k, p) in self.uf_parent[..n_nodes].iter_mut().enumerate() {
-            *p = k as u32;
+        // A row with a single pair, to a column no other row reaches, is a 1 x 1 component (most
+        // of them in a star field): linked here. Only the other rows and their columns, whole
+        // components of their own, go through the union-find and the numbering.
+        self.col_deg[..n].fill(0);
+        for &j in &self.edge_col {
+            self.col_deg[j as usize] += 1;
         }
+        self.act_rows.clear();
         for i in 0..m {
+            let (a, b) = (self.edge_start[i] as usize, self.edge_start[i + 1] as usize);
+            if b == a {
+                continue;
+            }
+            if b == a + 1 && self.col_deg[self.edge_col[a] as usize] == 1 {
+                self.row_to_col[i] = Some(self.edge_col[a]);
+                continue;
+            }
+            self.act_rows.push(i as u32);
+        }
+        if self.act_rows.is_empty() {
+            return true;
+        }
+        let n_nodes = m + n;
+        // Only the nodes of these rows are set up, and only they are read below.
+        for &i in &self.act_rows {
+            let i = i as usize;
+            self.uf_parent[i] = i as u32;
+            self.comp_of[i] = NO_COMP;
+            for e in self.edge_start[i] as usize..self.edge_start[i + 1] as usize {
+                let node = m + self.edge_col[e] as usize;
+                self.uf_parent[node] = node as u32;
+                self.comp_of[node] = NO_COMP;
+            }
+        }
+        for r in 0..self.act_rows.len() {
+            let i = self.act_rows[r] as usize;
             let (a, b) = (self.edge_start[i] as usize, self.edge_start[i + 1] as usize);
             for e in a..b {
                 let j = self.edge_col[e] as usize;
@@ -1076,14 +1219,12 @@ impl Tracker {
                 }
             }
         }
-        // Number the components by their roots, then each row and column within its component.
-        self.comp_of[..n_nodes].fill(NO_COMP);
+        // Number the components by their roots, then each row and column within its component
+        // (rows in index order, columns in the order their pairs come).
         self.comp_n_rows.clear();
         self.comp_n_cols.clear();
-        for i in 0..m {
-            if self.edge_start[i] == self.edge_start[i + 1] {
-                continue;
-            }
+        for r in 0..self.act_rows.len() {
+            let i = self.act_rows[r] as usize;
             // Every union hangs a column's root under a row's root, so the root of a component
             // is one of its rows; it holds the component's number (its own, too).
             let r = self.uf_find(i, n_nodes);
@@ -1097,7 +1238,9 @@ impl Tracker {
             self.local_of[i] = self.comp_n_rows[c as usize];
             self.comp_n_rows[c as usize] += 1;
         }
-        for i in 0..m {
+        self.act_cols.clear();
+        for &i in &self.act_rows {
+            let i = i as usize;
             let (a, b) = (self.edge_start[i] as usize, self.edge_start[i + 1] as usize);
             let c = self.comp_of[i];
             for e in a..b {
@@ -1106,6 +1249,7 @@ impl Tracker {
                     self.comp_of[node] = c;
                     self.local_of[node] = self.comp_n_cols[c as usize];
                     self.comp_n_cols[c as usize] += 1;
+                    self.act_cols.push(self.edge_col[e]);
                 }
             }
         }
@@ -1121,18 +1265,17 @@ impl Tracker {
         }
         self.comp_n_rows.push(acc_r);
         self.comp_n_cols.push(acc_c);
-        for node in 0..n_nodes {
-            let c = self.comp_of[node];
-            if c == NO_COMP {
-                continue;
-            }
-            if node < m {
-                let slot = (self.comp_n_rows[c as usize] + self.local_of[node]) as usize;
-                self.comp_rows[slot] = node as u32;
-            } else {
-                let slot = (self.comp_n_cols[c as usize] + self.local_of[node]) as usize;
-                self.comp_cols[slot] = (node - m) as u32;
-            }
+        for &i in &self.act_rows {
+            let i = i as usize;
+            let c = self.comp_of[i] as usize;
+            let slot = (self.comp_n_rows[c] + self.local_of[i]) as usize;
+            self.comp_rows[slot] = i as u32;
+        }
+        for &j in &self.act_cols {
+            let node = m + j as usize;
+            let c = self.comp_of[node] as usize;
+            let slot = (self.comp_n_cols[c] + self.local_of[node]) as usize;
+            self.comp_cols[slot] = j;
         }
         for k in 0..n_comp {
             let (r0, r1) = (self.comp_n_rows[k] as usize, self.comp_n_rows[k + 1] as usize);
@@ -1277,8 +1420,9 @@ impl Tracker {
         self.ln_size.clear();
         self.ln_size.extend(clusters.iter().map(|c| c.weighted_size.ln()));
 
-        // Assignment (rows: previous clusters, columns: current clusters).
-        for r in self.row_to_col.iter_mut() {
+        // Assignment (rows: previous clusters, columns: current clusters). Only the first m rows
+        // and n columns are read: clearing the whole capacity costs cache lines every frame.
+        for r in self.row_to_col.iter_mut().take(m) {
             *r = None;
         }
         self.star_offset = [0.0, 0.0];
@@ -1303,7 +1447,7 @@ impl Tracker {
                 }
             }
         }
-        for c in self.col_to_row.iter_mut() {
+        for c in self.col_to_row.iter_mut().take(n) {
             *c = None;
         }
         for i in 0..m {
@@ -1549,7 +1693,7 @@ impl Tracker {
 
     /// Second chance for unlinked non-star clusters: previous centre, wide gate `dp_fast_px`.
     fn fast_pass(&mut self, clusters: &[Cluster], star: &[Option<u32>], m: usize, n: usize) {
-        for c in self.col_to_row.iter_mut() {
+        for c in self.col_to_row.iter_mut().take(n) {
             *c = None;
         }
         for i in 0..m {
@@ -2078,6 +2222,8 @@ mod tests {
             for _ in 0..count {
                 let v = if rng.uniform() < 0.3 { (4.0 * rng.uniform()).round() } else { rng.gauss() };
                 let v = if rng.uniform() < 0.05 { -0.0 } else { v };
+                // Values equal in all but the low 16 bits: the short keys' runs.
+                let v = if rng.uniform() < 0.15 { f64::from_bits(1.5f64.to_bits() ^ (65536.0 * rng.uniform()) as u64) } else { v };
                 if ring.len() < cap {
                     ring.push([v, 0.0]);
                 } else {
@@ -2090,6 +2236,9 @@ mod tests {
             sort_ring(&ring, &mut keys, &mut full);
             let bits = |v: &Vec<(f64, u16)>| v.iter().map(|e| (e.0.to_bits(), e.1)).collect::<Vec<_>>();
             assert_eq!(bits(&out), bits(&full), "step {step}");
+            let mut reference: Vec<(f64, u16)> = ring.iter().enumerate().map(|(k, e)| (e[0], k as u16)).collect();
+            reference.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            assert_eq!(bits(&full), bits(&reference), "step {step}: full sort");
         }
     }
 
