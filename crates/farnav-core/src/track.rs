@@ -356,16 +356,24 @@ struct State {
     has_vel: bool,
     v_img: [f64; 2],
     v_in: [f64; 2],
-    /// The last link's image displacement and star-predicted displacement (jitter test).
+    /// The last link's image displacement less its star-predicted displacement (jitter test).
     has_da: bool,
-    d: [f64; 2],
-    a: [f64; 2],
+    da: [f64; 2],
     has_resid: bool,
     resid: f64,
     n_in: u32,
     inertial_avg: f64,
     hot_score: f64,
     hot_latched: bool,
+    /// What the next frame needs of this cluster's [`ClusterTrack`], kept here so that linking
+    /// reads one array of the previous frame, not two.
+    track_id: u32,
+    n_linked: u32,
+    velocity_px_s: [f64; 2],
+    static_run: u32,
+    moved_frames: u32,
+    inertial_static: bool,
+    hot: bool,
 }
 
 /// Frame-to-frame tracker with buffers sized at construction.
@@ -376,7 +384,6 @@ pub struct Tracker {
     max_hot: usize,
     prev: Vec<State>,
     cur: Vec<State>,
-    prev_tracks: Vec<ClusterTrack>,
     tracks: Vec<ClusterTrack>,
     has_prev: bool,
     prev_q: Quat,
@@ -737,7 +744,6 @@ impl Tracker {
             max_hot,
             prev: Vec::with_capacity(max_clusters),
             cur: Vec::with_capacity(max_clusters),
-            prev_tracks: Vec::with_capacity(max_clusters),
             tracks: Vec::with_capacity(max_clusters),
             has_prev: false,
             prev_q: Quat::identity(),
@@ -999,8 +1005,7 @@ impl Tracker {
                     }
                 }
                 LinkMethod::MotionModel => {
-                    let inertial = self.prev_tracks.get(i).map(|t| t.inertial_static).unwrap_or(false);
-                    if p.star && (!p.has_vel || inertial) {
+                    if p.star && (!p.has_vel || p.inertial_static) {
                         if finite2(prop_o) {
                             h[0] = prop_o;
                             n = 1;
@@ -1382,8 +1387,6 @@ impl Tracker {
     /// `x_order`: the clusters with a finite centre sorted by (x, index), as [`clusters_by_x`]
     /// gives them (shared with star identification), or empty to sort them here.
     pub fn update_with_dirs(&mut self, frame: &TrackFrame<'_>, dirs: &[(Vec3, bool)], x_order: &[u32]) -> TrackStats {
-        // The tracks of the last frame are this frame's previous ones (aligned with `prev`).
-        core::mem::swap(&mut self.prev_tracks, &mut self.tracks);
         let mut stats = TrackStats::default();
         let clusters_all = frame.clusters;
         let n = clusters_all.len().min(self.max_clusters);
@@ -1538,16 +1541,15 @@ impl Tracker {
                 Some(i) => {
                     let iu = i as usize;
                     let p = self.prev[iu];
-                    let pt = self.prev_tracks[iu];
-                    t.track_id = pt.track_id;
+                    t.track_id = p.track_id;
                     t.prev = Some(i);
                     // Eq. 10: running average of the image velocity over the N linked frames.
                     let d = [c.x - p.x, c.y - p.y];
-                    let nprev = pt.n_linked as f64;
-                    t.n_linked = pt.n_linked.saturating_add(1);
+                    let nprev = p.n_linked as f64;
+                    t.n_linked = p.n_linked.saturating_add(1);
                     t.velocity_px_s = [
-                        (nprev * pt.velocity_px_s[0] + d[0] / dt) / (nprev + 1.0),
-                        (nprev * pt.velocity_px_s[1] + d[1] / dt) / (nprev + 1.0),
+                        (nprev * p.velocity_px_s[0] + d[0] / dt) / (nprev + 1.0),
+                        (nprev * p.velocity_px_s[1] + d[1] / dt) / (nprev + 1.0),
                     ];
                     // Eq. 11.
                     let dn = norm2(d[0], d[1]);
@@ -1601,10 +1603,10 @@ impl Tracker {
                     let is_static = dn <= cfg.static_tol_px;
                     s.hot_latched = p.hot_latched;
                     if is_static {
-                        t.static_run = pt.static_run.saturating_add(1);
-                        t.moved_frames = pt.moved_frames;
+                        t.static_run = p.static_run.saturating_add(1);
+                        t.moved_frames = p.moved_frames;
                         let jitter = if p.has_da {
-                            let r = [(d[0] - a[0]) - (p.d[0] - p.a[0]), (d[1] - a[1]) - (p.d[1] - p.a[1])];
+                            let r = [(d[0] - a[0]) - p.da[0], (d[1] - a[1]) - p.da[1]];
                             norm2(r[0], r[1])
                         } else {
                             0.0
@@ -1618,7 +1620,7 @@ impl Tracker {
                         };
                     } else {
                         t.static_run = 0;
-                        t.moved_frames = pt.moved_frames.saturating_add(1);
+                        t.moved_frames = p.moved_frames.saturating_add(1);
                         s.hot_score = 0.0;
                         moving_now = dn > 4.0 * cfg.static_tol_px && t.moved_frames >= 2;
                         if moving_now {
@@ -1626,8 +1628,7 @@ impl Tracker {
                         }
                     }
                     s.has_da = true;
-                    s.d = d;
-                    s.a = a;
+                    s.da = [d[0] - a[0], d[1] - a[1]];
 
                     match cfg.hotspot_method {
                         HotspotMethod::Velocity => {
@@ -1670,14 +1671,17 @@ impl Tracker {
                 t.hot_suspect = false;
                 stats.n_hot += 1;
             }
+            (s.track_id, s.n_linked, s.velocity_px_s) = (t.track_id, t.n_linked, t.velocity_px_s);
+            (s.static_run, s.moved_frames) = (t.static_run, t.moved_frames);
+            (s.inertial_static, s.hot) = (t.inertial_static, t.hot);
             self.cur.push(s);
             self.tracks.push(t);
         }
 
         stats.n_hot_map = self.hot.len() as u32;
         core::mem::swap(&mut self.prev, &mut self.cur);
-        // `tracks` describes the frame just processed; the next update swaps it into
-        // `prev_tracks` first.
+        // `tracks` describes the frame just processed; what the next frame needs of it is in
+        // `prev`.
         if q_ok && frame.t_j2000_s.is_finite() {
             self.has_prev = true;
             self.prev_q = *q;
@@ -1706,8 +1710,8 @@ impl Tracker {
         self.fast_rows.clear();
         self.fast_cols.clear();
         for i in 0..m {
-            let hot = self.prev_tracks.get(i).map(|t| t.hot || t.inertial_static).unwrap_or(true);
-            if self.row_to_col[i].is_none() && !self.prev[i].star && !hot {
+            let p = &self.prev[i];
+            if self.row_to_col[i].is_none() && !p.star && !(p.hot || p.inertial_static) {
                 self.fast_rows.push(i as u32);
             }
         }
@@ -1754,7 +1758,6 @@ impl Tracker {
     pub fn reset(&mut self) {
         self.prev.clear();
         self.cur.clear();
-        self.prev_tracks.clear();
         self.tracks.clear();
         self.has_prev = false;
         self.prev_t = f64::NAN;
@@ -2105,7 +2108,6 @@ mod tests {
         let mut tr = Tracker::new(cfg, cap, 4).unwrap();
         tr.prev.clear();
         tr.prop.clear();
-        tr.prev_tracks.clear();
         for _ in 0..m {
             let (x, y) = (300.0 + span * rng.uniform(), 200.0 + span * rng.uniform());
             let has_vel = rng.uniform() < 0.5;
@@ -2120,7 +2122,10 @@ mod tests {
                 ..State::default()
             });
             tr.prop.push([x + 6.0 * (rng.uniform() - 0.5), y + 6.0 * (rng.uniform() - 0.5)]);
-            tr.prev_tracks.push(ClusterTrack { inertial_static: rng.uniform() < 0.2, ..ClusterTrack::default() });
+            let inertial_static = rng.uniform() < 0.2;
+            if let Some(p) = tr.prev.last_mut() {
+                p.inertial_static = inertial_static;
+            }
         }
         tr.star_offset = [0.3, -0.2];
         let cur: Vec<Cluster> = (0..n)
