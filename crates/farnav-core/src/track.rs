@@ -2211,6 +2211,23 @@ mod tests {
     }
 
     #[test]
+    fn test_median_equals_full_sort() {
+        // Short (K nearest references) and long (per-frame residuals) lengths against a full
+        // sort, with ties.
+        let mut rng = Lcg(41);
+        for trial in 0..400 {
+            let n = 1 + trial % 40;
+            let v: Vec<f64> = (0..n).map(|_| if rng.uniform() < 0.4 { (3.0 * rng.uniform()).round() } else { rng.gauss() }).collect();
+            let mut sorted = v.clone();
+            sorted.sort_by(|a, b| a.total_cmp(b));
+            let expect = if n % 2 == 1 { sorted[n / 2] } else { 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]) };
+            let mut buf = v.clone();
+            assert_eq!(median(&mut buf).to_bits(), expect.to_bits(), "trial {trial} n {n}");
+        }
+        assert!(median(&mut []).is_nan());
+    }
+
+    #[test]
     fn test_incremental_ring_sort_equals_full_sort() {
         // Rings filling up and wrapping, with ties, batches of every size: the merged list is
         // the full sort.
