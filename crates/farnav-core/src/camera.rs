@@ -29,6 +29,8 @@ impl core::fmt::Display for Error {
 
 /// Most Newton iterations of the inverse distortion; a handful suffice for any realistic lens.
 pub const UNPROJECT_MAX_ITERATIONS: usize = 30;
+/// Pixels whose inverses run in lockstep in [`CameraModel::unproject_all_with_status`].
+pub const UNPROJECT_LANES: usize = 4;
 /// Newton stops once the step is below this, pixels.
 const UNPROJECT_STEP_TOL_PX: f64 = 1e-10;
 /// Round-trip accuracy the model must reach over the image to be accepted by [`CameraModel::new`], pixels.
@@ -173,6 +175,19 @@ impl CameraModel {
         ((xd, yd), j)
     }
 
+    /// [`CameraModel::distort_with_jacobian`] without the tangential terms: the same values
+    /// when `tangential == [0, 0]`.
+    #[inline]
+    fn radial_distort_with_jacobian(&self, xu: f64, yu: f64) -> ((f64, f64), [[f64; 2]; 2]) {
+        let [k1, k2, k3] = self.radial;
+        let r2 = xu * xu + yu * yu;
+        let k = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        let dk = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3);
+        let cross = 2.0 * dk * xu * yu;
+        let j = [[k + 2.0 * dk * xu * xu, cross], [cross, k + 2.0 * dk * yu * yu]];
+        ((xu * k, yu * k), j)
+    }
+
     /// Distorted pixel of a camera-frame direction; `None` when `dir_cam.z <= 0`.
     pub fn project(&self, dir_cam: &Vec3) -> Option<Vec2> {
         let z = dir_cam.z;
@@ -247,6 +262,125 @@ impl CameraModel {
         let v = Vec3::new(xu / self.fx, yu / self.fy, 1.0);
         let n = v.norm();
         (v / n, ok && n.is_finite())
+    }
+
+    /// [`CameraModel::unproject_with_status`] of each pixel, appended to `out` up to its
+    /// capacity (never reallocates); returns how many were appended. Bit for bit the same
+    /// answers: [`UNPROJECT_LANES`] pixels run Newton in lockstep, each lane frozen once it stops,
+    /// so that their independent dependency chains overlap instead of running one after another.
+    pub fn unproject_all_with_status(&self, pixels: impl IntoIterator<Item = Vec2>, out: &mut Vec<(Vec3, bool)>) -> usize {
+        let room = out.capacity() - out.len();
+        let mut it = pixels.into_iter().take(room);
+        let mut n = 0;
+        // Bounded: `room / UNPROJECT_LANES + 1` chunks at most.
+        loop {
+            let mut px = [Vec2::zeros(); UNPROJECT_LANES];
+            let mut m = 0;
+            while m < UNPROJECT_LANES {
+                match it.next() {
+                    Some(p) => px[m] = p,
+                    None => break,
+                }
+                m += 1;
+            }
+            if m == 0 {
+                return n;
+            }
+            // Unused lanes repeat the first pixel; their results are dropped.
+            for l in m..UNPROJECT_LANES {
+                px[l] = px[0];
+            }
+            let (xu, yu, ok) = self.undistort_lanes(&px);
+            for l in 0..m {
+                let v = Vec3::new(xu[l] / self.fx, yu[l] / self.fy, 1.0);
+                let norm = v.norm();
+                out.push((v / norm, ok[l] && norm.is_finite()));
+            }
+            n += m;
+            if m < UNPROJECT_LANES {
+                return n;
+            }
+        }
+    }
+
+    /// [`CameraModel::undistort`] of [`UNPROJECT_LANES`] pixels at once, the same operations per
+    /// lane: every lane computes each iteration, a stopped lane discards it.
+    fn undistort_lanes(&self, px: &[Vec2; UNPROJECT_LANES]) -> ([f64; UNPROJECT_LANES], [f64; UNPROJECT_LANES], [bool; UNPROJECT_LANES]) {
+        if self.tangential == [0.0, 0.0] {
+            self.undistort_lanes_of::<false>(px)
+        } else {
+            self.undistort_lanes_of::<true>(px)
+        }
+    }
+
+    /// [`CameraModel::undistort_lanes`]; without `TANGENTIAL` the tangential terms, all zero, are
+    /// left out (adding a zero product does not change a sum of nonzero terms, and the zero terms
+    /// here are only zero when the whole sum is).
+    #[inline(always)]
+    fn undistort_lanes_of<const TANGENTIAL: bool>(
+        &self,
+        px: &[Vec2; UNPROJECT_LANES],
+    ) -> ([f64; UNPROJECT_LANES], [f64; UNPROJECT_LANES], [bool; UNPROJECT_LANES]) {
+        const L: usize = UNPROJECT_LANES;
+        let mut xd = [0.0; L];
+        let mut yd = [0.0; L];
+        let mut xu = [0.0; L];
+        let mut yu = [0.0; L];
+        let mut ok = [false; L];
+        let mut done = [false; L];
+        for l in 0..L {
+            xd[l] = px[l].x - self.cx;
+            yd[l] = px[l].y - self.cy;
+            if xd[l].is_finite() && yd[l].is_finite() {
+                xu[l] = xd[l];
+                yu[l] = yd[l];
+            } else {
+                (xu[l], yu[l], done[l]) = (f64::NAN, f64::NAN, true);
+            }
+        }
+        for _ in 0..UNPROJECT_MAX_ITERATIONS {
+            if done.iter().all(|&d| d) {
+                return (xu, yu, ok);
+            }
+            let dj: [_; L] = core::array::from_fn(|l| {
+                if TANGENTIAL {
+                    self.distort_with_jacobian(xu[l], yu[l])
+                } else {
+                    self.radial_distort_with_jacobian(xu[l], yu[l])
+                }
+            });
+            let step: [_; L] = core::array::from_fn(|l| {
+                let ((ex, ey), j) = dj[l];
+                let (rx, ry) = (ex - xd[l], ey - yd[l]);
+                let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
+                let nx = (j[1][1] * rx - j[0][1] * ry) / det;
+                let ny = (j[0][0] * ry - j[1][0] * rx) / det;
+                // Singular Jacobian: fall back to a fixed-point step.
+                if det.abs() > 1e-12 && det.is_finite() {
+                    (nx, ny)
+                } else {
+                    (rx, ry)
+                }
+            });
+            for l in 0..L {
+                let (sx, sy) = step[l];
+                let (x1, y1) = (xu[l] - sx, yu[l] - sy);
+                let stop_bad = !(x1.is_finite() && y1.is_finite());
+                let stop_ok = sx.abs() < UNPROJECT_STEP_TOL_PX && sy.abs() < UNPROJECT_STEP_TOL_PX;
+                let keep = done[l];
+                xu[l] = if keep { xu[l] } else { x1 };
+                yu[l] = if keep { yu[l] } else { y1 };
+                ok[l] = if keep { ok[l] } else { !stop_bad && stop_ok };
+                done[l] = keep || stop_bad || stop_ok;
+            }
+        }
+        for l in 0..L {
+            if !done[l] {
+                let (ex, ey) = self.distort(xu[l], yu[l]);
+                ok[l] = (ex - xd[l]).abs() < ROUND_TRIP_TOL_PX * 1e-3 && (ey - yd[l]).abs() < ROUND_TRIP_TOL_PX * 1e-3;
+            }
+        }
+        (xu, yu, ok)
     }
 
     /// True if `pixel` lies on the image at least `margin_px` inside its outer pixel edges.
@@ -449,6 +583,47 @@ mod tests {
             assert!(v == u || (v.iter().any(|x| x.is_nan()) && u.iter().any(|x| x.is_nan())));
             assert_eq!(c.unproject_checked(&p), if ok { Some(v) } else { None });
         }
+    }
+
+    #[test]
+    fn test_unproject_all_is_unproject_with_status_bit_for_bit() {
+        let strong = CameraModel::new(752, 580, [380.0, 300.0], 20.187, [8.6, 8.3], [-4e-8, 1e-14, -2e-20], [5e-6, -4e-6], 4095.0)
+            .unwrap();
+        // Folds over near the corners: some pixels do not converge.
+        let folded = CameraModel { radial: [-5e-6, 0.0, 0.0], ..CameraModel::vbs() };
+        let mut pixels = vec![Vec2::new(f64::NAN, 3.0), Vec2::new(396.0, 289.0), Vec2::new(f64::INFINITY, 1.0), Vec2::new(-0.5, 579.5)];
+        // On the principal axes (zero offsets) and near them.
+        for v in [-0.5, 12.25, 288.0, 289.0, 289.0 + 1e-12, 380.0, 396.0, 396.0 - 1e-13, 579.5] {
+            pixels.extend([Vec2::new(396.0, v), Vec2::new(380.0, v), Vec2::new(v, 289.0), Vec2::new(v, 300.0)]);
+        }
+        let mut s: u64 = 0x9e37_79b9_7f4a_7c15;
+        for _ in 0..997 {
+            s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            let (a, b) = ((s >> 11) as f64 / (1u64 << 53) as f64, (s & 0xffff_ffff) as f64 / 4_294_967_296.0);
+            pixels.push(Vec2::new(-40.0 + 832.0 * a, -40.0 + 660.0 * b));
+        }
+        let radial_only = CameraModel { radial: [-4e-8, 1e-14, -2e-20], tangential: [-0.0, 0.0], ..strong.clone() };
+        let mut n_failed = 0;
+        for c in [CameraModel::vbs(), strong, radial_only, folded] {
+            for n in [0, 1, 3, 4, 5, pixels.len()] {
+                let mut out = Vec::with_capacity(n);
+                assert_eq!(c.unproject_all_with_status(pixels[..n].iter().copied(), &mut out), n);
+                for (p, (v, ok)) in pixels.iter().zip(&out) {
+                    let (u, ok1) = c.unproject_with_status(p);
+                    assert_eq!(*ok, ok1, "{p:?}");
+                    n_failed += usize::from(!ok1 && p.iter().all(|x| x.is_finite()));
+                    for k in 0..3 {
+                        assert!(v[k].to_bits() == u[k].to_bits() || (v[k].is_nan() && u[k].is_nan()), "{p:?}");
+                    }
+                }
+            }
+        }
+        assert!(n_failed > 0, "the folded camera has pixels the inverse cannot reach");
+        // Capped by the capacity, appended after what is there.
+        let mut out = Vec::with_capacity(6);
+        out.push((Vec3::zeros(), false));
+        assert_eq!(CameraModel::vbs().unproject_all_with_status(pixels.iter().copied(), &mut out), 5);
+        assert_eq!((out.len(), out.capacity()), (6, 6));
     }
 
     #[test]

@@ -372,6 +372,13 @@ impl ClusterTable {
         self.x.is_empty()
     }
 
+    /// Rows every column holds without reallocating.
+    fn capacity(&self) -> usize {
+        let c = [self.x.capacity(), self.y.capacity(), self.weighted_size.capacity(), self.n_pixels.capacity(), self.peak.capacity()];
+        let d = [self.flags.capacity(), self.class.capacity(), self.hip.capacity(), self.track_id.capacity()];
+        c.into_iter().chain(d).min().unwrap_or(0)
+    }
+
     fn clear(&mut self) {
         self.x.clear();
         self.y.clear();
@@ -437,8 +444,9 @@ pub struct FrameProcessor {
     last_t_j2000_s: Option<f64>,
     clusters: Vec<Cluster>,
     /// Unit camera direction of each cluster's centre and whether the inverse accepted it
-    /// ([`CameraModel::unproject_with_status`]): one unprojection per cluster and frame, shared
-    /// by identification, tracking and the attitude fit.
+    /// ([`CameraModel::unproject_with_status`], computed in lockstep batches by
+    /// [`CameraModel::unproject_all_with_status`]): one unprojection per cluster and frame,
+    /// shared by identification, tracking and the attitude fit.
     dirs: Vec<(Vec3, bool)>,
     /// Clusters with a finite centre sorted by (x, index), and the sort keys: sorted once per
     /// frame for star identification and the tracker.
@@ -448,6 +456,10 @@ pub struct FrameProcessor {
     matches: Vec<StarMatch>,
     star_of: Vec<Option<u32>>,
     star_mag: Vec<f64>,
+    /// Catalog id of each cluster's star, 0 when none.
+    star_hip: Vec<u32>,
+    /// J2000 direction of each match's star (same order as `matches`).
+    match_los: Vec<Vec3>,
     /// Matches entering the q-method (indices into `matches`).
     fit_idx: Vec<u32>,
     r_cam: Vec<Vec3>,
@@ -507,6 +519,8 @@ impl FrameProcessor {
             matches: Vec::with_capacity(n),
             star_of: Vec::with_capacity(n),
             star_mag: Vec::with_capacity(n),
+            star_hip: Vec::with_capacity(n),
+            match_los: Vec::with_capacity(n),
             fit_idx: Vec::with_capacity(n),
             r_cam: Vec::with_capacity(n),
             r_j2000: Vec::with_capacity(n),
@@ -573,11 +587,11 @@ impl FrameProcessor {
 
         // 3. Stars (eq. 3-4), skipping clusters on the hot-pixel map.
         self.skip.clear();
-        self.dirs.clear();
         for c in &self.clusters {
             self.skip.push(self.tracker.is_hot(c.x, c.y));
-            self.dirs.push(self.camera.unproject_with_status(&Vec2::new(c.x, c.y)));
         }
+        self.dirs.clear();
+        self.camera.unproject_all_with_status(self.clusters.iter().map(|c| Vec2::new(c.x, c.y)), &mut self.dirs);
         crate::track::clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_order);
         let starid_stats = self.identifier.identify_with_dirs(
             &self.clusters,
@@ -594,10 +608,21 @@ impl FrameProcessor {
         self.star_of.resize(n, None);
         self.star_mag.clear();
         self.star_mag.resize(n, f64::NAN);
+        self.star_hip.clear();
+        self.star_hip.resize(n, 0);
+        self.match_los.clear();
+        // Everything later stages read of the matched stars, gathered in one pass: the catalog
+        // reads are scattered and cache-cold after detection, and independent here, so their
+        // misses overlap instead of stalling the result table and the attitude fit one by one.
         for m in &self.matches {
+            let (los, mag, hip) = (self.catalog.los_j2000(m.star), self.catalog.mag(m.star), self.catalog.id(m.star));
+            if self.match_los.len() < self.match_los.capacity() {
+                self.match_los.push(los);
+            }
             if let Some(slot) = self.star_of.get_mut(m.cluster as usize) {
                 *slot = Some(m.star);
-                self.star_mag[m.cluster as usize] = self.catalog.mag(m.star);
+                self.star_mag[m.cluster as usize] = mag;
+                self.star_hip[m.cluster as usize] = hip;
             }
         }
 
@@ -670,39 +695,38 @@ impl FrameProcessor {
             self.truncation_offset = None;
         }
 
-        // The result.
+        // The result, column by column (each column one bounded copy loop).
         let tracks = self.tracker.tracks();
         let r = &mut self.result;
-        r.clusters.clear();
+        let t = &mut r.clusters;
+        t.clear();
+        let rows = n.min(t.capacity());
+        let cl = &self.clusters[..rows];
+        t.x.extend(cl.iter().map(|c| c.x));
+        t.y.extend(cl.iter().map(|c| c.y));
+        t.weighted_size.extend(cl.iter().map(|c| c.weighted_size));
+        t.n_pixels.extend(cl.iter().map(|c| c.n_pixels));
+        t.peak.extend(cl.iter().map(|c| c.peak));
+        t.flags.extend(cl.iter().map(|c| c.flags));
+        t.hip.extend_from_slice(&self.star_hip[..rows]);
+        t.track_id.extend((0..rows).map(|j| tracks.get(j).map_or(0, |t| t.track_id)));
+        let target_j = if target.is_some() { target_cluster.map(|j| j as usize) } else { None };
         let (mut n_stars, mut n_hot) = (0u32, 0u32);
-        for (j, c) in self.clusters.iter().enumerate() {
-            let track = tracks.get(j);
-            let hot = self.skip[j] || track.is_some_and(|t| t.hot);
-            let class = if target.is_some() && target_cluster == Some(j as u32) {
+        for j in 0..n {
+            let hot = self.skip[j] || tracks.get(j).is_some_and(|t| t.hot);
+            let class = if target_j == Some(j) {
                 ClusterClass::Target
             } else if self.star_of[j].is_some() {
+                n_stars += 1;
                 ClusterClass::Star
             } else if hot {
+                n_hot += 1;
                 ClusterClass::Hotspot
             } else {
                 ClusterClass::Unknown
             };
-            match class {
-                ClusterClass::Star => n_stars += 1,
-                ClusterClass::Hotspot => n_hot += 1,
-                _ => {}
-            }
-            let t = &mut r.clusters;
-            if t.x.len() < t.x.capacity() {
-                t.x.push(c.x);
-                t.y.push(c.y);
-                t.weighted_size.push(c.weighted_size);
-                t.n_pixels.push(c.n_pixels);
-                t.peak.push(c.peak);
-                t.flags.push(c.flags);
+            if j < rows {
                 t.class.push(class);
-                t.hip.push(self.star_of[j].map_or(0, |s| self.catalog.id(s)));
-                t.track_id.push(track.map_or(0, |t| t.track_id));
             }
         }
         r.status = if n == 0 {
@@ -792,7 +816,7 @@ impl FrameProcessor {
                 let m = &self.matches[k as usize];
                 let c = &self.clusters[m.cluster as usize];
                 self.r_cam.push(self.dirs.get(m.cluster as usize).map_or_else(|| self.camera.unproject(&Vec2::new(c.x, c.y)), |d| d.0));
-                self.r_j2000.push(self.catalog.los_j2000(m.star));
+                self.r_j2000.push(self.match_los.get(k as usize).copied().unwrap_or_else(|| self.catalog.los_j2000(m.star)));
             }
             // eq. 14 with unit weights, as in the paper: the apparent attitude.
             let Ok(q) = attitude::q_method(&self.r_cam, &self.r_j2000, None) else { break };
