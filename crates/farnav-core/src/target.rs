@@ -261,6 +261,15 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     }
 }
 
+/// True when `dist([c.x, c.y], p) > gate` is certain from one coordinate: `hypot` is never
+/// below either absolute difference (the margin covers a libm that rounds it down). Skips the
+/// `hypot` of clusters far from the prediction.
+#[inline]
+fn beyond(c: &Cluster, p: [f64; 2], gate: f64) -> bool {
+    let w = gate + 1e-6 * gate.max(1.0);
+    (c.x - p[0]).abs() > w || (c.y - p[1]).abs() > w
+}
+
 #[inline]
 fn norm(v: [f64; 2]) -> f64 {
     v[0].hypot(v[1])
@@ -395,7 +404,7 @@ impl TargetSelector {
         for j in 0..n {
             let tr = &frame.tracks[j];
             let c = &frame.clusters[j];
-            if tr.hot {
+            if tr.hot || (beyond(c, p_img, gate) && beyond(c, p_in, gate)) {
                 continue;
             }
             let d = dist([c.x, c.y], p_img).min(dist([c.x, c.y], p_in));
