@@ -372,6 +372,13 @@ impl ClusterTable {
         self.x.is_empty()
     }
 
+    /// Rows every column holds without reallocating.
+    fn capacity(&self) -> usize {
+        let c = [self.x.capacity(), self.y.capacity(), self.weighted_size.capacity(), self.n_pixels.capacity(), self.peak.capacity()];
+        let d = [self.flags.capacity(), self.class.capacity(), self.hip.capacity(), self.track_id.capacity()];
+        c.into_iter().chain(d).min().unwrap_or(0)
+    }
+
     fn clear(&mut self) {
         self.x.clear();
         self.y.clear();
@@ -437,17 +444,24 @@ pub struct FrameProcessor {
     last_t_j2000_s: Option<f64>,
     clusters: Vec<Cluster>,
     /// Unit camera direction of each cluster's centre and whether the inverse accepted it
-    /// ([`CameraModel::unproject_with_status`]): one unprojection per cluster and frame, shared
-    /// by identification, tracking and the attitude fit.
+    /// ([`CameraModel::unproject_with_status`], computed in lockstep batches by
+    /// [`CameraModel::unproject_all_with_status`]): one unprojection per cluster and frame,
+    /// shared by identification, tracking and the attitude fit.
     dirs: Vec<(Vec3, bool)>,
-    /// Clusters with a finite centre sorted by (x, index), and the sort keys: sorted once per
-    /// frame for star identification and the tracker.
+    /// Clusters with a finite centre sorted by (x, index), the sort keys and the radix sort's
+    /// second buffer ([`clusters_by_x`]): sorted once per frame for star identification and the
+    /// tracker.
     x_order: Vec<u32>,
     x_keys: Vec<u128>,
+    x_keys_tmp: Vec<u128>,
     skip: Vec<bool>,
     matches: Vec<StarMatch>,
     star_of: Vec<Option<u32>>,
     star_mag: Vec<f64>,
+    /// Catalog id of each cluster's star, 0 when none.
+    star_hip: Vec<u32>,
+    /// J2000 direction of each match's star (same order as `matches`).
+    match_los: Vec<Vec3>,
     /// Matches entering the q-method (indices into `matches`).
     fit_idx: Vec<u32>,
     r_cam: Vec<Vec3>,
@@ -503,10 +517,13 @@ impl FrameProcessor {
             dirs: Vec::with_capacity(n),
             x_order: Vec::with_capacity(n),
             x_keys: Vec::with_capacity(n),
+            x_keys_tmp: Vec::with_capacity(n),
             skip: Vec::with_capacity(n),
             matches: Vec::with_capacity(n),
             star_of: Vec::with_capacity(n),
             star_mag: Vec::with_capacity(n),
+            star_hip: Vec::with_capacity(n),
+            match_los: Vec::with_capacity(n),
             fit_idx: Vec::with_capacity(n),
             r_cam: Vec::with_capacity(n),
             r_j2000: Vec::with_capacity(n),
@@ -573,12 +590,12 @@ impl FrameProcessor {
 
         // 3. Stars (eq. 3-4), skipping clusters on the hot-pixel map.
         self.skip.clear();
-        self.dirs.clear();
         for c in &self.clusters {
             self.skip.push(self.tracker.is_hot(c.x, c.y));
-            self.dirs.push(self.camera.unproject_with_status(&Vec2::new(c.x, c.y)));
         }
-        crate::track::clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_order);
+        self.dirs.clear();
+        self.camera.unproject_all_with_status(self.clusters.iter().map(|c| Vec2::new(c.x, c.y)), &mut self.dirs);
+        clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_keys_tmp, &mut self.x_order);
         let starid_stats = self.identifier.identify_with_dirs(
             &self.clusters,
             &self.skip,
@@ -594,10 +611,21 @@ impl FrameProcessor {
         self.star_of.resize(n, None);
         self.star_mag.clear();
         self.star_mag.resize(n, f64::NAN);
+        self.star_hip.clear();
+        self.star_hip.resize(n, 0);
+        self.match_los.clear();
+        // Everything later stages read of the matched stars, gathered in one pass: the catalog
+        // reads are scattered and cache-cold after detection, and independent here, so their
+        // misses overlap instead of stalling the result table and the attitude fit one by one.
         for m in &self.matches {
+            let (los, mag, hip) = (self.catalog.los_j2000(m.star), self.catalog.mag(m.star), self.catalog.id(m.star));
+            if self.match_los.len() < self.match_los.capacity() {
+                self.match_los.push(los);
+            }
             if let Some(slot) = self.star_of.get_mut(m.cluster as usize) {
                 *slot = Some(m.star);
-                self.star_mag[m.cluster as usize] = self.catalog.mag(m.star);
+                self.star_mag[m.cluster as usize] = mag;
+                self.star_hip[m.cluster as usize] = hip;
             }
         }
 
@@ -670,39 +698,38 @@ impl FrameProcessor {
             self.truncation_offset = None;
         }
 
-        // The result.
+        // The result, column by column (each column one bounded copy loop).
         let tracks = self.tracker.tracks();
         let r = &mut self.result;
-        r.clusters.clear();
+        let t = &mut r.clusters;
+        t.clear();
+        let rows = n.min(t.capacity());
+        let cl = &self.clusters[..rows];
+        t.x.extend(cl.iter().map(|c| c.x));
+        t.y.extend(cl.iter().map(|c| c.y));
+        t.weighted_size.extend(cl.iter().map(|c| c.weighted_size));
+        t.n_pixels.extend(cl.iter().map(|c| c.n_pixels));
+        t.peak.extend(cl.iter().map(|c| c.peak));
+        t.flags.extend(cl.iter().map(|c| c.flags));
+        t.hip.extend_from_slice(&self.star_hip[..rows]);
+        t.track_id.extend((0..rows).map(|j| tracks.get(j).map_or(0, |t| t.track_id)));
+        let target_j = if target.is_some() { target_cluster.map(|j| j as usize) } else { None };
         let (mut n_stars, mut n_hot) = (0u32, 0u32);
-        for (j, c) in self.clusters.iter().enumerate() {
-            let track = tracks.get(j);
-            let hot = self.skip[j] || track.is_some_and(|t| t.hot);
-            let class = if target.is_some() && target_cluster == Some(j as u32) {
+        for j in 0..n {
+            let hot = self.skip[j] || tracks.get(j).is_some_and(|t| t.hot);
+            let class = if target_j == Some(j) {
                 ClusterClass::Target
             } else if self.star_of[j].is_some() {
+                n_stars += 1;
                 ClusterClass::Star
             } else if hot {
+                n_hot += 1;
                 ClusterClass::Hotspot
             } else {
                 ClusterClass::Unknown
             };
-            match class {
-                ClusterClass::Star => n_stars += 1,
-                ClusterClass::Hotspot => n_hot += 1,
-                _ => {}
-            }
-            let t = &mut r.clusters;
-            if t.x.len() < t.x.capacity() {
-                t.x.push(c.x);
-                t.y.push(c.y);
-                t.weighted_size.push(c.weighted_size);
-                t.n_pixels.push(c.n_pixels);
-                t.peak.push(c.peak);
-                t.flags.push(c.flags);
+            if j < rows {
                 t.class.push(class);
-                t.hip.push(self.star_of[j].map_or(0, |s| self.catalog.id(s)));
-                t.track_id.push(track.map_or(0, |t| t.track_id));
             }
         }
         r.status = if n == 0 {
@@ -792,7 +819,7 @@ impl FrameProcessor {
                 let m = &self.matches[k as usize];
                 let c = &self.clusters[m.cluster as usize];
                 self.r_cam.push(self.dirs.get(m.cluster as usize).map_or_else(|| self.camera.unproject(&Vec2::new(c.x, c.y)), |d| d.0));
-                self.r_j2000.push(self.catalog.los_j2000(m.star));
+                self.r_j2000.push(self.match_los.get(k as usize).copied().unwrap_or_else(|| self.catalog.los_j2000(m.star)));
             }
             // eq. 14 with unit weights, as in the paper: the apparent attitude.
             let Ok(q) = attitude::q_method(&self.r_cam, &self.r_j2000, None) else { break };
@@ -937,6 +964,68 @@ fn correction_shift_px(camera: &CameraModel, q_corr: &Quat) -> f64 {
     worst
 }
 
+/// The clusters with a finite centre sorted by (x, index) into `out`: the same keys, order and
+/// capacity cut as [`crate::track::clusters_by_x`] (the keys are distinct, so any sort gives that
+/// order). A comparison sort of a frame's ~160 keys mispredicts about every other comparison;
+/// here a stable two-pass radix sort on a 16-bit prefix of the key's offset from the smallest
+/// (monotone in the key, and spread over the frame's range) leaves the keys in order up to runs
+/// of equal prefixes, which an insertion pass then sorts with a predictable branch per key.
+fn clusters_by_x(clusters: &[Cluster], keys: &mut Vec<u128>, tmp: &mut Vec<u128>, out: &mut Vec<u32>) {
+    keys.clear();
+    let cap = keys.capacity().min(tmp.capacity()).min(out.capacity());
+    for (j, c) in clusters.iter().enumerate() {
+        if c.x.is_finite() && c.y.is_finite() && keys.len() < cap {
+            keys.push(((crate::total_order_bits(c.x) as u128) << 32) | j as u128);
+        }
+    }
+    let n = keys.len();
+    let x_of = |k: u128| (k >> 32) as u64;
+    let lo = keys.iter().map(|&k| x_of(k)).min().unwrap_or(0);
+    let hi = keys.iter().map(|&k| x_of(k)).max().unwrap_or(0);
+    let shift = (64 - (hi - lo).leading_zeros()).saturating_sub(16);
+    let prefix = |k: u128| ((x_of(k) - lo) >> shift) as usize;
+    let mut hist = [[0u32; 256]; 2];
+    for &k in keys.iter() {
+        let p = prefix(k);
+        hist[0][p & 0xff] += 1;
+        hist[1][(p >> 8) & 0xff] += 1;
+    }
+    tmp.clear();
+    tmp.resize(n, 0);
+    let (mut src, mut dst) = (keys, tmp);
+    for (b, h) in hist.iter().enumerate() {
+        let digit = |k: u128| (prefix(k) >> (8 * b)) & 0xff;
+        if src.first().is_none_or(|&k| h[digit(k)] as usize == n) {
+            continue;
+        }
+        let mut pos = [0u32; 256];
+        let mut acc = 0;
+        for (p, &c) in pos.iter_mut().zip(h.iter()) {
+            *p = acc;
+            acc += c;
+        }
+        for &k in src.iter() {
+            let p = &mut pos[digit(k)];
+            if let Some(slot) = dst.get_mut(*p as usize) {
+                *slot = k;
+            }
+            *p += 1;
+        }
+        core::mem::swap(&mut src, &mut dst);
+    }
+    for i in 1..n {
+        let k = src[i];
+        let mut m = i;
+        while m > 0 && src[m - 1] > k {
+            src[m] = src[m - 1];
+            m -= 1;
+        }
+        src[m] = k;
+    }
+    out.clear();
+    out.extend(src.iter().map(|&k| (k & 0xffff_ffff) as u32));
+}
+
 /// The quaternion normalised, or `None` if it is not finite or far from unit norm.
 fn checked_quat(q: &Quat) -> Option<Quat> {
     let c = q.quaternion().coords;
@@ -1037,6 +1126,44 @@ mod tests {
         let mut fp = processor(PipelineConfig::robust());
         fp.reset();
         assert!(fp.mount.has_startup() && fp.mount.n_updates() == 0);
+    }
+
+    #[test]
+    fn test_clusters_by_x_is_the_tracker_order() {
+        let mut s: u64 = 0x2545_f491_4f6c_dd1d;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        let special = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 0.0, -0.0, -3.5, 751.5, 1e-300, 396.0];
+        for round in 0..200 {
+            let n = [0, 1, 2, 7, 160, 300][round % 6];
+            let clusters: Vec<Cluster> = (0..n)
+                .map(|_| {
+                    let r = next();
+                    let x = match r % 8 {
+                        0 => special[(r >> 8) as usize % special.len()],
+                        // Ties in x, and keys differing in one low byte only.
+                        1 => 100.0 + ((r >> 8) % 4) as f64,
+                        2 => f64::from_bits(0x4079_0000_0000_0000 | ((r >> 8) & 0xff)),
+                        _ => -1.0 + 754.0 * ((r >> 11) as f64 / (1u64 << 53) as f64),
+                    };
+                    let y = if r % 29 == 0 { f64::NAN } else { 1.0 };
+                    Cluster { x, y, ..Cluster::default() }
+                })
+                .collect();
+            // A capacity below the count exercises the cut.
+            for cap in [n.max(1), (n / 2).max(1)] {
+                let (mut k1, mut o1) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+                crate::track::clusters_by_x(&clusters, &mut k1, &mut o1);
+                let (mut k2, mut t2, mut o2) = (Vec::with_capacity(cap), Vec::with_capacity(cap), Vec::with_capacity(cap));
+                clusters_by_x(&clusters, &mut k2, &mut t2, &mut o2);
+                assert_eq!(o1, o2, "round {round} cap {cap}");
+                assert!(k2.capacity() == cap && t2.capacity() == cap && o2.capacity() == cap);
+            }
+        }
     }
 
     #[test]
