@@ -326,6 +326,22 @@ impl StarCatalog {
     /// otherwise.
     fn cone(&self, axis_j2000: &Vec3, half_angle_rad: f64, mag_limit: f64, out: &mut Vec<u32>, positions: bool) -> QueryStats {
         out.clear();
+        let cap = out.capacity();
+        self.for_each_in_cone(axis_j2000, half_angle_rad, mag_limit, cap, |k, s| out.push(if positions { k } else { s.star }))
+    }
+
+    /// The stars of [`StarCatalog::query_cone`], in the same order, passed to `visit` with their
+    /// position in [`StarCatalog::cell_stars`] instead of being stored: at most `max_stars` of
+    /// them (`overflow` reports the rest). Lets a caller use each star's record while it is being
+    /// read.
+    pub fn for_each_in_cone(
+        &self,
+        axis_j2000: &Vec3,
+        half_angle_rad: f64,
+        mag_limit: f64,
+        max_stars: usize,
+        mut visit: impl FnMut(u32, &CellStar),
+    ) -> QueryStats {
         let mut stats = QueryStats::default();
         let norm = axis_j2000.norm();
         if !(norm.is_finite() && norm > 1e-12) || !(half_angle_rad >= 0.0) || mag_limit.is_nan() {
@@ -335,7 +351,7 @@ impl StarCatalog {
         let theta = half_angle_rad.min(core::f64::consts::PI);
         let (sin_t, cos_t) = theta.sin_cos();
         let n = self.n;
-        let cap = out.capacity();
+        let mut found = 0usize;
 
         for face in 0..6 {
             let e_u = axis(face, 0);
@@ -371,9 +387,9 @@ impl StarCatalog {
                             break;
                         }
                         if a.dot(&s.los) >= cos_t {
-                            if out.len() < cap {
-                                out.push(if positions { (s0 + k) as u32 } else { s.star });
-                                stats.stars_found += 1;
+                            if found < max_stars {
+                                found += 1;
+                                visit((s0 + k) as u32, s);
                             } else {
                                 stats.overflow = true;
                             }
@@ -382,6 +398,7 @@ impl StarCatalog {
                 }
             }
         }
+        stats.stars_found = found as u32;
         stats
     }
 }

@@ -117,6 +117,8 @@ const FIT_ITERATIONS: usize = 3;
 const FIT_DAMPING: f64 = 1e-4;
 /// Lowered magnitude limits tried when the cone query overflows its buffer.
 const MAG_RETRIES: usize = 8;
+/// Spans of the clusters' x range in the window index of the matching.
+const X_BUCKETS: usize = 128;
 
 impl StarIdConfig {
     /// Check every field; the error names the field (prefixed `starid.`).
@@ -199,6 +201,18 @@ pub struct PredictedStar {
     pub in_region: bool,
 }
 
+/// A star of the cone projected into the search region, before the brightness ordering.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    /// Prior pixel.
+    x: f64,
+    y: f64,
+    /// Position in [`StarCatalog::cell_stars`].
+    pos: u32,
+    /// Brightness rank.
+    rank: u32,
+}
+
 /// A proposed star-cluster pair of the greedy matching.
 #[derive(Debug, Clone, Copy)]
 struct Proposal {
@@ -270,14 +284,14 @@ pub struct StarIdentifier {
     config: StarIdConfig,
     max_stars: usize,
     max_clusters: usize,
-    /// Cone query output (positions in [`StarCatalog::cell_stars`]), larger than `max_stars` so
-    /// the faintest are cut.
-    query: Vec<u32>,
-    /// The positions of `query` in brightness-rank order.
+    /// Stars of the cone that land in the search region, in the cone's order; its capacity (larger
+    /// than `max_stars`, so that the faintest are cut) is the cone query's.
+    cand: Vec<Candidate>,
+    /// Indices into `cand` in brightness-rank order.
     order: Vec<u32>,
     /// Predicted stars, brightest first.
     pred: Vec<PredictedStar>,
-    /// Integer sort keys (rank, position) of the query, when the rank bit set is not sized.
+    /// Integer sort keys (rank, index into `cand`), when the rank bit set is not sized.
     sort_keys: Vec<u64>,
     /// Usable cluster indices (not skipped, finite) sorted by x.
     xorder: Vec<u32>,
@@ -285,16 +299,28 @@ pub struct StarIdentifier {
     xs: Vec<f64>,
     /// Integer sort keys of `xorder`.
     xkeys: Vec<u128>,
+    /// `xs` cut into [`X_BUCKETS`] equal spans of x: the first index of each span, then
+    /// `xs.len()`; a window's start is found from its span instead of a binary search.
+    xbucket: Vec<u32>,
+    /// x of the first span's start and spans per pixel.
+    xbucket_x0: f64,
+    xbucket_scale: f64,
     /// Cluster may anchor the consensus and enter rotation fits.
     good: Vec<bool>,
     /// Unit camera directions of the clusters (consensus only).
     u_cam: Vec<Vec3>,
     /// Proposals as [`Proposal::key`]s: sorting them sorts by (distance, star, cluster).
     proposals: Vec<u128>,
+    /// Proposals of the stars that share a proposed cluster with another star.
+    contested: Vec<u128>,
+    /// Proposals per cluster (saturating).
+    cluster_props: Vec<u8>,
     star_taken: Vec<bool>,
     cluster_taken: Vec<bool>,
     /// Accepted (pred index, cluster index) pairs of the last matching.
     pairs: Vec<(u32, u32)>,
+    /// Pairs of the contested stars.
+    contested_pairs: Vec<(u32, u32)>,
     /// Best solution's pairs.
     best_pairs: Vec<(u32, u32)>,
     anchor_clusters: Vec<u32>,
@@ -335,19 +361,25 @@ impl StarIdentifier {
             config,
             max_stars,
             max_clusters,
-            query: Vec::with_capacity(query_cap),
+            cand: Vec::with_capacity(query_cap),
             order: Vec::with_capacity(query_cap),
             pred: Vec::with_capacity(query_cap),
             sort_keys: Vec::with_capacity(query_cap),
             xorder: Vec::with_capacity(max_clusters),
             xs: Vec::with_capacity(max_clusters),
             xkeys: Vec::with_capacity(max_clusters),
+            xbucket: Vec::with_capacity(X_BUCKETS + 1),
+            xbucket_x0: 0.0,
+            xbucket_scale: 0.0,
             good: Vec::with_capacity(max_clusters),
             u_cam: Vec::with_capacity(max_clusters),
             proposals: Vec::with_capacity(2 * query_cap),
+            contested: Vec::with_capacity(2 * query_cap),
+            cluster_props: Vec::with_capacity(max_clusters),
             star_taken: Vec::with_capacity(query_cap),
             cluster_taken: Vec::with_capacity(max_clusters),
             pairs: Vec::with_capacity(max_clusters.min(query_cap)),
+            contested_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
             best_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
             anchor_clusters: Vec::with_capacity(max_clusters),
             votes: vec![VoteCell::EMPTY; table],
@@ -480,96 +512,41 @@ impl StarIdentifier {
         }
         let half_angle = self.fov_half_rad + margin_rad;
         let margin_px = margin_px(camera, margin_rad);
+        // The attitude as a rotation matrix: one product per star instead of the quaternion's.
+        let rot = q.to_rotation_matrix().into_inner();
+        // Each star of the cone is projected while its record is being read (the records of a
+        // field are a few contiguous runs); only those landing in the region are kept and then
+        // put in brightness-rank order, i.e. by (magnitude, catalog index).
         let mut mag_limit = self.config.mag_limit;
         let mut overflow = false;
+        let cap = self.cand.capacity();
         for _ in 0..MAG_RETRIES {
-            if catalog.query_cone_positions(&axis_j2000, half_angle, mag_limit, &mut self.query) {
+            self.cand.clear();
+            let cand = &mut self.cand;
+            let stats = catalog.for_each_in_cone(&axis_j2000, half_angle, mag_limit, cap, |pos, s| {
+                if let Some(p) = project_star(camera, &rot, s, margin_px) {
+                    if cand.len() < cand.capacity() {
+                        cand.push(Candidate { x: p.x, y: p.y, pos, rank: s.rank });
+                    }
+                }
+            });
+            if !stats.overflow {
                 break;
             }
             overflow = true;
             mag_limit -= 0.5;
         }
-        // The attitude as a rotation matrix: one product per star instead of the quaternion's.
-        let rot = q.to_rotation_matrix().into_inner();
-        // The stars of the cone are read in index order (a few contiguous runs of the catalog's
-        // cell records) and predicted in brightness-rank order, i.e. by (magnitude, catalog
-        // index).
+        self.order_candidates(catalog.len());
         let cells = catalog.cell_stars();
-        self.order.clear();
-        if self.rank_bits.len().saturating_mul(64) >= catalog.len() && self.rank_prefix.len() == self.rank_bits.len() {
-            // The ranks of the cone's stars as bits: a star's place in rank order is the number
-            // of bits below its own (set bits before its word, plus those below it in the word),
-            // without a sort.
-            let (mut lo, mut hi) = (usize::MAX, 0usize);
-            for &k in &self.query {
-                let Some(s) = cells.get(k as usize) else { continue };
-                let r = s.rank as usize;
-                if let Some(word) = self.rank_bits.get_mut(r >> 6) {
-                    *word |= 1u64 << (r & 63);
-                    lo = lo.min(r >> 6);
-                    hi = hi.max(r >> 6);
-                }
-            }
-            if lo <= hi {
-                let mut total = 0u32;
-                for w in lo..=hi {
-                    self.rank_prefix[w] = total;
-                    total += self.rank_bits[w].count_ones();
-                }
-                self.order.resize((total as usize).min(self.order.capacity()), u32::MAX);
-                for &k in &self.query {
-                    let Some(s) = cells.get(k as usize) else { continue };
-                    let r = s.rank as usize;
-                    if let (Some(&word), Some(&before)) = (self.rank_bits.get(r >> 6), self.rank_prefix.get(r >> 6)) {
-                        let slot = before + (word & ((1u64 << (r & 63)) - 1)).count_ones();
-                        if let Some(o) = self.order.get_mut(slot as usize) {
-                            *o = k;
-                        }
-                    }
-                }
-                self.rank_bits[lo..=hi].fill(0);
-            }
-        } else {
-            // (rank, position) as integer keys.
-            self.sort_keys.clear();
-            for &k in &self.query {
-                if let Some(s) = cells.get(k as usize) {
-                    self.sort_keys.push((s.rank as u64) << 32 | k as u64);
-                }
-            }
-            self.sort_keys.sort_unstable();
-            for &key in &self.sort_keys {
-                self.order.push(key as u32);
-            }
-        }
         for o in 0..self.order.len() {
-            if let Some(s) = cells.get(self.order[o] as usize) {
-                self.predict_star(camera, &rot, s, margin_px);
+            let Some(c) = self.cand.get(self.order[o] as usize) else { continue };
+            let Some(s) = cells.get(c.pos as usize) else { continue };
+            if self.pred.len() == self.pred.capacity() {
+                break;
             }
-        }
-        if self.pred.len() > self.max_stars {
-            self.pred.truncate(self.max_stars);
-            overflow = true;
-        }
-        overflow
-    }
-
-    /// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): appended to
-    /// `pred` when it lands in the image, or in the search region (`margin_px > 0`), while `pred`
-    /// has room.
-    #[inline]
-    fn predict_star(&mut self, camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64) {
-        let r_cam = rot * s.los;
-        if !(r_cam.z > 1e-6) {
-            return;
-        }
-        let Some(p) = camera.project(&r_cam) else { return };
-        if !(p.x.is_finite() && p.y.is_finite()) {
-            return;
-        }
-        let in_image = camera.in_image(&p, 0.0);
-        let in_region = in_image || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
-        if in_region && self.pred.len() < self.pred.capacity() {
+            // The same product as in the cone pass: the same bits.
+            let r_cam = rot * s.los;
+            let p = Vec2::new(c.x, c.y);
             self.pred.push(PredictedStar {
                 star: s.star,
                 mag: s.mag,
@@ -578,9 +555,60 @@ impl StarIdentifier {
                 y_prior: p.y,
                 x: p.x,
                 y: p.y,
-                in_image,
-                in_region,
+                in_image: camera.in_image(&p, 0.0),
+                in_region: true,
             });
+        }
+        if self.pred.len() > self.max_stars {
+            self.pred.truncate(self.max_stars);
+            overflow = true;
+        }
+        overflow
+    }
+
+    /// Fill `order` with the indices of `cand` by brightness rank (ranks below `n_stars`).
+    fn order_candidates(&mut self, n_stars: usize) {
+        self.order.clear();
+        if self.rank_bits.len().saturating_mul(64) >= n_stars && self.rank_prefix.len() == self.rank_bits.len() {
+            // The ranks as bits: a star's place in rank order is the number of bits below its
+            // own (set bits before its word, plus those below it in the word), without a sort.
+            let (mut lo, mut hi) = (usize::MAX, 0usize);
+            for c in &self.cand {
+                let w = (c.rank as usize) >> 6;
+                if let Some(word) = self.rank_bits.get_mut(w) {
+                    *word |= 1u64 << (c.rank & 63);
+                    lo = lo.min(w);
+                    hi = hi.max(w);
+                }
+            }
+            if lo > hi {
+                return;
+            }
+            let mut total = 0u32;
+            for w in lo..=hi {
+                self.rank_prefix[w] = total;
+                total += sparse_ones(self.rank_bits[w]);
+            }
+            self.order.resize((total as usize).min(self.order.capacity()), u32::MAX);
+            for (i, c) in self.cand.iter().enumerate() {
+                let w = (c.rank as usize) >> 6;
+                let (Some(&word), Some(&before)) = (self.rank_bits.get(w), self.rank_prefix.get(w)) else { continue };
+                let below = word & ((1u64 << (c.rank & 63)) - 1);
+                if let Some(o) = self.order.get_mut((before + sparse_ones(below)) as usize) {
+                    *o = i as u32;
+                }
+            }
+            self.rank_bits[lo..=hi].fill(0);
+        } else {
+            // (rank, index) as integer keys.
+            self.sort_keys.clear();
+            for (i, c) in self.cand.iter().enumerate() {
+                self.sort_keys.push((c.rank as u64) << 32 | i as u64);
+            }
+            self.sort_keys.sort_unstable();
+            for &key in &self.sort_keys {
+                self.order.push(key as u32);
+            }
         }
     }
 
@@ -609,6 +637,7 @@ impl StarIdentifier {
                     self.xs.push(c.x);
                 }
             }
+            self.index_x_buckets();
             return;
         }
         // (x, index) order as integer keys: the index below the order bits of x.
@@ -623,21 +652,68 @@ impl StarIdentifier {
             self.xorder.push(j);
             self.xs.push(clusters[j as usize].x);
         }
+        self.index_x_buckets();
+    }
+
+    /// Span of x in the window index: monotonic in x, so every index before the first of
+    /// `x`'s span holds a smaller x.
+    #[inline]
+    fn x_bucket(&self, x: f64) -> usize {
+        // A saturating cast: NaN and values below the range go to 0, above it to the last.
+        (((x - self.xbucket_x0) * self.xbucket_scale) as usize).min(X_BUCKETS - 1)
+    }
+
+    /// Fill `xbucket` from the sorted, finite `xs`.
+    fn index_x_buckets(&mut self) {
+        self.xbucket.clear();
+        let (Some(&x0), Some(&x1)) = (self.xs.first(), self.xs.last()) else {
+            self.xbucket.resize(X_BUCKETS + 1, 0);
+            return;
+        };
+        self.xbucket_x0 = x0;
+        let span = x1 - x0;
+        self.xbucket_scale = if span > 0.0 && span.is_finite() { X_BUCKETS as f64 / span } else { 0.0 };
+        for k in 0..self.xs.len() {
+            let b = self.x_bucket(self.xs[k]);
+            while self.xbucket.len() <= b {
+                self.xbucket.push(k as u32);
+            }
+        }
+        while self.xbucket.len() <= X_BUCKETS {
+            self.xbucket.push(self.xs.len() as u32);
+        }
+    }
+
+    /// First index of `xs` with `xs[k] >= x` (`xs.partition_point(|&v| v < x)`).
+    #[inline]
+    fn x_lower_bound(&self, x: f64) -> usize {
+        let mut k = self.xbucket.get(self.x_bucket(x)).map_or(0, |&k| k as usize);
+        while k < self.xs.len() && self.xs[k] < x {
+            k += 1;
+        }
+        k
     }
 
     /// Greedy one-to-one matching of the predicted stars (inside the image, or inside the search
     /// region when `region`) to the nearest usable clusters within `radius_px`; fills `pairs`.
+    ///
+    /// The greedy pass only couples stars that propose a common cluster: a star whose clusters
+    /// nobody else proposes gets its nearest one whatever the order (unless `pairs` fills up,
+    /// which is checked first). So only the proposals of contested stars are sorted and passed
+    /// through greedily, and their pairs merged in star order with the others.
     fn match_nearest(&mut self, clusters: &[Cluster], radius_px: f64, region: bool) -> usize {
         self.proposals.clear();
+        self.cluster_props.clear();
+        self.cluster_props.resize(clusters.len(), 0);
         let r2 = radius_px * radius_px;
+        let mut n_proposing = 0usize;
         for (pi, p) in self.pred.iter().enumerate() {
             if !(if region { p.in_region } else { p.in_image }) {
                 continue;
             }
             // The two nearest clusters within the radius.
             let mut best = [(f64::INFINITY, u32::MAX); 2];
-            let lo = self.xs.partition_point(|&x| x < p.x - radius_px);
-            for k in lo..self.xs.len() {
+            for k in self.x_lower_bound(p.x - radius_px)..self.xs.len() {
                 if self.xs[k] > p.x + radius_px {
                     break;
                 }
@@ -653,30 +729,66 @@ impl StarIdentifier {
                     }
                 }
             }
+            let n0 = self.proposals.len();
             for &(d2, j) in &best {
                 if j != u32::MAX && self.proposals.len() < self.proposals.capacity() {
                     self.proposals.push(Proposal::key(d2, pi as u32, j));
+                    let count = &mut self.cluster_props[j as usize];
+                    *count = count.saturating_add(1);
                 }
             }
+            n_proposing += usize::from(self.proposals.len() > n0);
         }
-        self.proposals.sort_unstable();
-        self.star_taken.clear();
-        self.star_taken.resize(self.pred.len(), false);
-        self.cluster_taken.clear();
-        self.cluster_taken.resize(clusters.len(), false);
         self.pairs.clear();
-        for &key in &self.proposals {
-            let prop = Proposal::from_key(key);
-            let (pi, cj) = (prop.pred as usize, prop.cluster as usize);
-            if self.star_taken[pi] || self.cluster_taken[cj] || self.pairs.len() == self.pairs.capacity() {
-                continue;
-            }
-            self.star_taken[pi] = true;
-            self.cluster_taken[cj] = true;
-            self.pairs.push((prop.pred, prop.cluster));
+        if n_proposing > self.pairs.capacity() {
+            // Which stars get a pair depends on the global greedy order.
+            self.proposals.sort_unstable();
+            greedy(&self.proposals, self.pred.len(), clusters.len(), &mut self.star_taken, &mut self.cluster_taken, &mut self.pairs);
+            self.pairs.sort_unstable();
+            return self.pairs.len();
         }
-        // Keep the pair order stable and meaningful: brightest star first.
-        self.pairs.sort_unstable();
+        // The proposals are in star order, a star's one or two adjacent.
+        self.contested.clear();
+        let mut k = 0;
+        while k < self.proposals.len() {
+            let pred = Proposal::from_key(self.proposals[k]).pred;
+            let mut end = k + 1;
+            while end < self.proposals.len() && Proposal::from_key(self.proposals[end]).pred == pred {
+                end += 1;
+            }
+            let group = &self.proposals[k..end];
+            if group.iter().all(|&key| self.cluster_props[Proposal::from_key(key).cluster as usize] == 1) {
+                if let Some(&key) = group.iter().min() {
+                    let prop = Proposal::from_key(key);
+                    self.pairs.push((prop.pred, prop.cluster));
+                }
+            } else {
+                self.contested.extend_from_slice(group);
+            }
+            k = end;
+        }
+        if self.contested.is_empty() {
+            return self.pairs.len();
+        }
+        self.contested.sort_unstable();
+        greedy(&self.contested, self.pred.len(), clusters.len(), &mut self.star_taken, &mut self.cluster_taken, &mut self.contested_pairs);
+        self.contested_pairs.sort_unstable();
+        // Merge the two star-ordered lists from the back, in place.
+        let (na, nb) = (self.pairs.len(), self.contested_pairs.len());
+        self.pairs.resize(na + nb, (0, 0));
+        let (mut i, mut j) = (na, nb);
+        for w in (0..na + nb).rev() {
+            if j == 0 {
+                break;
+            }
+            if i > 0 && self.pairs[i - 1] > self.contested_pairs[j - 1] {
+                self.pairs[w] = self.pairs[i - 1];
+                i -= 1;
+            } else {
+                self.pairs[w] = self.contested_pairs[j - 1];
+                j -= 1;
+            }
+        }
         self.pairs.len()
     }
 
@@ -1000,6 +1112,64 @@ impl StarIdentifier {
     }
 }
 
+
+/// Greedy one-to-one pass over `proposals` sorted by key (distance first): a proposal is accepted
+/// when neither its star nor its cluster is taken yet, while `pairs` (cleared first) has room.
+fn greedy(
+    proposals: &[u128],
+    n_stars: usize,
+    n_clusters: usize,
+    star_taken: &mut Vec<bool>,
+    cluster_taken: &mut Vec<bool>,
+    pairs: &mut Vec<(u32, u32)>,
+) {
+    star_taken.clear();
+    star_taken.resize(n_stars, false);
+    cluster_taken.clear();
+    cluster_taken.resize(n_clusters, false);
+    pairs.clear();
+    for &key in proposals {
+        let prop = Proposal::from_key(key);
+        let (pi, cj) = (prop.pred as usize, prop.cluster as usize);
+        if pairs.len() == pairs.capacity() {
+            break;
+        }
+        let (Some(st), Some(ct)) = (star_taken.get(pi), cluster_taken.get(cj)) else { continue };
+        if *st || *ct {
+            continue;
+        }
+        star_taken[pi] = true;
+        cluster_taken[cj] = true;
+        pairs.push((prop.pred, prop.cluster));
+    }
+}
+
+/// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): its prior pixel
+/// when it lands in the image, or in the search region (`margin_px > 0`).
+#[inline]
+fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64) -> Option<Vec2> {
+    let r_cam = rot * s.los;
+    if !(r_cam.z > 1e-6) {
+        return None;
+    }
+    let p = camera.project(&r_cam)?;
+    if !(p.x.is_finite() && p.y.is_finite()) {
+        return None;
+    }
+    let in_region = camera.in_image(&p, 0.0) || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
+    in_region.then_some(p)
+}
+
+/// Set bits of a word of a sparse bit set: most words hold at most one, so skip the general
+/// count for them (there is no population count instruction in the baseline x86-64 target).
+#[inline]
+fn sparse_ones(w: u64) -> u32 {
+    if w & w.wrapping_sub(1) == 0 {
+        (w != 0) as u32
+    } else {
+        w.count_ones()
+    }
+}
 
 /// Pixel margin of the consensus search region for a prior error of `margin_rad`.
 fn margin_px(camera: &CameraModel, margin_rad: f64) -> f64 {
