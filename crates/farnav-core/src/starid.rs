@@ -323,6 +323,8 @@ pub struct StarIdentifier {
     contested_pairs: Vec<(u32, u32)>,
     /// Best solution's pairs.
     best_pairs: Vec<(u32, u32)>,
+    /// (star, cluster) camera directions of the pairs a rotation fit uses.
+    fit_dirs: Vec<(Vec3, Vec3)>,
     anchor_clusters: Vec<u32>,
     votes: Vec<VoteCell>,
     vote_used: Vec<u32>,
@@ -381,6 +383,7 @@ impl StarIdentifier {
             pairs: Vec::with_capacity(max_clusters.min(query_cap)),
             contested_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
             best_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
+            fit_dirs: Vec::with_capacity(max_clusters.min(query_cap)),
             anchor_clusters: Vec::with_capacity(max_clusters),
             votes: vec![VoteCell::EMPTY; table],
             vote_used: Vec::with_capacity(max_votes),
@@ -660,7 +663,7 @@ impl StarIdentifier {
     #[inline]
     fn x_bucket(&self, x: f64) -> usize {
         // A saturating cast: NaN and values below the range go to 0, above it to the last.
-        (((x - self.xbucket_x0) * self.xbucket_scale) as usize).min(X_BUCKETS - 1)
+        (((x - self.xbucket_x0) * self.xbucket_scale) as i32).clamp(0, X_BUCKETS as i32 - 1) as usize
     }
 
     /// Fill `xbucket` from the sorted, finite `xs`.
@@ -895,15 +898,18 @@ impl StarIdentifier {
 
     /// Largest pixel displacement of the in-image predicted stars under `q_corr`.
     fn max_shift_px(&self, camera: &CameraModel, q_corr: &Quat) -> f64 {
-        let mut worst: f64 = 0.0;
+        // Only compared with a threshold: the matrix product's rounding is as good as the
+        // quaternion's, and the square root is monotonic, so it is taken once.
+        let rot = q_corr.to_rotation_matrix().into_inner();
+        let mut worst2: f64 = 0.0;
         for p in self.pred.iter().filter(|p| p.in_image) {
-            if let Some(px) = camera.project(&(q_corr * p.r_cam)) {
-                worst = worst.max(((px.x - p.x_prior).powi(2) + (px.y - p.y_prior).powi(2)).sqrt());
+            if let Some(px) = camera.project(&(rot * p.r_cam)) {
+                worst2 = worst2.max((px.x - p.x_prior).powi(2) + (px.y - p.y_prior).powi(2));
             } else {
                 return f64::INFINITY;
             }
         }
-        worst
+        worst2.sqrt()
     }
 
     /// Step 3 from a starting correction `q0`: re-predict, match within
@@ -1053,11 +1059,18 @@ impl StarIdentifier {
     /// matched stars are too close together to determine it (Levenberg-Marquardt style; with
     /// stars spread over the field its effect vanishes within the iterations). Uses the
     /// anchor-quality clusters when at least two are matched, else all. `None` when degenerate.
-    fn fit_rotation(&self, q_start: &Quat) -> Option<Quat> {
+    fn fit_rotation(&mut self, q_start: &Quat) -> Option<Quat> {
         let n_good = self.pairs.iter().filter(|&&(_, cj)| self.good[cj as usize]).count();
         let use_all = n_good < 2;
         if self.pairs.len() < 2 {
             return None;
+        }
+        // The fitted (star, cluster) directions, gathered once for the iterations.
+        self.fit_dirs.clear();
+        for &(pi, cj) in &self.pairs {
+            if use_all || self.good[cj as usize] {
+                self.fit_dirs.push((self.pred[pi as usize].r_cam, self.u_cam[cj as usize]));
+            }
         }
         let mut q = *q_start;
         for _ in 0..FIT_ITERATIONS {
@@ -1067,12 +1080,8 @@ impl StarIdentifier {
             let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
             let mut count = 0.0;
             let mut b = Vec3::zeros();
-            for &(pi, cj) in &self.pairs {
-                if !use_all && !self.good[cj as usize] {
-                    continue;
-                }
-                let r = rot * self.pred[pi as usize].r_cam;
-                let u = self.u_cam[cj as usize];
+            for (r_cam, u) in &self.fit_dirs {
+                let r = rot * r_cam;
                 sxx += r.x * r.x;
                 sxy += r.x * r.y;
                 sxz += r.x * r.z;
@@ -1080,7 +1089,7 @@ impl StarIdentifier {
                 syz += r.y * r.z;
                 szz += r.z * r.z;
                 count += 1.0;
-                b += r.cross(&u);
+                b += r.cross(u);
             }
             let d0 = count + FIT_DAMPING;
             let a = Matrix3::new(d0 - sxx, -sxy, -sxz, -sxy, d0 - syy, -syz, -sxz, -syz, d0 - szz);
