@@ -323,8 +323,6 @@ pub struct StarIdentifier {
     contested_pairs: Vec<(u32, u32)>,
     /// Best solution's pairs.
     best_pairs: Vec<(u32, u32)>,
-    /// (star, cluster) camera directions of the pairs a rotation fit uses.
-    fit_dirs: Vec<(Vec3, Vec3)>,
     anchor_clusters: Vec<u32>,
     votes: Vec<VoteCell>,
     vote_used: Vec<u32>,
@@ -383,7 +381,6 @@ impl StarIdentifier {
             pairs: Vec::with_capacity(max_clusters.min(query_cap)),
             contested_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
             best_pairs: Vec::with_capacity(max_clusters.min(query_cap)),
-            fit_dirs: Vec::with_capacity(max_clusters.min(query_cap)),
             anchor_clusters: Vec::with_capacity(max_clusters),
             votes: vec![VoteCell::EMPTY; table],
             vote_used: Vec::with_capacity(max_votes),
@@ -1059,18 +1056,11 @@ impl StarIdentifier {
     /// matched stars are too close together to determine it (Levenberg-Marquardt style; with
     /// stars spread over the field its effect vanishes within the iterations). Uses the
     /// anchor-quality clusters when at least two are matched, else all. `None` when degenerate.
-    fn fit_rotation(&mut self, q_start: &Quat) -> Option<Quat> {
+    fn fit_rotation(&self, q_start: &Quat) -> Option<Quat> {
         let n_good = self.pairs.iter().filter(|&&(_, cj)| self.good[cj as usize]).count();
         let use_all = n_good < 2;
         if self.pairs.len() < 2 {
             return None;
-        }
-        // The fitted (star, cluster) directions, gathered once for the iterations.
-        self.fit_dirs.clear();
-        for &(pi, cj) in &self.pairs {
-            if use_all || self.good[cj as usize] {
-                self.fit_dirs.push((self.pred[pi as usize].r_cam, self.u_cam[cj as usize]));
-            }
         }
         let mut q = *q_start;
         for _ in 0..FIT_ITERATIONS {
@@ -1080,8 +1070,12 @@ impl StarIdentifier {
             let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
             let mut count = 0.0;
             let mut b = Vec3::zeros();
-            for (r_cam, u) in &self.fit_dirs {
-                let r = rot * r_cam;
+            for &(pi, cj) in &self.pairs {
+                if !use_all && !self.good[cj as usize] {
+                    continue;
+                }
+                let r = rot * self.pred[pi as usize].r_cam;
+                let u = &self.u_cam[cj as usize];
                 sxx += r.x * r.x;
                 sxy += r.x * r.y;
                 sxz += r.x * r.z;
