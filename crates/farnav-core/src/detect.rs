@@ -736,6 +736,22 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     Some((median, d * w))
 }
 
+/// `v.floor()` without the libm call it is on baseline x86-64 (same value, NaN and infinities
+/// included; the sign of a zero result may differ, which no caller sees).
+#[inline]
+fn floor_f64(v: f64) -> f64 {
+    // From 2^52 on every f64 is an integer; NaN fails the test and passes through.
+    if !(v.abs() < 4_503_599_627_370_496.0) {
+        return v;
+    }
+    let t = (v as i64) as f64; // truncation towards zero
+    if t > v {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 /// Two-pass robust (median, sigma) from a histogram: clipped to 5 sigma of the first pass.
 /// With `guard_bins`, the first and last bins hold everything outside the range, and `None` is
 /// returned when the estimate reaches them (the histogram does not cover the data).
@@ -744,7 +760,7 @@ fn hist_robust(counts: &[u32], n: u64, e0: f64, w: f64, guard_bins: bool) -> Opt
     let (m1, mad1) = hist_median_mad_n(counts, n, e0, w)?;
     let s1 = MAD_TO_SIGMA * mad1;
     let (lo_bound, hi_bound) = if guard_bins { (1usize, nb.saturating_sub(2)) } else { (0, nb - 1) };
-    let bin_of = |v: f64| ((v - e0) / w).floor();
+    let bin_of = |v: f64| floor_f64((v - e0) / w);
     if guard_bins {
         let (a, b) = (bin_of(m1 - mad1), bin_of(m1 + mad1));
         if !(a >= lo_bound as f64 && b <= hi_bound as f64) {
@@ -1233,6 +1249,7 @@ impl Detector {
         out.clear();
         let mut stats = DetectStats::default();
         if self.estimate_background {
+            self.touch_grid_rows(image);
             self.estimate(image, &mut stats);
         } else {
             self.bg = 0.0;
@@ -1244,6 +1261,24 @@ impl Detector {
         let n_slots = self.accs.len();
         self.emit(n_slots, out, &mut stats);
         Ok(stats)
+    }
+
+    /// Read one pixel of every cache line of the sampled rows, before the background passes
+    /// read them sample by sample. A fresh frame is not in cache, and those passes, dense in
+    /// work per line and a new page every row, keep only a few misses in flight; these loads
+    /// are independent and few, so many misses overlap (measured: most of the cost of a cold
+    /// frame's background estimate). The value is discarded.
+    fn touch_grid_rows<T: Pixel>(&self, image: &ImageView<'_, T>) {
+        let per_line = (64 / core::mem::size_of::<T>()).max(1);
+        let mut acc = 0u32;
+        for i in 0..self.n_sy {
+            let row = image.row(self.y_off + i * self.step);
+            for c in row.chunks(per_line) {
+                acc ^= c[0].to_bits32();
+            }
+            acc ^= row.last().map_or(0, |v| v.to_bits32());
+        }
+        core::hint::black_box(acc);
     }
 
     /// The configuration.
@@ -2315,9 +2350,8 @@ impl Detector {
         stats.n_found = n_slots;
         stats.cluster_overflow = n_slots > max_out;
         if !stats.cluster_overflow {
-            for slot in 0..n_slots {
-                let acc = self.accs[slot];
-                out.push(self.make_cluster(&acc));
+            for acc in &self.accs[..n_slots] {
+                out.push(self.make_cluster(acc));
             }
             return;
         }
