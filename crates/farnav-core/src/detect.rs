@@ -482,6 +482,9 @@ struct TileKeys {
     hi: u32,
     lo_on: bool,
     hi_on: bool,
+    /// For integer pixels (whose code is the value): `lo`, or above every value when the low
+    /// threshold is off, so that the fill's test is one integer compare.
+    lo_int: u32,
 }
 
 /// Moments of one cluster, raw pixel units, coordinates relative to `(x_ref, y_ref)` (its first
@@ -1991,6 +1994,7 @@ impl Detector {
                     hi: khi.map_or(0, |k| k.to_bits32()),
                     lo_on: klo.is_some(),
                     hi_on: khi.is_some(),
+                    lo_int: klo.map_or(u32::MAX, |k| k.to_bits32()),
                 };
             }
         }
@@ -2162,10 +2166,17 @@ impl Detector {
             let t0 = tile_row.get(y).copied().unwrap_or(0);
             (image.row(y), tile_keys.get(t0..t0 + n_tx).unwrap_or(&[]))
         };
-        let above = |(row, keys): (&[T], &[TileKeys]), x: usize| -> bool {
-            let tile = keys.get((x / BLOCK).min(n_tx - 1)).copied().unwrap_or_default();
-            tile.lo_on && row.get(x).is_some_and(|&v| v >= T::from_bits32(tile.lo))
+        // Tile of column x: x / BLOCK with tiles of BLOCK columns, else 0 (x < 2^16).
+        let shift = if n_tx > 1 { BLOCK.trailing_zeros() } else { 16 };
+        // (above the low threshold, exact zero) of pixel x.
+        let probe = |(row, keys): (&[T], &[TileKeys]), x: usize| -> (bool, bool) {
+            match (keys.get(x >> shift), row.get(x)) {
+                (Some(tile), Some(&v)) if T::IS_INTEGER => (v.to_bits32() >= tile.lo_int, v.is_zero()),
+                (Some(tile), Some(&v)) => (tile.lo_on && v >= T::from_bits32(tile.lo), v.is_zero()),
+                _ => (false, false),
+            }
         };
+        let above = |ln: (&[T], &[TileKeys]), x: usize| -> bool { probe(ln, x).0 };
         let marked = |visited: &[u64], x: usize, y: usize| -> bool {
             visited.get(y * wpr + x / 64).is_none_or(|wd| wd >> (x % 64) & 1 != 0)
         };
@@ -2254,8 +2265,9 @@ impl Detector {
                 for (a, b) in [(xa, skip0), (skip1.max(xa), xb)] {
                     let mut xx = a;
                     while xx < b {
-                        if !above(nl, xx) {
-                            zero |= zero_below && is_zero(nl.0, xx);
+                        let (up, z) = probe(nl, xx);
+                        if !up {
+                            zero |= zero_below & z;
                             xx += 1;
                             continue;
                         }
