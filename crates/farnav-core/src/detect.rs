@@ -789,7 +789,17 @@ fn axis_position(centres: &[f64], x: f64) -> (usize, usize, f64) {
     if n <= 1 || !x.is_finite() {
         return (0, 0, 0.0);
     }
-    let i = centres.partition_point(|&c| c <= x).saturating_sub(1).min(n - 2);
+    // The number of centres at or below x, from a guess by the first spacing (exact for a
+    // uniform mesh but its last cell), corrected by steps: a couple of compares, not a search.
+    let guess = ((x - centres[0]) / (centres[1] - centres[0])) as isize + 1;
+    let mut p = guess.clamp(0, n as isize) as usize;
+    while p < n && centres[p] <= x {
+        p += 1;
+    }
+    while p > 0 && centres[p - 1] > x {
+        p -= 1;
+    }
+    let i = p.saturating_sub(1).min(n - 2);
     let span = centres[i + 1] - centres[i];
     let t = if span > 0.0 { (x - centres[i]) / span } else { 0.0 };
     (i, i + 1, t.clamp(-1.0, 2.0))
