@@ -481,10 +481,12 @@ struct TileKeys {
     lo: u32,
     hi: u32,
     lo_on: bool,
-    hi_on: bool,
     /// For integer pixels (whose code is the value): `lo`, or above every value when the low
     /// threshold is off, so that the fill's test is one integer compare.
     lo_int: u32,
+    /// Both thresholds are below saturation: the tile can hold seeds (one test per block of
+    /// the scan; a seed is a cluster pixel too).
+    seed_on: bool,
 }
 
 /// Moments of one cluster, raw pixel units, coordinates relative to `(x_ref, y_ref)` (its first
@@ -947,7 +949,7 @@ fn median_f64(v: &mut [f64]) -> f64 {
 #[inline(always)]
 fn seeds_of<T: Pixel>(block: &[T], tile: TileKeys) -> u64 {
     let khi = T::from_bits32(tile.hi);
-    if !(tile.hi_on && tile.lo_on && any_at_least(block, khi)) {
+    if !(tile.seed_on && any_at_least(block, khi)) {
         return 0;
     }
     match <&[T; BLOCK]>::try_from(block) {
@@ -2003,8 +2005,8 @@ impl Detector {
                     lo: klo.map_or(0, |k| k.to_bits32()),
                     hi: khi.map_or(0, |k| k.to_bits32()),
                     lo_on: klo.is_some(),
-                    hi_on: khi.is_some(),
                     lo_int: klo.map_or(u32::MAX, |k| k.to_bits32()),
+                    seed_on: klo.is_some() && khi.is_some(),
                 };
             }
         }
@@ -2643,7 +2645,7 @@ mod tests {
                 w,
                 h,
                 |x, y, v| tile(x, y).lo_on && v as u16 >= u16::from_bits32(tile(x, y).lo),
-                |x, y, v| tile(x, y).hi_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
+                |x, y, v| tile(x, y).seed_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
                 min_pixels,
                 sat,
             );
