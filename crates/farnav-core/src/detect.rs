@@ -745,8 +745,8 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
 /// included; the sign of a zero result may differ, which no caller sees).
 #[inline]
 fn floor_f64(v: f64) -> f64 {
-    // From 2^52 on every f64 is an integer; NaN fails the test and passes through.
-    if !(v.abs() < 4_503_599_627_370_496.0) {
+    // From 2^52 on every f64 is an integer; NaN and infinities pass through.
+    if v.is_nan() || v.abs() >= 4_503_599_627_370_496.0 {
         return v;
     }
     let t = (v as i64) as f64; // truncation towards zero
