@@ -408,6 +408,9 @@ pub struct Tracker {
     scratch_x: Vec<f64>,
     scratch_y: Vec<f64>,
     hot: Vec<HotEntry>,
+    /// The finite entries of `hot`, sorted by x: [`Tracker::is_hot`] looks only at those near
+    /// the query's x.
+    hot_by_x: Vec<[f64; 2]>,
     psf: Vec<[f64; 2]>,
     psf_next: usize,
     noise: Vec<[f64; 2]>,
@@ -456,7 +459,8 @@ pub struct Tracker {
     psf_sorted_ok: bool,
     noise_sorted: Vec<(f64, u16)>,
     noise_sorted_ok: bool,
-    /// Integer sort keys of a ring (see `sort_ring`).
+    /// Integer sort keys of a ring (see `sort_ring`), or of the values of a per-frame median
+    /// (see `median_keyed`).
     sort_keys: Vec<u64>,
     /// The next sorted list of a ring while it is merged (see `resort_ring`).
     ring_scratch: Vec<(f64, u16)>,
@@ -677,9 +681,59 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
             n += 1;
         }
     }
-    out[..n].sort_unstable();
+    insertion_sort(&mut out[..n], |a, b| a < b);
     n
 }
+
+/// Insertion sort by `less`: for the few entries of a nearest-reference query, far cheaper than
+/// the general sort (its run detection and small-sort networks cost more than they save here).
+#[inline]
+fn insertion_sort<T: Copy>(v: &mut [T], less: impl Fn(&T, &T) -> bool) {
+    for i in 1..v.len() {
+        let x = v[i];
+        let mut j = i;
+        while j > 0 && less(&x, &v[j - 1]) {
+            v[j] = v[j - 1];
+            j -= 1;
+        }
+        v[j] = x;
+    }
+}
+
+/// Inverse of `total_order_bits`.
+#[inline]
+fn from_order_bits(k: u64) -> f64 {
+    if k >> 63 == 1 {
+        f64::from_bits(k & !(1 << 63))
+    } else {
+        f64::from_bits(!k)
+    }
+}
+
+/// [`median`] of `buf`, selecting among integer keys in `keys` (cleared; `buf` is left as
+/// it is, or reordered by `median` when the values are few or `keys` too short). The keys are in
+/// `total_cmp` order, so the selected values and the result are those of `median`; an integer
+/// comparison is a fraction of the cost of a `total_cmp` one.
+fn median_keyed(buf: &mut [f64], keys: &mut Vec<u64>) -> f64 {
+    let n = buf.len();
+    if n <= MEDIAN_SMALL || n > keys.capacity() {
+        return median(buf);
+    }
+    keys.clear();
+    keys.extend(buf.iter().map(|&v| total_order_bits(v)));
+    let mid = n / 2;
+    keys.select_nth_unstable(mid);
+    let hi = from_order_bits(keys[mid]);
+    if n % 2 == 1 {
+        hi
+    } else {
+        let lo = keys[..mid].iter().map(|&k| from_order_bits(k)).fold(f64::NEG_INFINITY, f64::max);
+        0.5 * (lo + hi)
+    }
+}
+
+/// Up to this many values, [`median`] sorts them by insertion instead of selecting.
+const MEDIAN_SMALL: usize = 16;
 
 /// Bucket of `x` in the column index of [`Tracker::sort_columns`]: `(x - x0) * inv` rounded
 /// down, within `0..=nb` (the cast saturates, NaN gives 0).
@@ -713,7 +767,13 @@ pub(crate) fn median(buf: &mut [f64]) -> f64 {
         return f64::NAN;
     }
     let mid = n / 2;
-    buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    // Either way `buf[mid]` is the value of rank `mid` in `total_cmp` order and `buf[..mid]`
+    // holds the same values below it (values equal in that order are the same bits).
+    if n <= MEDIAN_SMALL {
+        insertion_sort(buf, |a, b| a.total_cmp(b).is_lt());
+    } else {
+        buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    }
     let hi = buf[mid];
     if n % 2 == 1 {
         hi
@@ -763,6 +823,7 @@ impl Tracker {
             scratch_x: Vec::with_capacity(max_clusters.max(PSF_RING)),
             scratch_y: Vec::with_capacity(max_clusters.max(PSF_RING)),
             hot: Vec::with_capacity(max_hot),
+            hot_by_x: Vec::with_capacity(max_hot),
             psf: Vec::with_capacity(PSF_RING),
             psf_next: 0,
             noise: Vec::with_capacity(NOISE_RING),
@@ -795,7 +856,7 @@ impl Tracker {
             psf_sorted_ok: false,
             noise_sorted: Vec::with_capacity(NOISE_RING),
             noise_sorted_ok: false,
-            sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
+            sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING).max(max_clusters)),
             ring_scratch: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
             ln_size: Vec::with_capacity(max_clusters),
         })
@@ -815,6 +876,9 @@ impl Tracker {
             }
             self.hot.push(HotEntry { x: p[0], y: p[1], user: true });
         }
+        self.hot_by_x.clear();
+        self.hot_by_x.extend(self.hot.iter().filter(|e| e.x.is_finite() && e.y.is_finite()).map(|e| [e.x, e.y]));
+        self.hot_by_x.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]));
     }
 
     /// Entries in the hot-pixel map (user and learned).
@@ -830,10 +894,21 @@ impl Tracker {
         let r = self.config.hot_radius_px;
         // Squared distances against the squared radius: no square root per entry.
         let r2 = r * r;
-        self.hot.iter().any(|e| {
-            let (dx, dy) = (e.x - x_px, e.y - y_px);
-            dx * dx + dy * dy <= r2
-        })
+        // Only entries with x within `reach` of `x_px` are tested. Every entry outside has
+        // |dx| > 1.005 r and |dx| > 1e-7 after rounding, so dx^2 > r2: it fails the test anyway.
+        let reach = 1.01 * r + 1e-6 * (1.0 + x_px.abs());
+        let (lo, hi) = (x_px - reach, x_px + reach);
+        let a = self.hot_by_x.partition_point(|e| e[0] < lo);
+        for e in self.hot_by_x.get(a..).unwrap_or(&[]) {
+            if e[0] > hi {
+                break;
+            }
+            let (dx, dy) = (e[0] - x_px, e[1] - y_px);
+            if dx * dx + dy * dy <= r2 {
+                return true;
+            }
+        }
+        false
     }
 
     /// Add a learned entry unless one is already within the radius; false when the map is full.
@@ -845,6 +920,10 @@ impl Tracker {
             return false;
         }
         self.hot.push(HotEntry { x, y, user: false });
+        if x.is_finite() && y.is_finite() && self.hot_by_x.len() < self.hot_by_x.capacity() {
+            let at = self.hot_by_x.partition_point(|e| e[0] < x);
+            self.hot_by_x.insert(at, [x, y]);
+        }
         true
     }
 
@@ -957,7 +1036,10 @@ impl Tracker {
         let mut visit = |e: &[f64; 2]| {
             let d = (e[0] - ls).abs();
             if d < best_d[NOISE_K - 1] {
-                let r = e[1] * (e[0] - ls).exp().max(1.0);
+                // exp of a non-positive (or NaN) difference is at most 1 (exp is faithfully
+                // rounded, exp(0) = 1), so `max(1.0)` gives 1 there: no call.
+                let x = e[0] - ls;
+                let r = e[1] * if x > 0.0 { x.exp().max(1.0) } else { 1.0 };
                 let mut k = NOISE_K - 1;
                 while k > 0 && best_d[k - 1] > d {
                     best_d[k] = best_d[k - 1];
@@ -1364,7 +1446,7 @@ impl Tracker {
         }
         let k = self.scratch_x.len();
         if k >= OFFSET_MIN_STARS {
-            self.star_offset = [median(&mut self.scratch_x), median(&mut self.scratch_y)];
+            self.star_offset = [median_keyed(&mut self.scratch_x, &mut self.sort_keys), median_keyed(&mut self.scratch_y, &mut self.sort_keys)];
         }
         k
     }
@@ -1499,7 +1581,7 @@ impl Tracker {
         }
         resort_ring(&self.noise, NOISE_RING, next0, count, len0, self.noise_sorted_ok, &mut self.sort_keys, &mut self.noise_sorted, &mut self.ring_scratch);
         self.noise_sorted_ok = true;
-        let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
+        let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median_keyed(&mut self.scratch_x, &mut self.sort_keys) };
         stats.star_resid_px = star_resid;
         // Median ln weighted size of recently identified stars: below it a cluster is "faint".
         // The ring's values are in `noise_sorted`, in order (no NaN: logarithms of positive
@@ -1514,7 +1596,7 @@ impl Tracker {
         } else if self.noise.len() >= PSF_MIN_REF {
             self.scratch_y.clear();
             self.scratch_y.extend(self.noise.iter().map(|e| e[0]).take(self.scratch_y.capacity()));
-            median(&mut self.scratch_y)
+            median_keyed(&mut self.scratch_y, &mut self.sort_keys)
         } else {
             f64::INFINITY
         };
@@ -2225,6 +2307,50 @@ mod tests {
             assert_eq!(median(&mut buf).to_bits(), expect.to_bits(), "trial {trial} n {n}");
         }
         assert!(median(&mut []).is_nan());
+    }
+
+    #[test]
+    fn test_hot_lookup_by_x_equals_full_scan() {
+        // Random map entries (user and learned, some on a radius boundary) against the plain
+        // test over every entry, for several radii including zero.
+        let mut rng = Lcg(47);
+        for (trial, r) in [0.0, 0.5, 1.5, 3.0, 40.0].into_iter().enumerate() {
+            let mut tr = Tracker::new(TrackConfig { hot_radius_px: r, ..TrackConfig::default() }, 8, 64).unwrap();
+            let user: Vec<[f64; 2]> = (0..20).map(|_| [(100.0 * rng.uniform()).round(), (100.0 * rng.uniform()).round()]).collect();
+            tr.set_user_hotspots(&user);
+            for _ in 0..30 {
+                assert!(tr.add_hot(100.0 * rng.uniform(), 100.0 * rng.uniform()));
+            }
+            let entries: Vec<[f64; 2]> = tr.hot.iter().map(|e| [e.x, e.y]).collect();
+            for k in 0..2000 {
+                let (x, y) = if k % 4 == 0 {
+                    let e = entries[k / 4 % entries.len()];
+                    (e[0] + r, e[1])
+                } else {
+                    (100.0 * rng.uniform(), 100.0 * rng.uniform())
+                };
+                let full = entries.iter().any(|e| (e[0] - x) * (e[0] - x) + (e[1] - y) * (e[1] - y) <= r * r);
+                assert_eq!(tr.is_hot(x, y), full, "trial {trial} query {x} {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn test_keyed_median_equals_median() {
+        // Signed zeros, infinities and NaNs of both signs among ties, lengths both sides of
+        // the small-length cut and of the key buffer's capacity.
+        let mut rng = Lcg(43);
+        let special = [0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN, -f64::NAN, 1.0];
+        let mut keys = Vec::with_capacity(48);
+        for trial in 0..600 {
+            let n = 1 + trial % 60;
+            let v: Vec<f64> = (0..n)
+                .map(|_| if rng.uniform() < 0.3 { special[(rng.uniform() * 7.0) as usize % 7] } else { rng.gauss() })
+                .collect();
+            let (mut a, mut b) = (v.clone(), v.clone());
+            assert_eq!(median_keyed(&mut a, &mut keys).to_bits(), median(&mut b).to_bits(), "trial {trial} n {n}");
+            assert!(keys.capacity() == 48);
+        }
     }
 
     #[test]
