@@ -459,8 +459,7 @@ pub struct Tracker {
     psf_sorted_ok: bool,
     noise_sorted: Vec<(f64, u16)>,
     noise_sorted_ok: bool,
-    /// Integer sort keys of a ring (see `sort_ring`), or of the values of a per-frame median
-    /// (see `median_keyed`).
+    /// Integer sort keys of a ring (see `sort_ring`).
     sort_keys: Vec<u64>,
     /// The next sorted list of a ring while it is merged (see `resort_ring`).
     ring_scratch: Vec<(f64, u16)>,
@@ -681,59 +680,9 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
             n += 1;
         }
     }
-    insertion_sort(&mut out[..n], |a, b| a < b);
+    out[..n].sort_unstable();
     n
 }
-
-/// Insertion sort by `less`: for the few entries of a nearest-reference query, far cheaper than
-/// the general sort (its run detection and small-sort networks cost more than they save here).
-#[inline]
-fn insertion_sort<T: Copy>(v: &mut [T], less: impl Fn(&T, &T) -> bool) {
-    for i in 1..v.len() {
-        let x = v[i];
-        let mut j = i;
-        while j > 0 && less(&x, &v[j - 1]) {
-            v[j] = v[j - 1];
-            j -= 1;
-        }
-        v[j] = x;
-    }
-}
-
-/// Inverse of `total_order_bits`.
-#[inline]
-fn from_order_bits(k: u64) -> f64 {
-    if k >> 63 == 1 {
-        f64::from_bits(k & !(1 << 63))
-    } else {
-        f64::from_bits(!k)
-    }
-}
-
-/// [`median`] of `buf`, selecting among integer keys in `keys` (cleared; `buf` is left as
-/// it is, or reordered by `median` when the values are few or `keys` too short). The keys are in
-/// `total_cmp` order, so the selected values and the result are those of `median`; an integer
-/// comparison is a fraction of the cost of a `total_cmp` one.
-fn median_keyed(buf: &mut [f64], keys: &mut Vec<u64>) -> f64 {
-    let n = buf.len();
-    if n <= MEDIAN_SMALL || n > keys.capacity() {
-        return median(buf);
-    }
-    keys.clear();
-    keys.extend(buf.iter().map(|&v| total_order_bits(v)));
-    let mid = n / 2;
-    keys.select_nth_unstable(mid);
-    let hi = from_order_bits(keys[mid]);
-    if n % 2 == 1 {
-        hi
-    } else {
-        let lo = keys[..mid].iter().map(|&k| from_order_bits(k)).fold(f64::NEG_INFINITY, f64::max);
-        0.5 * (lo + hi)
-    }
-}
-
-/// Up to this many values, [`median`] sorts them by insertion instead of selecting.
-const MEDIAN_SMALL: usize = 16;
 
 /// Bucket of `x` in the column index of [`Tracker::sort_columns`]: `(x - x0) * inv` rounded
 /// down, within `0..=nb` (the cast saturates, NaN gives 0).
@@ -767,13 +716,7 @@ pub(crate) fn median(buf: &mut [f64]) -> f64 {
         return f64::NAN;
     }
     let mid = n / 2;
-    // Either way `buf[mid]` is the value of rank `mid` in `total_cmp` order and `buf[..mid]`
-    // holds the same values below it (values equal in that order are the same bits).
-    if n <= MEDIAN_SMALL {
-        insertion_sort(buf, |a, b| a.total_cmp(b).is_lt());
-    } else {
-        buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    }
+    buf.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
     let hi = buf[mid];
     if n % 2 == 1 {
         hi
@@ -856,7 +799,7 @@ impl Tracker {
             psf_sorted_ok: false,
             noise_sorted: Vec::with_capacity(NOISE_RING),
             noise_sorted_ok: false,
-            sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING).max(max_clusters)),
+            sort_keys: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
             ring_scratch: Vec::with_capacity(PSF_RING.max(NOISE_RING)),
             ln_size: Vec::with_capacity(max_clusters),
         })
@@ -1446,7 +1389,7 @@ impl Tracker {
         }
         let k = self.scratch_x.len();
         if k >= OFFSET_MIN_STARS {
-            self.star_offset = [median_keyed(&mut self.scratch_x, &mut self.sort_keys), median_keyed(&mut self.scratch_y, &mut self.sort_keys)];
+            self.star_offset = [median(&mut self.scratch_x), median(&mut self.scratch_y)];
         }
         k
     }
@@ -1581,7 +1524,7 @@ impl Tracker {
         }
         resort_ring(&self.noise, NOISE_RING, next0, count, len0, self.noise_sorted_ok, &mut self.sort_keys, &mut self.noise_sorted, &mut self.ring_scratch);
         self.noise_sorted_ok = true;
-        let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median_keyed(&mut self.scratch_x, &mut self.sort_keys) };
+        let star_resid = if self.scratch_x.is_empty() { 0.0 } else { median(&mut self.scratch_x) };
         stats.star_resid_px = star_resid;
         // Median ln weighted size of recently identified stars: below it a cluster is "faint".
         // The ring's values are in `noise_sorted`, in order (no NaN: logarithms of positive
@@ -1596,7 +1539,7 @@ impl Tracker {
         } else if self.noise.len() >= PSF_MIN_REF {
             self.scratch_y.clear();
             self.scratch_y.extend(self.noise.iter().map(|e| e[0]).take(self.scratch_y.capacity()));
-            median_keyed(&mut self.scratch_y, &mut self.sort_keys)
+            median(&mut self.scratch_y)
         } else {
             f64::INFINITY
         };
@@ -2332,24 +2275,6 @@ mod tests {
                 let full = entries.iter().any(|e| (e[0] - x) * (e[0] - x) + (e[1] - y) * (e[1] - y) <= r * r);
                 assert_eq!(tr.is_hot(x, y), full, "trial {trial} query {x} {y}");
             }
-        }
-    }
-
-    #[test]
-    fn test_keyed_median_equals_median() {
-        // Signed zeros, infinities and NaNs of both signs among ties, lengths both sides of
-        // the small-length cut and of the key buffer's capacity.
-        let mut rng = Lcg(43);
-        let special = [0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY, f64::NAN, -f64::NAN, 1.0];
-        let mut keys = Vec::with_capacity(48);
-        for trial in 0..600 {
-            let n = 1 + trial % 60;
-            let v: Vec<f64> = (0..n)
-                .map(|_| if rng.uniform() < 0.3 { special[(rng.uniform() * 7.0) as usize % 7] } else { rng.gauss() })
-                .collect();
-            let (mut a, mut b) = (v.clone(), v.clone());
-            assert_eq!(median_keyed(&mut a, &mut keys).to_bits(), median(&mut b).to_bits(), "trial {trial} n {n}");
-            assert!(keys.capacity() == 48);
         }
     }
 
