@@ -408,6 +408,9 @@ pub struct Tracker {
     scratch_x: Vec<f64>,
     scratch_y: Vec<f64>,
     hot: Vec<HotEntry>,
+    /// The finite entries of `hot`, sorted by x: [`Tracker::is_hot`] looks only at those near
+    /// the query's x.
+    hot_by_x: Vec<[f64; 2]>,
     psf: Vec<[f64; 2]>,
     psf_next: usize,
     noise: Vec<[f64; 2]>,
@@ -763,6 +766,7 @@ impl Tracker {
             scratch_x: Vec::with_capacity(max_clusters.max(PSF_RING)),
             scratch_y: Vec::with_capacity(max_clusters.max(PSF_RING)),
             hot: Vec::with_capacity(max_hot),
+            hot_by_x: Vec::with_capacity(max_hot),
             psf: Vec::with_capacity(PSF_RING),
             psf_next: 0,
             noise: Vec::with_capacity(NOISE_RING),
@@ -815,6 +819,9 @@ impl Tracker {
             }
             self.hot.push(HotEntry { x: p[0], y: p[1], user: true });
         }
+        self.hot_by_x.clear();
+        self.hot_by_x.extend(self.hot.iter().filter(|e| e.x.is_finite() && e.y.is_finite()).map(|e| [e.x, e.y]));
+        self.hot_by_x.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]));
     }
 
     /// Entries in the hot-pixel map (user and learned).
@@ -830,10 +837,21 @@ impl Tracker {
         let r = self.config.hot_radius_px;
         // Squared distances against the squared radius: no square root per entry.
         let r2 = r * r;
-        self.hot.iter().any(|e| {
-            let (dx, dy) = (e.x - x_px, e.y - y_px);
-            dx * dx + dy * dy <= r2
-        })
+        // Only entries with x within `reach` of `x_px` are tested. Every entry outside has
+        // |dx| > 1.005 r and |dx| > 1e-7 after rounding, so dx^2 > r2: it fails the test anyway.
+        let reach = 1.01 * r + 1e-6 * (1.0 + x_px.abs());
+        let (lo, hi) = (x_px - reach, x_px + reach);
+        let a = self.hot_by_x.partition_point(|e| e[0] < lo);
+        for e in self.hot_by_x.get(a..).unwrap_or(&[]) {
+            if e[0] > hi {
+                break;
+            }
+            let (dx, dy) = (e[0] - x_px, e[1] - y_px);
+            if dx * dx + dy * dy <= r2 {
+                return true;
+            }
+        }
+        false
     }
 
     /// Add a learned entry unless one is already within the radius; false when the map is full.
@@ -845,6 +863,10 @@ impl Tracker {
             return false;
         }
         self.hot.push(HotEntry { x, y, user: false });
+        if x.is_finite() && y.is_finite() && self.hot_by_x.len() < self.hot_by_x.capacity() {
+            let at = self.hot_by_x.partition_point(|e| e[0] < x);
+            self.hot_by_x.insert(at, [x, y]);
+        }
         true
     }
 
@@ -957,7 +979,10 @@ impl Tracker {
         let mut visit = |e: &[f64; 2]| {
             let d = (e[0] - ls).abs();
             if d < best_d[NOISE_K - 1] {
-                let r = e[1] * (e[0] - ls).exp().max(1.0);
+                // exp of a non-positive (or NaN) difference is at most 1 (exp is faithfully
+                // rounded, exp(0) = 1), so `max(1.0)` gives 1 there: no call.
+                let x = e[0] - ls;
+                let r = e[1] * if x > 0.0 { x.exp().max(1.0) } else { 1.0 };
                 let mut k = NOISE_K - 1;
                 while k > 0 && best_d[k - 1] > d {
                     best_d[k] = best_d[k - 1];
@@ -2225,6 +2250,32 @@ mod tests {
             assert_eq!(median(&mut buf).to_bits(), expect.to_bits(), "trial {trial} n {n}");
         }
         assert!(median(&mut []).is_nan());
+    }
+
+    #[test]
+    fn test_hot_lookup_by_x_equals_full_scan() {
+        // Random map entries (user and learned, some on a radius boundary) against the plain
+        // test over every entry, for several radii including zero.
+        let mut rng = Lcg(47);
+        for (trial, r) in [0.0, 0.5, 1.5, 3.0, 40.0].into_iter().enumerate() {
+            let mut tr = Tracker::new(TrackConfig { hot_radius_px: r, ..TrackConfig::default() }, 8, 64).unwrap();
+            let user: Vec<[f64; 2]> = (0..20).map(|_| [(100.0 * rng.uniform()).round(), (100.0 * rng.uniform()).round()]).collect();
+            tr.set_user_hotspots(&user);
+            for _ in 0..30 {
+                assert!(tr.add_hot(100.0 * rng.uniform(), 100.0 * rng.uniform()));
+            }
+            let entries: Vec<[f64; 2]> = tr.hot.iter().map(|e| [e.x, e.y]).collect();
+            for k in 0..2000 {
+                let (x, y) = if k % 4 == 0 {
+                    let e = entries[k / 4 % entries.len()];
+                    (e[0] + r, e[1])
+                } else {
+                    (100.0 * rng.uniform(), 100.0 * rng.uniform())
+                };
+                let full = entries.iter().any(|e| (e[0] - x) * (e[0] - x) + (e[1] - y) * (e[1] - y) <= r * r);
+                assert_eq!(tr.is_hot(x, y), full, "trial {trial} query {x} {y}");
+            }
+        }
     }
 
     #[test]
