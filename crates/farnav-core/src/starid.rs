@@ -1062,31 +1062,53 @@ impl StarIdentifier {
         if self.pairs.len() < 2 {
             return None;
         }
-        let mut q = *q_start;
-        for _ in 0..FIT_ITERATIONS {
-            // Normal equations: a = sum (I - r r^T) + damping I, b = sum r x u, with the
-            // symmetric sum of r r^T accumulated as its six entries.
-            let rot = q.to_rotation_matrix().into_inner();
-            let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-            let mut count = 0.0;
-            let mut b = Vec3::zeros();
-            for &(pi, cj) in &self.pairs {
-                if !use_all && !self.good[cj as usize] {
-                    continue;
-                }
-                let r = rot * self.pred[pi as usize].r_cam;
-                let u = &self.u_cam[cj as usize];
-                sxx += r.x * r.x;
-                sxy += r.x * r.y;
-                sxz += r.x * r.z;
-                syy += r.y * r.y;
-                syz += r.y * r.z;
-                szz += r.z * r.z;
-                count += 1.0;
-                b += r.cross(u);
+        // With r' = D r (D: the rotation fitted so far), the sums of every iteration follow from
+        // moments of the pairs taken once: sum r' r'^T = D S D^T with S = sum r r^T, and
+        // (sum r' x u)_i = eps_ijk (D M)_jk with M = sum r u^T. One pass over the pairs instead of
+        // one per iteration.
+        let rot0 = q_start.to_rotation_matrix().into_inner();
+        // The identity rotates exactly; skip its products.
+        let start_identity = *q_start == Quat::identity();
+        let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut m = Matrix3::<f64>::zeros();
+        let mut count = 0.0;
+        for &(pi, cj) in &self.pairs {
+            if !use_all && !self.good[cj as usize] {
+                continue;
             }
-            let d0 = count + FIT_DAMPING;
-            let a = Matrix3::new(d0 - sxx, -sxy, -sxz, -sxy, d0 - syy, -syz, -sxz, -syz, d0 - szz);
+            let r_cam = self.pred[pi as usize].r_cam;
+            let r = if start_identity { r_cam } else { rot0 * r_cam };
+            let u = &self.u_cam[cj as usize];
+            sxx += r.x * r.x;
+            sxy += r.x * r.y;
+            sxz += r.x * r.z;
+            syy += r.y * r.y;
+            syz += r.y * r.z;
+            szz += r.z * r.z;
+            count += 1.0;
+            m += r * u.transpose();
+        }
+        let s = Matrix3::new(sxx, sxy, sxz, sxy, syy, syz, sxz, syz, szz);
+        let d0 = count + FIT_DAMPING;
+        let mut q = *q_start;
+        let mut dq = Quat::identity();
+        for _ in 0..FIT_ITERATIONS {
+            // Normal equations: a = sum (I - r' r'^T) + damping I, b = sum r' x u.
+            let rd = dq.to_rotation_matrix().into_inner();
+            let sr = rd * s * rd.transpose();
+            let n = rd * m;
+            let b = Vec3::new(n[(1, 2)] - n[(2, 1)], n[(2, 0)] - n[(0, 2)], n[(0, 1)] - n[(1, 0)]);
+            let a = Matrix3::new(
+                d0 - sr[(0, 0)],
+                -sr[(0, 1)],
+                -sr[(0, 2)],
+                -sr[(0, 1)],
+                d0 - sr[(1, 1)],
+                -sr[(1, 2)],
+                -sr[(0, 2)],
+                -sr[(1, 2)],
+                d0 - sr[(2, 2)],
+            );
             let det = a.determinant();
             if !(det.is_finite() && det > 1e-12) {
                 return None;
@@ -1095,7 +1117,9 @@ impl StarIdentifier {
             if !d.iter().all(|v| v.is_finite()) {
                 return None;
             }
-            q = Quat::from_scaled_axis(d) * q;
+            let step = Quat::from_scaled_axis(d);
+            dq = step * dq;
+            q = step * q;
         }
         Some(q)
     }
