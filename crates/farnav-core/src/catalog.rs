@@ -125,6 +125,21 @@ pub struct CellStar {
     pub rank: u32,
 }
 
+/// What a cone query reads of one index cell, in one record (one cache line or two per cell
+/// instead of one in each of several arrays).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct IndexCell {
+    /// Unit centre.
+    centre: Vec3,
+    /// cos r, sin r and r of the angular radius r about the centre, radians.
+    cos_r: f64,
+    sin_r: f64,
+    r: f64,
+    /// The cell's stars are `cells[start..end]`.
+    start: u32,
+    end: u32,
+}
+
 /// Catalog of unit directions with a sky index.
 #[derive(Debug, Clone)]
 pub struct StarCatalog {
@@ -136,14 +151,10 @@ pub struct StarCatalog {
     id: Vec<u32>,
     /// Cells per face axis.
     n: usize,
-    /// CSR start of each cell in `cells`, `6 n^2 + 1` entries.
-    cell_start: Vec<u32>,
+    /// The `6 n^2` index cells.
+    index: Vec<IndexCell>,
     /// The stars grouped by cell, each cell sorted by (magnitude, index), i.e. by rank.
     cells: Vec<CellStar>,
-    /// Unit centre of each cell.
-    cell_centre: Vec<Vec3>,
-    /// (cos r, sin r, r) of the angular radius r of each cell about its centre, radians.
-    cell_radius_cs: Vec<(f64, f64, f64)>,
     /// Brightness rank of each star: its position in the (magnitude in `f64::total_cmp` order,
     /// index) order of the whole catalog.
     rank: Vec<u32>,
@@ -214,8 +225,7 @@ impl StarCatalog {
             cell_star[a..b].sort_unstable_by(|&p, &q| mag[p as usize].total_cmp(&mag[q as usize]).then(p.cmp(&q)));
         }
 
-        let mut cell_centre = Vec::with_capacity(n_cells);
-        let mut cell_radius_cs = Vec::with_capacity(n_cells);
+        let mut index = Vec::with_capacity(n_cells);
         for face in 0..6 {
             for iv in 0..n {
                 for iu in 0..n {
@@ -228,8 +238,15 @@ impl StarCatalog {
                         cos_min = cos_min.min(centre.dot(&p));
                     }
                     let r = cos_min.clamp(-1.0, 1.0).acos() + 1e-9;
-                    cell_centre.push(centre);
-                    cell_radius_cs.push((r.cos(), r.sin(), r));
+                    let c = index.len();
+                    index.push(IndexCell {
+                        centre,
+                        cos_r: r.cos(),
+                        sin_r: r.sin(),
+                        r,
+                        start: cell_start[c],
+                        end: cell_start[c + 1],
+                    });
                 }
             }
         }
@@ -250,10 +267,8 @@ impl StarCatalog {
             mag: mag.to_vec(),
             id: id.to_vec(),
             n,
-            cell_start,
+            index,
             cells,
-            cell_centre,
-            cell_radius_cs,
             rank,
             by_rank,
         })
@@ -371,16 +386,16 @@ impl StarCatalog {
             for iv in iv0..=iv1 {
                 for iu in iu0..=iu1 {
                     let c = (face * n + iv) * n + iu;
-                    let (cos_r, sin_r, r) = self.cell_radius_cs[c];
+                    let Some(cell) = self.index.get(c) else { continue };
                     // angle(a, centre) <= theta + r, with cos(theta + r) expanded.
-                    if theta + r < core::f64::consts::PI {
-                        let cos_tr = cos_t * cos_r - sin_t * sin_r;
-                        if a.dot(&self.cell_centre[c]) < cos_tr {
+                    if theta + cell.r < core::f64::consts::PI {
+                        let cos_tr = cos_t * cell.cos_r - sin_t * cell.sin_r;
+                        if a.dot(&cell.centre) < cos_tr {
                             continue;
                         }
                     }
                     stats.cells_visited += 1;
-                    let (s0, s1) = (self.cell_start[c] as usize, self.cell_start[c + 1] as usize);
+                    let (s0, s1) = (cell.start as usize, cell.end as usize);
                     for (k, s) in self.cells[s0..s1].iter().enumerate() {
                         stats.stars_examined += 1;
                         if s.mag > mag_limit {
