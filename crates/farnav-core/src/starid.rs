@@ -512,6 +512,7 @@ impl StarIdentifier {
         }
         let half_angle = self.fov_half_rad + margin_rad;
         let margin_px = margin_px(camera, margin_rad);
+        let pre = RegionPretest::new(camera, half_angle, margin_px);
         // The attitude as a rotation matrix: one product per star instead of the quaternion's.
         let rot = q.to_rotation_matrix().into_inner();
         // Each star of the cone is projected while its record is being read (the records of a
@@ -524,7 +525,7 @@ impl StarIdentifier {
             self.cand.clear();
             let cand = &mut self.cand;
             let stats = catalog.for_each_in_cone(&axis_j2000, half_angle, mag_limit, cap, |pos, s| {
-                if let Some(p) = project_star(camera, &rot, s, margin_px) {
+                if let Some(p) = project_star(camera, &rot, s, margin_px, &pre) {
                     if cand.len() < cand.capacity() {
                         cand.push(Candidate { x: p.x, y: p.y, pos, rank: s.rank });
                     }
@@ -1171,12 +1172,65 @@ fn greedy(
     }
 }
 
+/// A test on the undistorted position of a star of the cone, before the distortion and without
+/// a division, that rejects only stars the region test of [`project_star`] rejects too.
+///
+/// A star within `half_angle` of the boresight has `|X / Z| <= tan(half_angle)` (likewise Y), so
+/// its ideal offsets are bounded and so is the distortion's displacement at them (each
+/// coefficient's term by its absolute value). A star whose ideal offset lies farther than that
+/// displacement outside the region cannot land in it. Bounds widen by a slack far above rounding.
+struct RegionPretest {
+    fx: f64,
+    fy: f64,
+    /// Ideal offsets from the principal point outside these cannot reach the region.
+    x_lo: f64,
+    x_hi: f64,
+    y_lo: f64,
+    y_hi: f64,
+}
+
+impl RegionPretest {
+    fn new(camera: &CameraModel, half_angle: f64, margin_px: f64) -> Self {
+        // Beyond ~86 deg the bound is useless: NaN bounds never reject.
+        let angle = half_angle + 1e-6;
+        let t = if angle > 0.0 && angle < 1.5 { angle.tan() } else { f64::NAN };
+        let (fx, fy) = (camera.fx, camera.fy);
+        let (xm, ym) = (fx.abs() * t, fy.abs() * t);
+        let r2 = xm * xm + ym * ym;
+        let [k1, k2, k3] = camera.radial.map(f64::abs);
+        let [p1, p2] = camera.tangential.map(f64::abs);
+        let kd = r2 * (k1 + r2 * (k2 + r2 * k3));
+        let dx = xm * kd + 2.0 * p1 * xm * ym + p2 * (r2 + 2.0 * xm * xm);
+        let dy = ym * kd + p1 * (r2 + 2.0 * ym * ym) + 2.0 * p2 * xm * ym;
+        let m = margin_px.max(0.0);
+        let slack = 1e-3 + 1e-9 * (xm + ym + dx + dy);
+        let (w, h) = (camera.width as f64, camera.height as f64);
+        Self {
+            fx,
+            fy,
+            x_lo: -0.5 - m - camera.cx - dx - slack,
+            x_hi: w - 0.5 + m - camera.cx + dx + slack,
+            y_lo: -0.5 - m - camera.cy - dy - slack,
+            y_hi: h - 0.5 + m - camera.cy + dy + slack,
+        }
+    }
+
+    /// False only if `r` (with `r.z > 0`) cannot land in the region; `xu < lo` is tested as
+    /// `fx X < lo Z`.
+    #[inline]
+    fn may_land(&self, r: &Vec3) -> bool {
+        let (xu, yu) = (self.fx * r.x, self.fy * r.y);
+        !(xu < self.x_lo * r.z || xu > self.x_hi * r.z || yu < self.y_lo * r.z || yu > self.y_hi * r.z)
+    }
+}
+
 /// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): its prior pixel
-/// when it lands in the image, or in the search region (`margin_px > 0`).
+/// when it lands in the image, or in the search region (`margin_px > 0`). `pre` discards most
+/// stars that land outside before projecting them.
 #[inline]
-fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64) -> Option<Vec2> {
+fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64, pre: &RegionPretest) -> Option<Vec2> {
     let r_cam = rot * s.los;
-    if !(r_cam.z > 1e-6) {
+    if !(r_cam.z > 1e-6) || !pre.may_land(&r_cam) {
         return None;
     }
     let p = camera.project(&r_cam)?;
@@ -1332,6 +1386,38 @@ mod tests {
         let stats = id.identify(&frame.clusters, &skip, &cat, &cam, &prior(&q, tilt_deg, roll_deg), &mut out);
         let (c, w, n) = score(&frame, &out);
         (c, w, n, stats)
+    }
+
+    #[test]
+    fn test_region_pretest_never_rejects_a_star_the_exact_test_keeps() {
+        let mut rng = Lcg(77);
+        let mut rejected = 0usize;
+        for trial in 0..24 {
+            let mut cam = CameraModel::vbs();
+            // Barrel and pincushion, higher orders and tangential terms of either sign.
+            cam.radial = [[2.6e-8, -3e-7, 1e-7, 0.0][trial % 4], [0.0, 1e-13, -2e-13][trial % 3], [0.0, 1e-19][trial % 2]];
+            cam.tangential = [[0.0, 2e-5, -3e-5][trial % 3], [0.0, -1e-5][trial % 2]];
+            cam.cx = 396.0 + 40.0 * (rng.uniform() - 0.5);
+            let margin_rad = [0.0, 1.2f64.to_radians(), 3f64.to_radians()][trial % 3];
+            let half_angle = cam.half_diagonal_fov_rad() + margin_rad;
+            let margin = margin_px(&cam, margin_rad);
+            let pre = RegionPretest::new(&cam, half_angle, margin);
+            let (s_t, c_t) = half_angle.sin_cos();
+            for _ in 0..20_000 {
+                // Uniform in the cone about the boresight (camera frame = J2000 here).
+                let z = 1.0 - rng.uniform() * (1.0 - c_t);
+                let phi = 2.0 * core::f64::consts::PI * rng.uniform();
+                let rho = (1.0 - z * z).max(0.0).sqrt().min(s_t);
+                let los = Vec3::new(rho * phi.cos(), rho * phi.sin(), z);
+                let star = CellStar { los, mag: 5.0, star: 0, rank: 0 };
+                let exact = project_star(&cam, &Matrix3::identity(), &star, margin, &RegionPretest { fx: f64::NAN, fy: f64::NAN, ..pre });
+                if !pre.may_land(&los) {
+                    rejected += 1;
+                    assert!(exact.is_none(), "trial {trial}: pre-test rejected {los:?} landing at {exact:?}");
+                }
+            }
+        }
+        assert!(rejected > 10_000, "the pre-test should reject the cone's corners: {rejected}");
     }
 
     #[test]
