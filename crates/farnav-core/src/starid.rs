@@ -299,14 +299,16 @@ pub struct StarIdentifier {
     xs: Vec<f64>,
     /// Integer sort keys of `xorder`.
     xkeys: Vec<u128>,
-    /// `xs` cut into [`X_BUCKETS`] equal spans of x: the first index of each span, then
-    /// `xs.len()`; a window's start is found from its span instead of a binary search.
+    /// The clusters' x range cut into [`X_BUCKETS`] equal spans: the first index of `xs` in each
+    /// span, then `xs.len()`; a window's start is found from its span instead of a binary search.
     xbucket: Vec<u32>,
     /// x of the first span's start and spans per pixel.
     xbucket_x0: f64,
     xbucket_scale: f64,
     /// Cluster may anchor the consensus and enter rotation fits.
     good: Vec<bool>,
+    /// Cluster is not skipped and has a finite centre.
+    usable: Vec<bool>,
     /// Unit camera directions of the clusters (consensus only).
     u_cam: Vec<Vec3>,
     /// Proposals as [`Proposal::key`]s: sorting them sorts by (distance, star, cluster).
@@ -372,6 +374,7 @@ impl StarIdentifier {
             xbucket_x0: 0.0,
             xbucket_scale: 0.0,
             good: Vec::with_capacity(max_clusters),
+            usable: Vec::with_capacity(max_clusters),
             u_cam: Vec::with_capacity(max_clusters),
             proposals: Vec::with_capacity(2 * query_cap),
             contested: Vec::with_capacity(2 * query_cap),
@@ -618,28 +621,50 @@ impl StarIdentifier {
     /// [`StarIdentifier::identify_with_dirs`]), filtered here instead of sorted again.
     fn index_clusters(&mut self, clusters: &[Cluster], skip: &[bool], x_order: &[u32]) {
         self.xorder.clear();
-        self.good.clear();
         let shared = !x_order.is_empty() && x_order.len() <= clusters.len() && x_order.iter().all(|&j| (j as usize) < clusters.len());
-        let usable = |j: usize, c: &Cluster| !skip.get(j).copied().unwrap_or(false) && c.x.is_finite() && c.y.is_finite();
-        for (j, c) in clusters.iter().enumerate() {
-            let usable = usable(j, c);
-            let bad = dflags::SATURATED | dflags::PARTIAL | dflags::ZERO_BORDER;
-            self.good.push(usable && c.flags & bad == 0 && c.weighted_size.is_finite());
-            if usable && !shared {
-                self.xorder.push(j as u32);
-            }
+        // Sized first and written in place (clusters are capped at the capacity): no per-item
+        // capacity checks.
+        self.good.clear();
+        self.good.resize(clusters.len(), false);
+        self.usable.clear();
+        self.usable.resize(clusters.len(), false);
+        let bad = dflags::SATURATED | dflags::PARTIAL | dflags::ZERO_BORDER;
+        for (j, ((c, good), usable)) in clusters.iter().zip(self.good.iter_mut()).zip(self.usable.iter_mut()).enumerate() {
+            *usable = !skip.get(j).copied().unwrap_or(false) && c.x.is_finite() && c.y.is_finite();
+            *good = *usable && c.flags & bad == 0 && c.weighted_size.is_finite();
         }
         self.xs.clear();
         if shared {
+            // The spans from the ends of `x_order` (any monotonic span map gives the same lower
+            // bounds), so that they are filled in the same pass.
+            let end_x = |k: Option<&u32>| k.map_or(f64::NAN, |&j| clusters[j as usize].x);
+            self.start_x_buckets(end_x(x_order.first()), end_x(x_order.last()));
+            self.xorder.resize(x_order.len(), 0);
+            self.xs.resize(x_order.len(), 0.0);
+            let mut n = 0usize;
             for &j in x_order {
-                let c = &clusters[j as usize];
-                if usable(j as usize, c) && self.xorder.len() < self.xorder.capacity() {
-                    self.xorder.push(j);
-                    self.xs.push(c.x);
+                if !self.usable[j as usize] {
+                    continue;
                 }
+                let x = clusters[j as usize].x;
+                let b = self.x_bucket(x);
+                while self.xbucket.len() <= b {
+                    self.xbucket.push(n as u32);
+                }
+                // n < x_order.len(): each entry is written once at most.
+                self.xorder[n] = j;
+                self.xs[n] = x;
+                n += 1;
             }
-            self.index_x_buckets();
+            self.xorder.truncate(n);
+            self.xs.truncate(n);
+            self.finish_x_buckets();
             return;
+        }
+        for (j, &usable) in self.usable.iter().enumerate() {
+            if usable {
+                self.xorder.push(j as u32);
+            }
         }
         // (x, index) order as integer keys: the index below the order bits of x.
         self.xkeys.clear();
@@ -653,7 +678,15 @@ impl StarIdentifier {
             self.xorder.push(j);
             self.xs.push(clusters[j as usize].x);
         }
-        self.index_x_buckets();
+        let (x0, x1) = (self.xs.first().copied().unwrap_or(f64::NAN), self.xs.last().copied().unwrap_or(f64::NAN));
+        self.start_x_buckets(x0, x1);
+        for k in 0..self.xs.len() {
+            let b = self.x_bucket(self.xs[k]);
+            while self.xbucket.len() <= b {
+                self.xbucket.push(k as u32);
+            }
+        }
+        self.finish_x_buckets();
     }
 
     /// Span of x in the window index: monotonic in x, so every index before the first of
@@ -664,22 +697,18 @@ impl StarIdentifier {
         (((x - self.xbucket_x0) * self.xbucket_scale) as i32).clamp(0, X_BUCKETS as i32 - 1) as usize
     }
 
-    /// Fill `xbucket` from the sorted, finite `xs`.
-    fn index_x_buckets(&mut self) {
+    /// Empty `xbucket`, with spans cutting `[x0, x1]` (all x in the first span unless it is a
+    /// finite, non-empty range).
+    fn start_x_buckets(&mut self, x0: f64, x1: f64) {
         self.xbucket.clear();
-        let (Some(&x0), Some(&x1)) = (self.xs.first(), self.xs.last()) else {
-            self.xbucket.resize(X_BUCKETS + 1, 0);
-            return;
-        };
-        self.xbucket_x0 = x0;
         let span = x1 - x0;
-        self.xbucket_scale = if span > 0.0 && span.is_finite() { X_BUCKETS as f64 / span } else { 0.0 };
-        for k in 0..self.xs.len() {
-            let b = self.x_bucket(self.xs[k]);
-            while self.xbucket.len() <= b {
-                self.xbucket.push(k as u32);
-            }
-        }
+        let ok = span > 0.0 && span.is_finite();
+        self.xbucket_x0 = if ok { x0 } else { 0.0 };
+        self.xbucket_scale = if ok { X_BUCKETS as f64 / span } else { 0.0 };
+    }
+
+    /// Close the remaining spans at `xs.len()`.
+    fn finish_x_buckets(&mut self) {
         while self.xbucket.len() <= X_BUCKETS {
             self.xbucket.push(self.xs.len() as u32);
         }
