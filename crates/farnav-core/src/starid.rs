@@ -591,14 +591,16 @@ impl StarIdentifier {
             let mut total = 0u32;
             for w in lo..=hi {
                 self.rank_prefix[w] = total;
-                total += sparse_ones(self.rank_bits[w]);
+                // Branch-free count: with about one star per word, a test for "at most one bit"
+                // mispredicts often and costs more than the count.
+                total += self.rank_bits[w].count_ones();
             }
             self.order.resize((total as usize).min(self.order.capacity()), u32::MAX);
             for (i, c) in self.cand.iter().enumerate() {
                 let w = (c.rank as usize) >> 6;
                 let (Some(&word), Some(&before)) = (self.rank_bits.get(w), self.rank_prefix.get(w)) else { continue };
                 let below = word & ((1u64 << (c.rank & 63)) - 1);
-                if let Some(o) = self.order.get_mut((before + sparse_ones(below)) as usize) {
+                if let Some(o) = self.order.get_mut((before + below.count_ones()) as usize) {
                     *o = i as u32;
                 }
             }
@@ -1268,17 +1270,6 @@ fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_p
     }
     let in_region = camera.in_image(&p, 0.0) || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
     in_region.then_some(p)
-}
-
-/// Set bits of a word of a sparse bit set: most words hold at most one, so skip the general
-/// count for them (there is no population count instruction in the baseline x86-64 target).
-#[inline]
-fn sparse_ones(w: u64) -> u32 {
-    if w & w.wrapping_sub(1) == 0 {
-        (w != 0) as u32
-    } else {
-        w.count_ones()
-    }
 }
 
 /// Pixel margin of the consensus search region for a prior error of `margin_rad`.
