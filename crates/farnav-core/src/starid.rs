@@ -299,14 +299,16 @@ pub struct StarIdentifier {
     xs: Vec<f64>,
     /// Integer sort keys of `xorder`.
     xkeys: Vec<u128>,
-    /// `xs` cut into [`X_BUCKETS`] equal spans of x: the first index of each span, then
-    /// `xs.len()`; a window's start is found from its span instead of a binary search.
+    /// The clusters' x range cut into [`X_BUCKETS`] equal spans: the first index of `xs` in each
+    /// span, then `xs.len()`; a window's start is found from its span instead of a binary search.
     xbucket: Vec<u32>,
     /// x of the first span's start and spans per pixel.
     xbucket_x0: f64,
     xbucket_scale: f64,
     /// Cluster may anchor the consensus and enter rotation fits.
     good: Vec<bool>,
+    /// Cluster is not skipped and has a finite centre.
+    usable: Vec<bool>,
     /// Unit camera directions of the clusters (consensus only).
     u_cam: Vec<Vec3>,
     /// Proposals as [`Proposal::key`]s: sorting them sorts by (distance, star, cluster).
@@ -372,6 +374,7 @@ impl StarIdentifier {
             xbucket_x0: 0.0,
             xbucket_scale: 0.0,
             good: Vec::with_capacity(max_clusters),
+            usable: Vec::with_capacity(max_clusters),
             u_cam: Vec::with_capacity(max_clusters),
             proposals: Vec::with_capacity(2 * query_cap),
             contested: Vec::with_capacity(2 * query_cap),
@@ -512,6 +515,7 @@ impl StarIdentifier {
         }
         let half_angle = self.fov_half_rad + margin_rad;
         let margin_px = margin_px(camera, margin_rad);
+        let pre = RegionPretest::new(camera, half_angle, margin_px);
         // The attitude as a rotation matrix: one product per star instead of the quaternion's.
         let rot = q.to_rotation_matrix().into_inner();
         // Each star of the cone is projected while its record is being read (the records of a
@@ -524,7 +528,7 @@ impl StarIdentifier {
             self.cand.clear();
             let cand = &mut self.cand;
             let stats = catalog.for_each_in_cone(&axis_j2000, half_angle, mag_limit, cap, |pos, s| {
-                if let Some(p) = project_star(camera, &rot, s, margin_px) {
+                if let Some(p) = project_star(camera, &rot, s, margin_px, &pre) {
                     if cand.len() < cand.capacity() {
                         cand.push(Candidate { x: p.x, y: p.y, pos, rank: s.rank });
                     }
@@ -587,14 +591,16 @@ impl StarIdentifier {
             let mut total = 0u32;
             for w in lo..=hi {
                 self.rank_prefix[w] = total;
-                total += sparse_ones(self.rank_bits[w]);
+                // Branch-free count: with about one star per word, a test for "at most one bit"
+                // mispredicts often and costs more than the count.
+                total += self.rank_bits[w].count_ones();
             }
             self.order.resize((total as usize).min(self.order.capacity()), u32::MAX);
             for (i, c) in self.cand.iter().enumerate() {
                 let w = (c.rank as usize) >> 6;
                 let (Some(&word), Some(&before)) = (self.rank_bits.get(w), self.rank_prefix.get(w)) else { continue };
                 let below = word & ((1u64 << (c.rank & 63)) - 1);
-                if let Some(o) = self.order.get_mut((before + sparse_ones(below)) as usize) {
+                if let Some(o) = self.order.get_mut((before + below.count_ones()) as usize) {
                     *o = i as u32;
                 }
             }
@@ -617,28 +623,50 @@ impl StarIdentifier {
     /// [`StarIdentifier::identify_with_dirs`]), filtered here instead of sorted again.
     fn index_clusters(&mut self, clusters: &[Cluster], skip: &[bool], x_order: &[u32]) {
         self.xorder.clear();
-        self.good.clear();
         let shared = !x_order.is_empty() && x_order.len() <= clusters.len() && x_order.iter().all(|&j| (j as usize) < clusters.len());
-        let usable = |j: usize, c: &Cluster| !skip.get(j).copied().unwrap_or(false) && c.x.is_finite() && c.y.is_finite();
-        for (j, c) in clusters.iter().enumerate() {
-            let usable = usable(j, c);
-            let bad = dflags::SATURATED | dflags::PARTIAL | dflags::ZERO_BORDER;
-            self.good.push(usable && c.flags & bad == 0 && c.weighted_size.is_finite());
-            if usable && !shared {
-                self.xorder.push(j as u32);
-            }
+        // Sized first and written in place (clusters are capped at the capacity): no per-item
+        // capacity checks.
+        self.good.clear();
+        self.good.resize(clusters.len(), false);
+        self.usable.clear();
+        self.usable.resize(clusters.len(), false);
+        let bad = dflags::SATURATED | dflags::PARTIAL | dflags::ZERO_BORDER;
+        for (j, ((c, good), usable)) in clusters.iter().zip(self.good.iter_mut()).zip(self.usable.iter_mut()).enumerate() {
+            *usable = !skip.get(j).copied().unwrap_or(false) && c.x.is_finite() && c.y.is_finite();
+            *good = *usable && c.flags & bad == 0 && c.weighted_size.is_finite();
         }
         self.xs.clear();
         if shared {
+            // The spans from the ends of `x_order` (any monotonic span map gives the same lower
+            // bounds), so that they are filled in the same pass.
+            let end_x = |k: Option<&u32>| k.map_or(f64::NAN, |&j| clusters[j as usize].x);
+            self.start_x_buckets(end_x(x_order.first()), end_x(x_order.last()));
+            self.xorder.resize(x_order.len(), 0);
+            self.xs.resize(x_order.len(), 0.0);
+            let mut n = 0usize;
             for &j in x_order {
-                let c = &clusters[j as usize];
-                if usable(j as usize, c) && self.xorder.len() < self.xorder.capacity() {
-                    self.xorder.push(j);
-                    self.xs.push(c.x);
+                if !self.usable[j as usize] {
+                    continue;
                 }
+                let x = clusters[j as usize].x;
+                let b = self.x_bucket(x);
+                while self.xbucket.len() <= b {
+                    self.xbucket.push(n as u32);
+                }
+                // n < x_order.len(): each entry is written once at most.
+                self.xorder[n] = j;
+                self.xs[n] = x;
+                n += 1;
             }
-            self.index_x_buckets();
+            self.xorder.truncate(n);
+            self.xs.truncate(n);
+            self.finish_x_buckets();
             return;
+        }
+        for (j, &usable) in self.usable.iter().enumerate() {
+            if usable {
+                self.xorder.push(j as u32);
+            }
         }
         // (x, index) order as integer keys: the index below the order bits of x.
         self.xkeys.clear();
@@ -652,7 +680,15 @@ impl StarIdentifier {
             self.xorder.push(j);
             self.xs.push(clusters[j as usize].x);
         }
-        self.index_x_buckets();
+        let (x0, x1) = (self.xs.first().copied().unwrap_or(f64::NAN), self.xs.last().copied().unwrap_or(f64::NAN));
+        self.start_x_buckets(x0, x1);
+        for k in 0..self.xs.len() {
+            let b = self.x_bucket(self.xs[k]);
+            while self.xbucket.len() <= b {
+                self.xbucket.push(k as u32);
+            }
+        }
+        self.finish_x_buckets();
     }
 
     /// Span of x in the window index: monotonic in x, so every index before the first of
@@ -663,22 +699,18 @@ impl StarIdentifier {
         (((x - self.xbucket_x0) * self.xbucket_scale) as i32).clamp(0, X_BUCKETS as i32 - 1) as usize
     }
 
-    /// Fill `xbucket` from the sorted, finite `xs`.
-    fn index_x_buckets(&mut self) {
+    /// Empty `xbucket`, with spans cutting `[x0, x1]` (all x in the first span unless it is a
+    /// finite, non-empty range).
+    fn start_x_buckets(&mut self, x0: f64, x1: f64) {
         self.xbucket.clear();
-        let (Some(&x0), Some(&x1)) = (self.xs.first(), self.xs.last()) else {
-            self.xbucket.resize(X_BUCKETS + 1, 0);
-            return;
-        };
-        self.xbucket_x0 = x0;
         let span = x1 - x0;
-        self.xbucket_scale = if span > 0.0 && span.is_finite() { X_BUCKETS as f64 / span } else { 0.0 };
-        for k in 0..self.xs.len() {
-            let b = self.x_bucket(self.xs[k]);
-            while self.xbucket.len() <= b {
-                self.xbucket.push(k as u32);
-            }
-        }
+        let ok = span > 0.0 && span.is_finite();
+        self.xbucket_x0 = if ok { x0 } else { 0.0 };
+        self.xbucket_scale = if ok { X_BUCKETS as f64 / span } else { 0.0 };
+    }
+
+    /// Close the remaining spans at `xs.len()`.
+    fn finish_x_buckets(&mut self) {
         while self.xbucket.len() <= X_BUCKETS {
             self.xbucket.push(self.xs.len() as u32);
         }
@@ -1062,31 +1094,53 @@ impl StarIdentifier {
         if self.pairs.len() < 2 {
             return None;
         }
-        let mut q = *q_start;
-        for _ in 0..FIT_ITERATIONS {
-            // Normal equations: a = sum (I - r r^T) + damping I, b = sum r x u, with the
-            // symmetric sum of r r^T accumulated as its six entries.
-            let rot = q.to_rotation_matrix().into_inner();
-            let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-            let mut count = 0.0;
-            let mut b = Vec3::zeros();
-            for &(pi, cj) in &self.pairs {
-                if !use_all && !self.good[cj as usize] {
-                    continue;
-                }
-                let r = rot * self.pred[pi as usize].r_cam;
-                let u = &self.u_cam[cj as usize];
-                sxx += r.x * r.x;
-                sxy += r.x * r.y;
-                sxz += r.x * r.z;
-                syy += r.y * r.y;
-                syz += r.y * r.z;
-                szz += r.z * r.z;
-                count += 1.0;
-                b += r.cross(u);
+        // With r' = D r (D: the rotation fitted so far), the sums of every iteration follow from
+        // moments of the pairs taken once: sum r' r'^T = D S D^T with S = sum r r^T, and
+        // (sum r' x u)_i = eps_ijk (D M)_jk with M = sum r u^T. One pass over the pairs instead of
+        // one per iteration.
+        let rot0 = q_start.to_rotation_matrix().into_inner();
+        // The identity rotates exactly; skip its products.
+        let start_identity = *q_start == Quat::identity();
+        let (mut sxx, mut sxy, mut sxz, mut syy, mut syz, mut szz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut m = Matrix3::<f64>::zeros();
+        let mut count = 0.0;
+        for &(pi, cj) in &self.pairs {
+            if !use_all && !self.good[cj as usize] {
+                continue;
             }
-            let d0 = count + FIT_DAMPING;
-            let a = Matrix3::new(d0 - sxx, -sxy, -sxz, -sxy, d0 - syy, -syz, -sxz, -syz, d0 - szz);
+            let r_cam = self.pred[pi as usize].r_cam;
+            let r = if start_identity { r_cam } else { rot0 * r_cam };
+            let u = &self.u_cam[cj as usize];
+            sxx += r.x * r.x;
+            sxy += r.x * r.y;
+            sxz += r.x * r.z;
+            syy += r.y * r.y;
+            syz += r.y * r.z;
+            szz += r.z * r.z;
+            count += 1.0;
+            m += r * u.transpose();
+        }
+        let s = Matrix3::new(sxx, sxy, sxz, sxy, syy, syz, sxz, syz, szz);
+        let d0 = count + FIT_DAMPING;
+        let mut q = *q_start;
+        let mut dq = Quat::identity();
+        for _ in 0..FIT_ITERATIONS {
+            // Normal equations: a = sum (I - r' r'^T) + damping I, b = sum r' x u.
+            let rd = dq.to_rotation_matrix().into_inner();
+            let sr = rd * s * rd.transpose();
+            let n = rd * m;
+            let b = Vec3::new(n[(1, 2)] - n[(2, 1)], n[(2, 0)] - n[(0, 2)], n[(0, 1)] - n[(1, 0)]);
+            let a = Matrix3::new(
+                d0 - sr[(0, 0)],
+                -sr[(0, 1)],
+                -sr[(0, 2)],
+                -sr[(0, 1)],
+                d0 - sr[(1, 1)],
+                -sr[(1, 2)],
+                -sr[(0, 2)],
+                -sr[(1, 2)],
+                d0 - sr[(2, 2)],
+            );
             let det = a.determinant();
             if !(det.is_finite() && det > 1e-12) {
                 return None;
@@ -1095,7 +1149,9 @@ impl StarIdentifier {
             if !d.iter().all(|v| v.is_finite()) {
                 return None;
             }
-            q = Quat::from_scaled_axis(d) * q;
+            let step = Quat::from_scaled_axis(d);
+            dq = step * dq;
+            q = step * q;
         }
         Some(q)
     }
@@ -1147,12 +1203,65 @@ fn greedy(
     }
 }
 
+/// A test on the undistorted position of a star of the cone, before the distortion and without
+/// a division, that rejects only stars the region test of [`project_star`] rejects too.
+///
+/// A star within `half_angle` of the boresight has `|X / Z| <= tan(half_angle)` (likewise Y), so
+/// its ideal offsets are bounded and so is the distortion's displacement at them (each
+/// coefficient's term by its absolute value). A star whose ideal offset lies farther than that
+/// displacement outside the region cannot land in it. Bounds widen by a slack far above rounding.
+struct RegionPretest {
+    fx: f64,
+    fy: f64,
+    /// Ideal offsets from the principal point outside these cannot reach the region.
+    x_lo: f64,
+    x_hi: f64,
+    y_lo: f64,
+    y_hi: f64,
+}
+
+impl RegionPretest {
+    fn new(camera: &CameraModel, half_angle: f64, margin_px: f64) -> Self {
+        // Beyond ~86 deg the bound is useless: NaN bounds never reject.
+        let angle = half_angle + 1e-6;
+        let t = if angle > 0.0 && angle < 1.5 { angle.tan() } else { f64::NAN };
+        let (fx, fy) = (camera.fx, camera.fy);
+        let (xm, ym) = (fx.abs() * t, fy.abs() * t);
+        let r2 = xm * xm + ym * ym;
+        let [k1, k2, k3] = camera.radial.map(f64::abs);
+        let [p1, p2] = camera.tangential.map(f64::abs);
+        let kd = r2 * (k1 + r2 * (k2 + r2 * k3));
+        let dx = xm * kd + 2.0 * p1 * xm * ym + p2 * (r2 + 2.0 * xm * xm);
+        let dy = ym * kd + p1 * (r2 + 2.0 * ym * ym) + 2.0 * p2 * xm * ym;
+        let m = margin_px.max(0.0);
+        let slack = 1e-3 + 1e-9 * (xm + ym + dx + dy);
+        let (w, h) = (camera.width as f64, camera.height as f64);
+        Self {
+            fx,
+            fy,
+            x_lo: -0.5 - m - camera.cx - dx - slack,
+            x_hi: w - 0.5 + m - camera.cx + dx + slack,
+            y_lo: -0.5 - m - camera.cy - dy - slack,
+            y_hi: h - 0.5 + m - camera.cy + dy + slack,
+        }
+    }
+
+    /// False only if `r` (with `r.z > 0`) cannot land in the region; `xu < lo` is tested as
+    /// `fx X < lo Z`.
+    #[inline]
+    fn may_land(&self, r: &Vec3) -> bool {
+        let (xu, yu) = (self.fx * r.x, self.fy * r.y);
+        !(xu < self.x_lo * r.z || xu > self.x_hi * r.z || yu < self.y_lo * r.z || yu > self.y_hi * r.z)
+    }
+}
+
 /// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): its prior pixel
-/// when it lands in the image, or in the search region (`margin_px > 0`).
+/// when it lands in the image, or in the search region (`margin_px > 0`). `pre` discards most
+/// stars that land outside before projecting them.
 #[inline]
-fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64) -> Option<Vec2> {
+fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64, pre: &RegionPretest) -> Option<Vec2> {
     let r_cam = rot * s.los;
-    if !(r_cam.z > 1e-6) {
+    if !(r_cam.z > 1e-6) || !pre.may_land(&r_cam) {
         return None;
     }
     let p = camera.project(&r_cam)?;
@@ -1161,17 +1270,6 @@ fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_p
     }
     let in_region = camera.in_image(&p, 0.0) || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
     in_region.then_some(p)
-}
-
-/// Set bits of a word of a sparse bit set: most words hold at most one, so skip the general
-/// count for them (there is no population count instruction in the baseline x86-64 target).
-#[inline]
-fn sparse_ones(w: u64) -> u32 {
-    if w & w.wrapping_sub(1) == 0 {
-        (w != 0) as u32
-    } else {
-        w.count_ones()
-    }
 }
 
 /// Pixel margin of the consensus search region for a prior error of `margin_rad`.
@@ -1308,6 +1406,38 @@ mod tests {
         let stats = id.identify(&frame.clusters, &skip, &cat, &cam, &prior(&q, tilt_deg, roll_deg), &mut out);
         let (c, w, n) = score(&frame, &out);
         (c, w, n, stats)
+    }
+
+    #[test]
+    fn test_region_pretest_never_rejects_a_star_the_exact_test_keeps() {
+        let mut rng = Lcg(77);
+        let mut rejected = 0usize;
+        for trial in 0..24 {
+            let mut cam = CameraModel::vbs();
+            // Barrel and pincushion, higher orders and tangential terms of either sign.
+            cam.radial = [[2.6e-8, -3e-7, 1e-7, 0.0][trial % 4], [0.0, 1e-13, -2e-13][trial % 3], [0.0, 1e-19][trial % 2]];
+            cam.tangential = [[0.0, 2e-5, -3e-5][trial % 3], [0.0, -1e-5][trial % 2]];
+            cam.cx = 396.0 + 40.0 * (rng.uniform() - 0.5);
+            let margin_rad = [0.0, 1.2f64.to_radians(), 3f64.to_radians()][trial % 3];
+            let half_angle = cam.half_diagonal_fov_rad() + margin_rad;
+            let margin = margin_px(&cam, margin_rad);
+            let pre = RegionPretest::new(&cam, half_angle, margin);
+            let (s_t, c_t) = half_angle.sin_cos();
+            for _ in 0..20_000 {
+                // Uniform in the cone about the boresight (camera frame = J2000 here).
+                let z = 1.0 - rng.uniform() * (1.0 - c_t);
+                let phi = 2.0 * core::f64::consts::PI * rng.uniform();
+                let rho = (1.0 - z * z).max(0.0).sqrt().min(s_t);
+                let los = Vec3::new(rho * phi.cos(), rho * phi.sin(), z);
+                let star = CellStar { los, mag: 5.0, star: 0, rank: 0 };
+                let exact = project_star(&cam, &Matrix3::identity(), &star, margin, &RegionPretest { fx: f64::NAN, fy: f64::NAN, ..pre });
+                if !pre.may_land(&los) {
+                    rejected += 1;
+                    assert!(exact.is_none(), "trial {trial}: pre-test rejected {los:?} landing at {exact:?}");
+                }
+            }
+        }
+        assert!(rejected > 10_000, "the pre-test should reject the cone's corners: {rejected}");
     }
 
     #[test]
