@@ -613,6 +613,8 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     frames = fs.frames
     n = len(frames)
     det_cfg = th.core_detect_config()
+    # The floor's threshold in the frames' dtype, converted outside the timing like the peers'.
+    k_low = native_threshold(frames[0], th.t_low)
     caps = fs.capacities
     det_caps = None if caps is None else {k: caps[k] for k in ("max_clusters", "max_runs")}
     default_det = None  # the core's own defaults: auto thresholds, local background
@@ -624,7 +626,8 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     # timed between the peers' calls (SEP's 14 ms of allocations and passes), its per-frame
     # state would start cold every frame, a cost no sequence sees.
     base_cases = {
-        "L": Case(lambda i: count_above(frames[i], th.t_low)),
+        "L": Case(lambda i: np.count_nonzero(frames[i] > k_low) if k_low is not None
+                  else count_above(frames[i], th.t_low)),
         "D": Case(lambda i: core.detect(frames[i], sat, det_cfg, det_caps)),
         "Da": Case(lambda i: core.detect(frames[i], sat, default_det, det_caps)),
     }
