@@ -1004,7 +1004,7 @@ class BenchReport:
         what = {
             "L": "floor: np.count_nonzero(frame > t), t of the frame's dtype (one compare a pixel)",
             "Lf": "L with t a Python float (NumPy converts each pixel to float64 first; "
-                  "the L of runs before 2026-12-14)",
+                  "the L of runs before 2026-12-14 22:00 UTC)",
             "D": "farnav _core.detect, fixed thresholds (same job as peers)",
             "Da": "farnav _core.detect, default config (auto, local background)",
             "E": "farnav FrameProcessor.process_frame (whole pipeline)",
