@@ -3097,6 +3097,36 @@ mod tests {
     }
 
     #[test]
+    fn test_detector_reused_over_changing_backgrounds_equals_a_fresh_one() {
+        // The local background keeps its sample slot table from frame to frame and rewrites it
+        // only where the bins move: a level or noise change between frames must give exactly what
+        // a new detector gives (unit and wider bins, a gradient, a pedestal near saturation).
+        let mut rng = Rng(11);
+        let stars: Vec<(f64, f64, f64)> = (0..60)
+            .map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 800.0 + rng.uniform() * 6000.0))
+            .collect();
+        let mut det =
+            Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
+        let (mut out, mut fresh_out) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
+        let scenes: [(f64, f64, f64); 6] =
+            [(150.0, 3.0, 0.0), (2000.0, 30.0, 0.0), (90.0, 4.0, 0.5), (150.0, 3.0, 0.0), (3500.0, 12.0, -1.0), (400.0, 80.0, 0.0)];
+        for (k, &(level, noise, slope)) in scenes.iter().enumerate() {
+            let img = to_u16(&frame(&mut rng, |x, _| level + slope * x, noise, &stars), 4095.0);
+            let view = ImageView::new(&img, 752, 580, 752).unwrap();
+            let s = det.detect(&view, &mut out).unwrap();
+            let mut fresh =
+                Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
+            let s_fresh = fresh.detect(&view, &mut fresh_out).unwrap();
+            assert!(!fresh_out.is_empty(), "scene {k} has clusters");
+            assert_eq!(out, fresh_out, "scene {k}");
+            assert_eq!(s, s_fresh, "scene {k}");
+            for (x, y) in [(10.0, 10.0), (376.0, 290.0), (700.0, 560.0)] {
+                assert_eq!(det.background_at(x, y), fresh.background_at(x, y), "scene {k} at ({x}, {y})");
+            }
+        }
+    }
+
+    #[test]
     fn test_detector_reuse_gives_identical_results_without_growing() {
         let mut rng = Rng(6);
         let stars: Vec<(f64, f64, f64)> = (0..80)
