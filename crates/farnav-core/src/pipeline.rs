@@ -449,7 +449,7 @@ pub struct FrameProcessor {
     /// shared by identification, tracking and the attitude fit.
     dirs: Vec<(Vec3, bool)>,
     /// Clusters with a finite centre sorted by (x, index), the sort keys and the radix sort's
-    /// second buffer ([`clusters_by_x`]): sorted once per frame for star identification and the
+    /// second buffer ([`crate::track::clusters_by_x`]): sorted once per frame for star identification and the
     /// tracker.
     x_order: Vec<u32>,
     x_keys: Vec<u128>,
@@ -595,7 +595,7 @@ impl FrameProcessor {
         }
         self.dirs.clear();
         self.camera.unproject_all_with_status(self.clusters.iter().map(|c| Vec2::new(c.x, c.y)), &mut self.dirs);
-        clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_keys_tmp, &mut self.x_order);
+        crate::track::clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_keys_tmp, &mut self.x_order);
         let starid_stats = self.identifier.identify_with_dirs(
             &self.clusters,
             &self.skip,
@@ -964,68 +964,6 @@ fn correction_shift_px(camera: &CameraModel, q_corr: &Quat) -> f64 {
     worst
 }
 
-/// The clusters with a finite centre sorted by (x, index) into `out`: the same keys, order and
-/// capacity cut as [`crate::track::clusters_by_x`] (the keys are distinct, so any sort gives that
-/// order). A comparison sort of a frame's ~160 keys mispredicts about every other comparison;
-/// here a stable two-pass radix sort on a 16-bit prefix of the key's offset from the smallest
-/// (monotone in the key, and spread over the frame's range) leaves the keys in order up to runs
-/// of equal prefixes, which an insertion pass then sorts with a predictable branch per key.
-fn clusters_by_x(clusters: &[Cluster], keys: &mut Vec<u128>, tmp: &mut Vec<u128>, out: &mut Vec<u32>) {
-    keys.clear();
-    let cap = keys.capacity().min(tmp.capacity()).min(out.capacity());
-    for (j, c) in clusters.iter().enumerate() {
-        if c.x.is_finite() && c.y.is_finite() && keys.len() < cap {
-            keys.push(((crate::total_order_bits(c.x) as u128) << 32) | j as u128);
-        }
-    }
-    let n = keys.len();
-    let x_of = |k: u128| (k >> 32) as u64;
-    let lo = keys.iter().map(|&k| x_of(k)).min().unwrap_or(0);
-    let hi = keys.iter().map(|&k| x_of(k)).max().unwrap_or(0);
-    let shift = (64 - (hi - lo).leading_zeros()).saturating_sub(16);
-    let prefix = |k: u128| ((x_of(k) - lo) >> shift) as usize;
-    let mut hist = [[0u32; 256]; 2];
-    for &k in keys.iter() {
-        let p = prefix(k);
-        hist[0][p & 0xff] += 1;
-        hist[1][(p >> 8) & 0xff] += 1;
-    }
-    tmp.clear();
-    tmp.resize(n, 0);
-    let (mut src, mut dst) = (keys, tmp);
-    for (b, h) in hist.iter().enumerate() {
-        let digit = |k: u128| (prefix(k) >> (8 * b)) & 0xff;
-        if src.first().is_none_or(|&k| h[digit(k)] as usize == n) {
-            continue;
-        }
-        let mut pos = [0u32; 256];
-        let mut acc = 0;
-        for (p, &c) in pos.iter_mut().zip(h.iter()) {
-            *p = acc;
-            acc += c;
-        }
-        for &k in src.iter() {
-            let p = &mut pos[digit(k)];
-            if let Some(slot) = dst.get_mut(*p as usize) {
-                *slot = k;
-            }
-            *p += 1;
-        }
-        core::mem::swap(&mut src, &mut dst);
-    }
-    for i in 1..n {
-        let k = src[i];
-        let mut m = i;
-        while m > 0 && src[m - 1] > k {
-            src[m] = src[m - 1];
-            m -= 1;
-        }
-        src[m] = k;
-    }
-    out.clear();
-    out.extend(src.iter().map(|&k| (k & 0xffff_ffff) as u32));
-}
-
 /// The quaternion normalised, or `None` if it is not finite or far from unit norm.
 fn checked_quat(q: &Quat) -> Option<Quat> {
     let c = q.quaternion().coords;
@@ -1126,44 +1064,6 @@ mod tests {
         let mut fp = processor(PipelineConfig::robust());
         fp.reset();
         assert!(fp.mount.has_startup() && fp.mount.n_updates() == 0);
-    }
-
-    #[test]
-    fn test_clusters_by_x_is_the_tracker_order() {
-        let mut s: u64 = 0x2545_f491_4f6c_dd1d;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
-        let special = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 0.0, -0.0, -3.5, 751.5, 1e-300, 396.0];
-        for round in 0..200 {
-            let n = [0, 1, 2, 7, 160, 300][round % 6];
-            let clusters: Vec<Cluster> = (0..n)
-                .map(|_| {
-                    let r = next();
-                    let x = match r % 8 {
-                        0 => special[(r >> 8) as usize % special.len()],
-                        // Ties in x, and keys differing in one low byte only.
-                        1 => 100.0 + ((r >> 8) % 4) as f64,
-                        2 => f64::from_bits(0x4079_0000_0000_0000 | ((r >> 8) & 0xff)),
-                        _ => -1.0 + 754.0 * ((r >> 11) as f64 / (1u64 << 53) as f64),
-                    };
-                    let y = if r % 29 == 0 { f64::NAN } else { 1.0 };
-                    Cluster { x, y, ..Cluster::default() }
-                })
-                .collect();
-            // A capacity below the count exercises the cut.
-            for cap in [n.max(1), (n / 2).max(1)] {
-                let (mut k1, mut o1) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
-                crate::track::clusters_by_x(&clusters, &mut k1, &mut o1);
-                let (mut k2, mut t2, mut o2) = (Vec::with_capacity(cap), Vec::with_capacity(cap), Vec::with_capacity(cap));
-                clusters_by_x(&clusters, &mut k2, &mut t2, &mut o2);
-                assert_eq!(o1, o2, "round {round} cap {cap}");
-                assert!(k2.capacity() == cap && t2.capacity() == cap && o2.capacity() == cap);
-            }
-        }
     }
 
     #[test]

@@ -1572,8 +1572,8 @@ mod tests {
         let mut frame = make_frame(&cat, &cam, &q, 8, 0.1, 25);
         frame.clusters[3].x = f64::NAN;
         let skip: Vec<bool> = (0..frame.clusters.len()).map(|j| j % 11 == 4).collect();
-        let (mut keys, mut order) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
-        crate::track::clusters_by_x(&frame.clusters, &mut keys, &mut order);
+        let (mut keys, mut tmp, mut order) = (Vec::with_capacity(1024), Vec::with_capacity(1024), Vec::with_capacity(1024));
+        crate::track::clusters_by_x(&frame.clusters, &mut keys, &mut tmp, &mut order);
         assert_eq!(order.len(), frame.clusters.len() - 1);
         let config = StarIdConfig::default();
         let mut a_id = StarIdentifier::new(config.clone(), 1024, 1024).unwrap();
