@@ -1535,6 +1535,53 @@ mod tests {
     }
 
     #[test]
+    fn test_matching_equals_greedy_over_all_proposals() {
+        // Stars whose clusters no other star proposes are paired directly and only the rest go
+        // through the greedy pass; the result must be the greedy pass over every proposal, also
+        // with radii wide enough for many stars to share clusters.
+        let cat = random_catalog(31);
+        let cam = CameraModel::vbs();
+        let q = q_true();
+        let frame = make_frame(&cat, &cam, &q, 9, 0.1, 300);
+        let skip = vec![false; frame.clusters.len()];
+        let mut id = StarIdentifier::new(StarIdConfig::default(), 1024, 1024).unwrap();
+        let mut out = Vec::with_capacity(1024);
+        id.identify(&frame.clusters, &skip, &cat, &cam, &q, &mut out);
+        let mut shared = 0;
+        for (radius, region) in [(1.5, true), (6.0, false), (25.0, true), (40.0, false)] {
+            let n = id.match_nearest(&frame.clusters, radius, region);
+            let mut props = Vec::new();
+            let mut proposers = vec![0u32; frame.clusters.len()];
+            for (pi, p) in id.pred.iter().enumerate() {
+                if !(if region { p.in_region } else { p.in_image }) {
+                    continue;
+                }
+                let mut near: Vec<(f64, u32)> = id
+                    .xorder
+                    .iter()
+                    .map(|&j| {
+                        let c = &frame.clusters[j as usize];
+                        ((c.x - p.x) * (c.x - p.x) + (c.y - p.y) * (c.y - p.y), j)
+                    })
+                    .filter(|&(d2, _)| d2 <= radius * radius)
+                    .collect();
+                near.sort_by(|a, b| a.0.total_cmp(&b.0));
+                for &(d2, j) in near.iter().take(2) {
+                    props.push(Proposal::key(d2, pi as u32, j));
+                    proposers[j as usize] += 1;
+                }
+            }
+            shared += proposers.iter().filter(|&&k| k > 1).count();
+            props.sort_unstable();
+            let (mut st, mut ct, mut want) = (Vec::new(), Vec::new(), Vec::with_capacity(1024));
+            greedy(&props, id.pred.len(), frame.clusters.len(), &mut st, &mut ct, &mut want);
+            want.sort_unstable();
+            assert_eq!(&id.pairs[..n], &want[..], "radius {radius} region {region}");
+        }
+        assert!(shared > 20, "the wide radii make stars share clusters ({shared})");
+    }
+
+    #[test]
     fn test_rank_ordered_prediction_equals_sorted_prediction() {
         // Reserved for the catalog, the predictions come from the rank bit set; otherwise they
         // are sorted: the same stars in the same order, the same matches, on repeated frames.
