@@ -791,17 +791,7 @@ fn axis_position(centres: &[f64], x: f64) -> (usize, usize, f64) {
     if n <= 1 || !x.is_finite() {
         return (0, 0, 0.0);
     }
-    // The number of centres at or below x, from a guess by the first spacing (exact for a
-    // uniform mesh but its last cell), corrected by steps: a couple of compares, not a search.
-    let guess = ((x - centres[0]) / (centres[1] - centres[0])) as isize + 1;
-    let mut p = guess.clamp(0, n as isize) as usize;
-    while p < n && centres[p] <= x {
-        p += 1;
-    }
-    while p > 0 && centres[p - 1] > x {
-        p -= 1;
-    }
-    let i = p.saturating_sub(1).min(n - 2);
+    let i = centres.partition_point(|&c| c <= x).saturating_sub(1).min(n - 2);
     let span = centres[i + 1] - centres[i];
     let t = if span > 0.0 { (x - centres[i]) / span } else { 0.0 };
     (i, i + 1, t.clamp(-1.0, 2.0))
@@ -3094,6 +3084,19 @@ mod tests {
             sorted.sort_by(|a, b| a.total_cmp(b));
             assert_eq!(median9(v), sorted[4], "{v:?}");
         }
+    }
+
+    #[test]
+    fn test_floor_without_libm_equals_floor() {
+        let mut vals = vec![0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999_999, -2.000_001, 1e-300, -1e-300, 123_456.75];
+        vals.extend([4_503_599_627_370_495.5, -4_503_599_627_370_495.5, 9.1e15, -9.1e15, 1e300, -1e300]);
+        vals.extend([f64::MAX, f64::MIN, f64::INFINITY, f64::NEG_INFINITY, f64::MIN_POSITIVE]);
+        let mut rng = Rng(13);
+        vals.extend((0..2000).map(|_| (rng.uniform() - 0.5) * 1e6));
+        for v in vals {
+            assert_eq!(floor_f64(v), v.floor(), "{v}");
+        }
+        assert!(floor_f64(f64::NAN).is_nan());
     }
 
     #[test]
