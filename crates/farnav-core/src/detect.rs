@@ -934,6 +934,17 @@ fn median_f64(v: &mut [f64]) -> f64 {
     }
 }
 
+/// [`seeds_of`] of a whole block (`block.len() == BLOCK`, else no seeds).
+#[inline(always)]
+fn seeds_of_block<T: Pixel>(block: &[T], tile: TileKeys) -> u64 {
+    let Ok(full) = <&[T; BLOCK]>::try_from(block) else { return 0 };
+    let khi = T::from_bits32(tile.hi);
+    if !(tile.seed_on && T::any_at_least(full, khi)) {
+        return 0;
+    }
+    T::mask_at_least(full, khi)
+}
+
 /// The pixels of a block at or above the high threshold of its tile: the seeds of clusters (the
 /// low threshold never exceeds the high one, so every seed is a cluster pixel).
 #[inline(always)]
@@ -2109,17 +2120,29 @@ impl Detector {
         let keys = self.tile_keys.get(t0..t0 + self.n_tx).unwrap_or(&[]);
         let slot = (y % SEED_LAG) * bpr;
         let ring = self.seed_ring.get_mut(slot..slot + bpr).unwrap_or(&mut []);
+        // Whole blocks as fixed-size arrays: straight vector code with no per-block length
+        // bookkeeping; the partial block at the end of the row apart.
+        let blocks = row.chunks_exact(BLOCK);
+        let tail = blocks.remainder();
+        let n_full = row.len() / BLOCK;
         let mut any = 0u64;
         if keys.len() == 1 {
             let tile = keys[0];
-            for (r, block) in ring.iter_mut().zip(row.chunks(BLOCK)) {
-                *r = seeds_of(block, tile);
+            for (r, block) in ring.iter_mut().zip(blocks) {
+                *r = seeds_of_block(block, tile);
                 any |= *r;
             }
         } else {
             // Local thresholds: one tile per block.
-            for ((r, block), &tile) in ring.iter_mut().zip(row.chunks(BLOCK)).zip(keys.iter()) {
-                *r = seeds_of(block, tile);
+            for ((r, block), &tile) in ring.iter_mut().zip(blocks).zip(keys.iter()) {
+                *r = seeds_of_block(block, tile);
+                any |= *r;
+            }
+        }
+        if !tail.is_empty() {
+            let tile = if keys.len() == 1 { keys.first() } else { keys.get(n_full) };
+            if let (Some(r), Some(&tile)) = (ring.get_mut(n_full), tile) {
+                *r = seeds_of(tail, tile);
                 any |= *r;
             }
         }
