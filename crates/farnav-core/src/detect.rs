@@ -2590,6 +2590,28 @@ mod tests {
         out
     }
 
+    /// The seeds of a whole block by its fixed-size path equal a bit-by-bit test, for every pixel
+    /// type, at thresholds on, between and off the values, with the tile's seeds on and off.
+    #[test]
+    fn test_whole_block_seeds_equal_a_bit_by_bit_test() {
+        fn check<T: Pixel>(rng: &mut Rng, val: impl Fn(u32) -> T) {
+            for _ in 0..400 {
+                let block: Vec<T> = (0..BLOCK).map(|_| val(rng.below(300) as u32)).collect();
+                let hi = val(rng.below(320) as u32);
+                let tile = TileKeys { hi: hi.to_bits32(), seed_on: rng.below(5) > 0, ..TileKeys::default() };
+                let want = (0..BLOCK).fold(0u64, |m, i| m | (((tile.seed_on && block[i] >= hi) as u64) << i));
+                assert_eq!(seeds_of_block(&block, tile), want);
+                assert_eq!(seeds_of(&block, tile), want);
+                // A block that is not whole has no seeds by the whole-block path.
+                assert_eq!(seeds_of_block(&block[..BLOCK - 1], tile), 0);
+            }
+        }
+        let mut rng = Rng(5);
+        check::<u8>(&mut rng, |v| v.min(255) as u8);
+        check::<u16>(&mut rng, |v| (v * 200) as u16);
+        check::<f32>(&mut rng, |v| v as f32 * 0.5);
+    }
+
     #[test]
     fn test_pixel_first_above_is_strictly_above() {
         assert_eq!(u16::first_above(99.5), Some(100));
