@@ -26,6 +26,9 @@
 //! rows.
 
 #![forbid(unsafe_code)]
+// `!(x > 0.0)` is how input checks reject NaN together with the out-of-range values: a
+// `partial_cmp` spelling would hide that intent, not clarify it.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod aberration;
 pub mod attitude;
