@@ -590,9 +590,7 @@ impl FrameProcessor {
 
         // 3. Stars (eq. 3-4), skipping clusters on the hot-pixel map.
         self.skip.clear();
-        for c in &self.clusters {
-            self.skip.push(self.tracker.is_hot(c.x, c.y));
-        }
+        self.tracker.mark_hot(&self.clusters, &mut self.skip);
         self.dirs.clear();
         self.camera.unproject_all_with_status(self.clusters.iter().map(|c| Vec2::new(c.x, c.y)), &mut self.dirs);
         crate::track::clusters_by_x(&self.clusters, &mut self.x_keys, &mut self.x_keys_tmp, &mut self.x_order);

@@ -411,6 +411,12 @@ pub struct Tracker {
     /// The finite entries of `hot`, sorted by x: [`Tracker::is_hot`] looks only at those near
     /// the query's x.
     hot_by_x: Vec<[f64; 2]>,
+    /// Changes of the hot-pixel map so far.
+    hot_gen: u64,
+    /// [`Tracker::is_hot`] of the centres last given to [`Tracker::mark_hot`] (with them), while
+    /// the map is at change `hot_marked_gen`: the per-cluster test of an update reuses it.
+    hot_marked: Vec<(f64, f64, bool)>,
+    hot_marked_gen: u64,
     psf: Vec<[f64; 2]>,
     psf_next: usize,
     noise: Vec<[f64; 2]>,
@@ -815,6 +821,9 @@ impl Tracker {
             scratch_y: Vec::with_capacity(max_clusters.max(PSF_RING)),
             hot: Vec::with_capacity(max_hot),
             hot_by_x: Vec::with_capacity(max_hot),
+            hot_gen: 0,
+            hot_marked: Vec::with_capacity(max_clusters),
+            hot_marked_gen: u64::MAX,
             psf: Vec::with_capacity(PSF_RING),
             psf_next: 0,
             noise: Vec::with_capacity(NOISE_RING),
@@ -871,6 +880,7 @@ impl Tracker {
         self.hot_by_x.clear();
         self.hot_by_x.extend(self.hot.iter().filter(|e| e.x.is_finite() && e.y.is_finite()).map(|e| [e.x, e.y]));
         self.hot_by_x.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]));
+        self.hot_gen = self.hot_gen.wrapping_add(1);
     }
 
     /// Entries in the hot-pixel map (user and learned).
@@ -916,7 +926,32 @@ impl Tracker {
             let at = self.hot_by_x.partition_point(|e| e[0] < x);
             self.hot_by_x.insert(at, [x, y]);
         }
+        self.hot_gen = self.hot_gen.wrapping_add(1);
         true
+    }
+
+    /// [`Tracker::is_hot`] of each cluster's centre appended to `out`. Remembered with the
+    /// centres: an update of these clusters before the map changes again tests them once only.
+    pub(crate) fn mark_hot(&mut self, clusters: &[Cluster], out: &mut Vec<bool>) {
+        self.hot_marked.clear();
+        for c in clusters {
+            let hot = self.is_hot(c.x, c.y);
+            out.push(hot);
+            if self.hot_marked.len() < self.hot_marked.capacity() {
+                self.hot_marked.push((c.x, c.y, hot));
+            }
+        }
+        self.hot_marked_gen = self.hot_gen;
+    }
+
+    /// [`Tracker::is_hot`] of cluster `j` of the frame, from [`Tracker::mark_hot`] when it tested
+    /// this centre against the map as it is now.
+    #[inline]
+    fn is_hot_cluster(&self, j: usize, c: &Cluster) -> bool {
+        match self.hot_marked.get(j) {
+            Some(&(x, y, hot)) if self.hot_marked_gen == self.hot_gen && x.to_bits() == c.x.to_bits() && y.to_bits() == c.y.to_bits() => hot,
+            _ => self.is_hot(c.x, c.y),
+        }
     }
 
     /// Shape of a non-star cluster against the learned PSF. Without a reference a single-pixel
@@ -1732,7 +1767,7 @@ impl Tracker {
                     self.next_id = self.next_id.checked_add(1).unwrap_or(1);
                 }
             }
-            let on_map = self.is_hot(c.x, c.y);
+            let on_map = self.is_hot_cluster(j, c);
             t.hot = match cfg.link {
                 // A moving track passing over a map entry is not a hot pixel (robust only).
                 LinkMethod::MotionModel => (on_map || s.hot_latched) && !moving_now,
@@ -2369,6 +2404,36 @@ mod tests {
                 assert_eq!(tr.is_hot(x, y), full, "trial {trial} query {x} {y}");
             }
         }
+    }
+
+    #[test]
+    fn test_hot_tests_marked_before_the_update_equal_fresh_ones() {
+        // Hot pixels learned over the frames (the map changes inside updates), a user list
+        // replaced between marking and updating, and marks of other clusters: the tracks and
+        // statistics are those of a tracker that tests every cluster itself.
+        let hot = vec![([200.0, 150.0], 1, 0.0), ([500.0, 400.0], 2, 0.25), ([620.0, 90.0], 1, 0.0)];
+        let frames = render(&Scene { n_frames: 24, hot, ..Scene::default() });
+        let cam = CameraModel::vbs();
+        let mut plain = Tracker::new(TrackConfig::default(), 512, 64).unwrap();
+        let mut marked = Tracker::new(TrackConfig::default(), 512, 64).unwrap();
+        let mut learned = 0;
+        for (k, f) in frames.iter().enumerate() {
+            let mut flags = Vec::new();
+            let other = &frames[(k + 1) % frames.len()].clusters;
+            marked.mark_hot(if k % 5 == 3 { other } else { &f.clusters }, &mut flags);
+            if k % 7 == 4 {
+                let user = [[f.clusters[0].x, f.clusters[0].y]];
+                marked.set_user_hotspots(&user);
+                plain.set_user_hotspots(&user);
+            }
+            let len0 = plain.hot_map_len();
+            let a = plain.update(&frame(&f.clusters, &f.star, &f.q_meas, f.t, &cam));
+            let b = marked.update(&frame(&f.clusters, &f.star, &f.q_meas, f.t, &cam));
+            learned += plain.hot_map_len() - len0.min(plain.hot_map_len());
+            assert_eq!(a, b, "frame {k}");
+            assert_eq!(plain.tracks(), marked.tracks(), "frame {k}");
+        }
+        assert!(learned > 0, "no hot pixel learned during an update");
     }
 
     #[test]
