@@ -317,6 +317,8 @@ const NOISE_RING: usize = 256;
 const NOISE_K: usize = 9;
 /// "Moves like a star" tolerance in units of the reference median link residual.
 const NOISE_TOL: f64 = 5.0;
+/// Longest ring of nearest-reference queries ([`knn_select`]).
+const KNN_MAX: usize = if PSF_RING > NOISE_RING { PSF_RING } else { NOISE_RING };
 /// Displacement of a fixed inertial direction that counts as "the stars move", pixels.
 const STARS_MOVE_PX: f64 = 0.5;
 /// Residual offset of star predictions that triggers the second assignment, pixels.
@@ -650,13 +652,11 @@ fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u64>, out: &mut Vec<(f64, u16)>) 
     }
 }
 
-/// Ring indices, ascending, of every entry of `sorted` (value-sorted, finite query `q`) whose
-/// distance `|v - q|` is at most that of the `k`-th nearest: a superset of the `k` nearest under
-/// any tie rule. A scan of the ring in index order restricted to these entries therefore keeps the
-/// same `k` nearest as a scan of the whole ring (the entries left out are strictly farther than
-/// `k` kept ones). `|v - q|` as computed is monotone on either side of `q`, so the set is one
-/// contiguous range of `sorted`. Returns the count written to `out`.
-fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> usize {
+/// The range of every entry of `sorted` (value-sorted, finite query `q`) whose distance
+/// `|v - q|` is at most `dk`, that of the `k`-th nearest (the farthest when fewer; -inf when
+/// none), and `dk`: every entry left out is strictly farther than `k` in it. `|v - q|` as
+/// computed is monotone on either side of `q`, so the set is one contiguous range of `sorted`.
+fn knn_range(sorted: &[(f64, u16)], q: f64, k: usize) -> (usize, usize, f64) {
     let d = |e: &(f64, u16)| (e.0 - q).abs();
     let pos = sorted.partition_point(|e| e.0 < q);
     let (mut lo, mut hi) = (pos, pos);
@@ -680,14 +680,59 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
     while hi < sorted.len() && d(&sorted[hi]) <= dk {
         hi += 1;
     }
+    (lo, hi, dk)
+}
+
+/// Ring indices of the `k` entries of `sorted` (value-sorted, finite query `q`) nearest to `q`,
+/// ties in distance broken by the lower ring index (all entries when fewer): the set a scan of
+/// the ring in index order keeps, taking an entry only when strictly nearer than the `k`-th kept.
+/// Into `out` (at least `k` long), in no particular order; returns the count.
+///
+/// Of the range of [`knn_range`], every entry nearer than `dk` is in the set, and those at
+/// exactly `dk` fill it up in index order: no sort of the candidates nor insertion by distance.
+/// `sorted` is at most [`KNN_MAX`] long (a ring's sorted list).
+fn knn_select(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> usize {
+    let (lo, hi, dk) = knn_range(sorted, q, k);
+    let nearer = |e: &(f64, u16)| (e.0 - q).abs() < dk;
+    let range = sorted.get(lo..hi).unwrap_or(&[]);
     let mut n = 0;
-    for e in &sorted[lo..hi] {
-        if let Some(slot) = out.get_mut(n) {
+    let mut n_tie = 0;
+    for e in range {
+        if nearer(e) {
+            if let Some(slot) = out.get_mut(n) {
+                *slot = e.1;
+                n += 1;
+            }
+        } else {
+            n_tie += 1;
+        }
+    }
+    let need = k.saturating_sub(n);
+    if n_tie <= need {
+        for e in range.iter().filter(|e| !nearer(e)) {
+            if let Some(slot) = out.get_mut(n) {
+                *slot = e.1;
+                n += 1;
+            }
+        }
+        return n;
+    }
+    // More entries at `dk` than places: the lowest ring indices.
+    let mut ties = [0u16; KNN_MAX];
+    let mut nt = 0;
+    for e in range.iter().filter(|e| !nearer(e)) {
+        if let Some(slot) = ties.get_mut(nt) {
             *slot = e.1;
+            nt += 1;
+        }
+    }
+    ties[..nt].sort_unstable();
+    for &t in ties[..nt].iter().take(need) {
+        if let Some(slot) = out.get_mut(n) {
+            *slot = t;
             n += 1;
         }
     }
-    out[..n].sort_unstable();
     n
 }
 
@@ -968,15 +1013,17 @@ impl Tracker {
         // K nearest reference stars in ln peak among those not much brighter.
         let mut best_d = [f64::INFINITY; PSF_K];
         let mut best_m = [0.0f64; PSF_K];
-        // Only the entries that can be among the K nearest, in ring order (see knn_candidates).
-        let mut cand = [0u16; PSF_RING];
         let sorted = self.psf_sorted_ok && self.psf_sorted.len() == self.psf.len();
-        let nc = if sorted {
+        if sorted {
+            // The median needs only the set of the K nearest (see knn_select).
             let lim = self.psf_sorted.partition_point(|e| e.0 <= lmax);
-            knn_candidates(&self.psf_sorted[..lim], lp, PSF_K, &mut cand)
-        } else {
-            0
-        };
+            let mut sel = [0u16; PSF_K];
+            let n = knn_select(&self.psf_sorted[..lim], lp, PSF_K, &mut sel);
+            for (slot, &k) in best_m.iter_mut().zip(&sel[..n]) {
+                *slot = self.psf.get(k as usize).map_or(f64::NAN, |e| e[1]);
+            }
+            return self.shape_from_refs(m, single, &mut best_m[..n]);
+        }
         let mut visit = |e: &[f64; 2]| {
             if e[0] > lmax {
                 return;
@@ -993,16 +1040,18 @@ impl Tracker {
                 best_m[k] = e[1];
             }
         };
-        if sorted {
-            cand[..nc].iter().filter_map(|&k| self.psf.get(k as usize)).for_each(&mut visit);
-        } else {
-            self.psf.iter().for_each(&mut visit);
-        }
+        self.psf.iter().for_each(&mut visit);
         let n = best_d.iter().filter(|d| d.is_finite()).count();
-        if n < PSF_MIN_REF {
+        self.shape_from_refs(m, single, &mut best_m[..n])
+    }
+
+    /// The shape of [`Tracker::shape_of`] for moment `m` against the moments of the nearest
+    /// reference stars (reordered).
+    fn shape_from_refs(&self, m: f64, single: bool, refs: &mut [f64]) -> Shape {
+        if refs.len() < PSF_MIN_REF {
             return if single { Shape::Sharp } else { Shape::Unknown };
         }
-        let m_ref = median(&mut best_m[..n]);
+        let m_ref = median(refs);
         if !(m_ref >= PSF_MIN_MOMENT) {
             return Shape::Unknown;
         }
@@ -1057,32 +1106,38 @@ impl Tracker {
         }
         let mut best_d = [f64::INFINITY; NOISE_K];
         let mut best_r = [0.0f64; NOISE_K];
-        let mut cand = [0u16; NOISE_RING];
-        let sorted = self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len();
-        let nc = if sorted { knn_candidates(&self.noise_sorted, ls, NOISE_K, &mut cand) } else { 0 };
-        let mut visit = |e: &[f64; 2]| {
-            let d = (e[0] - ls).abs();
-            if d < best_d[NOISE_K - 1] {
-                // exp of a non-positive (or NaN) difference is at most 1 (exp is faithfully
-                // rounded, exp(0) = 1), so `max(1.0)` gives 1 there: no call.
-                let x = e[0] - ls;
-                let r = e[1] * if x > 0.0 { x.exp().max(1.0) } else { 1.0 };
-                let mut k = NOISE_K - 1;
-                while k > 0 && best_d[k - 1] > d {
-                    best_d[k] = best_d[k - 1];
-                    best_r[k] = best_r[k - 1];
-                    k -= 1;
-                }
-                best_d[k] = d;
-                best_r[k] = r;
-            }
+        // exp of a non-positive (or NaN) difference is at most 1 (exp is faithfully rounded,
+        // exp(0) = 1), so `max(1.0)` gives 1 there: no call.
+        let scaled = |e: &[f64; 2]| {
+            let x = e[0] - ls;
+            e[1] * if x > 0.0 { x.exp().max(1.0) } else { 1.0 }
         };
-        if sorted {
-            cand[..nc].iter().filter_map(|&k| self.noise.get(k as usize)).for_each(&mut visit);
+        let sorted = self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len();
+        let n = if sorted {
+            // The median needs only the set of the K nearest (see knn_select).
+            let mut sel = [0u16; NOISE_K];
+            let n = knn_select(&self.noise_sorted, ls, NOISE_K, &mut sel);
+            for (slot, &k) in best_r.iter_mut().zip(&sel[..n]) {
+                *slot = self.noise.get(k as usize).map_or(f64::NAN, scaled);
+            }
+            n
         } else {
-            self.noise.iter().for_each(&mut visit);
-        }
-        let n = best_d.iter().filter(|d| d.is_finite()).count();
+            self.noise.iter().for_each(|e| {
+                let d = (e[0] - ls).abs();
+                if d < best_d[NOISE_K - 1] {
+                    let r = scaled(e);
+                    let mut k = NOISE_K - 1;
+                    while k > 0 && best_d[k - 1] > d {
+                        best_d[k] = best_d[k - 1];
+                        best_r[k] = best_r[k - 1];
+                        k -= 1;
+                    }
+                    best_d[k] = d;
+                    best_r[k] = r;
+                }
+            });
+            best_d.iter().filter(|d| d.is_finite()).count()
+        };
         if n < PSF_MIN_REF {
             return None;
         }
@@ -2359,6 +2414,37 @@ mod tests {
                 tr.noise_sorted_ok = false;
                 let full = (tr.shape_of(&c), tr.noise_ref(s));
                 assert_eq!(fast, full, "trial {trial} len {len} query {ln_v}");
+            }
+        }
+    }
+
+    #[test]
+    fn test_knn_select_equals_nearest_by_distance_then_index() {
+        // Quantised values (many exact distance ties, on one side and across the query) and
+        // short lists: the set is the first k of a sort by (distance, ring index).
+        let mut rng = Lcg(23);
+        for trial in 0..400 {
+            let len = [0usize, 1, 3, 7, 9, 12, 40, 256][trial % 8];
+            let step = [0.25, 1e-3, 1.0][trial % 3];
+            let mut ring: Vec<[f64; 2]> = (0..len).map(|_| [(4.0 * rng.uniform() / step).round() * step, 0.0]).collect();
+            if trial % 5 == 0 {
+                ring.iter_mut().for_each(|e| e[0] = 1.0);
+            }
+            let (mut keys, mut sorted) = (Vec::with_capacity(256), Vec::with_capacity(256));
+            sort_ring(&ring, &mut keys, &mut sorted);
+            for _ in 0..20 {
+                let q = if rng.uniform() < 0.3 { (4.0 * rng.uniform() / step).round() * step + 0.5 * step } else { 4.0 * rng.uniform() };
+                for k in [1, PSF_K, NOISE_K] {
+                    let mut out = [0u16; NOISE_K];
+                    let n = knn_select(&sorted, q, k, &mut out);
+                    let mut got: Vec<u16> = out[..n].to_vec();
+                    got.sort_unstable();
+                    let mut all: Vec<(f64, u16)> = ring.iter().enumerate().map(|(i, e)| ((e[0] - q).abs(), i as u16)).collect();
+                    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    let mut want: Vec<u16> = all.iter().take(k).map(|e| e.1).collect();
+                    want.sort_unstable();
+                    assert_eq!(got, want, "trial {trial} len {len} q {q} k {k}");
+                }
             }
         }
     }
