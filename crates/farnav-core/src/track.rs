@@ -317,6 +317,8 @@ const NOISE_RING: usize = 256;
 const NOISE_K: usize = 9;
 /// "Moves like a star" tolerance in units of the reference median link residual.
 const NOISE_TOL: f64 = 5.0;
+/// Longest ring of nearest-reference queries ([`knn_select`]).
+const KNN_MAX: usize = if PSF_RING > NOISE_RING { PSF_RING } else { NOISE_RING };
 /// Displacement of a fixed inertial direction that counts as "the stars move", pixels.
 const STARS_MOVE_PX: f64 = 0.5;
 /// Residual offset of star predictions that triggers the second assignment, pixels.
@@ -411,6 +413,12 @@ pub struct Tracker {
     /// The finite entries of `hot`, sorted by x: [`Tracker::is_hot`] looks only at those near
     /// the query's x.
     hot_by_x: Vec<[f64; 2]>,
+    /// Changes of the hot-pixel map so far.
+    hot_gen: u64,
+    /// [`Tracker::is_hot`] of the centres last given to [`Tracker::mark_hot`] (with them), while
+    /// the map is at change `hot_marked_gen`: the per-cluster test of an update reuses it.
+    hot_marked: Vec<(f64, f64, bool)>,
+    hot_marked_gen: u64,
     psf: Vec<[f64; 2]>,
     psf_next: usize,
     noise: Vec<[f64; 2]>,
@@ -644,13 +652,11 @@ fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u64>, out: &mut Vec<(f64, u16)>) 
     }
 }
 
-/// Ring indices, ascending, of every entry of `sorted` (value-sorted, finite query `q`) whose
-/// distance `|v - q|` is at most that of the `k`-th nearest: a superset of the `k` nearest under
-/// any tie rule. A scan of the ring in index order restricted to these entries therefore keeps the
-/// same `k` nearest as a scan of the whole ring (the entries left out are strictly farther than
-/// `k` kept ones). `|v - q|` as computed is monotone on either side of `q`, so the set is one
-/// contiguous range of `sorted`. Returns the count written to `out`.
-fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> usize {
+/// The range of every entry of `sorted` (value-sorted, finite query `q`) whose distance
+/// `|v - q|` is at most `dk`, that of the `k`-th nearest (the farthest when fewer; -inf when
+/// none), and `dk`: every entry left out is strictly farther than `k` in it. `|v - q|` as
+/// computed is monotone on either side of `q`, so the set is one contiguous range of `sorted`.
+fn knn_range(sorted: &[(f64, u16)], q: f64, k: usize) -> (usize, usize, f64) {
     let d = |e: &(f64, u16)| (e.0 - q).abs();
     let pos = sorted.partition_point(|e| e.0 < q);
     let (mut lo, mut hi) = (pos, pos);
@@ -674,14 +680,59 @@ fn knn_candidates(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> u
     while hi < sorted.len() && d(&sorted[hi]) <= dk {
         hi += 1;
     }
+    (lo, hi, dk)
+}
+
+/// Ring indices of the `k` entries of `sorted` (value-sorted, finite query `q`) nearest to `q`,
+/// ties in distance broken by the lower ring index (all entries when fewer): the set a scan of
+/// the ring in index order keeps, taking an entry only when strictly nearer than the `k`-th kept.
+/// Into `out` (at least `k` long), in no particular order; returns the count.
+///
+/// Of the range of [`knn_range`], every entry nearer than `dk` is in the set, and those at
+/// exactly `dk` fill it up in index order: no sort of the candidates nor insertion by distance.
+/// `sorted` is at most [`KNN_MAX`] long (a ring's sorted list).
+fn knn_select(sorted: &[(f64, u16)], q: f64, k: usize, out: &mut [u16]) -> usize {
+    let (lo, hi, dk) = knn_range(sorted, q, k);
+    let nearer = |e: &(f64, u16)| (e.0 - q).abs() < dk;
+    let range = sorted.get(lo..hi).unwrap_or(&[]);
     let mut n = 0;
-    for e in &sorted[lo..hi] {
-        if let Some(slot) = out.get_mut(n) {
+    let mut n_tie = 0;
+    for e in range {
+        if nearer(e) {
+            if let Some(slot) = out.get_mut(n) {
+                *slot = e.1;
+                n += 1;
+            }
+        } else {
+            n_tie += 1;
+        }
+    }
+    let need = k.saturating_sub(n);
+    if n_tie <= need {
+        for e in range.iter().filter(|e| !nearer(e)) {
+            if let Some(slot) = out.get_mut(n) {
+                *slot = e.1;
+                n += 1;
+            }
+        }
+        return n;
+    }
+    // More entries at `dk` than places: the lowest ring indices.
+    let mut ties = [0u16; KNN_MAX];
+    let mut nt = 0;
+    for e in range.iter().filter(|e| !nearer(e)) {
+        if let Some(slot) = ties.get_mut(nt) {
             *slot = e.1;
+            nt += 1;
+        }
+    }
+    ties[..nt].sort_unstable();
+    for &t in ties[..nt].iter().take(need) {
+        if let Some(slot) = out.get_mut(n) {
+            *slot = t;
             n += 1;
         }
     }
-    out[..n].sort_unstable();
     n
 }
 
@@ -815,6 +866,9 @@ impl Tracker {
             scratch_y: Vec::with_capacity(max_clusters.max(PSF_RING)),
             hot: Vec::with_capacity(max_hot),
             hot_by_x: Vec::with_capacity(max_hot),
+            hot_gen: 0,
+            hot_marked: Vec::with_capacity(max_clusters),
+            hot_marked_gen: u64::MAX,
             psf: Vec::with_capacity(PSF_RING),
             psf_next: 0,
             noise: Vec::with_capacity(NOISE_RING),
@@ -871,6 +925,7 @@ impl Tracker {
         self.hot_by_x.clear();
         self.hot_by_x.extend(self.hot.iter().filter(|e| e.x.is_finite() && e.y.is_finite()).map(|e| [e.x, e.y]));
         self.hot_by_x.sort_unstable_by(|a, b| a[0].total_cmp(&b[0]));
+        self.hot_gen = self.hot_gen.wrapping_add(1);
     }
 
     /// Entries in the hot-pixel map (user and learned).
@@ -916,7 +971,32 @@ impl Tracker {
             let at = self.hot_by_x.partition_point(|e| e[0] < x);
             self.hot_by_x.insert(at, [x, y]);
         }
+        self.hot_gen = self.hot_gen.wrapping_add(1);
         true
+    }
+
+    /// [`Tracker::is_hot`] of each cluster's centre appended to `out`. Remembered with the
+    /// centres: an update of these clusters before the map changes again tests them once only.
+    pub(crate) fn mark_hot(&mut self, clusters: &[Cluster], out: &mut Vec<bool>) {
+        self.hot_marked.clear();
+        for c in clusters {
+            let hot = self.is_hot(c.x, c.y);
+            out.push(hot);
+            if self.hot_marked.len() < self.hot_marked.capacity() {
+                self.hot_marked.push((c.x, c.y, hot));
+            }
+        }
+        self.hot_marked_gen = self.hot_gen;
+    }
+
+    /// [`Tracker::is_hot`] of cluster `j` of the frame, from [`Tracker::mark_hot`] when it tested
+    /// this centre against the map as it is now.
+    #[inline]
+    fn is_hot_cluster(&self, j: usize, c: &Cluster) -> bool {
+        match self.hot_marked.get(j) {
+            Some(&(x, y, hot)) if self.hot_marked_gen == self.hot_gen && x.to_bits() == c.x.to_bits() && y.to_bits() == c.y.to_bits() => hot,
+            _ => self.is_hot(c.x, c.y),
+        }
     }
 
     /// Shape of a non-star cluster against the learned PSF. Without a reference a single-pixel
@@ -933,15 +1013,17 @@ impl Tracker {
         // K nearest reference stars in ln peak among those not much brighter.
         let mut best_d = [f64::INFINITY; PSF_K];
         let mut best_m = [0.0f64; PSF_K];
-        // Only the entries that can be among the K nearest, in ring order (see knn_candidates).
-        let mut cand = [0u16; PSF_RING];
         let sorted = self.psf_sorted_ok && self.psf_sorted.len() == self.psf.len();
-        let nc = if sorted {
+        if sorted {
+            // The median needs only the set of the K nearest (see knn_select).
             let lim = self.psf_sorted.partition_point(|e| e.0 <= lmax);
-            knn_candidates(&self.psf_sorted[..lim], lp, PSF_K, &mut cand)
-        } else {
-            0
-        };
+            let mut sel = [0u16; PSF_K];
+            let n = knn_select(&self.psf_sorted[..lim], lp, PSF_K, &mut sel);
+            for (slot, &k) in best_m.iter_mut().zip(&sel[..n]) {
+                *slot = self.psf.get(k as usize).map_or(f64::NAN, |e| e[1]);
+            }
+            return self.shape_from_refs(m, single, &mut best_m[..n]);
+        }
         let mut visit = |e: &[f64; 2]| {
             if e[0] > lmax {
                 return;
@@ -958,16 +1040,18 @@ impl Tracker {
                 best_m[k] = e[1];
             }
         };
-        if sorted {
-            cand[..nc].iter().filter_map(|&k| self.psf.get(k as usize)).for_each(&mut visit);
-        } else {
-            self.psf.iter().for_each(&mut visit);
-        }
+        self.psf.iter().for_each(&mut visit);
         let n = best_d.iter().filter(|d| d.is_finite()).count();
-        if n < PSF_MIN_REF {
+        self.shape_from_refs(m, single, &mut best_m[..n])
+    }
+
+    /// The shape of [`Tracker::shape_of`] for moment `m` against the moments of the nearest
+    /// reference stars (reordered).
+    fn shape_from_refs(&self, m: f64, single: bool, refs: &mut [f64]) -> Shape {
+        if refs.len() < PSF_MIN_REF {
             return if single { Shape::Sharp } else { Shape::Unknown };
         }
-        let m_ref = median(&mut best_m[..n]);
+        let m_ref = median(refs);
         if !(m_ref >= PSF_MIN_MOMENT) {
             return Shape::Unknown;
         }
@@ -1022,32 +1106,38 @@ impl Tracker {
         }
         let mut best_d = [f64::INFINITY; NOISE_K];
         let mut best_r = [0.0f64; NOISE_K];
-        let mut cand = [0u16; NOISE_RING];
-        let sorted = self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len();
-        let nc = if sorted { knn_candidates(&self.noise_sorted, ls, NOISE_K, &mut cand) } else { 0 };
-        let mut visit = |e: &[f64; 2]| {
-            let d = (e[0] - ls).abs();
-            if d < best_d[NOISE_K - 1] {
-                // exp of a non-positive (or NaN) difference is at most 1 (exp is faithfully
-                // rounded, exp(0) = 1), so `max(1.0)` gives 1 there: no call.
-                let x = e[0] - ls;
-                let r = e[1] * if x > 0.0 { x.exp().max(1.0) } else { 1.0 };
-                let mut k = NOISE_K - 1;
-                while k > 0 && best_d[k - 1] > d {
-                    best_d[k] = best_d[k - 1];
-                    best_r[k] = best_r[k - 1];
-                    k -= 1;
-                }
-                best_d[k] = d;
-                best_r[k] = r;
-            }
+        // exp of a non-positive (or NaN) difference is at most 1 (exp is faithfully rounded,
+        // exp(0) = 1), so `max(1.0)` gives 1 there: no call.
+        let scaled = |e: &[f64; 2]| {
+            let x = e[0] - ls;
+            e[1] * if x > 0.0 { x.exp().max(1.0) } else { 1.0 }
         };
-        if sorted {
-            cand[..nc].iter().filter_map(|&k| self.noise.get(k as usize)).for_each(&mut visit);
+        let sorted = self.noise_sorted_ok && self.noise_sorted.len() == self.noise.len();
+        let n = if sorted {
+            // The median needs only the set of the K nearest (see knn_select).
+            let mut sel = [0u16; NOISE_K];
+            let n = knn_select(&self.noise_sorted, ls, NOISE_K, &mut sel);
+            for (slot, &k) in best_r.iter_mut().zip(&sel[..n]) {
+                *slot = self.noise.get(k as usize).map_or(f64::NAN, scaled);
+            }
+            n
         } else {
-            self.noise.iter().for_each(&mut visit);
-        }
-        let n = best_d.iter().filter(|d| d.is_finite()).count();
+            self.noise.iter().for_each(|e| {
+                let d = (e[0] - ls).abs();
+                if d < best_d[NOISE_K - 1] {
+                    let r = scaled(e);
+                    let mut k = NOISE_K - 1;
+                    while k > 0 && best_d[k - 1] > d {
+                        best_d[k] = best_d[k - 1];
+                        best_r[k] = best_r[k - 1];
+                        k -= 1;
+                    }
+                    best_d[k] = d;
+                    best_r[k] = r;
+                }
+            });
+            best_d.iter().filter(|d| d.is_finite()).count()
+        };
         if n < PSF_MIN_REF {
             return None;
         }
@@ -1732,7 +1822,7 @@ impl Tracker {
                     self.next_id = self.next_id.checked_add(1).unwrap_or(1);
                 }
             }
-            let on_map = self.is_hot(c.x, c.y);
+            let on_map = self.is_hot_cluster(j, c);
             t.hot = match cfg.link {
                 // A moving track passing over a map entry is not a hot pixel (robust only).
                 LinkMethod::MotionModel => (on_map || s.hot_latched) && !moving_now,
@@ -2329,6 +2419,37 @@ mod tests {
     }
 
     #[test]
+    fn test_knn_select_equals_nearest_by_distance_then_index() {
+        // Quantised values (many exact distance ties, on one side and across the query) and
+        // short lists: the set is the first k of a sort by (distance, ring index).
+        let mut rng = Lcg(23);
+        for trial in 0..400 {
+            let len = [0usize, 1, 3, 7, 9, 12, 40, 256][trial % 8];
+            let step = [0.25, 1e-3, 1.0][trial % 3];
+            let mut ring: Vec<[f64; 2]> = (0..len).map(|_| [(4.0 * rng.uniform() / step).round() * step, 0.0]).collect();
+            if trial % 5 == 0 {
+                ring.iter_mut().for_each(|e| e[0] = 1.0);
+            }
+            let (mut keys, mut sorted) = (Vec::with_capacity(256), Vec::with_capacity(256));
+            sort_ring(&ring, &mut keys, &mut sorted);
+            for _ in 0..20 {
+                let q = if rng.uniform() < 0.3 { (4.0 * rng.uniform() / step).round() * step + 0.5 * step } else { 4.0 * rng.uniform() };
+                for k in [1, PSF_K, NOISE_K] {
+                    let mut out = [0u16; NOISE_K];
+                    let n = knn_select(&sorted, q, k, &mut out);
+                    let mut got: Vec<u16> = out[..n].to_vec();
+                    got.sort_unstable();
+                    let mut all: Vec<(f64, u16)> = ring.iter().enumerate().map(|(i, e)| ((e[0] - q).abs(), i as u16)).collect();
+                    all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    let mut want: Vec<u16> = all.iter().take(k).map(|e| e.1).collect();
+                    want.sort_unstable();
+                    assert_eq!(got, want, "trial {trial} len {len} q {q} k {k}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn test_median_equals_full_sort() {
         // Short (K nearest references) and long (per-frame residuals) lengths against a full
         // sort, with ties.
@@ -2369,6 +2490,36 @@ mod tests {
                 assert_eq!(tr.is_hot(x, y), full, "trial {trial} query {x} {y}");
             }
         }
+    }
+
+    #[test]
+    fn test_hot_tests_marked_before_the_update_equal_fresh_ones() {
+        // Hot pixels learned over the frames (the map changes inside updates), a user list
+        // replaced between marking and updating, and marks of other clusters: the tracks and
+        // statistics are those of a tracker that tests every cluster itself.
+        let hot = vec![([200.0, 150.0], 1, 0.0), ([500.0, 400.0], 2, 0.25), ([620.0, 90.0], 1, 0.0)];
+        let frames = render(&Scene { n_frames: 24, hot, ..Scene::default() });
+        let cam = CameraModel::vbs();
+        let mut plain = Tracker::new(TrackConfig::default(), 512, 64).unwrap();
+        let mut marked = Tracker::new(TrackConfig::default(), 512, 64).unwrap();
+        let mut learned = 0;
+        for (k, f) in frames.iter().enumerate() {
+            let mut flags = Vec::new();
+            let other = &frames[(k + 1) % frames.len()].clusters;
+            marked.mark_hot(if k % 5 == 3 { other } else { &f.clusters }, &mut flags);
+            if k % 7 == 4 {
+                let user = [[f.clusters[0].x, f.clusters[0].y]];
+                marked.set_user_hotspots(&user);
+                plain.set_user_hotspots(&user);
+            }
+            let len0 = plain.hot_map_len();
+            let a = plain.update(&frame(&f.clusters, &f.star, &f.q_meas, f.t, &cam));
+            let b = marked.update(&frame(&f.clusters, &f.star, &f.q_meas, f.t, &cam));
+            learned += plain.hot_map_len() - len0.min(plain.hot_map_len());
+            assert_eq!(a, b, "frame {k}");
+            assert_eq!(plain.tracks(), marked.tracks(), "frame {k}");
+        }
+        assert!(learned > 0, "no hot pixel learned during an update");
     }
 
     #[test]
