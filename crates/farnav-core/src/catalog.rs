@@ -359,7 +359,7 @@ impl StarCatalog {
     ) -> QueryStats {
         let mut stats = QueryStats::default();
         let norm = axis_j2000.norm();
-        if !(norm.is_finite() && norm > 1e-12) || !(half_angle_rad >= 0.0) || mag_limit.is_nan() {
+        if !(norm.is_finite() && norm > 1e-12 && half_angle_rad >= 0.0) || mag_limit.is_nan() {
             return stats;
         }
         let a = axis_j2000 / norm;

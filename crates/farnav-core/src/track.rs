@@ -1634,7 +1634,7 @@ impl Tracker {
         let bad = dflags::SATURATED | dflags::ZERO_BORDER | dflags::IMAGE_BORDER | dflags::PARTIAL;
         let (next0, len0) = (self.noise_next, self.noise.len());
         let mut count = 0usize;
-        for j in 0..n {
+        for (j, c) in clusters.iter().enumerate().take(n) {
             let Some(i) = self.col_to_row[j] else { continue };
             let i = i as usize;
             if !(self.prev[i].star && is_star(j)) {
@@ -1644,7 +1644,6 @@ impl Tracker {
             if !finite2(pr) {
                 continue;
             }
-            let c = &clusters[j];
             let r = dist([c.x, c.y], [pr[0] + off[0], pr[1] + off[1]]);
             if self.scratch_x.len() < self.scratch_x.capacity() {
                 self.scratch_x.push(r);
@@ -1687,8 +1686,7 @@ impl Tracker {
         self.cur.clear();
         self.tracks.clear();
         let cfg = self.config.clone();
-        for j in 0..n {
-            let c = &clusters[j];
+        for (j, c) in clusters.iter().enumerate().take(n) {
             let cj = [c.x, c.y];
             let st_j = is_star(j);
             let shape = if st_j { Shape::Unknown } else { self.shape_of(c) };
