@@ -458,10 +458,10 @@ const MIN_GLOBAL_SAMPLES: usize = 32;
 const MIN_SAMPLE_CAPACITY: usize = 4096;
 /// Bins of a cell histogram, each a quarter of the global sigma wide (+-32 sigma).
 const CELL_BINS: usize = 256;
+// A u8 slot of the one-pass local background names any bin (and no more).
+const _: () = assert!(CELL_BINS == 256);
 /// Bins of the counting histogram of integer-valued data.
 const HIST_BINS: usize = 65536;
-/// Slots of a cell histogram of the one-pass local background: the bins, then the exact zeros.
-const CELL_SLOTS: usize = CELL_BINS + 1;
 const NONE: u32 = u32::MAX;
 
 /// A pixel waiting to start a run of a fill, with the run it was found next to (`from_y` row,
@@ -586,11 +586,11 @@ pub struct Detector {
     coarse: Box<[u32; 256]>,
     /// Cell histograms of one mesh row (two per cell, zero between cells), and the sum of the
     /// cells' bins over the frame.
-    band_hist: Vec<[u32; CELL_SLOTS]>,
+    band_hist: Vec<[u32; CELL_BINS]>,
     global_bins: Vec<u32>,
-    /// Slot of every count in a cell histogram of the one-pass local background (zero to the
-    /// zeros' slot), for the bins `bin_key` (base, width).
-    bin_slot: Box<[u16; HIST_BINS]>,
+    /// Bin of every count in a cell histogram of the one-pass local background (zero to bin 0,
+    /// see [`Detector::estimate_local_integer`]), for the bins `bin_key` (base, width).
+    bin_slot: Box<[u8; HIST_BINS]>,
     bin_key: Option<(i64, u64)>,
     // Threshold tiles: CHUNK columns (or the whole row) by tile_h rows.
     tile_h: usize,
@@ -843,16 +843,17 @@ impl IntBins {
 
 /// Count every `step`-th pixel of `src` from its first, `n` at most, into two cell histograms by
 /// the slot table (samples alternating, so that neighbours in the same bin do not wait on each
-/// other's increment). `STEP` > 0 fixes the step at compile time (a shift, not a division, per
-/// call). False if a sample was no count (see [`Pixel::as_count`]).
+/// other's increment; exact zeros go to bin 0 with the lowest counts, see
+/// [`Detector::estimate_local_integer`]). `STEP` > 0 fixes the step at compile time (a shift, not
+/// a division, per call). False if a sample was no count (see [`Pixel::as_count`]).
 #[inline(always)]
 fn count_samples<T: Pixel, const STEP: usize>(
     src: &[T],
     step: usize,
     n: usize,
-    slot: &[u16; HIST_BINS],
-    ha: &mut [u32; CELL_SLOTS],
-    hb: &mut [u32; CELL_SLOTS],
+    slot: &[u8; HIST_BINS],
+    ha: &mut [u32; CELL_BINS],
+    hb: &mut [u32; CELL_BINS],
 ) -> bool {
     let step = if STEP > 0 { STEP } else { step };
     let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
@@ -861,20 +862,19 @@ fn count_samples<T: Pixel, const STEP: usize>(
     let mut slot_of = |v: T| {
         let c = v.as_count();
         all &= c.is_some();
+        // A u8 slot indexes the 256 bins without a bounds check.
         slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
     };
-    let mut pairs = src.chunks_exact(2 * step);
-    for p in &mut pairs {
-        let (a, b) = (slot_of(p[0]), slot_of(p[step]));
-        if let (Some(ca), Some(cb)) = (ha.get_mut(a), hb.get_mut(b)) {
-            *ca += 1;
-            *cb += 1;
-        }
+    let mut quads = src.chunks_exact(4 * step);
+    for p in &mut quads {
+        let (a, b, c, d) = (slot_of(p[0]), slot_of(p[step]), slot_of(p[2 * step]), slot_of(p[3 * step]));
+        ha[a] += 1;
+        hb[b] += 1;
+        ha[c] += 1;
+        hb[d] += 1;
     }
-    for c in pairs.remainder().chunks(step) {
-        if let Some(ca) = ha.get_mut(slot_of(c[0])) {
-            *ca += 1;
-        }
+    for c in quads.remainder().chunks(step) {
+        ha[slot_of(c[0])] += 1;
     }
     all
 }
@@ -1178,11 +1178,10 @@ impl Detector {
             .into_boxed_slice()
             .try_into()
             .map_err(|_| config_error("detect", "histogram allocation"))?;
-        let mut bin_slot: Box<[u16; HIST_BINS]> = vec![0u16; HIST_BINS]
+        let bin_slot: Box<[u8; HIST_BINS]> = vec![0u8; HIST_BINS]
             .into_boxed_slice()
             .try_into()
             .map_err(|_| config_error("detect", "histogram allocation"))?;
-        bin_slot[0] = CELL_BINS as u16;
         Ok(Self {
             config,
             width,
@@ -1212,7 +1211,7 @@ impl Detector {
             work: vec![0.0; sample_capacity],
             hist,
             coarse: Box::new([0; 256]),
-            band_hist: vec![[0; CELL_SLOTS]; if local { 2 * n_mx } else { 0 }],
+            band_hist: vec![[0; CELL_BINS]; if local { 2 * n_mx } else { 0 }],
             global_bins: vec![0; CELL_BINS],
             bin_slot,
             bin_key: None,
@@ -1593,9 +1592,9 @@ impl Detector {
             let (inside, above) = rest.split_at_mut(mid_hi - mid_lo);
             below.fill(0);
             for (u, s) in inside.iter_mut().enumerate() {
-                *s = bins.bin::<false>((mid_lo + u) as u32) as u16;
+                *s = bins.bin::<false>((mid_lo + u) as u32) as u8;
             }
-            above.fill(CELL_BINS as u16 - 1);
+            above.fill((CELL_BINS - 1) as u8);
         }
         self.bin_key = Some(key);
     }
@@ -1697,7 +1696,7 @@ impl Detector {
         // that neighbours in one bin do not wait on each other's increment), emptied as they are
         // merged.
         let Self { band_hist, global_bins, mesh_col_start, mesh_row_start, cell_bg, cell_sigma, cell_cap, bin_slot, .. } = self;
-        let slot: &[u16; HIST_BINS] = bin_slot;
+        let slot: &[u8; HIST_BINS] = bin_slot;
         global_bins.fill(0);
         let mut counts = [0u32; CELL_BINS];
         let mut zeros = 0usize;
@@ -1706,15 +1705,17 @@ impl Detector {
             let (i0, i1) = (mesh_row_start[cy], mesh_row_start[cy + 1]);
             for i in i0..i1 {
                 let row = image.row(y_off + i * step);
-                let cols = row.get(x_off..).unwrap_or(&[]);
-                for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
-                    let (j0, j1) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                // The cells' samples are consecutive along the row.
+                let mut rest = row.get(x_off..).unwrap_or(&[]);
+                for (hh, cols) in band_hist.chunks_exact_mut(2).zip(mesh_col_start.windows(2)) {
                     let [ha, hb] = hh else { continue };
-                    let src = cols.get(j0 * step..).unwrap_or(&[]);
+                    let n = cols[1] - cols[0];
+                    let (src, r) = rest.split_at((n * step).min(rest.len()));
+                    rest = r;
                     let all_counts = if step == 4 {
-                        count_samples::<T, 4>(src, step, j1 - j0, slot, ha, hb)
+                        count_samples::<T, 4>(src, step, n, slot, ha, hb)
                     } else {
-                        count_samples::<T, 0>(src, step, j1 - j0, slot, ha, hb)
+                        count_samples::<T, 0>(src, step, n, slot, ha, hb)
                     };
                     if !all_counts {
                         not_counts.set(true);
@@ -1732,8 +1733,23 @@ impl Detector {
                     fill += *k;
                     *g += *k;
                 }
-                ha[CELL_BINS] = 0;
-                hb[CELL_BINS] = 0;
+                if counts[0] > 0 {
+                    // Bin 0 holds the exact zeros too (a slot of their own would cost a bounds
+                    // check per sample): rare outside ROI frames, so they are counted here.
+                    let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                    let mut zc = 0u32;
+                    for i in i0..i1 {
+                        let row = image.row(y_off + i * step);
+                        let src = row.get(x_off + ja * step..).unwrap_or(&[]).iter().step_by(step).take(jb - ja);
+                        for &v in src {
+                            zc += (code(v) == 0) as u32;
+                        }
+                    }
+                    let zc = zc.min(counts[0]);
+                    counts[0] -= zc;
+                    global_bins[0] = global_bins[0].saturating_sub(zc);
+                    fill -= zc;
+                }
                 let cap = cell_cap.get(c).copied().unwrap_or(0);
                 n_total += cap;
                 zeros += cap - fill as usize;
@@ -3125,6 +3141,108 @@ mod tests {
             assert_eq!(s, s_fresh, "scene {k}");
             for (x, y) in [(10.0, 10.0), (376.0, 290.0), (700.0, 560.0)] {
                 assert_eq!(det.background_at(x, y), fresh.background_at(x, y), "scene {k} at ({x}, {y})");
+            }
+        }
+    }
+
+    /// The one-pass local background recomputed plainly from the grid, in the bins the detector
+    /// chose: each cell's non-zero samples counted one by one, the same robust estimates, NaN
+    /// cells to the global values, the same median filter. (cell B, cell sigma, B, sigma, zero
+    /// fraction)
+    fn plain_local_background(det: &Detector, img: &[u16]) -> (Vec<f64>, Vec<f64>, f64, f64, f64) {
+        let (base, w) = det.bin_key.expect("one-pass bins");
+        let bins = IntBins { base, int_max: CELL_BINS as i64 * w as i64, m: (1u64 << 24).div_ceil(w) };
+        let (e0, wf) = (base as f64 - 0.5, w as f64);
+        let mut global = [0u32; CELL_BINS];
+        let mut n_valid = 0u64;
+        let (mut cell_bg, mut cell_sigma) = (Vec::new(), Vec::new());
+        for cy in 0..det.n_my {
+            for cx in 0..det.n_mx {
+                let mut counts = [0u32; CELL_BINS];
+                let mut vals = Vec::new();
+                for i in det.mesh_row_start[cy]..det.mesh_row_start[cy + 1] {
+                    for j in det.mesh_col_start[cx]..det.mesh_col_start[cx + 1] {
+                        let u = img[(det.y_off + i * det.step) * det.width + det.x_off + j * det.step] as u32;
+                        if u != 0 {
+                            counts[bins.bin::<false>(u)] += 1;
+                            vals.push(u as f32);
+                        }
+                    }
+                }
+                for (g, &c) in global.iter_mut().zip(counts.iter()) {
+                    *g += c;
+                }
+                n_valid += vals.len() as u64;
+                let (m, sd) = if vals.len() < (det.cell_cap[cy * det.n_mx + cx] / 2).clamp(4, 16) {
+                    (f64::NAN, f64::NAN)
+                } else {
+                    hist_robust(&counts, vals.len() as u64, e0, wf, true)
+                        .unwrap_or_else(|| selection_stats(&vals, &mut vals.clone()))
+                };
+                cell_bg.push(m);
+                cell_sigma.push(if m.is_nan() { f64::NAN } else { sd.max(0.0) });
+            }
+        }
+        let (bg, sigma) = hist_robust(&global, n_valid, e0, wf, true).expect("global estimate");
+        let mut filtered = det.clone();
+        for (b, s) in cell_bg.iter_mut().zip(cell_sigma.iter_mut()) {
+            if b.is_nan() {
+                (*b, *s) = (bg, sigma);
+            }
+        }
+        filtered.cell_bg = cell_bg;
+        filtered.cell_sigma = cell_sigma;
+        filtered.median_filter_mesh();
+        let total: usize = det.cell_cap.iter().sum();
+        let zero_fraction = (total - n_valid as usize) as f64 / total as f64;
+        (filtered.cell_bg, filtered.cell_sigma, bg, sigma.max(0.0), zero_fraction)
+    }
+
+    #[test]
+    fn test_one_pass_local_background_equals_plain_counting_with_zeros_and_low_values() {
+        // Exact zeros share bin 0 with the lowest counts in the one-pass histograms and are taken
+        // out per cell afterwards: frames with zero regions (ROI-like, cell edges inside them),
+        // counts below the bins next to them, and none, each as u16 and as f32 holding integers.
+        let mut rng = Rng(23);
+        let stars: Vec<(f64, f64, f64)> = (0..40)
+            .map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 800.0 + rng.uniform() * 6000.0))
+            .collect();
+        let scenes: [(f64, f64, bool, bool); 4] =
+            [(2000.0, 4.0, true, true), (90.0, 4.0, true, false), (1500.0, 20.0, false, false), (2500.0, 3.0, false, true)];
+        for (k, &(level, noise, zero_band, low)) in scenes.iter().enumerate() {
+            let mut img = to_u16(&frame(&mut rng, |_, _| level, noise, &stars), 4095.0);
+            for y in 0..580 {
+                for x in 0..752 {
+                    let v = &mut img[y * 752 + x];
+                    if zero_band && (x < 150 || (y >= 400 && x >= 600)) {
+                        *v = 0;
+                    }
+                    // Counts far below the bins (in bin 0), some next to zeros, some in cells with none.
+                    if low && (150..330).contains(&x) && (200..330).contains(&y) && rng.uniform() < 0.3 {
+                        *v = 1 + (rng.uniform() * 60.0) as u16;
+                    }
+                    if low && (120..150).contains(&x) && (100..140).contains(&y) && rng.uniform() < 0.5 {
+                        *v = 7;
+                    }
+                }
+            }
+            let img_f: Vec<f32> = img.iter().map(|&v| v as f32).collect();
+            for as_f32 in [false, true] {
+                let mut det =
+                    Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
+                assert!(det.local);
+                let mut stats = DetectStats::default();
+                let one_pass = if as_f32 {
+                    det.estimate_local_integer(&ImageView::new(&img_f, 752, 580, 752).unwrap(), &mut stats)
+                } else {
+                    det.estimate_local_integer(&ImageView::new(&img, 752, 580, 752).unwrap(), &mut stats)
+                };
+                assert!(one_pass, "scene {k}");
+                let (cell_bg, cell_sigma, bg, sigma, zero_fraction) = plain_local_background(&det, &img);
+                assert_eq!(stats.zero_fraction, zero_fraction, "scene {k} f32 {as_f32}");
+                assert_eq!(det.cell_bg, cell_bg, "scene {k} f32 {as_f32}");
+                assert_eq!(det.cell_sigma, cell_sigma, "scene {k} f32 {as_f32}");
+                assert_eq!((det.bg, det.sigma), (bg, sigma), "scene {k} f32 {as_f32}");
             }
         }
     }
