@@ -1599,6 +1599,72 @@ impl Detector {
         self.bin_key = Some(key);
     }
 
+    /// Every 4th grid sample of every 4th grid row into the counting histogram: (samples, zeros,
+    /// smallest non-zero value, largest value, all samples counts). Zeros (and samples that are
+    /// no count) go to bin 0 and are taken out after; the smallest value minus one, zeros
+    /// wrapping to u32::MAX, stays in a register. When nothing is non-zero, vmin is 0.
+    fn first_level_counts<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (usize, usize, u32, u32, bool) {
+        let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
+        let hist = &mut *self.hist;
+        let (mut min_m1, mut vmax, mut n, mut all) = (u32::MAX, 0u32, 0usize, true);
+        for i in (0..self.n_sy).step_by(4) {
+            let src = image.row(y_off + i * step).get(x_off..).unwrap_or(&[]);
+            // The first pixel of each whole chunk of 4 steps, then of the rest.
+            let chunks = src.chunks_exact(4 * step);
+            let last = chunks.remainder().first().copied();
+            n += chunks.len() + last.is_some() as usize;
+            let mut add = |v: T| {
+                let c = v.as_count();
+                all &= c.is_some();
+                let u = c.unwrap_or(0) & 0xFFFF;
+                hist[u as usize] += 1;
+                min_m1 = min_m1.min(u.wrapping_sub(1));
+                vmax = vmax.max(u);
+            };
+            for c in chunks {
+                add(c[0]);
+            }
+            if let Some(v) = last {
+                add(v);
+            }
+        }
+        let zeros = hist[0] as usize;
+        hist[0] = 0;
+        (n, zeros, min_m1.wrapping_add(1), vmax, all)
+    }
+
+    /// Absolute differences of grid columns 8k and 8k + 1 of every other grid row, both non-zero,
+    /// into the counting histogram: (pairs, largest difference, all samples counts).
+    fn neighbour_differences<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (usize, u32, bool) {
+        let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
+        let hist = &mut *self.hist;
+        let (mut nd, mut d_max, mut all) = (0usize, 0u32, true);
+        for i in (0..self.n_sy).step_by(2) {
+            let cols = image.row(y_off + i * step).get(x_off..).unwrap_or(&[]);
+            // The first two samples of each whole chunk of 8 steps, then of the rest if it holds both.
+            let chunks = cols.chunks_exact(8 * step);
+            let rest = chunks.remainder();
+            let mut add = |a: T, b: T| {
+                let (a, b) = (a.as_count(), b.as_count());
+                all &= a.is_some() && b.is_some();
+                let (a, b) = (a.unwrap_or(0) & 0xFFFF, b.unwrap_or(0) & 0xFFFF);
+                if a != 0 && b != 0 {
+                    let d = a.abs_diff(b);
+                    hist[d as usize] += 1;
+                    d_max = d_max.max(d);
+                    nd += 1;
+                }
+            };
+            for c in chunks {
+                add(c[0], c[step]);
+            }
+            if let (Some(&a), Some(&b)) = (rest.first(), rest.get(step)) {
+                add(a, b);
+            }
+        }
+        (nd, d_max, all)
+    }
+
     /// `Local` background of a frame of integer counts (every u8/u16 frame, f32 frames holding
     /// integers) in one pass over the sampling grid, each sample counted straight into the
     /// histogram of its cell (see [`Detector::cell_stats`] for the bins) at the slot a table gives
@@ -1607,7 +1673,7 @@ impl Detector {
     /// histograms. False when the grid holds too few non-zero samples or a sample that is no
     /// integer count: the general path then estimates the frame (densely, or by selection).
     fn estimate_local_integer<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) -> bool {
-        let (step, x_off, y_off, n_sx, n_sy) = (self.step, self.x_off, self.y_off, self.n_sx, self.n_sy);
+        let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
         // Any sample that is not an integer count (f32 frames) sends the frame to the general
         // path; `code` then stands in with a value that is counted nowhere.
         let not_counts = core::cell::Cell::new(false);
@@ -1620,22 +1686,10 @@ impl Detector {
         };
         // First level: a sparse subsample into the counting histogram.
         let mut pre = SampleSummary::new();
-        let (mut vmin, mut vmax) = (u32::MAX, 0u32);
-        for i in (0..n_sy).step_by(4) {
-            let row = image.row(y_off + i * step);
-            for &v in row.get(x_off..).unwrap_or(&[]).iter().step_by(4 * step) {
-                let u = code(v);
-                if u == 0 {
-                    pre.zeros += 1;
-                    continue;
-                }
-                self.hist[u as usize] += 1;
-                pre.n += 1;
-                vmin = vmin.min(u);
-                vmax = vmax.max(u);
-            }
-        }
-        if pre.n < MIN_GLOBAL_SAMPLES || not_counts.get() {
+        let (n_pre, zeros_pre, vmin, vmax, pre_counts) = self.first_level_counts(image);
+        pre.zeros = zeros_pre;
+        pre.n = n_pre - zeros_pre;
+        if pre.n < MIN_GLOBAL_SAMPLES || !pre_counts {
             self.clear_hist_range(vmin, vmax);
             return false;
         }
@@ -1652,20 +1706,9 @@ impl Detector {
         // structure a mesh is there to follow.
         // The differences are counts too: their median from the counting histogram (the same
         // upper median a selection gives).
-        let mut nd = 0usize;
-        let mut d_max = 0u32;
-        for i in (0..n_sy).step_by(2) {
-            let row = image.row(y_off + i * step);
-            let cols = row.get(x_off..).unwrap_or(&[]);
-            for j in (0..n_sx.saturating_sub(1)).step_by(8) {
-                let (a, b) = (cols.get(j * step).map_or(0, |&v| code(v)), cols.get((j + 1) * step).map_or(0, |&v| code(v)));
-                if a != 0 && b != 0 {
-                    let d = a.abs_diff(b);
-                    self.hist[d as usize] += 1;
-                    d_max = d_max.max(d);
-                    nd += 1;
-                }
-            }
+        let (nd, d_max, diff_counts) = self.neighbour_differences(image);
+        if !diff_counts {
+            not_counts.set(true);
         }
         let mut d_med = 0u32;
         let mut below = 0usize;
@@ -3142,6 +3185,64 @@ mod tests {
             for (x, y) in [(10.0, 10.0), (376.0, 290.0), (700.0, 560.0)] {
                 assert_eq!(det.background_at(x, y), fresh.background_at(x, y), "scene {k} at ({x}, {y})");
             }
+        }
+    }
+
+    #[test]
+    fn test_first_level_and_neighbour_differences_equal_plain_strided_loops() {
+        // Chunked strides against `step_by` and indexed pairs, over widths and steps that leave
+        // every kind of row end (no rest, a rest with one sample of a pair or with both).
+        let mut rng = Rng(31);
+        for &(w, h, sample_step) in &[(752, 580, 4), (97, 61, 3), (130, 40, 4), (33, 29, 1), (70, 50, 7), (5, 5, 2), (200, 9, 16)] {
+            let img: Vec<u16> = (0..w * h)
+                .map(|_| if rng.uniform() < 0.1 { 0 } else { (rng.uniform() * 3000.0) as u16 })
+                .collect();
+            let view = ImageView::new(&img, w, h, w).unwrap();
+            let config = DetectConfig { sample_step, ..DetectConfig::default() };
+            let mut det = Detector::new(config, w, h, 4095.0, DetectCapacity::default()).unwrap();
+            let (step, x_off, y_off, n_sx, n_sy) = (det.step, det.x_off, det.y_off, det.n_sx, det.n_sy);
+            let at = |i: usize, j: usize| img[(y_off + i * step) * w + x_off + j * step] as u32;
+            // Plain first level.
+            let mut want = vec![0u32; HIST_BINS];
+            let (mut n, mut zeros, mut vmin, mut vmax) = (0, 0, u32::MAX, 0u32);
+            for i in (0..n_sy).step_by(4) {
+                for j in (0..n_sx).step_by(4) {
+                    let u = at(i, j);
+                    n += 1;
+                    if u == 0 {
+                        zeros += 1;
+                    } else {
+                        want[u as usize] += 1;
+                        vmin = vmin.min(u);
+                        vmax = vmax.max(u);
+                    }
+                }
+            }
+            let (gn, gzeros, gvmin, gvmax, all) = det.first_level_counts(&view);
+            assert!(all);
+            assert_eq!((gn, gzeros, gvmax), (n, zeros, vmax), "{w}x{h} step {sample_step}");
+            if gn > gzeros {
+                assert_eq!(gvmin, vmin, "{w}x{h} step {sample_step}");
+            }
+            assert!(det.hist[..] == want[..], "{w}x{h} step {sample_step}");
+            det.hist.fill(0);
+            // Plain neighbour differences.
+            let mut want = vec![0u32; HIST_BINS];
+            let (mut nd, mut d_max) = (0, 0u32);
+            for i in (0..n_sy).step_by(2) {
+                for j in (0..n_sx.saturating_sub(1)).step_by(8) {
+                    let (a, b) = (at(i, j), at(i, j + 1));
+                    if a != 0 && b != 0 {
+                        want[a.abs_diff(b) as usize] += 1;
+                        d_max = d_max.max(a.abs_diff(b));
+                        nd += 1;
+                    }
+                }
+            }
+            let (gnd, gd_max, all) = det.neighbour_differences(&view);
+            assert!(all);
+            assert_eq!((gnd, gd_max), (nd, d_max), "{w}x{h} step {sample_step}");
+            assert!(det.hist[..] == want[..], "{w}x{h} step {sample_step}");
         }
     }
 
