@@ -1277,7 +1277,10 @@ impl Detector {
         let mut acc = 0u32;
         for i in 0..self.n_sy {
             let row = image.row(self.y_off + i * self.step);
-            for c in row.chunks(per_line) {
+            // Whole chunks, then the rest: `chunks` costs a length computation per line.
+            let chunks = row.chunks_exact(per_line);
+            acc ^= chunks.remainder().first().map_or(0, |v| v.to_bits32());
+            for c in chunks {
                 acc ^= c[0].to_bits32();
             }
             acc ^= row.last().map_or(0, |v| v.to_bits32());
