@@ -675,6 +675,13 @@ fn hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
 
 /// [`hist_median_mad`] with the total count `n` known.
 fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f64)> {
+    hist_median_mad_from(counts, n, (0, 0), e0, w)
+}
+
+/// [`hist_median_mad_n`] with the median scan started at `start = (s, c)`: `s` a multiple of 16
+/// and `c` the count below bin `s`, less than half of `n` (the same result as from bin 0, the
+/// groups below `s` not summed again). Any other `start` scans from bin 0.
+fn hist_median_mad_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64) -> Option<(f64, f64)> {
     let nb = counts.len();
     if n == 0 || nb == 0 {
         return None;
@@ -682,9 +689,8 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     let half = n as f64 * 0.5;
     // Median bin: the first with 2 (below + c) >= n, in integers; whole groups of 16 bins are
     // skipped by their (vectorised, fixed-length) sums first, the rest scanned bin by bin.
-    let mut below = 0u64;
-    let mut g0 = 0;
-    for g in counts.chunks_exact(16) {
+    let (mut g0, mut below) = if start.0 % 16 == 0 && start.0 <= nb && 2 * start.1 < n { start } else { (0, 0) };
+    for g in counts[g0..].chunks_exact(16) {
         let sum: u32 = g.iter().sum();
         if 2 * (below + sum as u64) >= n {
             break;
@@ -715,8 +721,10 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     let mut g = 0.0;
     // A bin beyond either end (a negative index wraps past the end) holds nothing.
     let count_at = |b: isize| counts.get(b as usize).map_or(0.0, |&c| c as f64);
+    // The counts of the current bins, read again only when a side moves (one per step, mostly).
+    let (mut cr, mut cl) = (count_at(br), count_at(bl));
     for _ in 0..(2 * nb + 2) {
-        let slope = count_at(br) + count_at(bl);
+        let slope = cr + cl;
         // dr and dl are never NaN nor -0: a plain select is `min`.
         let d_next = if dl < dr { dl } else { dr };
         if !d_next.is_finite() {
@@ -732,10 +740,12 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
         if dr <= d {
             br += 1;
             dr = if (br as usize) < nb { dr + 1.0 } else { f64::INFINITY };
+            cr = count_at(br);
         }
         if dl <= d {
             bl -= 1;
             dl = if bl >= 0 { dl + 1.0 } else { f64::INFINITY };
+            cl = count_at(bl);
         }
     }
     Some((median, d * w))
@@ -761,8 +771,13 @@ fn floor_f64(v: f64) -> f64 {
 /// With `guard_bins`, the first and last bins hold everything outside the range, and `None` is
 /// returned when the estimate reaches them (the histogram does not cover the data).
 fn hist_robust(counts: &[u32], n: u64, e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
+    hist_robust_from(counts, n, (0, 0), e0, w, guard_bins)
+}
+
+/// [`hist_robust`] with the first median scan started at `start` (see [`hist_median_mad_from`]).
+fn hist_robust_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
     let nb = counts.len();
-    let (m1, mad1) = hist_median_mad_n(counts, n, e0, w)?;
+    let (m1, mad1) = hist_median_mad_from(counts, n, start, e0, w)?;
     let s1 = MAD_TO_SIGMA * mad1;
     let (lo_bound, hi_bound) = if guard_bins { (1usize, nb.saturating_sub(2)) } else { (0, nb - 1) };
     let bin_of = |v: f64| floor_f64((v - e0) / w);
@@ -877,6 +892,47 @@ fn count_samples<T: Pixel, const STEP: usize>(
         ha[slot_of(c[0])] += 1;
     }
     all
+}
+
+/// Bins (multiples of the median scan's groups of 16) below which [`merge_cell`] records the
+/// count: the centre bin, which the cells' medians are near (more marks, spans of 16 bins, made
+/// the merge slower than the scans they saved).
+const MERGE_MARKS: [usize; 3] = [0, CELL_BINS / 2, CELL_BINS];
+
+/// `counts = ha + hb`, `ha` and `hb` emptied, `counts` added to `global`: the total and the
+/// counts below the inner marks (at no cost: one merge loop per span between marks).
+#[inline(always)]
+fn merge_cell(
+    ha: &mut [u32; CELL_BINS],
+    hb: &mut [u32; CELL_BINS],
+    counts: &mut [u32; CELL_BINS],
+    global: &mut [u32; CELL_BINS],
+) -> (u32, [u32; 1]) {
+    let mut total = 0u32;
+    let mut marks = [0u32; 1];
+    for (k, m) in MERGE_MARKS.windows(2).enumerate() {
+        if let Some(below) = k.checked_sub(1).and_then(|i| marks.get_mut(i)) {
+            *below = total;
+        }
+        let (lo, hi) = (m[0], m[1]);
+        total += merge_span(&mut counts[lo..hi], &mut ha[lo..hi], &mut hb[lo..hi], &mut global[lo..hi]);
+    }
+    (total, marks)
+}
+
+/// One span of [`merge_cell`]; its own function so that the four slices are known apart (and
+/// the loop vectorised without overlap checks). Returns the span's total.
+#[inline(always)]
+fn merge_span(counts: &mut [u32], ha: &mut [u32], hb: &mut [u32], global: &mut [u32]) -> u32 {
+    let mut total = 0u32;
+    for (((k, a), b), g) in counts.iter_mut().zip(ha.iter_mut()).zip(hb.iter_mut()).zip(global.iter_mut()) {
+        *k = *a + *b;
+        *a = 0;
+        *b = 0;
+        total += *k;
+        *g += *k;
+    }
+    total
 }
 
 /// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS bins,
@@ -1771,14 +1827,8 @@ impl Detector {
             for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
                 let c = cy * n_mx + cx;
                 let [ha, hb] = hh else { continue };
-                let mut fill = 0u32;
-                for (((k, a), b), g) in counts.iter_mut().zip(ha.iter_mut()).zip(hb.iter_mut()).zip(global_bins.iter_mut()) {
-                    *k = *a + *b;
-                    *a = 0;
-                    *b = 0;
-                    fill += *k;
-                    *g += *k;
-                }
+                let Ok(global) = <&mut [u32; CELL_BINS]>::try_from(global_bins.as_mut_slice()) else { continue };
+                let (mut fill, mut marks) = merge_cell(ha, hb, &mut counts, global);
                 if counts[0] > 0 {
                     // Bin 0 holds the exact zeros too (a slot of their own would cost a bounds
                     // check per sample): rare outside ROI frames, so they are counted here.
@@ -1795,7 +1845,17 @@ impl Detector {
                     counts[0] -= zc;
                     global_bins[0] = global_bins[0].saturating_sub(zc);
                     fill -= zc;
+                    for m in marks.iter_mut() {
+                        *m -= zc;
+                    }
                 }
+                // The median scan from the last mark below the median.
+                let start = MERGE_MARKS[1..]
+                    .iter()
+                    .zip(marks.iter())
+                    .filter(|&(_, &below)| 2 * below < fill)
+                    .next_back()
+                    .map_or((0, 0), |(&b, &below)| (b, below as u64));
                 let cap = cell_cap.get(c).copied().unwrap_or(0);
                 n_total += cap;
                 zeros += cap - fill as usize;
@@ -1805,7 +1865,7 @@ impl Detector {
                 let (m, sd) = if (fill as usize) < (cap / 2).clamp(4, 16) {
                     (f64::NAN, f64::NAN)
                 } else {
-                    match hist_robust(&counts, fill as u64, e0, w, true) {
+                    match hist_robust_from(&counts, fill as u64, start, e0, w, true) {
                         Some(r) => r,
                         None => {
                             let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
@@ -3246,6 +3306,103 @@ mod tests {
             assert!(all);
             assert_eq!((gnd, gd_max), (nd, d_max), "{w}x{h} step {sample_step}");
             assert!(det.hist[..] == want[..], "{w}x{h} step {sample_step}");
+        }
+    }
+
+    /// [`hist_median_mad_n`] as first written: the scan from bin 0, both counts read every step.
+    fn plain_hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
+        let nb = counts.len();
+        let n: u64 = counts.iter().map(|&c| c as u64).sum();
+        if n == 0 || nb == 0 {
+            return None;
+        }
+        let half = n as f64 * 0.5;
+        let mut below = 0u64;
+        let mut b_med = nb - 1;
+        for (b, &c) in counts.iter().enumerate() {
+            let c = c as u64;
+            if c > 0 && 2 * (below + c) >= n {
+                b_med = b;
+                break;
+            }
+            below += c;
+        }
+        let t = b_med as f64 + ((half - below as f64) / counts[b_med].max(1) as f64).clamp(0.0, 1.0);
+        let (mut br, mut bl) = (b_med as isize, b_med as isize);
+        let (mut dr, mut dl) = ((br + 1) as f64 - t, t - bl as f64);
+        let (mut d, mut g) = (0.0, 0.0);
+        let count_at = |b: isize| counts.get(b as usize).map_or(0.0, |&c| c as f64);
+        for _ in 0..(2 * nb + 2) {
+            let slope = count_at(br) + count_at(bl);
+            let d_next = if dl < dr { dl } else { dr };
+            if !d_next.is_finite() {
+                break;
+            }
+            let g_next = g + slope * (d_next - d);
+            if g_next >= half {
+                return Some((e0 + t * w, (d + (half - g) / slope) * w));
+            }
+            g = g_next;
+            d = d_next;
+            if dr <= d {
+                br += 1;
+                dr = if (br as usize) < nb { dr + 1.0 } else { f64::INFINITY };
+            }
+            if dl <= d {
+                bl -= 1;
+                dl = if bl >= 0 { dl + 1.0 } else { f64::INFINITY };
+            }
+        }
+        Some((e0 + t * w, d * w))
+    }
+
+    #[test]
+    fn test_histogram_median_from_any_start_and_cell_merge_equal_plain_versions() {
+        let mut rng = Rng(41);
+        for trial in 0..400 {
+            // Narrow peaks anywhere, sparse tails, empty and one-bin histograms, odd lengths.
+            let nb = [CELL_BINS, CELL_BINS, 37, 1, 16, 200][trial % 6];
+            let centre = rng.uniform() * nb as f64;
+            let spread = 0.3 + rng.uniform() * 12.0;
+            let mut counts = vec![0u32; nb];
+            for _ in 0..(trial % 300) {
+                let b = (centre + spread * rng.normal()).clamp(0.0, nb as f64 - 1.0) as usize;
+                counts[if rng.uniform() < 0.1 { (rng.uniform() * nb as f64) as usize % nb } else { b }] += 1;
+            }
+            let n: u64 = counts.iter().map(|&c| c as u64).sum();
+            let (e0, w) = (rng.uniform() * 1000.0 - 500.0, 0.5 + rng.uniform() * 8.0);
+            let want = plain_hist_median_mad(&counts, e0, w);
+            assert_eq!(hist_median_mad_n(&counts, n, e0, w), want, "trial {trial}");
+            // Every start, valid (a multiple of 16 below the median) or not (falls back).
+            for s in 0..=nb {
+                let below: u64 = counts[..s].iter().map(|&c| c as u64).sum();
+                assert_eq!(hist_median_mad_from(&counts, n, (s, below), e0, w), want, "trial {trial} start {s}");
+            }
+            assert_eq!(hist_median_mad_from(&counts, n, (0, n), e0, w), want, "trial {trial}");
+            if nb == CELL_BINS {
+                let below: u64 = counts[..CELL_BINS / 2].iter().map(|&c| c as u64).sum();
+                assert_eq!(
+                    hist_robust_from(&counts, n, (CELL_BINS / 2, below), e0, w, true),
+                    hist_robust(&counts, n, e0, w, true),
+                    "trial {trial}"
+                );
+                // The merge of two cell histograms.
+                let mut ha = [0u32; CELL_BINS];
+                let mut hb = [0u32; CELL_BINS];
+                for (b, &c) in counts.iter().enumerate() {
+                    ha[b] = c / 3;
+                    hb[b] = c - c / 3;
+                }
+                let mut global = [0u32; CELL_BINS];
+                global[7] = 5;
+                let mut merged = [1u32; CELL_BINS];
+                let (total, marks) = merge_cell(&mut ha, &mut hb, &mut merged, &mut global);
+                assert_eq!(merged[..], counts[..]);
+                assert!(ha == [0; CELL_BINS] && hb == [0; CELL_BINS]);
+                global[7] -= 5;
+                assert_eq!(global[..], counts[..]);
+                assert_eq!((total as u64, marks[0] as u64), (n, below));
+            }
         }
     }
 
