@@ -1853,8 +1853,7 @@ impl Detector {
                 let start = MERGE_MARKS[1..]
                     .iter()
                     .zip(marks.iter())
-                    .filter(|&(_, &below)| 2 * below < fill)
-                    .next_back()
+                    .rfind(|&(_, &below)| 2 * below < fill)
                     .map_or((0, 0), |(&b, &below)| (b, below as u64));
                 let cap = cell_cap.get(c).copied().unwrap_or(0);
                 n_total += cap;
