@@ -458,10 +458,10 @@ const MIN_GLOBAL_SAMPLES: usize = 32;
 const MIN_SAMPLE_CAPACITY: usize = 4096;
 /// Bins of a cell histogram, each a quarter of the global sigma wide (+-32 sigma).
 const CELL_BINS: usize = 256;
+// A u8 slot of the one-pass local background names any bin (and no more).
+const _: () = assert!(CELL_BINS == 256);
 /// Bins of the counting histogram of integer-valued data.
 const HIST_BINS: usize = 65536;
-/// Slots of a cell histogram of the one-pass local background: the bins, then the exact zeros.
-const CELL_SLOTS: usize = CELL_BINS + 1;
 const NONE: u32 = u32::MAX;
 
 /// A pixel waiting to start a run of a fill, with the run it was found next to (`from_y` row,
@@ -586,11 +586,11 @@ pub struct Detector {
     coarse: Box<[u32; 256]>,
     /// Cell histograms of one mesh row (two per cell, zero between cells), and the sum of the
     /// cells' bins over the frame.
-    band_hist: Vec<[u32; CELL_SLOTS]>,
+    band_hist: Vec<[u32; CELL_BINS]>,
     global_bins: Vec<u32>,
-    /// Slot of every count in a cell histogram of the one-pass local background (zero to the
-    /// zeros' slot), for the bins `bin_key` (base, width).
-    bin_slot: Box<[u16; HIST_BINS]>,
+    /// Bin of every count in a cell histogram of the one-pass local background (zero to bin 0,
+    /// see [`Detector::estimate_local_integer`]), for the bins `bin_key` (base, width).
+    bin_slot: Box<[u8; HIST_BINS]>,
     bin_key: Option<(i64, u64)>,
     // Threshold tiles: CHUNK columns (or the whole row) by tile_h rows.
     tile_h: usize,
@@ -675,6 +675,13 @@ fn hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
 
 /// [`hist_median_mad`] with the total count `n` known.
 fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f64)> {
+    hist_median_mad_from(counts, n, (0, 0), e0, w)
+}
+
+/// [`hist_median_mad_n`] with the median scan started at `start = (s, c)`: `s` a multiple of 16
+/// and `c` the count below bin `s`, less than half of `n` (the same result as from bin 0, the
+/// groups below `s` not summed again). Any other `start` scans from bin 0.
+fn hist_median_mad_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64) -> Option<(f64, f64)> {
     let nb = counts.len();
     if n == 0 || nb == 0 {
         return None;
@@ -682,9 +689,8 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     let half = n as f64 * 0.5;
     // Median bin: the first with 2 (below + c) >= n, in integers; whole groups of 16 bins are
     // skipped by their (vectorised, fixed-length) sums first, the rest scanned bin by bin.
-    let mut below = 0u64;
-    let mut g0 = 0;
-    for g in counts.chunks_exact(16) {
+    let (mut g0, mut below) = if start.0 % 16 == 0 && start.0 <= nb && 2 * start.1 < n { start } else { (0, 0) };
+    for g in counts[g0..].chunks_exact(16) {
         let sum: u32 = g.iter().sum();
         if 2 * (below + sum as u64) >= n {
             break;
@@ -715,8 +721,10 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
     let mut g = 0.0;
     // A bin beyond either end (a negative index wraps past the end) holds nothing.
     let count_at = |b: isize| counts.get(b as usize).map_or(0.0, |&c| c as f64);
+    // The counts of the current bins, read again only when a side moves (one per step, mostly).
+    let (mut cr, mut cl) = (count_at(br), count_at(bl));
     for _ in 0..(2 * nb + 2) {
-        let slope = count_at(br) + count_at(bl);
+        let slope = cr + cl;
         // dr and dl are never NaN nor -0: a plain select is `min`.
         let d_next = if dl < dr { dl } else { dr };
         if !d_next.is_finite() {
@@ -732,10 +740,12 @@ fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f6
         if dr <= d {
             br += 1;
             dr = if (br as usize) < nb { dr + 1.0 } else { f64::INFINITY };
+            cr = count_at(br);
         }
         if dl <= d {
             bl -= 1;
             dl = if bl >= 0 { dl + 1.0 } else { f64::INFINITY };
+            cl = count_at(bl);
         }
     }
     Some((median, d * w))
@@ -761,8 +771,13 @@ fn floor_f64(v: f64) -> f64 {
 /// With `guard_bins`, the first and last bins hold everything outside the range, and `None` is
 /// returned when the estimate reaches them (the histogram does not cover the data).
 fn hist_robust(counts: &[u32], n: u64, e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
+    hist_robust_from(counts, n, (0, 0), e0, w, guard_bins)
+}
+
+/// [`hist_robust`] with the first median scan started at `start` (see [`hist_median_mad_from`]).
+fn hist_robust_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
     let nb = counts.len();
-    let (m1, mad1) = hist_median_mad_n(counts, n, e0, w)?;
+    let (m1, mad1) = hist_median_mad_from(counts, n, start, e0, w)?;
     let s1 = MAD_TO_SIGMA * mad1;
     let (lo_bound, hi_bound) = if guard_bins { (1usize, nb.saturating_sub(2)) } else { (0, nb - 1) };
     let bin_of = |v: f64| floor_f64((v - e0) / w);
@@ -843,16 +858,17 @@ impl IntBins {
 
 /// Count every `step`-th pixel of `src` from its first, `n` at most, into two cell histograms by
 /// the slot table (samples alternating, so that neighbours in the same bin do not wait on each
-/// other's increment). `STEP` > 0 fixes the step at compile time (a shift, not a division, per
-/// call). False if a sample was no count (see [`Pixel::as_count`]).
+/// other's increment; exact zeros go to bin 0 with the lowest counts, see
+/// [`Detector::estimate_local_integer`]). `STEP` > 0 fixes the step at compile time (a shift, not
+/// a division, per call). False if a sample was no count (see [`Pixel::as_count`]).
 #[inline(always)]
 fn count_samples<T: Pixel, const STEP: usize>(
     src: &[T],
     step: usize,
     n: usize,
-    slot: &[u16; HIST_BINS],
-    ha: &mut [u32; CELL_SLOTS],
-    hb: &mut [u32; CELL_SLOTS],
+    slot: &[u8; HIST_BINS],
+    ha: &mut [u32; CELL_BINS],
+    hb: &mut [u32; CELL_BINS],
 ) -> bool {
     let step = if STEP > 0 { STEP } else { step };
     let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
@@ -861,22 +877,62 @@ fn count_samples<T: Pixel, const STEP: usize>(
     let mut slot_of = |v: T| {
         let c = v.as_count();
         all &= c.is_some();
+        // A u8 slot indexes the 256 bins without a bounds check.
         slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
     };
-    let mut pairs = src.chunks_exact(2 * step);
-    for p in &mut pairs {
-        let (a, b) = (slot_of(p[0]), slot_of(p[step]));
-        if let (Some(ca), Some(cb)) = (ha.get_mut(a), hb.get_mut(b)) {
-            *ca += 1;
-            *cb += 1;
-        }
+    let mut quads = src.chunks_exact(4 * step);
+    for p in &mut quads {
+        let (a, b, c, d) = (slot_of(p[0]), slot_of(p[step]), slot_of(p[2 * step]), slot_of(p[3 * step]));
+        ha[a] += 1;
+        hb[b] += 1;
+        ha[c] += 1;
+        hb[d] += 1;
     }
-    for c in pairs.remainder().chunks(step) {
-        if let Some(ca) = ha.get_mut(slot_of(c[0])) {
-            *ca += 1;
-        }
+    for c in quads.remainder().chunks(step) {
+        ha[slot_of(c[0])] += 1;
     }
     all
+}
+
+/// Bins (multiples of the median scan's groups of 16) below which [`merge_cell`] records the
+/// count: the centre bin, which the cells' medians are near (more marks, spans of 16 bins, made
+/// the merge slower than the scans they saved).
+const MERGE_MARKS: [usize; 3] = [0, CELL_BINS / 2, CELL_BINS];
+
+/// `counts = ha + hb`, `ha` and `hb` emptied, `counts` added to `global`: the total and the
+/// counts below the inner marks (at no cost: one merge loop per span between marks).
+#[inline(always)]
+fn merge_cell(
+    ha: &mut [u32; CELL_BINS],
+    hb: &mut [u32; CELL_BINS],
+    counts: &mut [u32; CELL_BINS],
+    global: &mut [u32; CELL_BINS],
+) -> (u32, [u32; 1]) {
+    let mut total = 0u32;
+    let mut marks = [0u32; 1];
+    for (k, m) in MERGE_MARKS.windows(2).enumerate() {
+        if let Some(below) = k.checked_sub(1).and_then(|i| marks.get_mut(i)) {
+            *below = total;
+        }
+        let (lo, hi) = (m[0], m[1]);
+        total += merge_span(&mut counts[lo..hi], &mut ha[lo..hi], &mut hb[lo..hi], &mut global[lo..hi]);
+    }
+    (total, marks)
+}
+
+/// One span of [`merge_cell`]; its own function so that the four slices are known apart (and
+/// the loop vectorised without overlap checks). Returns the span's total.
+#[inline(always)]
+fn merge_span(counts: &mut [u32], ha: &mut [u32], hb: &mut [u32], global: &mut [u32]) -> u32 {
+    let mut total = 0u32;
+    for (((k, a), b), g) in counts.iter_mut().zip(ha.iter_mut()).zip(hb.iter_mut()).zip(global.iter_mut()) {
+        *k = *a + *b;
+        *a = 0;
+        *b = 0;
+        total += *k;
+        *g += *k;
+    }
+    total
 }
 
 /// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS bins,
@@ -1189,11 +1245,10 @@ impl Detector {
             .into_boxed_slice()
             .try_into()
             .map_err(|_| config_error("detect", "histogram allocation"))?;
-        let mut bin_slot: Box<[u16; HIST_BINS]> = vec![0u16; HIST_BINS]
+        let bin_slot: Box<[u8; HIST_BINS]> = vec![0u8; HIST_BINS]
             .into_boxed_slice()
             .try_into()
             .map_err(|_| config_error("detect", "histogram allocation"))?;
-        bin_slot[0] = CELL_BINS as u16;
         Ok(Self {
             config,
             width,
@@ -1223,7 +1278,7 @@ impl Detector {
             work: vec![0.0; sample_capacity],
             hist,
             coarse: Box::new([0; 256]),
-            band_hist: vec![[0; CELL_SLOTS]; if local { 2 * n_mx } else { 0 }],
+            band_hist: vec![[0; CELL_BINS]; if local { 2 * n_mx } else { 0 }],
             global_bins: vec![0; CELL_BINS],
             bin_slot,
             bin_key: None,
@@ -1289,7 +1344,10 @@ impl Detector {
         let mut acc = 0u32;
         for i in 0..self.n_sy {
             let row = image.row(self.y_off + i * self.step);
-            for c in row.chunks(per_line) {
+            // Whole chunks, then the rest: `chunks` costs a length computation per line.
+            let chunks = row.chunks_exact(per_line);
+            acc ^= chunks.remainder().first().map_or(0, |v| v.to_bits32());
+            for c in chunks {
                 acc ^= c[0].to_bits32();
             }
             acc ^= row.last().map_or(0, |v| v.to_bits32());
@@ -1604,11 +1662,77 @@ impl Detector {
             let (inside, above) = rest.split_at_mut(mid_hi - mid_lo);
             below.fill(0);
             for (u, s) in inside.iter_mut().enumerate() {
-                *s = bins.bin::<false>((mid_lo + u) as u32) as u16;
+                *s = bins.bin::<false>((mid_lo + u) as u32) as u8;
             }
-            above.fill(CELL_BINS as u16 - 1);
+            above.fill((CELL_BINS - 1) as u8);
         }
         self.bin_key = Some(key);
+    }
+
+    /// Every 4th grid sample of every 4th grid row into the counting histogram: (samples, zeros,
+    /// smallest non-zero value, largest value, all samples counts). Zeros (and samples that are
+    /// no count) go to bin 0 and are taken out after; the smallest value minus one, zeros
+    /// wrapping to u32::MAX, stays in a register. When nothing is non-zero, vmin is 0.
+    fn first_level_counts<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (usize, usize, u32, u32, bool) {
+        let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
+        let hist = &mut *self.hist;
+        let (mut min_m1, mut vmax, mut n, mut all) = (u32::MAX, 0u32, 0usize, true);
+        for i in (0..self.n_sy).step_by(4) {
+            let src = image.row(y_off + i * step).get(x_off..).unwrap_or(&[]);
+            // The first pixel of each whole chunk of 4 steps, then of the rest.
+            let chunks = src.chunks_exact(4 * step);
+            let last = chunks.remainder().first().copied();
+            n += chunks.len() + last.is_some() as usize;
+            let mut add = |v: T| {
+                let c = v.as_count();
+                all &= c.is_some();
+                let u = c.unwrap_or(0) & 0xFFFF;
+                hist[u as usize] += 1;
+                min_m1 = min_m1.min(u.wrapping_sub(1));
+                vmax = vmax.max(u);
+            };
+            for c in chunks {
+                add(c[0]);
+            }
+            if let Some(v) = last {
+                add(v);
+            }
+        }
+        let zeros = hist[0] as usize;
+        hist[0] = 0;
+        (n, zeros, min_m1.wrapping_add(1), vmax, all)
+    }
+
+    /// Absolute differences of grid columns 8k and 8k + 1 of every other grid row, both non-zero,
+    /// into the counting histogram: (pairs, largest difference, all samples counts).
+    fn neighbour_differences<T: Pixel>(&mut self, image: &ImageView<'_, T>) -> (usize, u32, bool) {
+        let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
+        let hist = &mut *self.hist;
+        let (mut nd, mut d_max, mut all) = (0usize, 0u32, true);
+        for i in (0..self.n_sy).step_by(2) {
+            let cols = image.row(y_off + i * step).get(x_off..).unwrap_or(&[]);
+            // The first two samples of each whole chunk of 8 steps, then of the rest if it holds both.
+            let chunks = cols.chunks_exact(8 * step);
+            let rest = chunks.remainder();
+            let mut add = |a: T, b: T| {
+                let (a, b) = (a.as_count(), b.as_count());
+                all &= a.is_some() && b.is_some();
+                let (a, b) = (a.unwrap_or(0) & 0xFFFF, b.unwrap_or(0) & 0xFFFF);
+                if a != 0 && b != 0 {
+                    let d = a.abs_diff(b);
+                    hist[d as usize] += 1;
+                    d_max = d_max.max(d);
+                    nd += 1;
+                }
+            };
+            for c in chunks {
+                add(c[0], c[step]);
+            }
+            if let (Some(&a), Some(&b)) = (rest.first(), rest.get(step)) {
+                add(a, b);
+            }
+        }
+        (nd, d_max, all)
     }
 
     /// `Local` background of a frame of integer counts (every u8/u16 frame, f32 frames holding
@@ -1619,7 +1743,7 @@ impl Detector {
     /// histograms. False when the grid holds too few non-zero samples or a sample that is no
     /// integer count: the general path then estimates the frame (densely, or by selection).
     fn estimate_local_integer<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) -> bool {
-        let (step, x_off, y_off, n_sx, n_sy) = (self.step, self.x_off, self.y_off, self.n_sx, self.n_sy);
+        let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
         // Any sample that is not an integer count (f32 frames) sends the frame to the general
         // path; `code` then stands in with a value that is counted nowhere.
         let not_counts = core::cell::Cell::new(false);
@@ -1632,22 +1756,10 @@ impl Detector {
         };
         // First level: a sparse subsample into the counting histogram.
         let mut pre = SampleSummary::new();
-        let (mut vmin, mut vmax) = (u32::MAX, 0u32);
-        for i in (0..n_sy).step_by(4) {
-            let row = image.row(y_off + i * step);
-            for &v in row.get(x_off..).unwrap_or(&[]).iter().step_by(4 * step) {
-                let u = code(v);
-                if u == 0 {
-                    pre.zeros += 1;
-                    continue;
-                }
-                self.hist[u as usize] += 1;
-                pre.n += 1;
-                vmin = vmin.min(u);
-                vmax = vmax.max(u);
-            }
-        }
-        if pre.n < MIN_GLOBAL_SAMPLES || not_counts.get() {
+        let (n_pre, zeros_pre, vmin, vmax, pre_counts) = self.first_level_counts(image);
+        pre.zeros = zeros_pre;
+        pre.n = n_pre - zeros_pre;
+        if pre.n < MIN_GLOBAL_SAMPLES || !pre_counts {
             self.clear_hist_range(vmin, vmax);
             return false;
         }
@@ -1664,20 +1776,9 @@ impl Detector {
         // structure a mesh is there to follow.
         // The differences are counts too: their median from the counting histogram (the same
         // upper median a selection gives).
-        let mut nd = 0usize;
-        let mut d_max = 0u32;
-        for i in (0..n_sy).step_by(2) {
-            let row = image.row(y_off + i * step);
-            let cols = row.get(x_off..).unwrap_or(&[]);
-            for j in (0..n_sx.saturating_sub(1)).step_by(8) {
-                let (a, b) = (cols.get(j * step).map_or(0, |&v| code(v)), cols.get((j + 1) * step).map_or(0, |&v| code(v)));
-                if a != 0 && b != 0 {
-                    let d = a.abs_diff(b);
-                    self.hist[d as usize] += 1;
-                    d_max = d_max.max(d);
-                    nd += 1;
-                }
-            }
+        let (nd, d_max, diff_counts) = self.neighbour_differences(image);
+        if !diff_counts {
+            not_counts.set(true);
         }
         let mut d_med = 0u32;
         let mut below = 0usize;
@@ -1708,7 +1809,7 @@ impl Detector {
         // that neighbours in one bin do not wait on each other's increment), emptied as they are
         // merged.
         let Self { band_hist, global_bins, mesh_col_start, mesh_row_start, cell_bg, cell_sigma, cell_cap, bin_slot, .. } = self;
-        let slot: &[u16; HIST_BINS] = bin_slot;
+        let slot: &[u8; HIST_BINS] = bin_slot;
         global_bins.fill(0);
         let mut counts = [0u32; CELL_BINS];
         let mut zeros = 0usize;
@@ -1717,15 +1818,17 @@ impl Detector {
             let (i0, i1) = (mesh_row_start[cy], mesh_row_start[cy + 1]);
             for i in i0..i1 {
                 let row = image.row(y_off + i * step);
-                let cols = row.get(x_off..).unwrap_or(&[]);
-                for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
-                    let (j0, j1) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                // The cells' samples are consecutive along the row.
+                let mut rest = row.get(x_off..).unwrap_or(&[]);
+                for (hh, cols) in band_hist.chunks_exact_mut(2).zip(mesh_col_start.windows(2)) {
                     let [ha, hb] = hh else { continue };
-                    let src = cols.get(j0 * step..).unwrap_or(&[]);
+                    let n = cols[1] - cols[0];
+                    let (src, r) = rest.split_at((n * step).min(rest.len()));
+                    rest = r;
                     let all_counts = if step == 4 {
-                        count_samples::<T, 4>(src, step, j1 - j0, slot, ha, hb)
+                        count_samples::<T, 4>(src, step, n, slot, ha, hb)
                     } else {
-                        count_samples::<T, 0>(src, step, j1 - j0, slot, ha, hb)
+                        count_samples::<T, 0>(src, step, n, slot, ha, hb)
                     };
                     if !all_counts {
                         not_counts.set(true);
@@ -1735,16 +1838,34 @@ impl Detector {
             for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
                 let c = cy * n_mx + cx;
                 let [ha, hb] = hh else { continue };
-                let mut fill = 0u32;
-                for (((k, a), b), g) in counts.iter_mut().zip(ha.iter_mut()).zip(hb.iter_mut()).zip(global_bins.iter_mut()) {
-                    *k = *a + *b;
-                    *a = 0;
-                    *b = 0;
-                    fill += *k;
-                    *g += *k;
+                let Ok(global) = <&mut [u32; CELL_BINS]>::try_from(global_bins.as_mut_slice()) else { continue };
+                let (mut fill, mut marks) = merge_cell(ha, hb, &mut counts, global);
+                if counts[0] > 0 {
+                    // Bin 0 holds the exact zeros too (a slot of their own would cost a bounds
+                    // check per sample): rare outside ROI frames, so they are counted here.
+                    let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
+                    let mut zc = 0u32;
+                    for i in i0..i1 {
+                        let row = image.row(y_off + i * step);
+                        let src = row.get(x_off + ja * step..).unwrap_or(&[]).iter().step_by(step).take(jb - ja);
+                        for &v in src {
+                            zc += (code(v) == 0) as u32;
+                        }
+                    }
+                    let zc = zc.min(counts[0]);
+                    counts[0] -= zc;
+                    global_bins[0] = global_bins[0].saturating_sub(zc);
+                    fill -= zc;
+                    for m in marks.iter_mut() {
+                        *m -= zc;
+                    }
                 }
-                ha[CELL_BINS] = 0;
-                hb[CELL_BINS] = 0;
+                // The median scan from the last mark below the median.
+                let start = MERGE_MARKS[1..]
+                    .iter()
+                    .zip(marks.iter())
+                    .rfind(|&(_, &below)| 2 * below < fill)
+                    .map_or((0, 0), |(&b, &below)| (b, below as u64));
                 let cap = cell_cap.get(c).copied().unwrap_or(0);
                 n_total += cap;
                 zeros += cap - fill as usize;
@@ -1754,7 +1875,7 @@ impl Detector {
                 let (m, sd) = if (fill as usize) < (cap / 2).clamp(4, 16) {
                     (f64::NAN, f64::NAN)
                 } else {
-                    match hist_robust(&counts, fill as u64, e0, w, true) {
+                    match hist_robust_from(&counts, fill as u64, start, e0, w, true) {
                         Some(r) => r,
                         None => {
                             let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
@@ -3170,6 +3291,263 @@ mod tests {
             assert_eq!(s, s_fresh, "scene {k}");
             for (x, y) in [(10.0, 10.0), (376.0, 290.0), (700.0, 560.0)] {
                 assert_eq!(det.background_at(x, y), fresh.background_at(x, y), "scene {k} at ({x}, {y})");
+            }
+        }
+    }
+
+    #[test]
+    fn test_first_level_and_neighbour_differences_equal_plain_strided_loops() {
+        // Chunked strides against `step_by` and indexed pairs, over widths and steps that leave
+        // every kind of row end (no rest, a rest with one sample of a pair or with both).
+        let mut rng = Rng(31);
+        for &(w, h, sample_step) in &[(752, 580, 4), (97, 61, 3), (130, 40, 4), (33, 29, 1), (70, 50, 7), (5, 5, 2), (200, 9, 16)] {
+            let img: Vec<u16> = (0..w * h)
+                .map(|_| if rng.uniform() < 0.1 { 0 } else { (rng.uniform() * 3000.0) as u16 })
+                .collect();
+            let view = ImageView::new(&img, w, h, w).unwrap();
+            let config = DetectConfig { sample_step, ..DetectConfig::default() };
+            let mut det = Detector::new(config, w, h, 4095.0, DetectCapacity::default()).unwrap();
+            let (step, x_off, y_off, n_sx, n_sy) = (det.step, det.x_off, det.y_off, det.n_sx, det.n_sy);
+            let at = |i: usize, j: usize| img[(y_off + i * step) * w + x_off + j * step] as u32;
+            // Plain first level.
+            let mut want = vec![0u32; HIST_BINS];
+            let (mut n, mut zeros, mut vmin, mut vmax) = (0, 0, u32::MAX, 0u32);
+            for i in (0..n_sy).step_by(4) {
+                for j in (0..n_sx).step_by(4) {
+                    let u = at(i, j);
+                    n += 1;
+                    if u == 0 {
+                        zeros += 1;
+                    } else {
+                        want[u as usize] += 1;
+                        vmin = vmin.min(u);
+                        vmax = vmax.max(u);
+                    }
+                }
+            }
+            let (gn, gzeros, gvmin, gvmax, all) = det.first_level_counts(&view);
+            assert!(all);
+            assert_eq!((gn, gzeros, gvmax), (n, zeros, vmax), "{w}x{h} step {sample_step}");
+            if gn > gzeros {
+                assert_eq!(gvmin, vmin, "{w}x{h} step {sample_step}");
+            }
+            assert!(det.hist[..] == want[..], "{w}x{h} step {sample_step}");
+            det.hist.fill(0);
+            // Plain neighbour differences.
+            let mut want = vec![0u32; HIST_BINS];
+            let (mut nd, mut d_max) = (0, 0u32);
+            for i in (0..n_sy).step_by(2) {
+                for j in (0..n_sx.saturating_sub(1)).step_by(8) {
+                    let (a, b) = (at(i, j), at(i, j + 1));
+                    if a != 0 && b != 0 {
+                        want[a.abs_diff(b) as usize] += 1;
+                        d_max = d_max.max(a.abs_diff(b));
+                        nd += 1;
+                    }
+                }
+            }
+            let (gnd, gd_max, all) = det.neighbour_differences(&view);
+            assert!(all);
+            assert_eq!((gnd, gd_max), (nd, d_max), "{w}x{h} step {sample_step}");
+            assert!(det.hist[..] == want[..], "{w}x{h} step {sample_step}");
+        }
+    }
+
+    /// [`hist_median_mad_n`] as first written: the scan from bin 0, both counts read every step.
+    fn plain_hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
+        let nb = counts.len();
+        let n: u64 = counts.iter().map(|&c| c as u64).sum();
+        if n == 0 || nb == 0 {
+            return None;
+        }
+        let half = n as f64 * 0.5;
+        let mut below = 0u64;
+        let mut b_med = nb - 1;
+        for (b, &c) in counts.iter().enumerate() {
+            let c = c as u64;
+            if c > 0 && 2 * (below + c) >= n {
+                b_med = b;
+                break;
+            }
+            below += c;
+        }
+        let t = b_med as f64 + ((half - below as f64) / counts[b_med].max(1) as f64).clamp(0.0, 1.0);
+        let (mut br, mut bl) = (b_med as isize, b_med as isize);
+        let (mut dr, mut dl) = ((br + 1) as f64 - t, t - bl as f64);
+        let (mut d, mut g) = (0.0, 0.0);
+        let count_at = |b: isize| counts.get(b as usize).map_or(0.0, |&c| c as f64);
+        for _ in 0..(2 * nb + 2) {
+            let slope = count_at(br) + count_at(bl);
+            let d_next = if dl < dr { dl } else { dr };
+            if !d_next.is_finite() {
+                break;
+            }
+            let g_next = g + slope * (d_next - d);
+            if g_next >= half {
+                return Some((e0 + t * w, (d + (half - g) / slope) * w));
+            }
+            g = g_next;
+            d = d_next;
+            if dr <= d {
+                br += 1;
+                dr = if (br as usize) < nb { dr + 1.0 } else { f64::INFINITY };
+            }
+            if dl <= d {
+                bl -= 1;
+                dl = if bl >= 0 { dl + 1.0 } else { f64::INFINITY };
+            }
+        }
+        Some((e0 + t * w, d * w))
+    }
+
+    #[test]
+    fn test_histogram_median_from_any_start_and_cell_merge_equal_plain_versions() {
+        let mut rng = Rng(41);
+        for trial in 0..400 {
+            // Narrow peaks anywhere, sparse tails, empty and one-bin histograms, odd lengths.
+            let nb = [CELL_BINS, CELL_BINS, 37, 1, 16, 200][trial % 6];
+            let centre = rng.uniform() * nb as f64;
+            let spread = 0.3 + rng.uniform() * 12.0;
+            let mut counts = vec![0u32; nb];
+            for _ in 0..(trial % 300) {
+                let b = (centre + spread * rng.normal()).clamp(0.0, nb as f64 - 1.0) as usize;
+                counts[if rng.uniform() < 0.1 { (rng.uniform() * nb as f64) as usize % nb } else { b }] += 1;
+            }
+            let n: u64 = counts.iter().map(|&c| c as u64).sum();
+            let (e0, w) = (rng.uniform() * 1000.0 - 500.0, 0.5 + rng.uniform() * 8.0);
+            let want = plain_hist_median_mad(&counts, e0, w);
+            assert_eq!(hist_median_mad_n(&counts, n, e0, w), want, "trial {trial}");
+            // Every start, valid (a multiple of 16 below the median) or not (falls back).
+            for s in 0..=nb {
+                let below: u64 = counts[..s].iter().map(|&c| c as u64).sum();
+                assert_eq!(hist_median_mad_from(&counts, n, (s, below), e0, w), want, "trial {trial} start {s}");
+            }
+            assert_eq!(hist_median_mad_from(&counts, n, (0, n), e0, w), want, "trial {trial}");
+            if nb == CELL_BINS {
+                let below: u64 = counts[..CELL_BINS / 2].iter().map(|&c| c as u64).sum();
+                assert_eq!(
+                    hist_robust_from(&counts, n, (CELL_BINS / 2, below), e0, w, true),
+                    hist_robust(&counts, n, e0, w, true),
+                    "trial {trial}"
+                );
+                // The merge of two cell histograms.
+                let mut ha = [0u32; CELL_BINS];
+                let mut hb = [0u32; CELL_BINS];
+                for (b, &c) in counts.iter().enumerate() {
+                    ha[b] = c / 3;
+                    hb[b] = c - c / 3;
+                }
+                let mut global = [0u32; CELL_BINS];
+                global[7] = 5;
+                let mut merged = [1u32; CELL_BINS];
+                let (total, marks) = merge_cell(&mut ha, &mut hb, &mut merged, &mut global);
+                assert_eq!(merged[..], counts[..]);
+                assert!(ha == [0; CELL_BINS] && hb == [0; CELL_BINS]);
+                global[7] -= 5;
+                assert_eq!(global[..], counts[..]);
+                assert_eq!((total as u64, marks[0] as u64), (n, below));
+            }
+        }
+    }
+
+    /// The one-pass local background recomputed plainly from the grid, in the bins the detector
+    /// chose: each cell's non-zero samples counted one by one, the same robust estimates, NaN
+    /// cells to the global values, the same median filter. (cell B, cell sigma, B, sigma, zero
+    /// fraction)
+    fn plain_local_background(det: &Detector, img: &[u16]) -> (Vec<f64>, Vec<f64>, f64, f64, f64) {
+        let (base, w) = det.bin_key.expect("one-pass bins");
+        let bins = IntBins { base, int_max: CELL_BINS as i64 * w as i64, m: (1u64 << 24).div_ceil(w) };
+        let (e0, wf) = (base as f64 - 0.5, w as f64);
+        let mut global = [0u32; CELL_BINS];
+        let mut n_valid = 0u64;
+        let (mut cell_bg, mut cell_sigma) = (Vec::new(), Vec::new());
+        for cy in 0..det.n_my {
+            for cx in 0..det.n_mx {
+                let mut counts = [0u32; CELL_BINS];
+                let mut vals = Vec::new();
+                for i in det.mesh_row_start[cy]..det.mesh_row_start[cy + 1] {
+                    for j in det.mesh_col_start[cx]..det.mesh_col_start[cx + 1] {
+                        let u = img[(det.y_off + i * det.step) * det.width + det.x_off + j * det.step] as u32;
+                        if u != 0 {
+                            counts[bins.bin::<false>(u)] += 1;
+                            vals.push(u as f32);
+                        }
+                    }
+                }
+                for (g, &c) in global.iter_mut().zip(counts.iter()) {
+                    *g += c;
+                }
+                n_valid += vals.len() as u64;
+                let (m, sd) = if vals.len() < (det.cell_cap[cy * det.n_mx + cx] / 2).clamp(4, 16) {
+                    (f64::NAN, f64::NAN)
+                } else {
+                    hist_robust(&counts, vals.len() as u64, e0, wf, true)
+                        .unwrap_or_else(|| selection_stats(&vals, &mut vals.clone()))
+                };
+                cell_bg.push(m);
+                cell_sigma.push(if m.is_nan() { f64::NAN } else { sd.max(0.0) });
+            }
+        }
+        let (bg, sigma) = hist_robust(&global, n_valid, e0, wf, true).expect("global estimate");
+        let mut filtered = det.clone();
+        for (b, s) in cell_bg.iter_mut().zip(cell_sigma.iter_mut()) {
+            if b.is_nan() {
+                (*b, *s) = (bg, sigma);
+            }
+        }
+        filtered.cell_bg = cell_bg;
+        filtered.cell_sigma = cell_sigma;
+        filtered.median_filter_mesh();
+        let total: usize = det.cell_cap.iter().sum();
+        let zero_fraction = (total - n_valid as usize) as f64 / total as f64;
+        (filtered.cell_bg, filtered.cell_sigma, bg, sigma.max(0.0), zero_fraction)
+    }
+
+    #[test]
+    fn test_one_pass_local_background_equals_plain_counting_with_zeros_and_low_values() {
+        // Exact zeros share bin 0 with the lowest counts in the one-pass histograms and are taken
+        // out per cell afterwards: frames with zero regions (ROI-like, cell edges inside them),
+        // counts below the bins next to them, and none, each as u16 and as f32 holding integers.
+        let mut rng = Rng(23);
+        let stars: Vec<(f64, f64, f64)> = (0..40)
+            .map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 800.0 + rng.uniform() * 6000.0))
+            .collect();
+        let scenes: [(f64, f64, bool, bool); 4] =
+            [(2000.0, 4.0, true, true), (90.0, 4.0, true, false), (1500.0, 20.0, false, false), (2500.0, 3.0, false, true)];
+        for (k, &(level, noise, zero_band, low)) in scenes.iter().enumerate() {
+            let mut img = to_u16(&frame(&mut rng, |_, _| level, noise, &stars), 4095.0);
+            for y in 0..580 {
+                for x in 0..752 {
+                    let v = &mut img[y * 752 + x];
+                    if zero_band && (x < 150 || (y >= 400 && x >= 600)) {
+                        *v = 0;
+                    }
+                    // Counts far below the bins (in bin 0), some next to zeros, some in cells with none.
+                    if low && (150..330).contains(&x) && (200..330).contains(&y) && rng.uniform() < 0.3 {
+                        *v = 1 + (rng.uniform() * 60.0) as u16;
+                    }
+                    if low && (120..150).contains(&x) && (100..140).contains(&y) && rng.uniform() < 0.5 {
+                        *v = 7;
+                    }
+                }
+            }
+            let img_f: Vec<f32> = img.iter().map(|&v| v as f32).collect();
+            for as_f32 in [false, true] {
+                let mut det =
+                    Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
+                assert!(det.local);
+                let mut stats = DetectStats::default();
+                let one_pass = if as_f32 {
+                    det.estimate_local_integer(&ImageView::new(&img_f, 752, 580, 752).unwrap(), &mut stats)
+                } else {
+                    det.estimate_local_integer(&ImageView::new(&img, 752, 580, 752).unwrap(), &mut stats)
+                };
+                assert!(one_pass, "scene {k}");
+                let (cell_bg, cell_sigma, bg, sigma, zero_fraction) = plain_local_background(&det, &img);
+                assert_eq!(stats.zero_fraction, zero_fraction, "scene {k} f32 {as_f32}");
+                assert_eq!(det.cell_bg, cell_bg, "scene {k} f32 {as_f32}");
+                assert_eq!(det.cell_sigma, cell_sigma, "scene {k} f32 {as_f32}");
+                assert_eq!((det.bg, det.sigma), (bg, sigma), "scene {k} f32 {as_f32}");
             }
         }
     }
