@@ -894,6 +894,37 @@ fn count_samples<T: Pixel, const STEP: usize>(
     all
 }
 
+/// Pixels of one cell's part of a grid row on the fast path of the one-pass local background
+/// (cells of this width sampled at step 4, the default geometry).
+const CELL_ROW_PX: usize = 64;
+
+/// [`count_samples`] at step 4 of a whole cell row of CELL_ROW_PX pixels (its first pixel
+/// sampled): a fixed length, so that the loop unrolls with no length arithmetic per cell.
+// Out of line: inlined into the loop over the cells, every histogram address takes an extra add.
+#[inline(never)]
+fn count_cell_row<T: Pixel>(
+    src: &[T; CELL_ROW_PX],
+    slot: &[u8; HIST_BINS],
+    ha: &mut [u32; CELL_BINS],
+    hb: &mut [u32; CELL_BINS],
+) -> bool {
+    let mut all = true;
+    let mut slot_of = |v: T| {
+        let c = v.as_count();
+        all &= c.is_some();
+        slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
+    };
+    for k in 0..CELL_ROW_PX / 16 {
+        let p = 16 * k;
+        let (a, b, c, d) = (slot_of(src[p]), slot_of(src[p + 4]), slot_of(src[p + 8]), slot_of(src[p + 12]));
+        ha[a] += 1;
+        hb[b] += 1;
+        ha[c] += 1;
+        hb[d] += 1;
+    }
+    all
+}
+
 /// Bins (multiples of the median scan's groups of 16) below which [`merge_cell`] records the
 /// count: the centre bin, which the cells' medians are near (more marks, spans of 16 bins, made
 /// the merge slower than the scans they saved).
@@ -1814,13 +1845,31 @@ impl Detector {
         let mut counts = [0u32; CELL_BINS];
         let mut zeros = 0usize;
         let mut n_total = 0usize;
+        // Leading cells whose row parts are whole CELL_ROW_PX-pixel pieces of the row at step 4
+        // (cell k from pixel k CELL_ROW_PX on): counted by the fixed-length loop.
+        let per_cell = CELL_ROW_PX / 4;
+        let n_fast = if step == 4 {
+            mesh_col_start.iter().skip(1).enumerate().take_while(|&(k, &s)| s == (k + 1) * per_cell).count()
+        } else {
+            0
+        };
         for cy in 0..n_my {
             let (i0, i1) = (mesh_row_start[cy], mesh_row_start[cy + 1]);
             for i in i0..i1 {
                 let row = image.row(y_off + i * step);
                 // The cells' samples are consecutive along the row.
                 let mut rest = row.get(x_off..).unwrap_or(&[]);
-                for (hh, cols) in band_hist.chunks_exact_mut(2).zip(mesh_col_start.windows(2)) {
+                let n_pieces = n_fast.min(rest.len() / CELL_ROW_PX);
+                let (pieces, tail) = rest.split_at(n_pieces * CELL_ROW_PX);
+                rest = tail;
+                let (fast, slow) = band_hist.split_at_mut(2 * n_pieces);
+                for (hh, piece) in fast.chunks_exact_mut(2).zip(pieces.chunks_exact(CELL_ROW_PX)) {
+                    let ([ha, hb], Ok(piece)) = (hh, <&[T; CELL_ROW_PX]>::try_from(piece)) else { continue };
+                    if !count_cell_row(piece, slot, ha, hb) {
+                        not_counts.set(true);
+                    }
+                }
+                for (hh, cols) in slow.chunks_exact_mut(2).zip(mesh_col_start.get(n_pieces..).unwrap_or(&[]).windows(2)) {
                     let [ha, hb] = hh else { continue };
                     let n = cols[1] - cols[0];
                     let (src, r) = rest.split_at((n * step).min(rest.len()));
@@ -3447,6 +3496,32 @@ mod tests {
                 assert_eq!(global[..], counts[..]);
                 assert_eq!((total as u64, marks[0] as u64), (n, below));
             }
+        }
+    }
+
+    #[test]
+    fn test_fixed_length_cell_row_counts_equal_strided_counting() {
+        let mut rng = Rng(57);
+        let mut slot = [0u8; HIST_BINS];
+        for s in slot.iter_mut() {
+            *s = (rng.uniform() * CELL_BINS as f64) as u8;
+        }
+        for trial in 0..200 {
+            let px: Vec<u16> = (0..CELL_ROW_PX).map(|_| (rng.uniform() * 65536.0) as u16).collect();
+            let piece = <&[u16; CELL_ROW_PX]>::try_from(&px[..]).unwrap();
+            let (mut ha, mut hb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
+            ha[trial % CELL_BINS] = 3;
+            assert!(count_cell_row(piece, &slot, &mut ha, &mut hb));
+            let (mut wa, mut wb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
+            wa[trial % CELL_BINS] = 3;
+            assert!(count_samples::<u16, 0>(&px, 4, CELL_ROW_PX / 4, &slot, &mut wa, &mut wb));
+            let sum = |a: &[u32; CELL_BINS], b: &[u32; CELL_BINS]| -> Vec<u32> { a.iter().zip(b).map(|(x, y)| x + y).collect() };
+            assert_eq!(sum(&ha, &hb), sum(&wa, &wb), "trial {trial}");
+            // A value that is no count is reported.
+            let mut pf: Vec<f32> = px.iter().map(|&v| v as f32).collect();
+            pf[4 * (trial % 16)] = 0.5;
+            let piece = <&[f32; CELL_ROW_PX]>::try_from(&pf[..]).unwrap();
+            assert!(!count_cell_row(piece, &slot, &mut ha, &mut hb));
         }
     }
 
