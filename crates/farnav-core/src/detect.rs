@@ -616,6 +616,9 @@ pub struct Detector {
     accs: Vec<Acc>,
     rank: Vec<f64>,
     rank_tmp: Vec<f64>,
+    /// Each mesh row's (B, sigma) interpolated along x at the tile column centres, `n_my x n_tx`
+    /// (see [`Detector::set_thresholds`]).
+    mesh_at_tile_x: Vec<(f64, f64)>,
 }
 
 fn config_error(field: &'static str, reason: impl Into<String>) -> crate::Error {
@@ -1330,6 +1333,7 @@ impl Detector {
             accs: Vec::with_capacity(max_runs),
             rank: Vec::with_capacity(max_runs),
             rank_tmp: Vec::with_capacity(max_runs),
+            mesh_at_tile_x: vec![(0.0, 0.0); if local { n_my * n_tx } else { 0 }],
         })
     }
 
@@ -2158,11 +2162,30 @@ impl Detector {
         let auto = c.threshold == ThresholdMode::Auto;
         // Intensity is clipped at 1: nothing is above a threshold at or beyond saturation.
         let key = |t: f64| if t < sat { T::first_above(t) } else { None };
+        let n_tx = self.n_tx;
+        // The bilinear interpolation of `mesh_bilinear` in two steps: along x once per mesh row
+        // and tile column (the same products), then along y per tile.
+        let by_rows = auto && self.local && self.mesh_at_tile_x.len() == self.n_my * n_tx;
+        if by_rows {
+            let n = self.n_mx;
+            let at = |v: &[f64], i: usize, j: usize| v.get(j * n + i).copied().unwrap_or(0.0);
+            for (j, out) in self.mesh_at_tile_x.chunks_exact_mut(n_tx).enumerate() {
+                for (o, &(i0, i1, tx)) in out.iter_mut().zip(self.tile_ix.iter()) {
+                    let x = |v: &[f64]| at(v, i0, j) * (1.0 - tx) + at(v, i1, j) * tx;
+                    *o = (x(&self.cell_bg), x(&self.cell_sigma));
+                }
+            }
+        }
         for ty in 0..self.n_ty {
             for tx in 0..self.n_tx {
                 let t = ty * self.n_tx + tx;
                 let (lo, hi) = if auto {
-                    let (b, s) = if self.local {
+                    let (b, s) = if by_rows {
+                        let (j0, j1, fy) = self.tile_iy[ty];
+                        let row = |j: usize| self.mesh_at_tile_x.get(j * n_tx + tx).copied().unwrap_or((0.0, 0.0));
+                        let ((b0, s0), (b1, s1)) = (row(j0), row(j1));
+                        (b0 * (1.0 - fy) + b1 * fy, s0 * (1.0 - fy) + s1 * fy)
+                    } else if self.local {
                         self.mesh_bilinear(self.tile_ix[tx], self.tile_iy[ty])
                     } else {
                         (self.bg, self.sigma)
@@ -3083,6 +3106,36 @@ mod tests {
                 k.background * 4095.0,
                 bg(k.x, k.y)
             );
+        }
+    }
+
+    #[test]
+    fn test_tile_thresholds_by_mesh_rows_equal_the_bilinear_mesh() {
+        let mut rng = Rng(31);
+        // A 2-D gradient and a noise that varies, so that no two mesh cells are alike; odd sizes
+        // leave partial tiles and cells at the ends.
+        for &(w, h) in &[(752usize, 580usize), (301, 207)] {
+            let img: Vec<f64> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f64, (i / w) as f64);
+                    100.0 + 0.3 * x + 0.2 * y + 0.001 * x * y + (3.0 + 0.01 * x) * rng.normal()
+                })
+                .collect();
+            let img16 = to_u16(&img, 4095.0);
+            let mut det = Detector::new(DetectConfig::default(), w, h, 4095.0, DetectCapacity::default()).unwrap();
+            assert!(det.local);
+            let mut out = Vec::new();
+            det.detect(&ImageView::new(&img16, w, h, w).unwrap(), &mut out).unwrap();
+            let c = det.config.clone();
+            for ty in 0..det.n_ty {
+                for tx in 0..det.n_tx {
+                    let (b, s) = det.mesh_bilinear(det.tile_ix[tx], det.tile_iy[ty]);
+                    let key = |t: f64| if t < 4095.0 { u16::first_above(t).map(|k| k as u32) } else { None };
+                    let (lo, hi) = (key(b + c.k_low * s), key(b + c.k_high * s));
+                    let k = det.tile_keys[ty * det.n_tx + tx];
+                    assert_eq!((k.lo, k.hi, k.lo_on), (lo.unwrap_or(0), hi.unwrap_or(0), lo.is_some()), "{w}x{h} tile {tx} {ty}");
+                }
+            }
         }
     }
 
