@@ -1409,6 +1409,19 @@ impl Detector {
         self.mesh_bilinear(axis_position(&self.cell_cx, x), axis_position(&self.cell_cy, y))
     }
 
+    /// B of [`Detector::background_raw_at`] alone (the clusters need no sigma).
+    fn background_level_raw_at(&self, x: f64, y: f64) -> f64 {
+        if !self.local {
+            return self.bg;
+        }
+        let ((i0, i1, tx), (j0, j1, ty)) = (axis_position(&self.cell_cx, x), axis_position(&self.cell_cy, y));
+        let n = self.n_mx;
+        let at = |i: usize, j: usize| self.cell_bg.get(j * n + i).copied().unwrap_or(0.0);
+        let top = at(i0, j0) * (1.0 - tx) + at(i1, j0) * tx;
+        let bottom = at(i0, j1) * (1.0 - tx) + at(i1, j1) * tx;
+        top * (1.0 - ty) + bottom * ty
+    }
+
     /// Bilinear (B, sigma) between cell centres at interpolation positions from [`axis_position`].
     #[inline]
     fn mesh_bilinear(
@@ -2524,7 +2537,7 @@ impl Detector {
         let n = acc.n.max(1) as f64;
         let (gcx, gcy) = (acc.gx / n, acc.gy / n);
         let b_raw = if self.estimate_background {
-            self.background_raw_at(acc.x_ref + gcx, acc.y_ref + gcy).0
+            self.background_level_raw_at(acc.x_ref + gcx, acc.y_ref + gcy)
         } else {
             0.0
         };
@@ -3110,7 +3123,7 @@ mod tests {
     }
 
     #[test]
-    fn test_tile_thresholds_by_mesh_rows_equal_the_bilinear_mesh() {
+    fn test_tile_thresholds_by_mesh_rows_and_cluster_background_equal_the_bilinear_mesh() {
         let mut rng = Rng(31);
         // A 2-D gradient and a noise that varies, so that no two mesh cells are alike; odd sizes
         // leave partial tiles and cells at the ends.
@@ -3126,6 +3139,11 @@ mod tests {
             assert!(det.local);
             let mut out = Vec::new();
             det.detect(&ImageView::new(&img16, w, h, w).unwrap(), &mut out).unwrap();
+            // The clusters' B alone is the B of the full interpolation, inside and beyond the centres.
+            for k in 0..500 {
+                let (x, y) = (rng.uniform() * (w + 40) as f64 - 20.0, rng.uniform() * (h + 40) as f64 - 20.0);
+                assert_eq!(det.background_level_raw_at(x, y).to_bits(), det.background_raw_at(x, y).0.to_bits(), "{w}x{h} {k}");
+            }
             let c = det.config.clone();
             for ty in 0..det.n_ty {
                 for tx in 0..det.n_tx {
