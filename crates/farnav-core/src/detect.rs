@@ -464,11 +464,12 @@ const _: () = assert!(CELL_BINS == 256);
 const HIST_BINS: usize = 65536;
 const NONE: u32 = u32::MAX;
 
-/// A pixel waiting to start a run of a fill, with the run it was found next to (`from_y` row,
-/// columns `px0..px1`; `from_y` NONE for the seed).
+/// A run waiting in a fill: the whole stretch `x0..x1` of row `y` above the low threshold, with
+/// the run it was found next to (`from_y` row, columns `px0..px1`; `from_y` NONE for the seed's).
 #[derive(Debug, Clone, Copy)]
 struct Pending {
-    x: u32,
+    x0: u32,
+    x1: u32,
     y: u32,
     from_y: u32,
     px0: u32,
@@ -1135,6 +1136,16 @@ fn accumulate_run<T: Pixel>(acc: &mut Acc, row: &[T], x0: usize, x1: usize, y: u
     acc.gxx += gxx;
     acc.gxy += dy * gx;
     acc.gyy += dy * dy * len;
+}
+
+/// Pixel `v` is above the low threshold of `tile`.
+#[inline(always)]
+fn above_low<T: Pixel>(v: T, tile: &TileKeys) -> bool {
+    if T::IS_INTEGER {
+        v.to_bits32() >= tile.lo_int
+    } else {
+        tile.lo_on && v >= T::from_bits32(tile.lo)
+    }
 }
 
 impl Detector {
@@ -2277,8 +2288,8 @@ impl Detector {
     ///
     /// A row's stretches of pixels above the low threshold are marked whole or not at all: the
     /// first run taken in a stretch is all of it (by induction: its seed is unmarked, so the
-    /// whole stretch is). So runs grow by the threshold test alone, and a stretch next to a run
-    /// is tested for a mark once, at its first pixel.
+    /// whole stretch is). So a stretch next to a run is tested for a mark once, at its first
+    /// pixel, and is pushed whole: taken, it needs no test of its pixels.
     ///
     /// Terminates: every run taken marks at least one new pixel, and adds at most one seed per
     /// pixel of the rows next to it; a seed already marked is dropped when taken.
@@ -2295,18 +2306,38 @@ impl Detector {
         int_sat: Option<u32>,
         zero_below: bool,
     ) -> bool {
+        // One loop per kind of sums: the other kind's state stays out of its registers.
+        match int_sat {
+            Some(cap) => self.fill_with::<T, true>(image, sx, sy, n_runs, max_runs, cap, zero_below),
+            None => self.fill_with::<T, false>(image, sx, sy, n_runs, max_runs, 0, zero_below),
+        }
+    }
+
+    /// [`Detector::fill`] with the moments in integers ([`IntSums`], values clipped at `cap`) if
+    /// `INT`, else in floating point.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn fill_with<T: Pixel, const INT: bool>(
+        &mut self,
+        image: &ImageView<'_, T>,
+        sx: usize,
+        sy: usize,
+        n_runs: &mut usize,
+        max_runs: usize,
+        cap: u32,
+        zero_below: bool,
+    ) -> bool {
         let (w, h, sat, wpr) = (self.width, self.height, self.saturation, self.visited_wpr);
         let n_tx = self.n_tx;
         let Self { accs, stack, visited, tile_keys, tile_row, .. } = self;
-        accs.push(Acc {
+        let mut acc = Acc {
             x_ref: sx as f64,
             y_ref: sy as f64,
             peak_raw: f64::NEG_INFINITY,
             bbox: [sx as u32, sy as u32, sx as u32, sy as u32],
             first_key: u64::MAX,
             ..Acc::default()
-        });
-        let Some(acc) = accs.last_mut() else { return false };
+        };
         // A row's pixels and the thresholds of its tiles.
         let line = |y: usize| -> (&[T], &[TileKeys]) {
             let t0 = tile_row.get(y).copied().unwrap_or(0);
@@ -2314,15 +2345,12 @@ impl Detector {
         };
         // Tile of column x: x / BLOCK with tiles of BLOCK columns, else 0 (x < 2^16).
         let shift = if n_tx > 1 { BLOCK.trailing_zeros() } else { 16 };
-        // (above the low threshold, exact zero) of pixel x.
-        let probe = |(row, keys): (&[T], &[TileKeys]), x: usize| -> (bool, bool) {
+        let above = |(row, keys): (&[T], &[TileKeys]), x: usize| -> bool {
             match (keys.get(x >> shift), row.get(x)) {
-                (Some(tile), Some(&v)) if T::IS_INTEGER => (v.to_bits32() >= tile.lo_int, v.is_zero()),
-                (Some(tile), Some(&v)) => (tile.lo_on && v >= T::from_bits32(tile.lo), v.is_zero()),
-                _ => (false, false),
+                (Some(tile), Some(&v)) => above_low(v, tile),
+                _ => false,
             }
         };
-        let above = |ln: (&[T], &[TileKeys]), x: usize| -> bool { probe(ln, x).0 };
         let marked = |visited: &[u64], x: usize, y: usize| -> bool {
             visited.get(y * wpr + x / 64).is_none_or(|wd| wd >> (x % 64) & 1 != 0)
         };
@@ -2344,20 +2372,21 @@ impl Detector {
         let mut sums = IntSums { peak: -1, ..IntSums::default() };
         let mut ok = true;
         stack.clear();
-        stack.push(Pending { x: sx as u32, y: sy as u32, from_y: NONE, px0: 0, px1: 0 });
-        'fill: while let Some(seed) = stack.pop() {
-            let (x, y) = (seed.x as usize, seed.y as usize);
-            let ln = line(y);
-            if marked(visited, x, y) || !above(ln, x) {
-                continue;
-            }
-            let mut x0 = x;
+        let ln = line(sy);
+        if !marked(visited, sx, sy) && above(ln, sx) {
+            let (mut x0, mut x1) = (sx, sx + 1);
             while x0 > 0 && above(ln, x0 - 1) {
                 x0 -= 1;
             }
-            let mut x1 = x + 1;
             while x1 < w && above(ln, x1) {
                 x1 += 1;
+            }
+            stack.push(Pending { x0: x0 as u32, x1: x1 as u32, y: sy as u32, from_y: NONE, px0: 0, px1: 0 });
+        }
+        'fill: while let Some(run) = stack.pop() {
+            let (x0, x1, y) = (run.x0 as usize, run.x1 as usize, run.y as usize);
+            if marked(visited, x0, y) {
+                continue;
             }
             if *n_runs >= max_runs {
                 acc.flags |= flags::PARTIAL;
@@ -2365,16 +2394,24 @@ impl Detector {
                 break;
             }
             *n_runs += 1;
-            for wi in x0 / 64..x1.div_ceil(64) {
-                if let Some(wd) = visited.get_mut(y * wpr + wi) {
-                    let (a, b) = (x0.max(wi * 64) - wi * 64, x1.min(wi * 64 + 64) - wi * 64);
-                    *wd |= (!0u64 >> (64 - (b - a))) << a;
+            let (w0, w1) = (x0 / 64, (x1 - 1) / 64);
+            if w0 == w1 {
+                if let Some(wd) = visited.get_mut(y * wpr + w0) {
+                    *wd |= (!0u64 >> (64 - (x1 - x0))) << (x0 % 64);
+                }
+            } else {
+                for wi in w0..=w1 {
+                    if let Some(wd) = visited.get_mut(y * wpr + wi) {
+                        let (a, b) = (x0.max(wi * 64) - wi * 64, x1.min(wi * 64 + 64) - wi * 64);
+                        *wd |= (!0u64 >> (64 - (b - a))) << a;
+                    }
                 }
             }
-            let row = ln.0;
-            match int_sat {
-                Some(cap) => sums.add_run(row, x0, x1, x0 as i64 - sx as i64, y as i64 - sy as i64, cap),
-                None => accumulate_run(acc, row, x0, x1, y, sat),
+            let row = image.row(y);
+            if INT {
+                sums.add_run(row, x0, x1, x0 as i64 - sx as i64, y as i64 - sy as i64, cap);
+            } else {
+                accumulate_run(&mut acc, row, x0, x1, y, sat);
             }
             acc.n += (x1 - x0) as u32;
             let (rx0, rx1, ry) = (x0 as u32, x1 as u32, y as u32);
@@ -2383,9 +2420,6 @@ impl Detector {
             acc.bbox[2] = acc.bbox[2].max(rx1 - 1);
             acc.bbox[3] = acc.bbox[3].max(ry);
             acc.first_key = acc.first_key.min(((y as u64) << 32) | x0 as u64);
-            if x0 == 0 || x1 == w || y == 0 || y + 1 == h {
-                acc.flags |= flags::IMAGE_BORDER;
-            }
             // Exact zeros next to the run. With `zero_below`, a zero is never above a threshold,
             // so the scans below see every one that matters: the pixels they pass over are above
             // the threshold, and the ends of the run this one was seeded from were tested with it.
@@ -2394,45 +2428,80 @@ impl Detector {
             } else {
                 zeros_around(x0, x1, y)
             };
-            // Seeds in the rows above and below, 8-connected: one per unmarked stretch. In the row
-            // of the run this one was seeded from, nothing is open next to that run (it was a
-            // whole stretch, and its ends are below the threshold): that part is not scanned.
+            // Stretches in the rows above and below, 8-connected, each pushed whole (so that a
+            // run taken needs no test of its pixels). In the row of the run this one was seeded
+            // from, nothing is open next to that run (it was a whole stretch, and its ends are
+            // below the threshold): that part is not scanned.
             let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
             for ny in [y.wrapping_sub(1), y + 1] {
                 if ny >= h {
                     continue;
                 }
                 let nl = line(ny);
-                let (skip0, skip1) = if ny as u32 == seed.from_y {
-                    ((seed.px0 as usize).saturating_sub(1).min(xb), seed.px1 as usize + 1)
+                let (skip0, skip1) = if ny as u32 == run.from_y {
+                    ((run.px0 as usize).saturating_sub(1).min(xb), run.px1 as usize + 1)
                 } else {
                     (xb, xb)
                 };
                 for (a, b) in [(xa, skip0), (skip1.max(xa), xb)] {
                     let mut xx = a;
-                    while xx < b {
-                        let (up, z) = probe(nl, xx);
-                        if !up {
-                            zero |= zero_below & z;
-                            xx += 1;
+                    'chunk: while xx < b {
+                        // Pixels of one tile at a time: one threshold, no bounds check per pixel.
+                        let end = b.min((xx | (BLOCK - 1)) + 1);
+                        let (Some(tile), Some(seg)) = (nl.1.get(xx >> shift), nl.0.get(xx..end)) else {
+                            xx = end;
                             continue;
-                        }
-                        if !marked(visited, xx, ny) {
-                            if stack.len() >= max_runs {
-                                // The run's zero neighbours count before the cut, as in full.
-                                if zero || zeros_around(x0, x1, y) {
-                                    acc.flags |= flags::ZERO_BORDER;
-                                }
-                                acc.flags |= flags::PARTIAL;
-                                ok = false;
-                                break 'fill;
+                        };
+                        let mut i = 0;
+                        while let Some(&v) = seg.get(i) {
+                            i += 1;
+                            if !above_low(v, tile) {
+                                zero |= zero_below & v.is_zero();
+                                continue;
                             }
-                            stack.push(Pending { x: xx as u32, y: ny as u32, from_y: y as u32, px0: x0 as u32, px1: x1 as u32 });
+                            let mut s = xx + i - 1;
+                            while seg.get(i).is_some_and(|&v| above_low(v, tile)) {
+                                i += 1;
+                            }
+                            let mut e = xx + i;
+                            let open = !marked(visited, s, ny);
+                            // Past the tile: the whole stretch if open, else up to b to skip it.
+                            if e == end {
+                                let lim = if open { w } else { b };
+                                while e < lim && above(nl, e) {
+                                    e += 1;
+                                }
+                            }
+                            if open {
+                                if stack.len() >= max_runs {
+                                    // The run's zero neighbours count before the cut, as in full.
+                                    if zero || zeros_around(x0, x1, y) {
+                                        acc.flags |= flags::ZERO_BORDER;
+                                    }
+                                    acc.flags |= flags::PARTIAL;
+                                    ok = false;
+                                    break 'fill;
+                                }
+                                if s == a {
+                                    while s > 0 && above(nl, s - 1) {
+                                        s -= 1;
+                                    }
+                                }
+                                stack.push(Pending {
+                                    x0: s as u32,
+                                    x1: e as u32,
+                                    y: ny as u32,
+                                    from_y: y as u32,
+                                    px0: x0 as u32,
+                                    px1: x1 as u32,
+                                });
+                            }
+                            if e > end {
+                                xx = e;
+                                continue 'chunk;
+                            }
                         }
-                        xx += 1;
-                        while xx < b && above(nl, xx) {
-                            xx += 1;
-                        }
+                        xx = end;
                     }
                 }
             }
@@ -2440,9 +2509,14 @@ impl Detector {
                 acc.flags |= flags::ZERO_BORDER;
             }
         }
-        if int_sat.is_some() {
-            sums.store(acc);
+        let b = acc.bbox;
+        if acc.n > 0 && (b[0] == 0 || b[1] == 0 || b[2] as usize + 1 == w || b[3] as usize + 1 == h) {
+            acc.flags |= flags::IMAGE_BORDER;
         }
+        if INT {
+            sums.store(&mut acc);
+        }
+        accs.push(acc);
         ok
     }
 
