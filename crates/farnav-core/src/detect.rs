@@ -1053,8 +1053,14 @@ impl IntSums {
         self.peak = peak;
         // Geometric sums of the run in closed form.
         let n = (x1 - x0) as i64;
-        let gx = n * dx0 + n * (n - 1) / 2;
-        let gxx = n * dx0 * dx0 + dx0 * n * (n - 1) + (n - 1) * n * (2 * n - 1) / 6;
+        // Unsigned divisions of the (nonnegative) sums of 0..n and its squares: a shift and a
+        // multiply, no sign fix-up.
+        let (tri, sq) = {
+            let m = n as u64;
+            ((m * m.wrapping_sub(1) / 2) as i64, (m.wrapping_sub(1) * m * (2 * m).wrapping_sub(1) / 6) as i64)
+        };
+        let gx = n * dx0 + tri;
+        let gxx = n * dx0 * dx0 + 2 * dx0 * tri + sq;
         let [a0, ax, ay, axx, axy, ayy] = &mut self.s;
         *a0 += s0;
         *ax += sx;
@@ -2383,7 +2389,9 @@ impl Detector {
             }
             stack.push(Pending { x0: x0 as u32, x1: x1 as u32, y: sy as u32, from_y: NONE, px0: 0, px1: 0 });
         }
-        'fill: while let Some(run) = stack.pop() {
+        // The last stretch pushed, held out of `stack`: taken next, it skips a store and a load.
+        let mut next: Option<Pending> = stack.pop();
+        'fill: while let Some(run) = next.take().or_else(|| stack.pop()) {
             let (x0, x1, y) = (run.x0 as usize, run.x1 as usize, run.y as usize);
             if marked(visited, x0, y) {
                 continue;
@@ -2452,15 +2460,17 @@ impl Detector {
                             xx = end;
                             continue;
                         };
+                        let tile = *tile;
                         let mut i = 0;
                         while let Some(&v) = seg.get(i) {
                             i += 1;
-                            if !above_low(v, tile) {
-                                zero |= zero_below & v.is_zero();
+                            if !above_low(v, &tile) {
+                                // Without `zero_below`, `zeros_around` saw this pixel already.
+                                zero |= v.is_zero();
                                 continue;
                             }
                             let mut s = xx + i - 1;
-                            while seg.get(i).is_some_and(|&v| above_low(v, tile)) {
+                            while seg.get(i).is_some_and(|&v| above_low(v, &tile)) {
                                 i += 1;
                             }
                             let mut e = xx + i;
@@ -2473,7 +2483,7 @@ impl Detector {
                                 }
                             }
                             if open {
-                                if stack.len() >= max_runs {
+                                if stack.len() + next.is_some() as usize >= max_runs {
                                     // The run's zero neighbours count before the cut, as in full.
                                     if zero || zeros_around(x0, x1, y) {
                                         acc.flags |= flags::ZERO_BORDER;
@@ -2487,7 +2497,7 @@ impl Detector {
                                         s -= 1;
                                     }
                                 }
-                                stack.push(Pending {
+                                let held = next.replace(Pending {
                                     x0: s as u32,
                                     x1: e as u32,
                                     y: ny as u32,
@@ -2495,6 +2505,9 @@ impl Detector {
                                     px0: x0 as u32,
                                     px1: x1 as u32,
                                 });
+                                if let Some(p) = held {
+                                    stack.push(p);
+                                }
                             }
                             if e > end {
                                 xx = e;
@@ -3201,6 +3214,27 @@ mod tests {
         assert_eq!(out.len(), 1);
         assert_eq!((out[0].n_pixels, out[0].flags), (4, 0));
         assert_eq!(out[0].bbox, [80, 60, 81, 61]);
+    }
+
+    #[test]
+    fn test_fill_counts_the_held_stretch_among_the_pending_ones() {
+        // A run of 21 pixels over 6 single-pixel stretches, room for 5 runs: the sixth stretch
+        // finds 5 pending (the last one pushed held apart counts too), so the cluster stops at
+        // its first run; counting only the stack, it would go on to the run limit (25 pixels).
+        let (w, h) = (24, 5);
+        let mut img = vec![100u16; w * h];
+        img[w..w + 21].fill(1000);
+        for x in (0..12).step_by(2) {
+            img[2 * w + x] = 200;
+        }
+        let cap = DetectCapacity { max_clusters: 10, max_runs: 5 };
+        let mut det = Detector::new(fixed(150.0 / 4095.0, 300.0 / 4095.0, false), w, h, 4095.0, cap).unwrap();
+        let mut out = Vec::with_capacity(10);
+        let st = det.detect(&ImageView::new(&img, w, h, w).unwrap(), &mut out).unwrap();
+        assert!(st.run_overflow);
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].flags & flags::PARTIAL, flags::PARTIAL);
+        assert_eq!(out[0].n_pixels, 21);
     }
 
     #[test]
