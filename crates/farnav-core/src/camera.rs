@@ -33,10 +33,26 @@ pub const UNPROJECT_MAX_ITERATIONS: usize = 30;
 pub const UNPROJECT_LANES: usize = 4;
 /// Newton stops once the step is below this, pixels.
 const UNPROJECT_STEP_TOL_PX: f64 = 1e-10;
+/// Modes of [`CameraModel::undistort_lanes_of`]: k1 only, radial only, all terms.
+const LANES_K1: u8 = 0;
+const LANES_RADIAL: u8 = 1;
+const LANES_FULL: u8 = 2;
 /// Round-trip accuracy the model must reach over the image to be accepted by [`CameraModel::new`], pixels.
 pub const ROUND_TRIP_TOL_PX: f64 = 1e-3;
 /// Samples per image edge used to validate the inverse and bound the field of view.
 const EDGE_SAMPLES: usize = 16;
+
+/// All ones when `c`, else zero.
+#[inline(always)]
+fn mask(c: bool) -> u64 {
+    (c as u64).wrapping_neg()
+}
+
+/// `a` where `m` is all ones, `b` where it is zero.
+#[inline(always)]
+fn select(m: u64, a: f64, b: f64) -> f64 {
+    f64::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
 
 /// Intrinsics of the spec's camera model (all distortion coefficients in pixel units).
 #[derive(Debug, Clone, PartialEq)]
@@ -175,19 +191,6 @@ impl CameraModel {
         ((xd, yd), j)
     }
 
-    /// [`CameraModel::distort_with_jacobian`] without the tangential terms: the same values
-    /// when `tangential == [0, 0]`.
-    #[inline]
-    fn radial_distort_with_jacobian(&self, xu: f64, yu: f64) -> ((f64, f64), [[f64; 2]; 2]) {
-        let [k1, k2, k3] = self.radial;
-        let r2 = xu * xu + yu * yu;
-        let k = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-        let dk = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3);
-        let cross = 2.0 * dk * xu * yu;
-        let j = [[k + 2.0 * dk * xu * xu, cross], [cross, k + 2.0 * dk * yu * yu]];
-        ((xu * k, yu * k), j)
-    }
-
     /// Distorted pixel of a camera-frame direction; `None` when `dir_cam.z <= 0`.
     pub fn project(&self, dir_cam: &Vec3) -> Option<Vec2> {
         let z = dir_cam.z;
@@ -306,21 +309,30 @@ impl CameraModel {
     /// [`CameraModel::undistort`] of [`UNPROJECT_LANES`] pixels at once, the same operations per
     /// lane: every lane computes each iteration, a stopped lane discards it.
     fn undistort_lanes(&self, px: &[Vec2; UNPROJECT_LANES]) -> ([f64; UNPROJECT_LANES], [f64; UNPROJECT_LANES], [bool; UNPROJECT_LANES]) {
-        if self.tangential == [0.0, 0.0] {
-            self.undistort_lanes_of::<false>(px)
+        let [k1, k2, k3] = self.radial;
+        let short = if self.tangential != [0.0, 0.0] {
+            None
+        } else if k2 == 0.0 && k3 == 0.0 && k1 != 0.0 && k1.is_finite() {
+            self.undistort_lanes_of::<LANES_K1>(px)
         } else {
-            self.undistort_lanes_of::<true>(px)
-        }
+            self.undistort_lanes_of::<LANES_RADIAL>(px)
+        };
+        let nan = ([f64::NAN; UNPROJECT_LANES], [f64::NAN; UNPROJECT_LANES], [false; UNPROJECT_LANES]);
+        short.or_else(|| self.undistort_lanes_of::<LANES_FULL>(px)).unwrap_or(nan)
     }
 
-    /// [`CameraModel::undistort_lanes`]; without `TANGENTIAL` the tangential terms, all zero, are
-    /// left out (adding a zero product does not change a sum of nonzero terms, and the zero terms
-    /// here are only zero when the whole sum is).
-    #[inline(always)]
-    fn undistort_lanes_of<const TANGENTIAL: bool>(
+    /// [`CameraModel::undistort_lanes`]. Below [`LANES_FULL`] the tangential terms, all zero, are
+    /// left out: each is then a signed zero, which does not change a sum of nonzero terms (and
+    /// the zero terms here are only zero when the whole sum is). [`LANES_K1`] (k2, k3 zero, k1
+    /// nonzero) also drops the higher radial terms, which are signed zeros too, so that
+    /// `k == 1 + r2 k1` and `dk == k1` exactly. Both hold while `r2` (times 3) is finite: a
+    /// zero times an infinite term is NaN. Below [`LANES_FULL`], `None` when a running lane
+    /// reaches an `r2` where that may fail; never `None` in [`LANES_FULL`].
+    #[inline(never)]
+    fn undistort_lanes_of<const MODE: u8>(
         &self,
         px: &[Vec2; UNPROJECT_LANES],
-    ) -> ([f64; UNPROJECT_LANES], [f64; UNPROJECT_LANES], [bool; UNPROJECT_LANES]) {
+    ) -> Option<([f64; UNPROJECT_LANES], [f64; UNPROJECT_LANES], [bool; UNPROJECT_LANES])> {
         const L: usize = UNPROJECT_LANES;
         let mut xd = [0.0; L];
         let mut yd = [0.0; L];
@@ -338,41 +350,70 @@ impl CameraModel {
                 (xu[l], yu[l], done[l]) = (f64::NAN, f64::NAN, true);
             }
         }
+        // Lane state as all-ones / all-zero words and every step one loop over the lanes: the
+        // lanes then share vector instructions, and a stopped lane's discarded iteration is a
+        // bitwise select instead of a branch.
+        let mut done_m: [u64; L] = core::array::from_fn(|l| mask(done[l]));
+        let mut ok_m = [0u64; L];
+        let (k1, k2, k3) = (self.radial[0], self.radial[1], self.radial[2]);
+        let k1x2 = 2.0 * k1;
+        let mut wild = 0u64;
+        let (mut j00, mut j01, mut j10, mut j11) = ([0.0; L], [0.0; L], [0.0; L], [0.0; L]);
+        let (mut ex, mut ey) = ([0.0; L], [0.0; L]);
         for _ in 0..UNPROJECT_MAX_ITERATIONS {
-            if done.iter().all(|&d| d) {
-                return (xu, yu, ok);
+            if done_m.iter().all(|&d| d != 0) {
+                break;
             }
-            let dj: [_; L] = core::array::from_fn(|l| {
-                if TANGENTIAL {
-                    self.distort_with_jacobian(xu[l], yu[l])
-                } else {
-                    self.radial_distort_with_jacobian(xu[l], yu[l])
+            if MODE == LANES_FULL {
+                for l in 0..L {
+                    let ((x, y), j) = self.distort_with_jacobian(xu[l], yu[l]);
+                    (ex[l], ey[l], j00[l], j01[l], j10[l], j11[l]) = (x, y, j[0][0], j[0][1], j[1][0], j[1][1]);
                 }
-            });
-            let step: [_; L] = core::array::from_fn(|l| {
-                let ((ex, ey), j) = dj[l];
-                let (rx, ry) = (ex - xd[l], ey - yd[l]);
-                let det = j[0][0] * j[1][1] - j[0][1] * j[1][0];
-                let nx = (j[1][1] * rx - j[0][1] * ry) / det;
-                let ny = (j[0][0] * ry - j[1][0] * rx) / det;
-                // Singular Jacobian: fall back to a fixed-point step.
-                if det.abs() > 1e-12 && det.is_finite() {
-                    (nx, ny)
-                } else {
-                    (rx, ry)
+            } else {
+                let r2: [f64; L] = core::array::from_fn(|l| xu[l] * xu[l] + yu[l] * yu[l]);
+                for l in 0..L {
+                    wild |= !done_m[l] & !mask(r2[l] < 1e300);
                 }
-            });
+                let (k, dk2): ([f64; L], [f64; L]) = if MODE == LANES_K1 {
+                    (core::array::from_fn(|l| 1.0 + r2[l] * k1), [k1x2; L])
+                } else {
+                    (
+                        core::array::from_fn(|l| 1.0 + r2[l] * (k1 + r2[l] * (k2 + r2[l] * k3))),
+                        core::array::from_fn(|l| 2.0 * (k1 + r2[l] * (2.0 * k2 + r2[l] * 3.0 * k3))),
+                    )
+                };
+                for l in 0..L {
+                    let t = dk2[l] * xu[l];
+                    j00[l] = k[l] + t * xu[l];
+                    j01[l] = t * yu[l];
+                    j10[l] = j01[l];
+                    j11[l] = k[l] + dk2[l] * yu[l] * yu[l];
+                    ex[l] = xu[l] * k[l];
+                    ey[l] = yu[l] * k[l];
+                }
+            }
             for l in 0..L {
-                let (sx, sy) = step[l];
+                let (rx, ry) = (ex[l] - xd[l], ey[l] - yd[l]);
+                let det = j00[l] * j11[l] - j01[l] * j10[l];
+                let nx = (j11[l] * rx - j01[l] * ry) / det;
+                let ny = (j00[l] * ry - j10[l] * rx) / det;
+                // Singular Jacobian: fall back to a fixed-point step.
+                let newton = mask(det.abs() > 1e-12) & mask(det.is_finite());
+                let (sx, sy) = (select(newton, nx, rx), select(newton, ny, ry));
                 let (x1, y1) = (xu[l] - sx, yu[l] - sy);
-                let stop_bad = !(x1.is_finite() && y1.is_finite());
-                let stop_ok = sx.abs() < UNPROJECT_STEP_TOL_PX && sy.abs() < UNPROJECT_STEP_TOL_PX;
-                let keep = done[l];
-                xu[l] = if keep { xu[l] } else { x1 };
-                yu[l] = if keep { yu[l] } else { y1 };
-                ok[l] = if keep { ok[l] } else { !stop_bad && stop_ok };
-                done[l] = keep || stop_bad || stop_ok;
+                let stop_bad = !(mask(x1.is_finite()) & mask(y1.is_finite()));
+                let stop_ok = mask(sx.abs() < UNPROJECT_STEP_TOL_PX) & mask(sy.abs() < UNPROJECT_STEP_TOL_PX);
+                let keep = done_m[l];
+                xu[l] = select(keep, xu[l], x1);
+                yu[l] = select(keep, yu[l], y1);
+                ok_m[l] = (keep & ok_m[l]) | (!keep & !stop_bad & stop_ok);
+                done_m[l] = keep | stop_bad | stop_ok;
             }
+        }
+        let wild = wild != 0;
+        for l in 0..L {
+            ok[l] = ok_m[l] != 0;
+            done[l] = done_m[l] != 0;
         }
         for l in 0..L {
             if !done[l] {
@@ -380,7 +421,11 @@ impl CameraModel {
                 ok[l] = (ex - xd[l]).abs() < ROUND_TRIP_TOL_PX * 1e-3 && (ey - yd[l]).abs() < ROUND_TRIP_TOL_PX * 1e-3;
             }
         }
-        (xu, yu, ok)
+        if wild {
+            None
+        } else {
+            Some((xu, yu, ok))
+        }
     }
 
     /// True if `pixel` lies on the image at least `margin_px` inside its outer pixel edges.
@@ -592,6 +637,8 @@ mod tests {
         // Folds over near the corners: some pixels do not converge.
         let folded = CameraModel { radial: [-5e-6, 0.0, 0.0], ..CameraModel::vbs() };
         let mut pixels = vec![Vec2::new(f64::NAN, 3.0), Vec2::new(396.0, 289.0), Vec2::new(f64::INFINITY, 1.0), Vec2::new(-0.5, 579.5)];
+        // Offsets whose r^2 overflows (or nearly): the k1-only terms are not exact there.
+        pixels.extend([Vec2::new(1e160, 3.0), Vec2::new(3.0, -1e155), Vec2::new(1e150, 1e150), Vec2::new(-1e100, 7.0)]);
         // On the principal axes (zero offsets) and near them.
         for v in [-0.5, 12.25, 288.0, 289.0, 289.0 + 1e-12, 380.0, 396.0, 396.0 - 1e-13, 579.5] {
             pixels.extend([Vec2::new(396.0, v), Vec2::new(380.0, v), Vec2::new(v, 289.0), Vec2::new(v, 300.0)]);
