@@ -336,11 +336,11 @@ pub struct StarIdentifier {
     /// unprojects points around the image border: done once per camera, not once per frame).
     fov_camera: Option<CameraModel>,
     fov_half_rad: f64,
-    /// One bit per catalog star, by brightness rank ([`StarCatalog::rank`]), all clear between
-    /// frames; sized by [`StarIdentifier::reserve_catalog`] (empty: predictions are sorted).
-    rank_bits: Vec<u64>,
-    /// Set bits of `rank_bits` before each word (valid for the words of the last frame's stars).
-    rank_prefix: Vec<u32>,
+    /// Catalogs of up to this many stars ([`StarIdentifier::reserve_catalog`]) have their
+    /// predictions put in rank order by [`radix_rank_order`] (0: they are sorted).
+    radix_stars: usize,
+    /// Scratch of [`radix_rank_order`], sized like `order`.
+    order_tmp: Vec<u32>,
 }
 
 impl StarIdentifier {
@@ -391,19 +391,16 @@ impl StarIdentifier {
             last_correction: Quat::identity(),
             fov_camera: None,
             fov_half_rad: f64::NAN,
-            rank_bits: Vec::new(),
-            rank_prefix: Vec::new(),
+            radix_stars: 0,
+            order_tmp: Vec::with_capacity(query_cap),
         })
     }
 
     /// Size the identifier for catalogs of up to `n_stars` stars: their predictions are then
-    /// ordered by brightness rank in one pass over a bit set instead of being sorted (the same
-    /// order). Allocates; call at configuration time. Larger catalogs keep the sort.
+    /// ordered by brightness rank with a radix sort on the ranks instead of a comparison sort
+    /// (the same order). Call at configuration time. Larger catalogs keep the sort.
     pub fn reserve_catalog(&mut self, n_stars: usize) {
-        self.rank_bits.clear();
-        self.rank_bits.resize(n_stars.div_ceil(64), 0);
-        self.rank_prefix.clear();
-        self.rank_prefix.resize(n_stars.div_ceil(64), 0);
+        self.radix_stars = n_stars;
     }
 
     /// Predict the stars with the *apparent* camera attitude `q_cam_from_j2000_apparent` and mark
@@ -573,38 +570,8 @@ impl StarIdentifier {
     /// Fill `order` with the indices of `cand` by brightness rank (ranks below `n_stars`).
     fn order_candidates(&mut self, n_stars: usize) {
         self.order.clear();
-        if self.rank_bits.len().saturating_mul(64) >= n_stars && self.rank_prefix.len() == self.rank_bits.len() {
-            // The ranks as bits: a star's place in rank order is the number of bits below its
-            // own (set bits before its word, plus those below it in the word), without a sort.
-            let (mut lo, mut hi) = (usize::MAX, 0usize);
-            for c in &self.cand {
-                let w = (c.rank as usize) >> 6;
-                if let Some(word) = self.rank_bits.get_mut(w) {
-                    *word |= 1u64 << (c.rank & 63);
-                    lo = lo.min(w);
-                    hi = hi.max(w);
-                }
-            }
-            if lo > hi {
-                return;
-            }
-            let mut total = 0u32;
-            for w in lo..=hi {
-                self.rank_prefix[w] = total;
-                // Branch-free count: with about one star per word, a test for "at most one bit"
-                // mispredicts often and costs more than the count.
-                total += self.rank_bits[w].count_ones();
-            }
-            self.order.resize((total as usize).min(self.order.capacity()), u32::MAX);
-            for (i, c) in self.cand.iter().enumerate() {
-                let w = (c.rank as usize) >> 6;
-                let (Some(&word), Some(&before)) = (self.rank_bits.get(w), self.rank_prefix.get(w)) else { continue };
-                let below = word & ((1u64 << (c.rank & 63)) - 1);
-                if let Some(o) = self.order.get_mut((before + below.count_ones()) as usize) {
-                    *o = i as u32;
-                }
-            }
-            self.rank_bits[lo..=hi].fill(0);
+        if n_stars <= self.radix_stars {
+            radix_rank_order(&self.cand, &mut self.order, &mut self.order_tmp);
         } else {
             // (rank, index) as integer keys.
             self.sort_keys.clear();
@@ -1203,6 +1170,62 @@ fn greedy(
     }
 }
 
+/// Indices of `cand` (as many as `order` and `tmp` hold) by (rank, index) into `order`, by a
+/// least-significant-digit radix sort on the ranks: 8-bit digits, only as many as the largest
+/// rank has. For a few hundred stars its two passes cost far less than a comparison sort or a
+/// per-catalog bit set (whose words need a software popcount each on baseline x86-64).
+fn radix_rank_order(cand: &[Candidate], order: &mut Vec<u32>, tmp: &mut Vec<u32>) {
+    let n = cand.len().min(order.capacity()).min(tmp.capacity());
+    let cand = &cand[..n];
+    order.clear();
+    let bits = 32 - cand.iter().fold(0u32, |m, c| m | c.rank).leading_zeros();
+    let passes = bits.div_ceil(8);
+    if passes == 0 {
+        order.extend(0..n as u32);
+        return;
+    }
+    // Digits of equal width (8 bits at most): fewer buckets to sum in the last pass.
+    let width = bits.div_ceil(passes);
+    let digit_mask = (1u32 << width) - 1;
+    order.resize(n, 0);
+    tmp.clear();
+    tmp.resize(n, 0);
+    let mut count = [0u32; 256];
+    for p in 0..passes {
+        let shift = width * p;
+        let count = &mut count[..=digit_mask as usize];
+        count.fill(0);
+        for c in cand {
+            count[((c.rank >> shift) & digit_mask) as usize] += 1;
+        }
+        // Stable scatter by this digit, from the start of each digit's bucket; the first pass
+        // reads the stars in index order.
+        let mut start = 0;
+        for slot in count.iter_mut() {
+            (*slot, start) = (start, start + *slot);
+        }
+        let mut put = |i: u32, rank: u32| {
+            let slot = &mut count[((rank >> shift) & digit_mask) as usize];
+            if let Some(t) = tmp.get_mut(*slot as usize) {
+                *t = i;
+            }
+            *slot += 1;
+        };
+        if p == 0 {
+            for (i, c) in cand.iter().enumerate() {
+                put(i as u32, c.rank);
+            }
+        } else {
+            for &i in order.iter() {
+                if let Some(c) = cand.get(i as usize) {
+                    put(i, c.rank);
+                }
+            }
+        }
+        core::mem::swap(order, tmp);
+    }
+}
+
 /// A test on the undistorted position of a star of the cone, before the distortion and without
 /// a division, that rejects only stars the region test of [`project_star`] rejects too.
 ///
@@ -1607,6 +1630,30 @@ mod tests {
                     assert_eq!(stars(&sorted), stars(&ranked));
                     assert!(!sorted.predicted().is_empty());
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn test_radix_rank_order_equals_sort_by_rank_and_index() {
+        let mut seed: u64 = 0x2545_f491_4f6c_dd1d;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        for (n, max_rank) in [(0, 0u32), (1, 0), (5, 0), (7, 1), (300, 255), (300, 256), (250, 23_000), (600, 40), (400, 1 << 20), (300, u32::MAX)] {
+            let cand: Vec<Candidate> = (0..n)
+                .map(|_| Candidate { x: 0.0, y: 0.0, pos: 0, rank: (next() % (max_rank as u64 + 1)) as u32 })
+                .collect();
+            for cap in [n, n / 2] {
+                let (mut order, mut tmp) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+                radix_rank_order(&cand, &mut order, &mut tmp);
+                let mut keys: Vec<(u32, u32)> = (0..cap as u32).map(|i| (cand[i as usize].rank, i)).collect();
+                keys.sort_unstable();
+                assert_eq!(order, keys.iter().map(|k| k.1).collect::<Vec<_>>(), "n {n} max {max_rank} cap {cap}");
+                assert_eq!(order.capacity(), cap);
             }
         }
     }
