@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import shutil
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from synth import edit_csv, read_rows, render_sequence, small_camera, small_spec  # noqa: E402
 
 from farnav.cli import main  # noqa: E402
+from farnav.errors import ConfigError  # noqa: E402
 from farnav.frames import write_frame  # noqa: E402
 from farnav.spec import RESULTS_COLUMNS  # noqa: E402
 from farnav.track import (CLUSTER_COLUMNS, RESULTS_EXTRA_COLUMNS, TrackSummary,  # noqa: E402
@@ -123,6 +125,31 @@ def test_failed_run_leaves_earlier_results_untouched(seq, capsys):
     assert results.read_text() == "earlier results\n"
     assert clusters.read_text() == "earlier clusters\n"
     assert sorted(p.name for p in seq.iterdir() if p.name.startswith(".")) == []
+
+
+def _decode_threads() -> list[str]:
+    return [t.name for t in threading.enumerate() if t.name.startswith("farnav-decode")]
+
+
+@requires_core
+def test_decoding_threads_end_with_a_failed_run(seq, capsys):
+    write_frame(seq / "frames" / "000003.png", np.zeros((10, 10), dtype=np.uint16))
+    _fails(capsys, seq)
+    assert _decode_threads() == []
+
+
+def test_decoding_threads_end_when_the_pipeline_cannot_be_built(seq, monkeypatch):
+    # Decoding starts before the pipeline is built; a failure there must stop it.
+    from farnav import pipeline
+
+    def refuse(*args, **kwargs):
+        raise ConfigError("rejected", field="track.dp_max_px")
+
+    monkeypatch.setattr(pipeline.Pipeline, "from_sequence", staticmethod(refuse))
+    with pytest.raises(ConfigError, match="rejected"):
+        track_sequence(seq, progress=False, workers=2)
+    assert _decode_threads() == []
+    assert not (seq / "results.csv").exists()
 
 
 # ---- outputs ----

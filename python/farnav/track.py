@@ -115,32 +115,46 @@ class TrackSummary:
         return "\n".join(lines)
 
 
-def _decode_ahead(seq: Sequence, workers: int, wait: list[float]) -> Iterator[np.ndarray]:
-    """Yield the frames in order, decoded by ``workers`` threads at most ``2 * workers`` ahead.
+class _DecodeAhead:
+    """The frames in order, decoded by ``workers`` threads at most ``2 * workers`` ahead.
 
-    The time spent blocked on a frame is added to ``wait[0]``.
+    Decoding starts at construction, so that it overlaps whatever the caller does before the first
+    frame (building the pipeline and its catalog). ``wait_s``: seconds spent blocked on a frame.
+    ``close`` drops the frames not yet started and waits for the running ones.
     """
-    n = len(seq)
-    depth = 2 * workers
-    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="farnav-decode") as pool:
-        pending: deque[Future] = deque()
-        nxt = 0
-        try:
-            while nxt < n and len(pending) < depth:
-                pending.append(pool.submit(seq.read_frame, nxt))
-                nxt += 1
-            while pending:
-                t0 = time.perf_counter()
-                image = pending.popleft().result()
-                wait[0] += time.perf_counter() - t0
-                if nxt < n:
-                    pending.append(pool.submit(seq.read_frame, nxt))
-                    nxt += 1
-                yield image
-        finally:
-            # On an error (here or in the consumer) drop the frames not yet started.
-            for fut in pending:
-                fut.cancel()
+
+    def __init__(self, seq: Sequence, workers: int):
+        self._seq = seq
+        self._n = len(seq)
+        self._depth = 2 * workers
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="farnav-decode")
+        self._pending: deque[Future] = deque()
+        self._next = 0
+        self.wait_s = 0.0
+        self._submit()
+
+    def _submit(self) -> None:
+        while self._next < self._n and len(self._pending) < self._depth:
+            self._pending.append(self._pool.submit(self._seq.read_frame, self._next))
+            self._next += 1
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return self
+
+    def __next__(self) -> np.ndarray:
+        if not self._pending:
+            raise StopIteration
+        t0 = time.perf_counter()
+        image = self._pending.popleft().result()
+        self.wait_s += time.perf_counter() - t0
+        self._submit()
+        return image
+
+    def close(self) -> None:
+        for fut in self._pending:
+            fut.cancel()
+        self._pending.clear()
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _fmt_vec(v: Any, n: int) -> list[str]:
@@ -221,21 +235,25 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
 
     from .pipeline import Pipeline
 
+    # Decoding starts before the pipeline is built, which takes a few tenths of a second.
+    decoded = _DecodeAhead(seq, workers)
     try:
         pipe = Pipeline.from_sequence(seq, config)
     except ConfigError as exc:
+        decoded.close()
         # The core names the key; say which file it came from.
         raise _with_source(exc, config_path, seq.root / "camera.toml") from exc
+    except BaseException:
+        decoded.close()
+        raise
 
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
     core_s = 0.0
-    wait = [0.0]
     t_loop = time.perf_counter()
     clusters_cm = (atomic_write(clusters_path) if clusters_path is not None
                    else contextlib.nullcontext())
-    decoded = _decode_ahead(seq, workers, wait)
-    with atomic_write(results_path) as rfh, clusters_cm as cfh, contextlib.closing(decoded):
+    with contextlib.closing(decoded), atomic_write(results_path) as rfh, clusters_cm as cfh:
         rw = csv.writer(rfh, lineterminator="\n")
         rw.writerow(RESULTS_ALL_COLUMNS)
         cw = None
@@ -272,7 +290,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         mean_stars=statistics.fmean(n_stars), median_stars=statistics.median(n_stars),
         n_attitude_updates=n_att, n_hotspots_last=hot_last, n_hotspots_max=hot_max,
         n_catalog_stars=pipe.n_catalog_stars, wall_time_s=t_end - t_start,
-        loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=wait[0],
+        loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=decoded.wait_s,
         workers=workers)
 
 
