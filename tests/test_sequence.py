@@ -16,7 +16,7 @@ from synth import edit_csv, read_rows, render_sequence, small_spec  # noqa: E402
 from farnav.errors import FrameError, SequenceError  # noqa: E402
 from farnav.frames import write_frame  # noqa: E402
 from farnav.sequence import Sequence  # noqa: E402
-from farnav.spec import parse_utc  # noqa: E402
+from farnav.spec import parse_utc, parse_utc_many  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +93,33 @@ def test_bad_time_names_the_field(seq):
     edit_csv(seq / "telemetry.csv", 2, "time_utc", "2012-04-25 12:18:56")
     e = _error(seq)
     assert (e.row, e.field) == (2, "time_utc")
+
+
+def test_impossible_date_names_the_row_and_field(seq):
+    # A well-formed time ERFA rejects: the batch parse falls back to row by row.
+    edit_csv(seq / "telemetry.csv", 3, "time_utc", "2012-02-30T00:00:00.000Z")
+    with pytest.raises(SequenceError) as ei:
+        Sequence.open(seq)
+    assert (ei.value.row, ei.value.field) == (3, "time_utc") and "bad day" in str(ei.value)
+
+
+def test_an_earlier_bad_row_is_named_before_a_later_bad_time(seq):
+    edit_csv(seq / "telemetry.csv", 2, "q_body_from_j2000_x", "nan")
+    edit_csv(seq / "telemetry.csv", 4, "time_utc", "2012-02-30T00:00:00.000Z")
+    with pytest.raises(SequenceError) as ei:
+        Sequence.open(seq)
+    assert (ei.value.row, ei.value.field) == (2, "q_body_from_j2000_x")
+
+
+def test_batch_time_parse_equals_one_by_one():
+    texts = ["2012-04-25T12:18:54.000Z", "2012-04-25T12:18:54.125Z", "2016-12-31T23:59:60.500Z",
+             "2017-01-01T00:00:00.000Z", "1999-02-28T00:00:00Z", " 2021-06-15T06:07:08.9Z "]
+    got = parse_utc_many(texts)
+    assert got.tolist() == [parse_utc(t) for t in texts]
+    assert parse_utc_many([]).shape == (0,)
+    for bad in ("2012-04-25T12:18:54", "2012-02-30T00:00:00Z", "2012-04-25T24:00:00Z"):
+        with pytest.raises(ValueError):
+            parse_utc_many(texts[:2] + [bad])
 
 
 def test_non_increasing_time_gives_both_times(seq):

@@ -17,8 +17,8 @@ import numpy as np
 from .camera import Camera
 from .errors import FrameError, SequenceError
 from .frames import read_frame
-from .spec import (HOTSPOT_COLUMNS, TELEMETRY_COLUMNS, TRUTH_COLUMNS, parse_utc, read_camera_toml,
-                   read_csv_rows)
+from .spec import (HOTSPOT_COLUMNS, TELEMETRY_COLUMNS, TRUTH_COLUMNS, parse_utc, parse_utc_many,
+                   read_camera_toml, read_csv_rows)
 
 QUATERNION_NORM_TOLERANCE = 0.01
 """Largest accepted | |q| - 1 | of a telemetry quaternion; rounding in a CSV stays far below it,
@@ -66,7 +66,8 @@ def _number(text: str | None, *, path: Path, row: int, field: str) -> float:
 
 
 def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
-               t_prev: tuple[float, str] | None) -> FrameRecord:
+               t_prev: tuple[float, str] | None, t: float | None = None) -> FrameRecord:
+    """Row ``index`` of the telemetry; ``t``: its time already parsed, if it was."""
     row = index + 1
     frame = (rec.get("frame") or "").strip()
     if not frame:
@@ -76,10 +77,11 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
         raise SequenceError(f"frame file {fpath} does not exist", path=tel, row=row,
                             field="frame")
     time_utc = (rec.get("time_utc") or "").strip()
-    try:
-        t = parse_utc(time_utc)
-    except ValueError as exc:
-        raise SequenceError(str(exc), path=tel, row=row, field="time_utc") from None
+    if t is None:
+        try:
+            t = parse_utc(time_utc)
+        except ValueError as exc:
+            raise SequenceError(str(exc), path=tel, row=row, field="time_utc") from None
     if t_prev is not None and not t > t_prev[0]:
         raise SequenceError(f"time {time_utc} is not after the previous row's {t_prev[1]}; "
                             "times must be strictly increasing", path=tel, row=row,
@@ -157,10 +159,16 @@ class Sequence:
         rows = read_csv_rows(tel, TELEMETRY_COLUMNS)
         if not rows:
             raise SequenceError("no frames: telemetry.csv has a header but no rows", path=tel)
+        # Every time in one ERFA call; if any is bad, row by row, so that the error names the
+        # first bad row after the rows before it were checked in full.
+        try:
+            times = parse_utc_many([(rec.get("time_utc") or "").strip() for rec in rows]).tolist()
+        except ValueError:
+            times = [None] * len(rows)
         frames: list[FrameRecord] = []
         prev = None
         for i, rec in enumerate(rows):
-            fr = _parse_row(root, tel, i, rec, prev)
+            fr = _parse_row(root, tel, i, rec, prev, times[i])
             frames.append(fr)
             prev = (fr.t_j2000_s, fr.time_utc)
         hot = root / "hotspots.csv"

@@ -49,12 +49,8 @@ _J2000_JD = 2451545.0
 _DAY_S = 86400.0
 
 
-def parse_utc(text: str) -> float:
-    """Parse one ISO 8601 UTC time (``2012-04-25T12:18:54.000Z``) to TT seconds since J2000.0.
-
-    Raises:
-        ValueError: the text is not an ISO 8601 UTC time with a trailing ``Z``.
-    """
+def _utc_fields(text: str) -> tuple[int, int, int, int, int, float]:
+    """(year, month, day, hour, minute, second) of an ISO 8601 UTC time with a trailing ``Z``."""
     s = text.strip()
     if not s.endswith("Z") or "T" not in s:
         raise ValueError(f"'{text}' is not ISO 8601 UTC with a trailing Z")
@@ -67,10 +63,36 @@ def parse_utc(text: str) -> float:
         raise ValueError(f"'{text}' is not ISO 8601 UTC with a trailing Z") from exc
     if not (0 <= hour < 24 and 0 <= minute < 60 and 0.0 <= sec < 61.0):
         raise ValueError(f"'{text}' has an out-of-range clock")
-    utc1, utc2 = erfa.dtf2d("UTC", year, month, day, hour, minute, sec)
+    return year, month, day, hour, minute, sec
+
+
+def parse_utc(text: str) -> float:
+    """Parse one ISO 8601 UTC time (``2012-04-25T12:18:54.000Z``) to TT seconds since J2000.0.
+
+    Raises:
+        ValueError: the text is not an ISO 8601 UTC time with a trailing ``Z``.
+    """
+    utc1, utc2 = erfa.dtf2d("UTC", *_utc_fields(text))
     tai1, tai2 = erfa.utctai(utc1, utc2)
     tt1, tt2 = erfa.taitt(tai1, tai2)
     return float(((tt1 - _J2000_JD) + tt2) * _DAY_S)
+
+
+def parse_utc_many(texts: Sequence[str]) -> np.ndarray:
+    """:func:`parse_utc` of every text, by one ERFA call per step (the same values).
+
+    Raises:
+        ValueError: some text is not a valid time (which one: see :func:`parse_utc`).
+    """
+    fields = np.array([_utc_fields(t) for t in texts], dtype=np.float64).reshape(-1, 6)
+    iy, im, iday, ihr, imn = (fields[:, k].astype(np.int64) for k in range(5))
+    try:
+        utc1, utc2 = erfa.dtf2d("UTC", iy, im, iday, ihr, imn, fields[:, 5])
+    except erfa.ErfaError as exc:
+        raise ValueError(str(exc)) from None
+    tai1, tai2 = erfa.utctai(utc1, utc2)
+    tt1, tt2 = erfa.taitt(tai1, tai2)
+    return ((np.asarray(tt1) - _J2000_JD) + np.asarray(tt2)) * _DAY_S
 
 
 def format_utc(t_j2000_s: float) -> str:
