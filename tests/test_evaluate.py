@@ -238,6 +238,16 @@ def test_bad_quaternion_and_bad_flag_raise(tmp_path):
     assert (exc.value.row, exc.value.field) == (1, "target_found")
 
 
+def test_bad_telemetry_time_names_its_row(tmp_path):
+    seq = make_sequence(tmp_path / "s", n=6)
+    header, rows = read_csv(seq / "telemetry.csv")
+    rows[4][header.index("time_utc")] = "2012-02-30T00:00:00.000Z"
+    write_csv(seq / "telemetry.csv", header, rows)
+    with pytest.raises(InputError) as exc:
+        evaluate_sequences([(seq, None)], write_json=False)
+    assert (exc.value.path.name, exc.value.row, exc.value.field) == ("telemetry.csv", 5, "time_utc")
+
+
 def test_missing_truth_raises(tmp_path):
     seq = make_sequence(tmp_path / "s", n=4, truth=False)
     with pytest.raises(InputError) as exc:

@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 from .camera import Camera
 from .errors import SequenceError
 from .spec import (FORMAT_VERSION, RESULTS_COLUMNS, TELEMETRY_COLUMNS, TRUTH_COLUMNS, atomic_write,
-                   parse_utc, read_camera_toml, read_csv_rows)
+                   parse_utc, parse_utc_many, read_camera_toml, read_csv_rows)
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 HIT_RADIUS_PX = 3.0
@@ -387,12 +387,17 @@ def load_run(seq_dir: str | Path, results_path: str | Path | None = None, *,
             raise SequenceError(f"frame '{f}' appears twice (first in row {seen[f] + 1})",
                                 path=tel_path, row=i + 1, field="frame")
         seen[f] = i
-    t = np.empty(len(tel_rows))
-    for i, r in enumerate(tel_rows):
-        try:
-            t[i] = parse_utc(r.get("time_utc") or "")
-        except ValueError as exc:
-            raise SequenceError(str(exc), path=tel_path, row=i + 1, field="time_utc") from None
+    try:
+        t = parse_utc_many([r.get("time_utc") or "" for r in tel_rows])
+    except ValueError:
+        # Row by row, to name the first bad one.
+        for i, r in enumerate(tel_rows):
+            try:
+                parse_utc(r.get("time_utc") or "")
+            except ValueError as exc:
+                raise SequenceError(str(exc), path=tel_path, row=i + 1,
+                                    field="time_utc") from None
+        raise
     q_body = _quaternions(tel_rows, "q_body_from_j2000", tel_path, True)
     results = _read_results(results_path, frames, tel_path)
     truth_path = seq_dir / "truth.csv"
