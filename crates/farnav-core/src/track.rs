@@ -652,6 +652,24 @@ fn sort_ring(ring: &[[f64; 2]], keys: &mut Vec<u64>, out: &mut Vec<(f64, u16)>) 
     }
 }
 
+/// Keep `(d, value())` among the `K` nearest so far (`best_d` ascending, `best_v` alongside):
+/// an entry is taken only when strictly nearer than the `K`-th, so ties keep the earlier one.
+/// `value` is evaluated only for an entry taken.
+#[inline]
+fn keep_nearest<const K: usize>(best_d: &mut [f64; K], best_v: &mut [f64; K], d: f64, value: impl FnOnce() -> f64) {
+    if K == 0 || !(d < best_d[K - 1]) {
+        return;
+    }
+    let mut k = K - 1;
+    while k > 0 && best_d[k - 1] > d {
+        best_d[k] = best_d[k - 1];
+        best_v[k] = best_v[k - 1];
+        k -= 1;
+    }
+    best_d[k] = d;
+    best_v[k] = value();
+}
+
 /// The range of every entry of `sorted` (value-sorted, finite query `q`) whose distance
 /// `|v - q|` is at most `dk`, that of the `k`-th nearest (the farthest when fewer; -inf when
 /// none), and `dk`: every entry left out is strictly farther than `k` in it. `|v - q|` as
@@ -1028,17 +1046,7 @@ impl Tracker {
             if e[0] > lmax {
                 return;
             }
-            let d = (e[0] - lp).abs();
-            if d < best_d[PSF_K - 1] {
-                let mut k = PSF_K - 1;
-                while k > 0 && best_d[k - 1] > d {
-                    best_d[k] = best_d[k - 1];
-                    best_m[k] = best_m[k - 1];
-                    k -= 1;
-                }
-                best_d[k] = d;
-                best_m[k] = e[1];
-            }
+            keep_nearest(&mut best_d, &mut best_m, (e[0] - lp).abs(), || e[1]);
         };
         self.psf.iter().for_each(&mut visit);
         let n = best_d.iter().filter(|d| d.is_finite()).count();
@@ -1122,20 +1130,7 @@ impl Tracker {
             }
             n
         } else {
-            self.noise.iter().for_each(|e| {
-                let d = (e[0] - ls).abs();
-                if d < best_d[NOISE_K - 1] {
-                    let r = scaled(e);
-                    let mut k = NOISE_K - 1;
-                    while k > 0 && best_d[k - 1] > d {
-                        best_d[k] = best_d[k - 1];
-                        best_r[k] = best_r[k - 1];
-                        k -= 1;
-                    }
-                    best_d[k] = d;
-                    best_r[k] = r;
-                }
-            });
+            self.noise.iter().for_each(|e| keep_nearest(&mut best_d, &mut best_r, (e[0] - ls).abs(), || scaled(e)));
             best_d.iter().filter(|d| d.is_finite()).count()
         };
         if n < PSF_MIN_REF {
