@@ -3493,15 +3493,18 @@ mod tests {
         assert!(floor_f64(f64::NAN).is_nan());
     }
 
+    /// `n` stars (x, y, flux) spread over a 752 x 580 frame.
+    fn vbs_stars(rng: &mut Rng, n: usize) -> Vec<(f64, f64, f64)> {
+        (0..n).map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 800.0 + rng.uniform() * 6000.0)).collect()
+    }
+
     #[test]
     fn test_detector_reused_over_changing_backgrounds_equals_a_fresh_one() {
         // The local background keeps its sample slot table from frame to frame and rewrites it
         // only where the bins move: a level or noise change between frames must give exactly what
         // a new detector gives (unit and wider bins, a gradient, a pedestal near saturation).
         let mut rng = Rng(11);
-        let stars: Vec<(f64, f64, f64)> = (0..60)
-            .map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 800.0 + rng.uniform() * 6000.0))
-            .collect();
+        let stars = vbs_stars(&mut rng, 60);
         let mut det =
             Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
         let (mut out, mut fresh_out) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
@@ -3763,9 +3766,7 @@ mod tests {
         // out per cell afterwards: frames with zero regions (ROI-like, cell edges inside them),
         // counts below the bins next to them, and none, each as u16 and as f32 holding integers.
         let mut rng = Rng(23);
-        let stars: Vec<(f64, f64, f64)> = (0..40)
-            .map(|_| (rng.uniform() * 752.0, rng.uniform() * 580.0, 800.0 + rng.uniform() * 6000.0))
-            .collect();
+        let stars = vbs_stars(&mut rng, 40);
         let scenes: [(f64, f64, bool, bool); 4] =
             [(2000.0, 4.0, true, true), (90.0, 4.0, true, false), (1500.0, 20.0, false, false), (2500.0, 3.0, false, true)];
         for (k, &(level, noise, zero_band, low)) in scenes.iter().enumerate() {
