@@ -513,8 +513,8 @@ mod tests {
     fn test_vbs_matches_new_with_table_1_values() {
         assert_eq!(CameraModel::vbs(), vbs_new());
         let c = CameraModel::vbs();
-        assert!((c.fx - 2347.325_581_395).abs() < 1e-6);
-        assert!((c.fy - 2432.168_674_699).abs() < 1e-6);
+        assert!((c.fx - 2_347.325_581_395).abs() < 1e-6);
+        assert!((c.fy - 2_432.168_674_699).abs() < 1e-6);
     }
 
     #[test]

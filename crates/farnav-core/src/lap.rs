@@ -320,8 +320,8 @@ mod tests {
         };
         for r in 0..rows {
             let mut next = best.clone(); // row r left unassigned
-            for mask in 0..n_masks {
-                let Some((p, c)) = best[mask] else { continue };
+            for (mask, b) in best.iter().enumerate().take(n_masks) {
+                let Some((p, c)) = *b else { continue };
                 for col in 0..cols {
                     let w = cost[r * cols + col];
                     if mask & (1 << col) != 0 || !w.is_finite() {

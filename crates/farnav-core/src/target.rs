@@ -924,7 +924,7 @@ mod tests {
         let r = robust(&frames);
         for (k, f) in frames.iter().enumerate() {
             let t = r.tracks[k][f.target.unwrap()];
-            assert_eq!(t.shape, if k == 0 { t.shape } else { t.shape });
+            assert_ne!(t.shape, Shape::Sharp, "frame {k}: the target taken for a sharp cluster");
             assert!(!t.hot, "frame {k}: target flagged hot");
         }
         let f = frames.last().unwrap();

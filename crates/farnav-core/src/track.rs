@@ -2289,14 +2289,14 @@ mod tests {
         let st = tr.update(&frame(&c2, &s2, &q2, 30.0, &cam));
         let t = tr.tracks();
         assert_eq!(t.len(), 8);
-        for j in 0..4 {
-            assert_eq!(t[j].prev, Some(3 - j as u32), "star {j} linked to its own previous cluster");
-            assert!(t[j].dp_inertial_px < 1e-3, "propagation error {}", t[j].dp_inertial_px);
-            assert!((t[j].dp_px - 50.0).abs() < 3.0, "image displacement {}", t[j].dp_px);
-            assert_eq!(t[j].n_linked, 1);
+        for (j, tj) in t.iter().enumerate().take(4) {
+            assert_eq!(tj.prev, Some(3 - j as u32), "star {j} linked to its own previous cluster");
+            assert!(tj.dp_inertial_px < 1e-3, "propagation error {}", tj.dp_inertial_px);
+            assert!((tj.dp_px - 50.0).abs() < 3.0, "image displacement {}", tj.dp_px);
+            assert_eq!(tj.n_linked, 1);
         }
-        for j in 4..8 {
-            assert_eq!(t[j].prev, None, "decoy {j} must stay unlinked");
+        for (j, tj) in t.iter().enumerate().skip(4) {
+            assert_eq!(tj.prev, None, "decoy {j} must stay unlinked");
         }
         assert_eq!(st.n_linked, 4);
         // Track ids carry over.
@@ -2602,7 +2602,8 @@ mod tests {
             // the least total cost.
             let mut best = (0usize, f64::INFINITY);
             let mut assign = [usize::MAX; 5];
-            fn rec(i: usize, used: u32, n_links: usize, cost: f64, prev: &[Cluster], cur: &[Cluster], assign: &mut [usize; 5], best: &mut (usize, f64), best_assign: &mut [usize; 5]) {
+        #[allow(clippy::too_many_arguments)]
+        fn rec(i: usize, used: u32, n_links: usize, cost: f64, prev: &[Cluster], cur: &[Cluster], assign: &mut [usize; 5], best: &mut (usize, f64), best_assign: &mut [usize; 5]) {
                 if i == prev.len() {
                     if n_links > best.0 || (n_links == best.0 && cost < best.1 - 1e-12) {
                         *best = (n_links, cost);

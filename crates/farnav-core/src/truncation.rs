@@ -388,6 +388,7 @@ mod tests {
     }
 
     /// Pixel-integrated elliptical Gaussian on a pedestal, `w x h`, raw u16 values.
+    #[allow(clippy::too_many_arguments)]
     fn gaussian_image(w: usize, h: usize, x0: f64, y0: f64, sx: f64, sy: f64, peak_sum: f64, bg: f64) -> Vec<f64> {
         let mut img = vec![bg; w * h];
         let (kx, ky) = (std::f64::consts::SQRT_2 * sx, std::f64::consts::SQRT_2 * sy);
