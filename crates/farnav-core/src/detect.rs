@@ -1473,13 +1473,22 @@ impl Detector {
             if T::IS_INTEGER && !local {
                 // Only the histogram is needed: the grid serves the mesh. (chunks_exact: `chunks`
                 // and `step_by` cost a length check per sample.)
-                let chunks = src.chunks_exact(step);
-                let last = chunks.remainder().first();
-                for &v in chunks.map(|c| &c[0]).chain(last) {
+                let mut count = |v: T| {
                     let u = v.to_bits32() & 0xFFFF;
                     hist[u as usize] += 1;
                     min_m1 = min_m1.min(u.wrapping_sub(1));
                     max = max.max(u);
+                };
+                // The whole chunks, then the rest (a chained iterator tests which part it is in
+                // at every sample).
+                let mut chunks = src.chunks_exact(step);
+                for c in &mut chunks {
+                    if let Some(&v) = c.first() {
+                        count(v);
+                    }
+                }
+                if let Some(&v) = chunks.remainder().first() {
+                    count(v);
                 }
             } else if T::IS_INTEGER {
                 for (d, &v) in dst.iter_mut().zip(src.iter().step_by(step)) {
