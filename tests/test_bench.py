@@ -287,6 +287,21 @@ def test_report_table_is_well_formed_with_every_row_and_target():
     assert "cpu" in text and "cores" in text
 
 
+def test_plot_of_the_report_is_an_svg_linked_from_the_table(tmp_path):
+    report = _fake_report()
+    path = tmp_path / "results.svg"
+    bench.write_plot(report, path)
+    svg = path.read_text()
+    assert svg.lstrip().startswith("<?xml") and "<svg" in svg
+    for label in ("752x580", "4096x4096", "P1", "P3", "E &lt;= 1.5 x L", "share of the allowance"):
+        assert label in svg, label
+    # The RSS run at 1.2 against 1.10 uses 1.09 of its allowance; E/L 1.4 against 1.5 uses 0.93.
+    assert " 1.09" in svg and " 0.93" in svg
+    assert "](results.svg)" in report.format_markdown(plot="results.svg")
+    assert "results.svg" not in report.format_markdown()
+    assert [p.name for p in tmp_path.iterdir()] == ["results.svg"]
+
+
 def test_targets_pass_and_miss_by_their_own_direction():
     t = {r.key: r for r in _fake_report().targets}
     assert t["E/L"].measured == pytest.approx(1.4) and t["E/L"].verdict == "pass"
@@ -337,6 +352,8 @@ def test_bench_smoke_times_every_case_on_a_small_run(tmp_path):
     text = out.read_text(encoding="utf-8")
     for key in ("L", "D", "Da", "E", "E6", "E9", "P1", "P2", "P3"):
         assert f"| {key} | " in text
+    # The plot beside the table, linked from it.
+    assert "](results.svg)" in text and "<svg" in (tmp_path / "results.svg").read_text()
 
 
 @pytest.mark.slow

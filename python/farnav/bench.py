@@ -37,6 +37,7 @@ import csv
 import dataclasses
 import datetime as _dt
 import gc
+import io
 import math
 import os
 import platform
@@ -987,13 +988,17 @@ class BenchReport:
     notes: list[str]
     seconds: float = 0.0
 
-    def format_markdown(self) -> str:
-        """The results table (markdown), as printed and as written to results.md."""
+    def format_markdown(self, plot: str | None = None) -> str:
+        """The results table (markdown), as printed and as written to results.md; ``plot``: the
+        file name of the plot written next to it, linked under the header."""
         out = ["# farnav benchmark results", ""]
         out.append(f"Run {self.date_utc}{' (--quick)' if self.quick else ''}, "
                    f"{self.seconds:.0f} s in all. Machine: " + ", ".join(
                        f"{k} {v}" for k, v in self.machine.items()) + ".")
         out.append("")
+        if plot:
+            out += [f"![Per-frame medians with their quartiles, and each figure against its goal]"
+                    f"({plot})", ""]
         out.append("Per-frame medians (IQR) in ms, one core, ns/px in brackets. Two groups, each "
                    "interleaved on the same frames in a random order every round: the pipeline "
                    "group (L, Lf, D, Da, E, E6, E9) and the peer group (L*, D*, Da*, P1, P2, P3); "
@@ -1070,6 +1075,65 @@ class BenchReport:
         if self.notes:
             out += ["", "Notes:", ""] + [f"- {n}" for n in self.notes]
         return "\n".join(out) + "\n"
+
+
+# Cases in the plot's left panel, in order, with the group their median is taken from.
+_PLOT_CASES = (("L", "L"), ("D", "D"), ("Da", "Da"), ("E", "E"), ("P1", "P1"), ("P2", "P2"),
+               ("P3", "P3"))
+
+
+def plot_report(report: BenchReport):
+    """Two panels: per-frame medians (ms, log scale, quartiles as whiskers) of the main cases at
+    every frame size, and every figure to reach as the share of its allowance it uses (measured /
+    limit for an upper limit, limit / measured for a lower one: a pass is at most 1)."""
+    from .plots import new_figure
+
+    fig = new_figure(11.0, 4.6)
+    ax, bx = fig.subplots(1, 2, width_ratios=(1.35, 1.0))
+    sizes = report.sizes
+    width = 0.8 / max(len(sizes), 1)
+    for j, size in enumerate(sizes):
+        med, lo, hi, xs = [], [], [], []
+        for i, (key, _) in enumerate(_PLOT_CASES):
+            st = (size.peer_stats if key.startswith("P") and size.peer_stats else size.stats).get(key)
+            if st is None:
+                continue
+            xs.append(i + (j - (len(sizes) - 1) / 2) * width)
+            med.append(st.median_ns / 1e6)
+            lo.append((st.median_ns - st.q1_ns) / 1e6)
+            hi.append((st.q3_ns - st.median_ns) / 1e6)
+        ax.bar(xs, med, width=width, yerr=[lo, hi], capsize=2, label=size.label)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(_PLOT_CASES)), [k for k, _ in _PLOT_CASES])
+    ax.set_ylabel("per frame, ms (median, quartiles)")
+    ax.set_title("farnav (L floor, D, Da, E) and peers (P1 scipy, P2 OpenCV, P3 SEP)")
+    ax.legend(title="frame", fontsize=8)
+    ax.grid(axis="y", which="both", alpha=0.3)
+    rows = [t for t in report.targets if math.isfinite(t.measured) and t.measured > 0]
+    share = [t.measured / t.limit if t.op == "<=" else t.limit / t.measured for t in rows]
+    colors = ["#2a9d4b" if t.passed else "#d03030" for t in rows]
+    y = np.arange(len(rows))[::-1]
+    bx.barh(y, share, color=colors)
+    bx.axvline(1.0, color="k", lw=1)
+    for yy, sh in zip(y, share):
+        bx.text(sh, yy, f" {sh:.2f}", va="center", fontsize=7)
+    bx.set_yticks(y, [f"{t.text}  ({t.measured:.3g})" for t in rows], fontsize=7)
+    bx.set_xlim(0.0, 1.15 * max([1.2, *share]))
+    bx.set_xlabel("share of the allowance used (pass <= 1)")
+    bx.set_title(f"figures to reach ({report.date_utc})")
+    return fig
+
+
+def write_plot(report: BenchReport, path: Path) -> None:
+    """:func:`plot_report` as SVG at ``path``, written atomically."""
+    import matplotlib
+
+    buf = io.StringIO()
+    # Text as text: searchable, and a fraction of the size of glyph paths.
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        plot_report(report).savefig(buf, format="svg")
+    with atomic_write(path) as fh:
+        fh.write(buf.getvalue())
 
 
 def _fmt_ratio(stats: dict[str, Stat], num: str, den: str) -> str:
@@ -1337,13 +1401,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not a.no_reexec:
         _reexec_single_threaded(argv)
     report = run_bench(options_from_args(a), verbose=not a.quiet)
-    text = report.format_markdown()
+    if a.no_write:
+        print(report.format_markdown())
+        return 0
+    path = Path(a.output or default_results_path())
+    plot = path.with_suffix(".svg")
+    text = report.format_markdown(plot=plot.name)
     print(text)
-    if not a.no_write:
-        path = a.output or default_results_path()
-        with atomic_write(path) as fh:
-            fh.write(text)
-        print(f"written: {path}")
+    write_plot(report, plot)
+    with atomic_write(path) as fh:
+        fh.write(text)
+    print(f"written: {path}, {plot}")
     return 0
 
 
