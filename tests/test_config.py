@@ -229,6 +229,19 @@ def test_save_load_round_trip_is_exact_and_atomic(tmp_path):
     assert load_config(p) == PipelineConfig.robust()
 
 
+def test_atomic_writes_get_the_permissions_of_a_plain_open(tmp_path):
+    # mkstemp makes owner-only files; outputs must be readable as any file the user writes.
+    from farnav.spec import atomic_write
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    for mode, data in (("w", "text"), ("wb", b"bytes")):
+        out = tmp_path / f"atomic-{mode}"
+        with atomic_write(out, mode) as fh:
+            fh.write(data)
+        assert out.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+
+
 def test_example_toml_is_complete_commented_and_loads_back(tmp_path):
     text = example_toml()
     doc = tomllib.loads(text)

@@ -44,6 +44,11 @@ TRUTH_COLUMNS = (
 )
 HOTSPOT_COLUMNS = ("x", "y")
 
+# The process's umask, read once at import (setting it is the only portable way to read it,
+# and doing so later could race with threads creating files).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
 # J2000.0 = 2000-01-01T12:00:00 TT, as a two-part Julian date.
 _J2000_JD = 2451545.0
 _DAY_S = 86400.0
@@ -182,11 +187,15 @@ def _toml_number(value: float) -> str:
 def atomic_write(path: str | Path, mode: str = "w", **kwargs) -> Iterator[io.IOBase]:
     """Open a temporary file next to ``path`` and move it over ``path`` only on success.
 
-    A crash or exception leaves any earlier ``path`` untouched and no partial file behind.
+    A crash or exception leaves any earlier ``path`` untouched and no partial file behind. The
+    file gets the permissions a plain ``open`` would give it (``0o666`` less the umask), not the
+    owner-only ones of a temporary file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with contextlib.suppress(OSError):
+        os.fchmod(fd, 0o666 & ~_UMASK)
     if "b" not in mode:
         kwargs.setdefault("newline", "")
         kwargs.setdefault("encoding", "utf-8")
