@@ -164,14 +164,18 @@ def test_peer_centroids_agree_with_farnav_on_isolated_stars(frame_and_thresholds
     assert len(got["x"]) == len(ref["x"])
 
 
-def test_time_interleaved_measures_every_case_on_every_round():
+@pytest.mark.parametrize("progress", [None, "752x580 pipeline"])
+def test_time_interleaved_measures_every_case_on_every_round(progress, capsys):
     calls = {"a": [], "b": []}
     cases = {k: bench.Case(lambda i, k=k: calls[k].append(i)) for k in calls}
-    stats = bench.time_interleaved(cases, n_items=3, reps=7, warmup=2)
+    stats = bench.time_interleaved(cases, n_items=3, reps=7, warmup=2, progress=progress)
     assert set(stats) == {"a", "b"}
     assert all(s.n == 7 and s.median_ns > 0 and s.q1_ns <= s.median_ns <= s.q3_ns
                for s in stats.values())
     assert calls["a"] == [r % 3 for r in range(9)] == calls["b"]
+    # The bar goes to stderr, and only when asked for.
+    err = capsys.readouterr().err
+    assert (progress in err) if progress else err == ""
 
 
 def _numbered_frames(n: int) -> bench.FrameSet:

@@ -119,7 +119,8 @@ class Case:
 
 
 def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
-                     warmup: int, order: Sequence[int] | None = None) -> dict[str, Stat]:
+                     warmup: int, order: Sequence[int] | None = None,
+                     progress: str | None = None) -> dict[str, Stat]:
     """Median time per call of each case, interleaved round by round on the same items.
 
     Round ``r`` runs every case once on item ``r % n_items``, or on ``order[r % len(order)]``
@@ -127,7 +128,11 @@ def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
     pipeline cases, which step through the sequence, see the round's frame too). The cases run
     in a new random order each round (seeded, reproducible): with a fixed cyclic order, each
     case would always follow the same case and run in its cache shadow (E after SEP, say).
+    ``progress``: the label of a progress bar over the rounds on stderr (None: no bar); it is
+    drawn between rounds, never inside a timed call.
     """
+    from tqdm import tqdm
+
     names = list(cases)
     samples = {k: np.empty(reps, dtype=np.int64) for k in names}
     clock = time.perf_counter_ns
@@ -136,7 +141,10 @@ def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
     gc.disable()
     try:
         rng = np.random.default_rng(20261214)
+        bar = tqdm(total=warmup + reps, desc=progress, unit="round", leave=False,
+                   mininterval=0.5, disable=progress is None)
         for r in range(warmup + reps):
+            bar.update(1)
             i = order[r % len(order)] if order else r % n_items
             for k in rng.permutation(len(names)):
                 name = names[k]
@@ -148,6 +156,7 @@ def time_interleaved(cases: dict[str, Case], n_items: int, reps: int,
                 dt = clock() - t0
                 if r >= warmup:
                     samples[name][r - warmup] = dt
+        bar.close()
     finally:
         if was_enabled:
             gc.enable()
@@ -605,8 +614,9 @@ class SizeResult:
 
 
 def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, object],
-                 with_peers: bool = True) -> SizeResult:
-    """Time L, D, Da, E (and E6, E9 when given) and the peers on the same frames."""
+                 with_peers: bool = True, progress: bool = False) -> SizeResult:
+    """Time L, D, Da, E (and E6, E9 when given) and the peers on the same frames; ``progress``:
+    a progress bar over the rounds of each group."""
     core = _import_core()
     _single_thread_peers()
     sat = fs.camera.saturation
@@ -664,10 +674,11 @@ def measure_size(fs: FrameSet, reps: int, warmup: int, catalogs: dict[str, objec
     # Every case on the frame the pipeline runners are at: each runner is called once a round
     # from round 0, so its call r processes order[r % len(order)].
     order = next(iter(runners.values())).order if runners else None
-    stats = time_interleaved(cases, n, reps, warmup, order)
+    bar = (lambda group: f"{fs.label} {group}") if progress else (lambda group: None)
+    stats = time_interleaved(cases, n, reps, warmup, order, progress=bar("pipeline"))
     peer_stats = None
     if with_peers:
-        peer_stats = time_interleaved(peer_cases, n, reps, warmup, order)
+        peer_stats = time_interleaved(peer_cases, n, reps, warmup, order, progress=bar("peers"))
         stats.update({k: v for k, v in peer_stats.items() if k.startswith("P")})
     key_e = "E" if "E" in runners else next(iter(runners), None)
     n_cl, n_st = [], []
@@ -1286,7 +1297,7 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
                 catalogs["E6"] = load_catalog(6.0, float(fs.t_j2000_s[0]))
                 catalogs["E9"] = load_catalog(9.0, float(fs.t_j2000_s[0]))
             _log(f"timing {fs.label}: {len(fs.frames)} frames x {reps} repetitions", verbose)
-            res = measure_size(fs, reps, max(3, reps // 10), catalogs)
+            res = measure_size(fs, reps, max(3, reps // 10), catalogs, progress=verbose)
             notes += res.notes
             sizes.append(res)
             del fs
