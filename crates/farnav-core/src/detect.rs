@@ -674,17 +674,13 @@ fn selection_stats(values: &[f32], work: &mut [f32]) -> (f64, f64) {
 /// edges, where `F(m + d) - F(m - d)` is piecewise linear in `d`.
 fn hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
     let n: u64 = counts.iter().map(|&c| c as u64).sum();
-    hist_median_mad_n(counts, n, e0, w)
-}
-
-/// [`hist_median_mad`] with the total count `n` known.
-fn hist_median_mad_n(counts: &[u32], n: u64, e0: f64, w: f64) -> Option<(f64, f64)> {
     hist_median_mad_from(counts, n, (0, 0), e0, w)
 }
 
-/// [`hist_median_mad_n`] with the median scan started at `start = (s, c)`: `s` a multiple of 16
-/// and `c` the count below bin `s`, less than half of `n` (the same result as from bin 0, the
-/// groups below `s` not summed again). Any other `start` scans from bin 0.
+/// [`hist_median_mad`] with the total count `n` known and the median scan started at
+/// `start = (s, c)`: `s` a multiple of 16 and `c` the count below bin `s`, less than half of `n`
+/// (the same result as from bin 0, the groups below `s` not summed again). Any other `start`
+/// scans from bin 0.
 fn hist_median_mad_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64) -> Option<(f64, f64)> {
     let nb = counts.len();
     if n == 0 || nb == 0 {
@@ -3593,7 +3589,7 @@ mod tests {
         }
     }
 
-    /// [`hist_median_mad_n`] as first written: the scan from bin 0, both counts read every step.
+    /// [`hist_median_mad`] as first written: the scan from bin 0, both counts read every step.
     fn plain_hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
         let nb = counts.len();
         let n: u64 = counts.iter().map(|&c| c as u64).sum();
@@ -3656,7 +3652,7 @@ mod tests {
             let n: u64 = counts.iter().map(|&c| c as u64).sum();
             let (e0, w) = (rng.uniform() * 1000.0 - 500.0, 0.5 + rng.uniform() * 8.0);
             let want = plain_hist_median_mad(&counts, e0, w);
-            assert_eq!(hist_median_mad_n(&counts, n, e0, w), want, "trial {trial}");
+            assert_eq!(hist_median_mad_from(&counts, n, (0, 0), e0, w), want, "trial {trial}");
             // Every start, valid (a multiple of 16 below the median) or not (falls back).
             for s in 0..=nb {
                 let below: u64 = counts[..s].iter().map(|&c| c as u64).sum();
