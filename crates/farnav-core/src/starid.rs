@@ -336,6 +336,9 @@ pub struct StarIdentifier {
     /// unprojects points around the image border: done once per camera, not once per frame).
     fov_camera: Option<CameraModel>,
     fov_half_rad: f64,
+    /// Half-angle of the last prediction's cone, radians: every predicted star lies within it
+    /// of the boresight.
+    cone_half_rad: f64,
     /// Catalogs of up to this many stars ([`StarIdentifier::reserve_catalog`]) have their
     /// predictions put in rank order by [`radix_rank_order`] (0: they are sorted).
     radix_stars: usize,
@@ -391,6 +394,7 @@ impl StarIdentifier {
             last_correction: Quat::identity(),
             fov_camera: None,
             fov_half_rad: f64::NAN,
+            cone_half_rad: f64::NAN,
             radix_stars: 0,
             order_tmp: Vec::with_capacity(query_cap),
         })
@@ -511,6 +515,7 @@ impl StarIdentifier {
             self.fov_camera = Some(camera.clone());
         }
         let half_angle = self.fov_half_rad + margin_rad;
+        self.cone_half_rad = half_angle;
         let margin_px = margin_px(camera, margin_rad);
         let pre = RegionPretest::new(camera, half_angle, margin_px);
         // The attitude as a rotation matrix: one product per star instead of the quaternion's.
@@ -864,7 +869,10 @@ impl StarIdentifier {
         self.best_pairs.clear();
         if n_tight >= 3 {
             if let Some(q_fit) = self.fit_rotation(&Quat::identity()) {
-                if enough && self.max_shift_px(camera, &q_fit) < FAST_PATH_SHIFT_FRACTION * self.config.refine_radius_px {
+                let limit = FAST_PATH_SHIFT_FRACTION * self.config.refine_radius_px;
+                // The bound from the fit's angle alone decides most frames without projecting
+                // every star again.
+                if enough && (shift_bound_px(camera, self.cone_half_rad, &q_fit) < limit || self.max_shift_px(camera, &q_fit) < limit) {
                     return Consensus::Prior;
                 }
                 // The tight matches say the prior is off: refine from their fit first.
@@ -1295,6 +1303,31 @@ fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_p
     in_region.then_some(p)
 }
 
+/// Upper bound of [`StarIdentifier::max_shift_px`] from the angle theta of `q_corr` alone,
+/// pixels (infinite when it cannot bound). Every predicted star lies within `cone_half_rad` of
+/// the boresight, so the arc to its rotated direction (at most theta long) stays within
+/// `cone_half_rad + theta`; along it a unit step on the sphere moves the ideal offsets by at most
+/// `f / Z^2` (gnomonic projection), and the distortion's Jacobian stretches that by at most
+/// `|k| + 2 |dk/dr2| r2` plus its tangential part's Frobenius norm at the largest radius. Slacks
+/// far above rounding.
+fn shift_bound_px(camera: &CameraModel, cone_half_rad: f64, q_corr: &Quat) -> f64 {
+    // theta = 2 atan(|v| / |w|) <= 2 |v| / |w|.
+    let theta = 2.0 * q_corr.imag().norm() / q_corr.w.abs() * (1.0 + 1e-9);
+    let angle = cone_half_rad + theta + 1e-6;
+    if !(angle > 0.0 && angle < 1.5) {
+        return f64::INFINITY;
+    }
+    let t = angle.tan();
+    let f = camera.fx.abs().max(camera.fy.abs());
+    let r2 = (f * t) * (f * t);
+    let [k1, k2, k3] = camera.radial.map(f64::abs);
+    let [p1, p2] = camera.tangential.map(f64::abs);
+    let k = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+    let dk = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3);
+    let stretch = k + 2.0 * dk * r2 + 12.0 * (p1 + p2) * r2.sqrt();
+    theta * f * (1.0 + t * t) * stretch * (1.0 + 1e-6) + 1e-6
+}
+
 /// Pixel margin of the consensus search region for a prior error of `margin_rad`.
 fn margin_px(camera: &CameraModel, margin_rad: f64) -> f64 {
     if margin_rad > 0.0 {
@@ -1461,6 +1494,43 @@ mod tests {
             }
         }
         assert!(rejected > 10_000, "the pre-test should reject the cone's corners: {rejected}");
+    }
+
+    #[test]
+    fn test_shift_bound_is_never_below_the_projected_shift() {
+        let mut rng = Lcg(91);
+        let mut decided = 0usize;
+        for trial in 0..24 {
+            let mut cam = CameraModel::vbs();
+            cam.radial = [[2.6e-8, -3e-7, 1e-7, 0.0][trial % 4], [0.0, 1e-13, -2e-13][trial % 3], [0.0, 1e-19][trial % 2]];
+            cam.tangential = [[0.0, 2e-5, -3e-5][trial % 3], [0.0, -1e-5][trial % 2]];
+            cam.fy = cam.fx * [1.0, 0.9, 1.1][trial % 3];
+            let half_angle = cam.half_diagonal_fov_rad() + [0.0, 1f64.to_radians(), 3f64.to_radians()][trial % 3];
+            let (s_t, c_t) = half_angle.sin_cos();
+            let mut id = StarIdentifier::new(StarIdConfig::default(), 4096, 16).unwrap();
+            // Every star of the cone counts as in the image: the bound covers the whole cone.
+            for i in 0..2000 {
+                let z = 1.0 - rng.uniform() * (1.0 - c_t);
+                let phi = 2.0 * core::f64::consts::PI * rng.uniform();
+                let rho = (1.0 - z * z).max(0.0).sqrt().min(s_t);
+                let r_cam = Vec3::new(rho * phi.cos(), rho * phi.sin(), z);
+                let p = cam.project(&r_cam).unwrap();
+                id.pred.push(PredictedStar { star: i, mag: 5.0, r_cam, x_prior: p.x, y_prior: p.y, x: p.x, y: p.y, in_image: true, in_region: true });
+            }
+            for _ in 0..200 {
+                let axis = nalgebra::Unit::new_normalize(Vec3::new(rng.gauss(), rng.gauss(), [rng.gauss(), 0.0, 10.0][trial % 3]));
+                let angle = 10f64.powf(-7.0 + 5.0 * rng.uniform());
+                let q = Quat::from_axis_angle(&axis, angle);
+                let (bound, exact) = (shift_bound_px(&cam, half_angle, &q), id.max_shift_px(&cam, &q));
+                assert!(exact <= bound, "trial {trial}: angle {angle}, shift {exact} above the bound {bound}");
+                decided += usize::from(bound < 0.75);
+            }
+            assert_eq!(shift_bound_px(&cam, half_angle, &Quat::identity()), 1e-6);
+        }
+        assert!(decided > 2000, "the bound should decide small corrections: {decided}");
+        let cam = CameraModel::vbs();
+        assert_eq!(shift_bound_px(&cam, 1.4, &Quat::from_scaled_axis(Vec3::new(0.2, 0.0, 0.0))), f64::INFINITY);
+        assert_eq!(shift_bound_px(&cam, f64::NAN, &Quat::identity()), f64::INFINITY);
     }
 
     #[test]
