@@ -204,11 +204,8 @@ pub struct PredictedStar {
 /// A star of the cone projected into the search region, before the brightness ordering.
 #[derive(Debug, Clone, Copy)]
 struct Candidate {
-    /// Prior pixel.
-    x: f64,
-    y: f64,
-    /// Position in [`StarCatalog::cell_stars`].
-    pos: u32,
+    /// The prediction, at its prior pixel.
+    pred: PredictedStar,
     /// Brightness rank.
     rank: u32,
 }
@@ -529,10 +526,11 @@ impl StarIdentifier {
         for _ in 0..MAG_RETRIES {
             self.cand.clear();
             let cand = &mut self.cand;
-            let stats = catalog.for_each_in_cone(&axis_j2000, half_angle, mag_limit, cap, |pos, s| {
-                if let Some(p) = project_star(camera, &rot, s, margin_px, &pre) {
+            let stats = catalog.for_each_in_cone(&axis_j2000, half_angle, mag_limit, cap, |_, s| {
+                if let Some((r_cam, p, in_image)) = project_star(camera, &rot, s, margin_px, &pre) {
                     if cand.len() < cand.capacity() {
-                        cand.push(Candidate { x: p.x, y: p.y, pos, rank: s.rank });
+                        let pred = PredictedStar { star: s.star, mag: s.mag, r_cam, x_prior: p.x, y_prior: p.y, x: p.x, y: p.y, in_image, in_region: true };
+                        cand.push(Candidate { pred, rank: s.rank });
                     }
                 }
             });
@@ -543,27 +541,12 @@ impl StarIdentifier {
             mag_limit -= 0.5;
         }
         self.order_candidates(catalog.len());
-        let cells = catalog.cell_stars();
         for o in 0..self.order.len() {
             let Some(c) = self.cand.get(self.order[o] as usize) else { continue };
-            let Some(s) = cells.get(c.pos as usize) else { continue };
             if self.pred.len() == self.pred.capacity() {
                 break;
             }
-            // The same product as in the cone pass: the same bits.
-            let r_cam = rot * s.los;
-            let p = Vec2::new(c.x, c.y);
-            self.pred.push(PredictedStar {
-                star: s.star,
-                mag: s.mag,
-                r_cam,
-                x_prior: p.x,
-                y_prior: p.y,
-                x: p.x,
-                y: p.y,
-                in_image: camera.in_image(&p, 0.0),
-                in_region: true,
-            });
+            self.pred.push(c.pred);
         }
         if self.pred.len() > self.max_stars {
             self.pred.truncate(self.max_stars);
@@ -1286,11 +1269,12 @@ impl RegionPretest {
     }
 }
 
-/// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): its prior pixel
-/// when it lands in the image, or in the search region (`margin_px > 0`). `pre` discards most
-/// stars that land outside before projecting them.
+/// Eq. 4 for catalog star `s` (`rot`: the camera attitude as a rotation matrix): its camera-frame
+/// direction, prior pixel and whether that is in the image, when it lands in the image or in the
+/// search region (`margin_px > 0`). `pre` discards most stars that land outside before
+/// projecting them.
 #[inline]
-fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64, pre: &RegionPretest) -> Option<Vec2> {
+fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_px: f64, pre: &RegionPretest) -> Option<(Vec3, Vec2, bool)> {
     let r_cam = rot * s.los;
     if !(r_cam.z > 1e-6) || !pre.may_land(&r_cam) {
         return None;
@@ -1299,8 +1283,8 @@ fn project_star(camera: &CameraModel, rot: &Matrix3<f64>, s: &CellStar, margin_p
     if !(p.x.is_finite() && p.y.is_finite()) {
         return None;
     }
-    let in_region = camera.in_image(&p, 0.0) || (margin_px > 0.0 && in_rect(camera, &p, margin_px));
-    in_region.then_some(p)
+    let in_image = camera.in_image(&p, 0.0);
+    (in_image || (margin_px > 0.0 && in_rect(camera, &p, margin_px))).then_some((r_cam, p, in_image))
 }
 
 /// Upper bound of [`StarIdentifier::max_shift_px`] from the angle theta of `q_corr` alone,
@@ -1715,7 +1699,7 @@ mod tests {
         };
         for (n, max_rank) in [(0, 0u32), (1, 0), (5, 0), (7, 1), (300, 255), (300, 256), (250, 23_000), (600, 40), (400, 1 << 20), (300, u32::MAX)] {
             let cand: Vec<Candidate> = (0..n)
-                .map(|_| Candidate { x: 0.0, y: 0.0, pos: 0, rank: (next() % (max_rank as u64 + 1)) as u32 })
+                .map(|_| Candidate { pred: PredictedStar { star: 0, mag: 0.0, r_cam: Vec3::zeros(), x_prior: 0.0, y_prior: 0.0, x: 0.0, y: 0.0, in_image: false, in_region: true }, rank: (next() % (max_rank as u64 + 1)) as u32 })
                 .collect();
             for cap in [n, n / 2] {
                 let (mut order, mut tmp) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
