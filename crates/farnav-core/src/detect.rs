@@ -585,10 +585,12 @@ pub struct Detector {
     hist: Box<[u32; HIST_BINS]>,
     /// Counts per block of 256 histogram bins.
     coarse: Box<[u32; 256]>,
-    /// Cell histograms of one mesh row (two per cell, zero between cells), and the sum of the
-    /// cells' bins over the frame.
+    /// Cell histograms of one mesh row (one per cell, zero between cells), and the sum of the
+    /// cells' bins over the frame (when a cell needs the global level).
     band_hist: Vec<[u32; CELL_BINS]>,
     global_bins: Vec<u32>,
+    /// A cell has fewer than 4 grid positions: never enough for a local estimate.
+    small_cells: bool,
     /// Bin of every count in a cell histogram of the one-pass local background (zero to bin 0,
     /// see [`Detector::estimate_local_integer`]), for the bins `bin_key` (base, width).
     bin_slot: Box<[u8; HIST_BINS]>,
@@ -601,7 +603,8 @@ pub struct Detector {
     tile_ix: Vec<(usize, usize, f64)>,
     tile_iy: Vec<(usize, usize, f64)>,
     tile_keys: Vec<TileKeys>,
-    // This frame's global background and noise, raw units.
+    // This frame's global background and noise, raw units (in the one-pass local background,
+    // the mesh's medians unless a cell took the global level).
     bg: f64,
     sigma: f64,
     // Labelling: one bit per pixel (rows of `visited_wpr` words) marks the pixels already in
@@ -674,22 +677,60 @@ fn selection_stats(values: &[f32], work: &mut [f32]) -> (f64, f64) {
 /// edges, where `F(m + d) - F(m - d)` is piecewise linear in `d`.
 fn hist_median_mad(counts: &[u32], e0: f64, w: f64) -> Option<(f64, f64)> {
     let n: u64 = counts.iter().map(|&c| c as u64).sum();
-    hist_median_mad_from(counts, n, (0, 0), e0, w)
+    hist_median_mad_from(counts, n, (0, 0), e0, w).map(|(r, _)| r)
 }
 
-/// [`hist_median_mad`] with the total count `n` known and the median scan started at
-/// `start = (s, c)`: `s` a multiple of 16 and `c` the count below bin `s`, less than half of `n`
-/// (the same result as from bin 0, the groups below `s` not summed again). Any other `start`
-/// scans from bin 0.
-fn hist_median_mad_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64) -> Option<(f64, f64)> {
-    let nb = counts.len();
-    if n == 0 || nb == 0 {
-        return None;
+/// The sum of `counts`, whose total is at most `n`: in u32 lanes when that cannot overflow.
+#[inline]
+fn sum_counts(counts: &[u32], n: u64) -> u64 {
+    if n <= u32::MAX as u64 {
+        counts.iter().sum::<u32>() as u64
+    } else {
+        counts.iter().map(|&c| c as u64).sum()
     }
-    let half = n as f64 * 0.5;
-    // Median bin: the first with 2 (below + c) >= n, in integers; whole groups of 16 bins are
-    // skipped by their (vectorised, fixed-length) sums first, the rest scanned bin by bin.
-    let (mut g0, mut below) = if start.0 % 16 == 0 && start.0 <= nb && 2 * start.1 < n { start } else { (0, 0) };
+}
+
+/// The median bin of a histogram of total `n > 0` and the count below it: the first bin `b`
+/// with `2 (P(b) + c_b) >= n`, `P(b)` the count below bin `b`, or `(nb - 1, P(nb))` if there is
+/// none. Found from `start = (s, P(s))`, any `s` in `0..=nb` with its exact count below: upwards
+/// when `2 P(s) < n`, else downwards to the last bin `b < s` with `2 P(b) < n` (the same bin,
+/// since `P` only grows; the integer comparisons decide it, so that the result equals a scan
+/// from bin 0). Whole groups of 16 bins are passed by their (vectorised, fixed-length) sums
+/// first, the rest bin by bin. A start beyond the end, or at 0 with a count, scans from bin 0.
+#[inline]
+fn median_bin(counts: &[u32], n: u64, start: (usize, u64)) -> (usize, u64) {
+    let nb = counts.len();
+    let (s, p) = if start.0 <= nb && (start.0 > 0 || start.1 == 0) { start } else { (0, 0) };
+    if 2 * p >= n {
+        // Down: P(b) stays with 2 P(b) >= n until the median bin's lower edge.
+        let (mut b, mut p) = (s, p);
+        for g in counts[..s].rchunks_exact(16) {
+            let sum: u32 = g.iter().sum();
+            match p.checked_sub(sum as u64) {
+                Some(q) if 2 * q >= n => {
+                    p = q;
+                    b -= 16;
+                }
+                _ => break,
+            }
+        }
+        while b > 0 {
+            b -= 1;
+            p = p.saturating_sub(counts[b] as u64);
+            if 2 * p < n {
+                return (b, p);
+            }
+        }
+        // Not reached with the exact P(s): P(0) = 0.
+        return (0, 0);
+    }
+    // Mostly the start bin itself (the bin of a first estimate): tested before any group.
+    if let Some(&c) = counts.get(s) {
+        if c > 0 && 2 * (p + c as u64) >= n {
+            return (s, p);
+        }
+    }
+    let (mut g0, mut below) = (s, p);
     for g in counts[g0..].chunks_exact(16) {
         let sum: u32 = g.iter().sum();
         if 2 * (below + sum as u64) >= n {
@@ -698,68 +739,90 @@ fn hist_median_mad_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w:
         below += sum as u64;
         g0 += 16;
     }
-    let mut b_med = nb - 1;
     for (b, &c) in counts.iter().enumerate().skip(g0) {
         let c = c as u64;
         if c > 0 && 2 * (below + c) >= n {
-            b_med = b;
-            break;
+            return (b, below);
         }
         below += c;
     }
-    let below = below as f64;
+    (nb - 1, below)
+}
+
+/// [`hist_median_mad`] with the total count `n` known and the median scan started at
+/// `start = (s, P(s))`, the exact count below bin `s` (see [`median_bin`]; the same result as
+/// from bin 0). Also returns the median bin and the count below it.
+fn hist_median_mad_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64) -> Option<((f64, f64), (usize, u64))> {
+    let nb = counts.len();
+    if n == 0 || nb == 0 {
+        return None;
+    }
+    let half = n as f64 * 0.5;
+    let (b_med, below_int) = median_bin(counts, n, start);
+    let below = below_int as f64;
     let c_med = counts[b_med].max(1) as f64;
     let t = b_med as f64 + ((half - below) / c_med).clamp(0.0, 1.0); // bin units
     let median = e0 + t * w;
+    let at_median = (b_med, below_int);
     // Walk: the right edge of the current right bin is at br + 1, the left edge of the current
-    // left bin at bl; d advances to whichever is nearer.
-    let mut br = b_med as isize;
+    // left bin at bl; d advances to whichever is nearer (the right one on a tie, when both
+    // sides move). dr and dl are never NaN nor -0; a side beyond its end is infinitely far and
+    // holds nothing, so d is infinite only when both are, which ends the walk.
+    let mut br = b_med;
     let mut bl = b_med as isize;
-    let mut dr = (br + 1) as f64 - t;
-    let mut dl = t - bl as f64;
+    let mut dr = (b_med + 1) as f64 - t;
+    let mut dl = t - b_med as f64;
     let mut d = 0.0;
     let mut g = 0.0;
-    // A bin beyond either end (a negative index wraps past the end) holds nothing.
-    let count_at = |b: isize| counts.get(b as usize).map_or(0.0, |&c| c as f64);
-    // The counts of the current bins, read again only when a side moves (one per step, mostly).
-    let (mut cr, mut cl) = (count_at(br), count_at(bl));
+    // The counts of the current bins, read again only when a side moves.
+    let mut cr = counts[b_med] as f64;
+    let mut cl = cr;
     for _ in 0..(2 * nb + 2) {
         let slope = cr + cl;
-        // dr and dl are never NaN nor -0: a plain select is `min`.
-        let d_next = if dl < dr { dl } else { dr };
-        if !d_next.is_finite() {
+        let right = dr <= dl;
+        let d_next = if right { dr } else { dl };
+        if d_next == f64::INFINITY {
             break;
         }
         // g < half on entry, so an empty step (slope 0) never ends the walk.
         let g_next = g + slope * (d_next - d);
         if g_next >= half {
-            return Some((median, (d + (half - g) / slope) * w));
+            return Some(((median, (d + (half - g) / slope) * w), at_median));
         }
         g = g_next;
         d = d_next;
-        if dr <= d {
+        if right {
             br += 1;
-            dr = if (br as usize) < nb { dr + 1.0 } else { f64::INFINITY };
-            cr = count_at(br);
+            (dr, cr) = match counts.get(br) {
+                Some(&c) => (dr + 1.0, c as f64),
+                None => (f64::INFINITY, 0.0),
+            };
         }
         if dl <= d {
             bl -= 1;
-            dl = if bl >= 0 { dl + 1.0 } else { f64::INFINITY };
-            cl = count_at(bl);
+            // Below bin 0 the index wraps past the end.
+            (dl, cl) = match counts.get(bl as usize) {
+                Some(&c) => (dl + 1.0, c as f64),
+                None => (f64::INFINITY, 0.0),
+            };
         }
     }
-    Some((median, d * w))
+    Some(((median, d * w), at_median))
 }
 
 /// `v.floor()` without the libm call it is on baseline x86-64 (same value, NaN and infinities
 /// included; the sign of a zero result may differ, which no caller sees).
 #[inline]
 fn floor_f64(v: f64) -> f64 {
+    const TWO_52: f64 = 4_503_599_627_370_496.0;
     // From 2^52 on every f64 is an integer; NaN and infinities pass through.
-    if v.is_nan() || v.abs() >= 4_503_599_627_370_496.0 {
+    if !(v.abs() < TWO_52) {
         return v;
     }
-    let t = (v as i64) as f64; // truncation towards zero
+    // Rounded to an integer (to nearest) by the spacing of 1 between 2^52 and 2^53: no
+    // saturating conversion to check. A zero result is +0, as the truncation through i64 gave.
+    let c = TWO_52.copysign(v);
+    let t = (v + c) - c;
     if t > v {
         t - 1.0
     } else {
@@ -774,10 +837,10 @@ fn hist_robust(counts: &[u32], n: u64, e0: f64, w: f64, guard_bins: bool) -> Opt
     hist_robust_from(counts, n, (0, 0), e0, w, guard_bins)
 }
 
-/// [`hist_robust`] with the first median scan started at `start` (see [`hist_median_mad_from`]).
+/// [`hist_robust`] with the first median scan started at `start` (see [`median_bin`]).
 fn hist_robust_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
     let nb = counts.len();
-    let (m1, mad1) = hist_median_mad_from(counts, n, start, e0, w)?;
+    let ((m1, mad1), (b_med, _)) = hist_median_mad_from(counts, n, start, e0, w)?;
     let s1 = MAD_TO_SIGMA * mad1;
     let (lo_bound, hi_bound) = if guard_bins { (1usize, nb.saturating_sub(2)) } else { (0, nb - 1) };
     let bin_of = |v: f64| floor_f64((v - e0) / w);
@@ -787,13 +850,22 @@ fn hist_robust_from(counts: &[u32], n: u64, start: (usize, u64), e0: f64, w: f64
             return None;
         }
     }
-    let b_lo = bin_of(m1 - CLIP_SIGMAS * s1).max(lo_bound as f64) as usize;
-    let b_hi = bin_of(m1 + CLIP_SIGMAS * s1).min(hi_bound as f64) as usize;
+    // As `as usize` (saturating) through i64, which converts in one instruction: b_lo is at
+    // least 0 or +inf (i64::MAX, beyond any b_hi as usize::MAX was), b_hi below the bins' end.
+    let b_lo = bin_of(m1 - CLIP_SIGMAS * s1).max(lo_bound as f64) as i64 as usize;
+    let b_hi = (bin_of(m1 + CLIP_SIGMAS * s1).min(hi_bound as f64) as i64).max(0) as usize;
     if b_lo > b_hi {
         return Some((m1, s1));
     }
-    match hist_median_mad(&counts[b_lo..=b_hi], e0 + b_lo as f64 * w, w) {
-        Some((m2, mad2)) => Some((m2, MAD_TO_SIGMA * mad2)),
+    // The clipped pass's median scan starts at the first pass's median bin (the clipped median
+    // is near it), its count below summed with the rest of the clipped range.
+    let clipped = &counts[b_lo..=b_hi];
+    let s = b_med.clamp(b_lo, b_hi + 1) - b_lo;
+    let (lower, upper) = clipped.split_at(s);
+    let below = sum_counts(lower, n);
+    let n2 = below + sum_counts(upper, n);
+    match hist_median_mad_from(clipped, n2, (s, below), e0 + b_lo as f64 * w, w) {
+        Some(((m2, mad2), _)) => Some((m2, MAD_TO_SIGMA * mad2)),
         None => Some((m1, s1)),
     }
 }
@@ -856,114 +928,117 @@ impl IntBins {
     }
 }
 
-/// Count every `step`-th pixel of `src` from its first, `n` at most, into two cell histograms by
-/// the slot table (samples alternating, so that neighbours in the same bin do not wait on each
-/// other's increment; exact zeros go to bin 0 with the lowest counts, see
-/// [`Detector::estimate_local_integer`]). `STEP` > 0 fixes the step at compile time (a shift, not
-/// a division, per call). False if a sample was no count (see [`Pixel::as_count`]).
+/// The slot of a sample in the cell bins by the slot table (a u8 slot indexes the 256 bins
+/// without a bounds check). A sample that is no count (possible for f32 only) takes the slot of
+/// a zero and clears `all`.
 #[inline(always)]
-fn count_samples<T: Pixel, const STEP: usize>(
-    src: &[T],
+fn slot_of<T: Pixel>(v: T, slot: &[u8; HIST_BINS], all: &mut bool) -> usize {
+    let c = v.as_count();
+    *all &= c.is_some();
+    slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
+}
+
+/// Count the first pixel of every `step` pixels of `src` (the last part may be shorter) into
+/// the cell histogram `h` by the slot table (exact zeros to bin 0 with the lowest counts, see
+/// [`Detector::estimate_local_integer`]). `STEP` > 0 fixes the step at compile time (a shift,
+/// not a division, per call). False if a sample was no count (see [`Pixel::as_count`]).
+#[inline(always)]
+fn count_strided<T: Pixel, const STEP: usize>(src: &[T], step: usize, slot: &[u8; HIST_BINS], h: &mut [u32; CELL_BINS]) -> bool {
+    let step = if STEP > 0 { STEP } else { step };
+    let mut all = true;
+    // The whole chunks, then the rest (`chunks` costs a length computation per sample).
+    let mut chunks = src.chunks_exact(step);
+    for c in &mut chunks {
+        h[slot_of(c[0], slot, &mut all)] += 1;
+    }
+    if let Some(&v) = chunks.remainder().first() {
+        h[slot_of(v, slot, &mut all)] += 1;
+    }
+    all
+}
+
+/// [`count_strided`] of two neighbouring cells' parts of a grid row, `a` into `ha` and `b` into
+/// `hb`, their samples alternating (so that neighbours in one bin do not wait on each other's
+/// increment), then the rest of the longer one.
+#[inline(always)]
+fn count_strided_pair<T: Pixel, const STEP: usize>(
+    a: &[T],
+    b: &[T],
     step: usize,
-    n: usize,
     slot: &[u8; HIST_BINS],
     ha: &mut [u32; CELL_BINS],
     hb: &mut [u32; CELL_BINS],
 ) -> bool {
     let step = if STEP > 0 { STEP } else { step };
-    let src = src.get(..(n * step).min(src.len())).unwrap_or(&[]);
-    // A sample that is no count (possible for f32 only) is counted as a zero and reported.
     let mut all = true;
-    let mut slot_of = |v: T| {
-        let c = v.as_count();
-        all &= c.is_some();
-        // A u8 slot indexes the 256 bins without a bounds check.
-        slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
-    };
-    let mut quads = src.chunks_exact(4 * step);
-    for p in &mut quads {
-        let (a, b, c, d) = (slot_of(p[0]), slot_of(p[step]), slot_of(p[2 * step]), slot_of(p[3 * step]));
-        ha[a] += 1;
-        hb[b] += 1;
-        ha[c] += 1;
-        hb[d] += 1;
+    let m = (a.len() / step).min(b.len() / step) * step;
+    let ((a0, a1), (b0, b1)) = (a.split_at(m), b.split_at(m));
+    for (x, y) in a0.chunks_exact(step).zip(b0.chunks_exact(step)) {
+        let (i, j) = (slot_of(x[0], slot, &mut all), slot_of(y[0], slot, &mut all));
+        ha[i] += 1;
+        hb[j] += 1;
     }
-    for c in quads.remainder().chunks(step) {
-        ha[slot_of(c[0])] += 1;
-    }
-    all
+    let rest_a = count_strided::<T, STEP>(a1, step, slot, ha);
+    let rest_b = count_strided::<T, STEP>(b1, step, slot, hb);
+    all && rest_a && rest_b
 }
 
 /// Pixels of one cell's part of a grid row on the fast path of the one-pass local background
 /// (cells of this width sampled at step 4, the default geometry).
 const CELL_ROW_PX: usize = 64;
 
-/// [`count_samples`] at step 4 of a whole cell row of CELL_ROW_PX pixels (its first pixel
-/// sampled): a fixed length, so that the loop unrolls with no length arithmetic per cell.
+/// [`count_strided_pair`] at step 4 of the whole rows of two neighbouring cells, CELL_ROW_PX
+/// pixels each (the first pixel of each sampled): a fixed length, so that the loop unrolls with
+/// no length arithmetic per cell.
 // Out of line: inlined into the loop over the cells, every histogram address takes an extra add.
 #[inline(never)]
-fn count_cell_row<T: Pixel>(
-    src: &[T; CELL_ROW_PX],
+fn count_cell_row_pair<T: Pixel>(
+    src: &[T; 2 * CELL_ROW_PX],
     slot: &[u8; HIST_BINS],
     ha: &mut [u32; CELL_BINS],
     hb: &mut [u32; CELL_BINS],
 ) -> bool {
     let mut all = true;
-    let mut slot_of = |v: T| {
-        let c = v.as_count();
-        all &= c.is_some();
-        slot[(c.unwrap_or(0) & 0xFFFF) as usize] as usize
-    };
-    for k in 0..CELL_ROW_PX / 16 {
-        let p = 16 * k;
-        let (a, b, c, d) = (slot_of(src[p]), slot_of(src[p + 4]), slot_of(src[p + 8]), slot_of(src[p + 12]));
-        ha[a] += 1;
-        hb[b] += 1;
-        ha[c] += 1;
-        hb[d] += 1;
+    let (a, b) = src.split_at(CELL_ROW_PX);
+    for k in 0..CELL_ROW_PX / 8 {
+        let p = 8 * k;
+        let (i, j) = (slot_of(a[p], slot, &mut all), slot_of(b[p], slot, &mut all));
+        let (u, v) = (slot_of(a[p + 4], slot, &mut all), slot_of(b[p + 4], slot, &mut all));
+        ha[i] += 1;
+        hb[j] += 1;
+        ha[u] += 1;
+        hb[v] += 1;
     }
     all
 }
 
-/// Bins (multiples of the median scan's groups of 16) below which [`merge_cell`] records the
-/// count: the centre bin, which the cells' medians are near (more marks, spans of 16 bins, made
-/// the merge slower than the scans they saved).
-const MERGE_MARKS: [usize; 3] = [0, CELL_BINS / 2, CELL_BINS];
-
-/// `counts = ha + hb`, `ha` and `hb` emptied, `counts` added to `global`: the total and the
-/// counts below the inner marks (at no cost: one merge loop per span between marks).
-#[inline(always)]
-fn merge_cell(
+/// [`count_cell_row_pair`] of a whole cell row `a` and the shorter part `b` of the cell after it
+/// (at most CELL_ROW_PX pixels: the last cell of the row), its samples alternating with the
+/// first ones of `a` as far as it reaches.
+#[inline(never)]
+fn count_cell_row_and_short<T: Pixel>(
+    a: &[T; CELL_ROW_PX],
+    b: &[T],
+    slot: &[u8; HIST_BINS],
     ha: &mut [u32; CELL_BINS],
     hb: &mut [u32; CELL_BINS],
-    counts: &mut [u32; CELL_BINS],
-    global: &mut [u32; CELL_BINS],
-) -> (u32, [u32; 1]) {
-    let mut total = 0u32;
-    let mut marks = [0u32; 1];
-    for (k, m) in MERGE_MARKS.windows(2).enumerate() {
-        if let Some(below) = k.checked_sub(1).and_then(|i| marks.get_mut(i)) {
-            *below = total;
+) -> bool {
+    let mut all = true;
+    for p in (0..CELL_ROW_PX).step_by(4) {
+        let i = slot_of(a[p], slot, &mut all);
+        ha[i] += 1;
+        if let Some(&v) = b.get(p) {
+            hb[slot_of(v, slot, &mut all)] += 1;
         }
-        let (lo, hi) = (m[0], m[1]);
-        total += merge_span(&mut counts[lo..hi], &mut ha[lo..hi], &mut hb[lo..hi], &mut global[lo..hi]);
     }
-    (total, marks)
+    all
 }
 
-/// One span of [`merge_cell`]; its own function so that the four slices are known apart (and
-/// the loop vectorised without overlap checks). Returns the span's total.
+/// The count below the centre bin of a cell histogram, where the cell's median scan starts
+/// (the cells' medians are near it).
 #[inline(always)]
-fn merge_span(counts: &mut [u32], ha: &mut [u32], hb: &mut [u32], global: &mut [u32]) -> u32 {
-    let mut total = 0u32;
-    for (((k, a), b), g) in counts.iter_mut().zip(ha.iter_mut()).zip(hb.iter_mut()).zip(global.iter_mut()) {
-        *k = *a + *b;
-        *a = 0;
-        *b = 0;
-        total += *k;
-        *g += *k;
-    }
-    total
+fn count_below_centre(h: &[u32; CELL_BINS]) -> u32 {
+    h[..CELL_BINS / 2].iter().sum()
 }
 
 /// Count a cell's integer samples (zeros excluded) into two histograms of CELL_BINS bins,
@@ -1313,6 +1388,7 @@ impl Detector {
             mesh_row_start,
             cell_cx,
             cell_cy,
+            small_cells: cell_cap.iter().any(|&c| c < 4),
             cell_cap,
             cell_bg: vec![0.0; n_cells],
             cell_sigma: vec![0.0; n_cells],
@@ -1325,7 +1401,7 @@ impl Detector {
             work: vec![0.0; sample_capacity],
             hist,
             coarse: Box::new([0; 256]),
-            band_hist: vec![[0; CELL_BINS]; if local { 2 * n_mx } else { 0 }],
+            band_hist: vec![[0; CELL_BINS]; if local { n_mx } else { 0 }],
             global_bins: vec![0; CELL_BINS],
             bin_slot,
             bin_key: None,
@@ -1809,9 +1885,10 @@ impl Detector {
     /// integers) in one pass over the sampling grid, each sample counted straight into the
     /// histogram of its cell (see [`Detector::cell_stats`] for the bins) at the slot a table gives
     /// its count, mesh row by mesh row. The bins are centred on a first level from every fourth
-    /// grid row and column; the global level and noise come from the sum of the cell
-    /// histograms. False when the grid holds too few non-zero samples or a sample that is no
-    /// integer count: the general path then estimates the frame (densely, or by selection).
+    /// grid row and column; the global level and noise, which only the cells without local
+    /// information take, come from the sum of the cell histograms. False when the grid holds too
+    /// few non-zero samples or a sample that is no integer count: the general path then estimates
+    /// the frame (densely, or by selection).
     fn estimate_local_integer<T: Pixel>(&mut self, image: &ImageView<'_, T>, stats: &mut DetectStats) -> bool {
         let (step, x_off, y_off) = (self.step, self.x_off, self.y_off);
         // Any sample that is not an integer count (f32 frames) sends the frame to the general
@@ -1875,59 +1952,97 @@ impl Detector {
         let int_max = (CELL_BINS as i64) * (w_int as i64);
         self.set_bin_slots(IntBins { base: base_int, int_max, m: m_int }, w_int);
         let (n_mx, n_my) = (self.n_mx, self.n_my);
-        // The cells of one mesh row: two interleaved histograms each (even and odd samples, so
-        // that neighbours in one bin do not wait on each other's increment), emptied as they are
-        // merged.
+        // The global level serves only the cells without local information (NaN below), which
+        // need exact zeros (or fewer than 4 grid positions): the cells add their histograms to
+        // the global one when the first level saw a zero, and otherwise the grid is counted again
+        // in the rare frame that needs it.
+        let sum_global = zeros_pre > 0 || self.small_cells;
         let Self { band_hist, global_bins, mesh_col_start, mesh_row_start, cell_bg, cell_sigma, cell_cap, bin_slot, .. } = self;
         let slot: &[u8; HIST_BINS] = bin_slot;
-        global_bins.fill(0);
-        let mut counts = [0u32; CELL_BINS];
+        if sum_global {
+            global_bins.fill(0);
+        }
         let mut zeros = 0usize;
         let mut n_total = 0usize;
         // Leading cells whose row parts are whole CELL_ROW_PX-pixel pieces of the row at step 4
-        // (cell k from pixel k CELL_ROW_PX on): counted by the fixed-length loop.
+        // (cell k from pixel k CELL_ROW_PX on): counted two by two by the fixed-length loop.
         let per_cell = CELL_ROW_PX / 4;
         let n_fast = if step == 4 {
             mesh_col_start.iter().skip(1).enumerate().take_while(|&(k, &s)| s == (k + 1) * per_cell).count()
         } else {
             0
         };
+        let mut any_nan = false;
         for cy in 0..n_my {
             let (i0, i1) = (mesh_row_start[cy], mesh_row_start[cy + 1]);
+            // The cells of the mesh row, one histogram each, counted two cells at a time (their
+            // samples alternating, so that neighbours in one bin do not wait on each other's
+            // increment).
             for i in i0..i1 {
                 let row = image.row(y_off + i * step);
                 // The cells' samples are consecutive along the row.
                 let mut rest = row.get(x_off..).unwrap_or(&[]);
                 let n_pieces = n_fast.min(rest.len() / CELL_ROW_PX);
-                let (pieces, tail) = rest.split_at(n_pieces * CELL_ROW_PX);
+                let n_pairs = n_pieces / 2;
+                let (pieces, tail) = rest.split_at(n_pairs * 2 * CELL_ROW_PX);
                 rest = tail;
-                let (fast, slow) = band_hist.split_at_mut(2 * n_pieces);
-                for (hh, piece) in fast.chunks_exact_mut(2).zip(pieces.chunks_exact(CELL_ROW_PX)) {
-                    let ([ha, hb], Ok(piece)) = (hh, <&[T; CELL_ROW_PX]>::try_from(piece)) else { continue };
-                    if !count_cell_row(piece, slot, ha, hb) {
+                let (fast, mut slow) = band_hist.split_at_mut(2 * n_pairs);
+                for (hh, piece) in fast.chunks_exact_mut(2).zip(pieces.chunks_exact(2 * CELL_ROW_PX)) {
+                    let ([ha, hb], Ok(piece)) = (hh, <&[T; 2 * CELL_ROW_PX]>::try_from(piece)) else { continue };
+                    if !count_cell_row_pair(piece, slot, ha, hb) {
                         not_counts.set(true);
                     }
                 }
-                for (hh, cols) in slow.chunks_exact_mut(2).zip(mesh_col_start.get(n_pieces..).unwrap_or(&[]).windows(2)) {
-                    let [ha, hb] = hh else { continue };
-                    let n = cols[1] - cols[0];
+                // A cell's part of the row: `n` samples (the last cell's part may end early).
+                let mut cols = mesh_col_start.get(2 * n_pairs..).unwrap_or(&[]);
+                let mut take = |n: usize| {
                     let (src, r) = rest.split_at((n * step).min(rest.len()));
                     rest = r;
+                    src
+                };
+                // An odd whole piece left, with the cell after it (the last, shorter one in the
+                // default geometry) by the fixed-length loop too.
+                if let ([ha, hb, ..], &[_, c1, c2, ..]) = (&mut *slow, cols) {
+                    if n_pieces % 2 == 1 && c2 - c1 <= per_cell {
+                        let a = take(per_cell);
+                        let b = take(c2 - c1);
+                        if let Ok(a) = <&[T; CELL_ROW_PX]>::try_from(a) {
+                            if !count_cell_row_and_short(a, b, slot, ha, hb) {
+                                not_counts.set(true);
+                            }
+                        }
+                        slow = &mut slow[2..];
+                        cols = &cols[2..];
+                    }
+                }
+                let mut pairs = slow.chunks_exact_mut(2);
+                for (hh, c) in (&mut pairs).zip(cols.windows(3).step_by(2)) {
+                    let [ha, hb] = hh else { continue };
+                    let (a, b) = (take(c[1] - c[0]), take(c[2] - c[1]));
                     let all_counts = if step == 4 {
-                        count_samples::<T, 4>(src, step, n, slot, ha, hb)
+                        count_strided_pair::<T, 4>(a, b, step, slot, ha, hb)
                     } else {
-                        count_samples::<T, 0>(src, step, n, slot, ha, hb)
+                        count_strided_pair::<T, 0>(a, b, step, slot, ha, hb)
                     };
                     if !all_counts {
                         not_counts.set(true);
                     }
                 }
+                if let ([h], [.., c0, c1]) = (pairs.into_remainder(), cols) {
+                    let a = take(c1 - c0);
+                    if !count_strided::<T, 0>(a, step, slot, h) {
+                        not_counts.set(true);
+                    }
+                }
             }
-            for (cx, hh) in band_hist.chunks_exact_mut(2).enumerate().take(n_mx) {
+            for (cx, counts) in band_hist.iter_mut().enumerate().take(n_mx) {
                 let c = cy * n_mx + cx;
-                let [ha, hb] = hh else { continue };
-                let Ok(global) = <&mut [u32; CELL_BINS]>::try_from(global_bins.as_mut_slice()) else { continue };
-                let (mut fill, mut marks) = merge_cell(ha, hb, &mut counts, global);
+                let cap = cell_cap.get(c).copied().unwrap_or(0);
+                // Every sample is counted in some bin (zeros and counts below the bins in bin 0,
+                // counts above in the last): the cell holds all its grid positions.
+                debug_assert_eq!(counts.iter().map(|&k| k as usize).sum::<usize>(), cap);
+                let mut fill = cap;
+                let mut below_centre = count_below_centre(counts) as u64;
                 if counts[0] > 0 {
                     // Bin 0 holds the exact zeros too (a slot of their own would cost a bounds
                     // check per sample): rare outside ROI frames, so they are counted here.
@@ -1942,28 +2057,20 @@ impl Detector {
                     }
                     let zc = zc.min(counts[0]);
                     counts[0] -= zc;
-                    global_bins[0] = global_bins[0].saturating_sub(zc);
-                    fill -= zc;
-                    for m in marks.iter_mut() {
-                        *m -= zc;
-                    }
+                    fill -= zc as usize;
+                    below_centre -= zc as u64;
                 }
-                // The median scan from the last mark below the median.
-                let start = MERGE_MARKS[1..]
-                    .iter()
-                    .zip(marks.iter())
-                    .rfind(|&(_, &below)| 2 * below < fill)
-                    .map_or((0, 0), |(&b, &below)| (b, below as u64));
-                let cap = cell_cap.get(c).copied().unwrap_or(0);
                 n_total += cap;
-                zeros += cap - fill as usize;
+                zeros += cap - fill;
                 // NaN marks a cell without local information (mostly exact zeros outside ROI
                 // windows): it takes the global values below. A cell whose estimate reaches the
                 // histogram's ends (far from the first level) is measured by exact selection.
-                let (m, sd) = if (fill as usize) < (cap / 2).clamp(4, 16) {
+                // The median scan starts at the centre bin, up or down.
+                let (m, sd) = if fill < (cap / 2).clamp(4, 16) {
+                    any_nan = true;
                     (f64::NAN, f64::NAN)
                 } else {
-                    match hist_robust_from(&counts, fill as u64, start, e0, w, true) {
+                    match hist_robust_from(&counts[..], fill as u64, (CELL_BINS / 2, below_centre), e0, w, true) {
                         Some(r) => r,
                         None => {
                             let (ja, jb) = (mesh_col_start[cx], mesh_col_start[cx + 1]);
@@ -1990,20 +2097,34 @@ impl Detector {
                         *sg = f64::NAN;
                     }
                 }
+                // Emptied for the next mesh row (and frame).
+                if sum_global {
+                    for (g, k) in global_bins.iter_mut().zip(counts.iter_mut()) {
+                        *g += *k;
+                        *k = 0;
+                    }
+                } else {
+                    counts.fill(0);
+                }
             }
         }
         let n_valid = n_total - zeros;
         if n_valid < MIN_GLOBAL_SAMPLES || not_counts.get() {
             return false;
         }
-        // Global level and noise: the same two-pass estimate over all cells' samples.
-        let (bg, sigma) = hist_robust(&self.global_bins, n_valid as u64, e0, w, true).unwrap_or((c0, s0));
-        self.bg = if bg.is_finite() { bg } else { 0.0 };
-        self.sigma = if sigma.is_finite() { sigma.max(0.0) } else { 0.0 };
-        for (b, sg) in self.cell_bg.iter_mut().zip(self.cell_sigma.iter_mut()) {
-            if b.is_nan() {
-                *b = bg;
-                *sg = sigma;
+        if any_nan {
+            if !sum_global {
+                self.count_global(image, u32::try_from(zeros).unwrap_or(u32::MAX));
+            }
+            // Global level and noise: the same two-pass estimate over all cells' samples.
+            let (bg, sigma) = hist_robust(&self.global_bins, n_valid as u64, e0, w, true).unwrap_or((c0, s0));
+            self.bg = if bg.is_finite() { bg } else { 0.0 };
+            self.sigma = if sigma.is_finite() { sigma.max(0.0) } else { 0.0 };
+            for (b, sg) in self.cell_bg.iter_mut().zip(self.cell_sigma.iter_mut()) {
+                if b.is_nan() {
+                    *b = bg;
+                    *sg = sigma;
+                }
             }
         }
         self.median_filter_mesh();
@@ -2014,9 +2135,29 @@ impl Detector {
         let b_med = median_f64(&mut self.mesh_tmp[..n_cells]);
         self.mesh_tmp.copy_from_slice(&self.cell_sigma);
         let s_med = median_f64(&mut self.mesh_tmp[..n_cells]);
+        if !any_nan {
+            // No cell needed the global level: the mesh's medians stand for it.
+            self.bg = b_med;
+            self.sigma = s_med;
+        }
         stats.background = b_med / self.saturation;
         stats.noise = s_med / self.saturation;
         true
+    }
+
+    /// The global histogram of the one-pass local background counted from the grid (for a
+    /// frame whose cells did not add theirs up): every sample by the slot table, then the
+    /// frame's `zeros` (exact zeros, in bin 0) taken out.
+    fn count_global<T: Pixel>(&mut self, image: &ImageView<'_, T>, zeros: u32) {
+        let (step, x_off, y_off, n_sx) = (self.step, self.x_off, self.y_off, self.n_sx);
+        let Ok(global) = <&mut [u32; CELL_BINS]>::try_from(self.global_bins.as_mut_slice()) else { return };
+        global.fill(0);
+        for i in 0..self.n_sy {
+            let src = image.row(y_off + i * step).get(x_off..).unwrap_or(&[]);
+            let src = src.get(..(n_sx * step).min(src.len())).unwrap_or(&[]);
+            count_strided::<T, 0>(src, step, &self.bin_slot, global);
+        }
+        global[0] = global[0].saturating_sub(zeros);
     }
 
     /// Per-cell robust statistics from the grid samples: a histogram of each cell's samples in
@@ -3490,10 +3631,19 @@ mod tests {
         let mut vals = vec![0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999_999, -2.000_001, 1e-300, -1e-300, 123_456.75];
         vals.extend([4_503_599_627_370_495.5, -4_503_599_627_370_495.5, 9.1e15, -9.1e15, 1e300, -1e300]);
         vals.extend([f64::MAX, f64::MIN, f64::INFINITY, f64::NEG_INFINITY, f64::MIN_POSITIVE]);
+        // Halves (ties of the rounding inside), next to the integers and to 2^52.
+        vals.extend([1.5, 2.5, -1.5, -2.5, 0.499_999_999_999_999_94, -0.499_999_999_999_999_94]);
+        vals.extend([4_503_599_627_370_494.5, -4_503_599_627_370_494.5, 4_503_599_627_370_495.0, 4_503_599_627_370_496.0]);
+        vals.extend([1.0 - f64::EPSILON / 2.0, -1.0 + f64::EPSILON / 2.0, 1.0 + f64::EPSILON, -(1.0 + f64::EPSILON)]);
         let mut rng = Rng(13);
         vals.extend((0..2000).map(|_| (rng.uniform() - 0.5) * 1e6));
+        vals.extend((0..2000).map(|k| (rng.uniform() - 0.5) * 10f64.powi(k % 36 - 18)));
         for v in vals {
             assert_eq!(floor_f64(v), v.floor(), "{v}");
+            // A zero result is +0 (as the truncation through i64 gave before).
+            if floor_f64(v) == 0.0 {
+                assert!(floor_f64(v).is_sign_positive(), "{v}");
+            }
         }
         assert!(floor_f64(f64::NAN).is_nan());
     }
@@ -3636,8 +3786,33 @@ mod tests {
         Some((e0 + t * w, d * w))
     }
 
+    /// [`hist_robust`] as first written: both passes by [`plain_hist_median_mad`], the clipped
+    /// range's count summed and scanned from its lower end.
+    fn plain_hist_robust(counts: &[u32], e0: f64, w: f64, guard_bins: bool) -> Option<(f64, f64)> {
+        let nb = counts.len();
+        let (m1, mad1) = plain_hist_median_mad(counts, e0, w)?;
+        let s1 = MAD_TO_SIGMA * mad1;
+        let (lo_bound, hi_bound) = if guard_bins { (1usize, nb.saturating_sub(2)) } else { (0, nb - 1) };
+        let bin_of = |v: f64| ((v - e0) / w).floor();
+        if guard_bins {
+            let (a, b) = (bin_of(m1 - mad1), bin_of(m1 + mad1));
+            if !(a >= lo_bound as f64 && b <= hi_bound as f64) {
+                return None;
+            }
+        }
+        let b_lo = bin_of(m1 - CLIP_SIGMAS * s1).max(lo_bound as f64) as usize;
+        let b_hi = bin_of(m1 + CLIP_SIGMAS * s1).min(hi_bound as f64) as usize;
+        if b_lo > b_hi {
+            return Some((m1, s1));
+        }
+        match plain_hist_median_mad(&counts[b_lo..=b_hi], e0 + b_lo as f64 * w, w) {
+            Some((m2, mad2)) => Some((m2, MAD_TO_SIGMA * mad2)),
+            None => Some((m1, s1)),
+        }
+    }
+
     #[test]
-    fn test_histogram_median_from_any_start_and_cell_merge_equal_plain_versions() {
+    fn test_histogram_median_from_any_start_up_or_down_equals_plain_versions() {
         let mut rng = Rng(41);
         for trial in 0..400 {
             // Narrow peaks anywhere, sparse tails, empty and one-bin histograms, odd lengths.
@@ -3650,73 +3825,104 @@ mod tests {
                 counts[if rng.uniform() < 0.1 { (rng.uniform() * nb as f64) as usize % nb } else { b }] += 1;
             }
             let n: u64 = counts.iter().map(|&c| c as u64).sum();
+            let below = |s: usize| -> u64 { counts[..s].iter().map(|&c| c as u64).sum() };
+            // The median bin by a plain scan from bin 0.
+            let b_med = (0..nb).find(|&b| 2 * below(b + 1) >= n).unwrap_or(nb.saturating_sub(1));
             let (e0, w) = (rng.uniform() * 1000.0 - 500.0, 0.5 + rng.uniform() * 8.0);
-            let want = plain_hist_median_mad(&counts, e0, w);
-            assert_eq!(hist_median_mad_from(&counts, n, (0, 0), e0, w), want, "trial {trial}");
-            // Every start, valid (a multiple of 16 below the median) or not (falls back).
+            let want = plain_hist_median_mad(&counts, e0, w).map(|r| (r, (b_med, below(b_med))));
+            // Every start with its count below (scanning up or down); a start beyond the end, or
+            // at bin 0 with a count, scans from bin 0.
             for s in 0..=nb {
-                let below: u64 = counts[..s].iter().map(|&c| c as u64).sum();
-                assert_eq!(hist_median_mad_from(&counts, n, (s, below), e0, w), want, "trial {trial} start {s}");
+                assert_eq!(hist_median_mad_from(&counts, n, (s, below(s)), e0, w), want, "trial {trial} start {s}");
             }
             assert_eq!(hist_median_mad_from(&counts, n, (0, n), e0, w), want, "trial {trial}");
-            if nb == CELL_BINS {
-                let below: u64 = counts[..CELL_BINS / 2].iter().map(|&c| c as u64).sum();
-                assert_eq!(
-                    hist_robust_from(&counts, n, (CELL_BINS / 2, below), e0, w, true),
-                    hist_robust(&counts, n, e0, w, true),
-                    "trial {trial}"
-                );
-                // The merge of two cell histograms.
-                let mut ha = [0u32; CELL_BINS];
-                let mut hb = [0u32; CELL_BINS];
-                for (b, &c) in counts.iter().enumerate() {
-                    ha[b] = c / 3;
-                    hb[b] = c - c / 3;
+            assert_eq!(hist_median_mad_from(&counts, n, (nb + 1, n), e0, w), want, "trial {trial}");
+            assert_eq!(hist_median_mad(&counts, e0, w), want.map(|(r, _)| r), "trial {trial}");
+            for guard_bins in [false, true] {
+                let want = plain_hist_robust(&counts, e0, w, guard_bins);
+                assert_eq!(hist_robust(&counts, n, e0, w, guard_bins), want, "trial {trial}");
+                for s in [0, nb / 2, b_med, (b_med + 3).min(nb), b_med.saturating_sub(20), nb] {
+                    assert_eq!(hist_robust_from(&counts, n, (s, below(s)), e0, w, guard_bins), want, "trial {trial} start {s}");
                 }
-                let mut global = [0u32; CELL_BINS];
-                global[7] = 5;
-                let mut merged = [1u32; CELL_BINS];
-                let (total, marks) = merge_cell(&mut ha, &mut hb, &mut merged, &mut global);
-                assert_eq!(merged[..], counts[..]);
-                assert!(ha == [0; CELL_BINS] && hb == [0; CELL_BINS]);
-                global[7] -= 5;
-                assert_eq!(global[..], counts[..]);
-                assert_eq!((total as u64, marks[0] as u64), (n, below));
+            }
+            if nb == CELL_BINS {
+                let h = <&[u32; CELL_BINS]>::try_from(&counts[..]).unwrap();
+                assert_eq!(count_below_centre(h) as u64, below(CELL_BINS / 2));
             }
         }
     }
 
+    /// Per bin, how many of the first pixels of every `step` pixels of `src` the slot table puts
+    /// there, counted one by one.
+    fn plain_strided_counts<T: Pixel>(src: &[T], step: usize, slot: &[u8; HIST_BINS]) -> Vec<u32> {
+        let mut h = vec![0u32; CELL_BINS];
+        for v in src.iter().step_by(step) {
+            h[slot[(v.as_count().unwrap_or(0) & 0xFFFF) as usize] as usize] += 1;
+        }
+        h
+    }
+
     #[test]
-    fn test_fixed_length_cell_row_counts_equal_strided_counting() {
+    fn test_fixed_length_and_paired_cell_row_counts_equal_strided_counting() {
         let mut rng = Rng(57);
         let mut slot = [0u8; HIST_BINS];
         for s in slot.iter_mut() {
             *s = (rng.uniform() * CELL_BINS as f64) as u8;
         }
+        let with = |h: &[u32; CELL_BINS], k: usize, plain: Vec<u32>| -> bool {
+            h.iter().enumerate().all(|(b, &c)| c == plain[b] + if b == k { 3 } else { 0 })
+        };
         for trial in 0..200 {
-            let px: Vec<u16> = (0..CELL_ROW_PX).map(|_| (rng.uniform() * 65536.0) as u16).collect();
-            let piece = <&[u16; CELL_ROW_PX]>::try_from(&px[..]).unwrap();
+            let px: Vec<u16> = (0..2 * CELL_ROW_PX).map(|_| (rng.uniform() * 65536.0) as u16).collect();
+            let (a, b) = px.split_at(CELL_ROW_PX);
+            let k = trial % CELL_BINS;
+            // Two whole cell rows, counted onto histograms that already hold counts.
             let (mut ha, mut hb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
-            ha[trial % CELL_BINS] = 3;
-            assert!(count_cell_row(piece, &slot, &mut ha, &mut hb));
-            let (mut wa, mut wb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
-            wa[trial % CELL_BINS] = 3;
-            assert!(count_samples::<u16, 0>(&px, 4, CELL_ROW_PX / 4, &slot, &mut wa, &mut wb));
-            let sum = |a: &[u32; CELL_BINS], b: &[u32; CELL_BINS]| -> Vec<u32> { a.iter().zip(b).map(|(x, y)| x + y).collect() };
-            assert_eq!(sum(&ha, &hb), sum(&wa, &wb), "trial {trial}");
-            // A value that is no count is reported.
+            (ha[k], hb[k]) = (3, 3);
+            assert!(count_cell_row_pair(<&[u16; 2 * CELL_ROW_PX]>::try_from(&px[..]).unwrap(), &slot, &mut ha, &mut hb));
+            assert!(with(&ha, k, plain_strided_counts(a, 4, &slot)) && with(&hb, k, plain_strided_counts(b, 4, &slot)), "trial {trial}");
+            // A whole cell row and a shorter one after it (any length up to a whole one).
+            let short = &b[..trial % (CELL_ROW_PX + 1)];
+            let (mut ha, mut hb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
+            (ha[k], hb[k]) = (3, 3);
+            assert!(count_cell_row_and_short(<&[u16; CELL_ROW_PX]>::try_from(a).unwrap(), short, &slot, &mut ha, &mut hb));
+            assert!(with(&ha, k, plain_strided_counts(a, 4, &slot)) && with(&hb, k, plain_strided_counts(short, 4, &slot)), "trial {trial}");
+            // Two parts of any lengths at any step, paired and alone.
+            let step = 1 + trial % 7;
+            let (la, lb) = ((rng.uniform() * 129.0) as usize, (rng.uniform() * 129.0) as usize);
+            let (pa, pb) = (&px[..la], &px[2 * CELL_ROW_PX - lb..]);
+            let (mut ha, mut hb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
+            (ha[k], hb[k]) = (3, 3);
+            assert!(count_strided_pair::<u16, 0>(pa, pb, step, &slot, &mut ha, &mut hb));
+            assert!(with(&ha, k, plain_strided_counts(pa, step, &slot)) && with(&hb, k, plain_strided_counts(pb, step, &slot)), "trial {trial}");
+            if step == 4 {
+                let (mut wa, mut wb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
+                (wa[k], wb[k]) = (3, 3);
+                assert!(count_strided_pair::<u16, 4>(pa, pb, step, &slot, &mut wa, &mut wb));
+                assert!(wa == ha && wb == hb, "trial {trial}");
+            }
+            let mut h = [0u32; CELL_BINS];
+            h[k] = 3;
+            assert!(count_strided::<u16, 0>(pa, step, &slot, &mut h));
+            assert!(with(&h, k, plain_strided_counts(pa, step, &slot)), "trial {trial}");
+            // A value that is no count is reported (and counted as a zero).
             let mut pf: Vec<f32> = px.iter().map(|&v| v as f32).collect();
-            pf[4 * (trial % 16)] = 0.5;
-            let piece = <&[f32; CELL_ROW_PX]>::try_from(&pf[..]).unwrap();
-            assert!(!count_cell_row(piece, &slot, &mut ha, &mut hb));
+            pf[4 * (trial % 32)] = 0.5;
+            let (fa, fb) = pf.split_at(CELL_ROW_PX);
+            let (mut ha, mut hb) = ([0u32; CELL_BINS], [0u32; CELL_BINS]);
+            assert!(!count_cell_row_pair(<&[f32; 2 * CELL_ROW_PX]>::try_from(&pf[..]).unwrap(), &slot, &mut ha, &mut hb));
+            assert!(with(&ha, CELL_BINS, plain_strided_counts(fa, 4, &slot)) && with(&hb, CELL_BINS, plain_strided_counts(fb, 4, &slot)));
+            let fa = <&[f32; CELL_ROW_PX]>::try_from(fa).unwrap();
+            assert!(!count_cell_row_and_short(fa, fb, &slot, &mut ha, &mut hb));
+            assert!(!count_strided_pair::<f32, 4>(fa, fb, 4, &slot, &mut ha, &mut hb));
         }
     }
 
-    /// The one-pass local background recomputed plainly from the grid, in the bins the detector
-    /// chose: each cell's non-zero samples counted one by one, the same robust estimates, NaN
-    /// cells to the global values, the same median filter. (cell B, cell sigma, B, sigma, zero
-    /// fraction)
-    fn plain_local_background(det: &Detector, img: &[u16]) -> (Vec<f64>, Vec<f64>, f64, f64, f64) {
+    /// The one-pass local background recomputed plainly from the grid of a frame of row stride
+    /// `stride`, in the bins the detector chose: each cell's non-zero samples counted one by one,
+    /// the plain robust estimates, NaN cells to the global values, the same median filter.
+    /// (cell B, cell sigma, B, sigma, zero fraction, whether a cell took B)
+    fn plain_local_background(det: &Detector, img: &[u16], stride: usize) -> (Vec<f64>, Vec<f64>, f64, f64, f64, bool) {
         let (base, w) = det.bin_key.expect("one-pass bins");
         let bins = IntBins { base, int_max: CELL_BINS as i64 * w as i64, m: (1u64 << 24).div_ceil(w) };
         let (e0, wf) = (base as f64 - 0.5, w as f64);
@@ -3729,7 +3935,7 @@ mod tests {
                 let mut vals = Vec::new();
                 for i in det.mesh_row_start[cy]..det.mesh_row_start[cy + 1] {
                     for j in det.mesh_col_start[cx]..det.mesh_col_start[cx + 1] {
-                        let u = img[(det.y_off + i * det.step) * det.width + det.x_off + j * det.step] as u32;
+                        let u = img[(det.y_off + i * det.step) * stride + det.x_off + j * det.step] as u32;
                         if u != 0 {
                             counts[bins.bin::<false>(u)] += 1;
                             vals.push(u as f32);
@@ -3743,14 +3949,14 @@ mod tests {
                 let (m, sd) = if vals.len() < (det.cell_cap[cy * det.n_mx + cx] / 2).clamp(4, 16) {
                     (f64::NAN, f64::NAN)
                 } else {
-                    hist_robust(&counts, vals.len() as u64, e0, wf, true)
-                        .unwrap_or_else(|| selection_stats(&vals, &mut vals.clone()))
+                    plain_hist_robust(&counts, e0, wf, true).unwrap_or_else(|| selection_stats(&vals, &mut vals.clone()))
                 };
                 cell_bg.push(m);
                 cell_sigma.push(if m.is_nan() { f64::NAN } else { sd.max(0.0) });
             }
         }
-        let (bg, sigma) = hist_robust(&global, n_valid, e0, wf, true).expect("global estimate");
+        let (bg, sigma) = plain_hist_robust(&global, e0, wf, true).expect("global estimate");
+        let any_nan = cell_bg.iter().any(|b| b.is_nan());
         let mut filtered = det.clone();
         for (b, s) in cell_bg.iter_mut().zip(cell_sigma.iter_mut()) {
             if b.is_nan() {
@@ -3762,24 +3968,44 @@ mod tests {
         filtered.median_filter_mesh();
         let total: usize = det.cell_cap.iter().sum();
         let zero_fraction = (total - n_valid as usize) as f64 / total as f64;
-        (filtered.cell_bg, filtered.cell_sigma, bg, sigma.max(0.0), zero_fraction)
+        (filtered.cell_bg, filtered.cell_sigma, bg, sigma.max(0.0), zero_fraction, any_nan)
     }
 
     #[test]
     fn test_one_pass_local_background_equals_plain_counting_with_zeros_and_low_values() {
         // Exact zeros share bin 0 with the lowest counts in the one-pass histograms and are taken
         // out per cell afterwards: frames with zero regions (ROI-like, cell edges inside them),
-        // counts below the bins next to them, and none, each as u16 and as f32 holding integers.
+        // with zeros only where the first level does not look (the global histogram counted
+        // again), counts below the bins next to them, and none, each as u16 and as f32 holding
+        // integers; and a frame whose last column of cells holds no grid position.
+        #[derive(Clone, Copy, PartialEq)]
+        enum Zeros {
+            None,
+            Band,
+            Hidden,
+        }
         let mut rng = Rng(23);
         let stars = vbs_stars(&mut rng, 40);
-        let scenes: [(f64, f64, bool, bool); 4] =
-            [(2000.0, 4.0, true, true), (90.0, 4.0, true, false), (1500.0, 20.0, false, false), (2500.0, 3.0, false, true)];
-        for (k, &(level, noise, zero_band, low)) in scenes.iter().enumerate() {
+        let scenes = [
+            (2000.0, 4.0, Zeros::Band, true, 752),
+            (90.0, 4.0, Zeros::Band, false, 752),
+            (1500.0, 20.0, Zeros::None, false, 752),
+            (2500.0, 3.0, Zeros::None, true, 752),
+            (300.0, 4.0, Zeros::Hidden, false, 752),
+            (800.0, 5.0, Zeros::None, false, 705),
+        ];
+        for (k, &(level, noise, zeros, low, width)) in scenes.iter().enumerate() {
             let mut img = to_u16(&frame(&mut rng, |_, _| level, noise, &stars), 4095.0);
             for y in 0..580 {
                 for x in 0..752 {
                     let v = &mut img[y * 752 + x];
-                    if zero_band && (x < 150 || (y >= 400 && x >= 600)) {
+                    if zeros == Zeros::Band && (x < 150 || (y >= 400 && x >= 600)) {
+                        *v = 0;
+                    }
+                    // The grid positions of the top right cell but the first level's (every
+                    // fourth grid row and column): too few left for a local estimate.
+                    let first_level = x % 16 == 2 && y % 16 == 2;
+                    if zeros == Zeros::Hidden && x % 4 == 2 && y % 4 == 2 && x >= 704 && y < 64 && !first_level {
                         *v = 0;
                     }
                     // Counts far below the bins (in bin 0), some next to zeros, some in cells with none.
@@ -3794,20 +4020,32 @@ mod tests {
             let img_f: Vec<f32> = img.iter().map(|&v| v as f32).collect();
             for as_f32 in [false, true] {
                 let mut det =
-                    Detector::new(DetectConfig::default(), 752, 580, 4095.0, DetectCapacity::default()).unwrap();
+                    Detector::new(DetectConfig::default(), width, 580, 4095.0, DetectCapacity::default()).unwrap();
                 assert!(det.local);
+                assert_eq!(det.small_cells, width == 705);
+                let view = ImageView::new(&img, width, 580, 752).unwrap();
+                if zeros == Zeros::Hidden {
+                    let (_, first_level_zeros, vmin, vmax, _) = det.first_level_counts(&view);
+                    det.clear_hist_range(vmin, vmax);
+                    assert_eq!(first_level_zeros, 0);
+                }
                 let mut stats = DetectStats::default();
                 let one_pass = if as_f32 {
-                    det.estimate_local_integer(&ImageView::new(&img_f, 752, 580, 752).unwrap(), &mut stats)
+                    det.estimate_local_integer(&ImageView::new(&img_f, width, 580, 752).unwrap(), &mut stats)
                 } else {
-                    det.estimate_local_integer(&ImageView::new(&img, 752, 580, 752).unwrap(), &mut stats)
+                    det.estimate_local_integer(&view, &mut stats)
                 };
                 assert!(one_pass, "scene {k}");
-                let (cell_bg, cell_sigma, bg, sigma, zero_fraction) = plain_local_background(&det, &img);
+                let (cell_bg, cell_sigma, bg, sigma, zero_fraction, any_nan) = plain_local_background(&det, &img, 752);
+                assert_eq!(any_nan, zeros != Zeros::None || width == 705, "scene {k}");
                 assert_eq!(stats.zero_fraction, zero_fraction, "scene {k} f32 {as_f32}");
                 assert_eq!(det.cell_bg, cell_bg, "scene {k} f32 {as_f32}");
                 assert_eq!(det.cell_sigma, cell_sigma, "scene {k} f32 {as_f32}");
-                assert_eq!((det.bg, det.sigma), (bg, sigma), "scene {k} f32 {as_f32}");
+                // The global level where a cell took it, else the mesh's medians.
+                let median = |v: &[f64]| median_f64(&mut v.to_vec());
+                let want = if any_nan { (bg, sigma) } else { (median(&cell_bg), median(&cell_sigma)) };
+                assert_eq!((det.bg, det.sigma), want, "scene {k} f32 {as_f32}");
+                assert!(det.band_hist.iter().all(|h| h.iter().all(|&c| c == 0)), "the cell histograms are left empty");
             }
         }
     }
