@@ -79,6 +79,18 @@ pub trait Pixel: Copy + PartialOrd + Send + Sync + 'static {
         }
         any
     }
+    /// The key of [`Pixel::any_seed`] for the threshold `k` (`None`: nothing is a seed), `None`
+    /// if the type has no key for it.
+    #[inline]
+    fn seed_key(k: Option<Self>) -> Option<Self> {
+        k
+    }
+    /// True if any of `block` is a seed by `key` (from [`Pixel::seed_key`] of the threshold `k`:
+    /// `v >= k`), without a test of `k`'s special values.
+    #[inline(always)]
+    fn any_seed(block: &[Self; BLOCK], key: Self) -> bool {
+        Self::any_at_least(block, key)
+    }
     /// Bit `i` set where `block[i] >= k`.
     #[inline(always)]
     fn mask_at_least(block: &[Self; BLOCK], k: Self) -> u64 {
@@ -120,6 +132,20 @@ macro_rules! any_at_least_unsigned {
             let mut acc: $t = 0;
             for &v in pixels {
                 acc |= v.saturating_sub(km1);
+            }
+            acc != 0
+        }
+        /// `k - 1`, so that the seeds are the pixels above it; `MAX` leaves none, and `k = 0`
+        /// (every pixel) has no key.
+        #[inline]
+        fn seed_key(k: Option<$t>) -> Option<$t> {
+            k.map_or(Some(<$t>::MAX), |k| k.checked_sub(1))
+        }
+        #[inline(always)]
+        fn any_seed(block: &[$t; BLOCK], key: $t) -> bool {
+            let mut acc: $t = 0;
+            for &v in block {
+                acc |= v.saturating_sub(key);
             }
             acc != 0
         }
@@ -213,6 +239,11 @@ impl Pixel for f32 {
     #[inline]
     fn from_bits32(bits: u32) -> Self {
         f32::from_bits(bits)
+    }
+    /// `k`, or NaN (below nothing) for no seeds.
+    #[inline]
+    fn seed_key(k: Option<Self>) -> Option<Self> {
+        Some(k.unwrap_or(f32::NAN))
     }
 }
 
@@ -485,9 +516,12 @@ struct TileKeys {
     /// For integer pixels (whose code is the value): `lo`, or above every value when the low
     /// threshold is off, so that the fill's test is one integer compare.
     lo_int: u32,
-    /// Both thresholds are below saturation: the tile can hold seeds (one test per block of
-    /// the scan; a seed is a cluster pixel too).
+    /// Both thresholds are below saturation: the tile can hold seeds (a seed is a cluster
+    /// pixel too).
     seed_on: bool,
+    /// The key of the seed test ([`Pixel::seed_key`]) of `hi` with `seed_on`, else of no seeds;
+    /// unused when a tile of the frame has none.
+    seed: u32,
 }
 
 /// Moments of one cluster, raw pixel units, coordinates relative to `(x_ref, y_ref)` (its first
@@ -603,6 +637,8 @@ pub struct Detector {
     tile_ix: Vec<(usize, usize, f64)>,
     tile_iy: Vec<(usize, usize, f64)>,
     tile_keys: Vec<TileKeys>,
+    /// Every tile has a seed key: the scan tests whole blocks by it (see [`seeds_of_block`]).
+    seed_keyed: bool,
     // This frame's global background and noise, raw units (in the one-pass local background,
     // the mesh's medians unless a cell took the global level).
     bg: f64,
@@ -1096,15 +1132,15 @@ fn median_f64(v: &mut [f64]) -> f64 {
     }
 }
 
-/// [`seeds_of`] of a whole block (`block.len() == BLOCK`, else no seeds).
+/// [`seeds_of`] of a whole block by the tile's seed key (`block.len() == BLOCK`, else no seeds):
+/// one load per block instead of the tests of `seed_on` and of the threshold's special values.
 #[inline(always)]
 fn seeds_of_block<T: Pixel>(block: &[T], tile: TileKeys) -> u64 {
     let Ok(full) = <&[T; BLOCK]>::try_from(block) else { return 0 };
-    let khi = T::from_bits32(tile.hi);
-    if !(tile.seed_on && T::any_at_least(full, khi)) {
+    if !T::any_seed(full, T::from_bits32(tile.seed)) {
         return 0;
     }
-    T::mask_at_least(full, khi)
+    T::mask_at_least(full, T::from_bits32(tile.hi))
 }
 
 /// The pixels of a block at or above the high threshold of its tile: the seeds of clusters (the
@@ -1411,6 +1447,7 @@ impl Detector {
             tile_ix,
             tile_iy,
             tile_keys: vec![TileKeys::default(); n_tiles],
+            seed_keyed: false,
             bg: 0.0,
             sigma: 0.0,
             visited: vec![0; width.div_ceil(64) * height],
@@ -2352,6 +2389,7 @@ impl Detector {
                 }
             }
         }
+        let mut keyed = true;
         for ty in 0..self.n_ty {
             for tx in 0..self.n_tx {
                 let t = ty * self.n_tx + tx;
@@ -2371,15 +2409,20 @@ impl Detector {
                     (c.i1 * sat, c.i2 * sat)
                 };
                 let (klo, khi) = (key(lo), key(hi));
+                let seed_on = klo.is_some() && khi.is_some();
+                let seed = T::seed_key(khi.filter(|_| seed_on));
+                keyed &= seed.is_some();
                 self.tile_keys[t] = TileKeys {
                     lo: klo.map_or(0, |k| k.to_bits32()),
                     hi: khi.map_or(0, |k| k.to_bits32()),
                     lo_on: klo.is_some(),
                     lo_int: klo.map_or(u32::MAX, |k| k.to_bits32()),
-                    seed_on: klo.is_some() && khi.is_some(),
+                    seed_on,
+                    seed: seed.map_or(0, |k| k.to_bits32()),
                 };
             }
         }
+        self.seed_keyed = keyed;
         if auto {
             stats.i1 = stats.background + c.k_low * stats.noise;
             stats.i2 = stats.background + c.k_high * stats.noise;
@@ -2495,17 +2538,21 @@ impl Detector {
         let tail = blocks.remainder();
         let n_full = row.len() / BLOCK;
         let mut any = 0u64;
+        // Whole blocks by the seed keys, else by the plain test (a rare frame).
+        let keyed = self.seed_keyed;
+        let mut put = |r: &mut u64, block: &[T], tile: TileKeys| {
+            *r = if keyed { seeds_of_block(block, tile) } else { seeds_of(block, tile) };
+            any |= *r;
+        };
         if keys.len() == 1 {
             let tile = keys[0];
             for (r, block) in ring.iter_mut().zip(blocks) {
-                *r = seeds_of_block(block, tile);
-                any |= *r;
+                put(r, block, tile);
             }
         } else {
             // Local thresholds: one tile per block.
             for ((r, block), &tile) in ring.iter_mut().zip(blocks).zip(keys.iter()) {
-                *r = seeds_of_block(block, tile);
-                any |= *r;
+                put(r, block, tile);
             }
         }
         if !tail.is_empty() {
@@ -3029,26 +3076,40 @@ mod tests {
         out
     }
 
-    /// The seeds of a whole block by its fixed-size path equal a bit-by-bit test, for every pixel
-    /// type, at thresholds on, between and off the values, with the tile's seeds on and off.
+    /// The seeds of a whole block by its seed key equal a bit-by-bit test, for every pixel type,
+    /// at thresholds on, between and off the values, of 0 and the type's maximum, with the tile's
+    /// seeds on and off; only a zero threshold of an unsigned type has no key.
     #[test]
     fn test_whole_block_seeds_equal_a_bit_by_bit_test() {
-        fn check<T: Pixel>(rng: &mut Rng, val: impl Fn(u32) -> T) {
-            for _ in 0..400 {
-                let block: Vec<T> = (0..BLOCK).map(|_| val(rng.below(300) as u32)).collect();
-                let hi = val(rng.below(320) as u32);
-                let tile = TileKeys { hi: hi.to_bits32(), seed_on: rng.below(5) > 0, ..TileKeys::default() };
-                let want = (0..BLOCK).fold(0u64, |m, i| m | (((tile.seed_on && block[i] >= hi) as u64) << i));
-                assert_eq!(seeds_of_block(&block, tile), want);
+        fn check<T: Pixel>(rng: &mut Rng, val: impl Fn(u32) -> T, max: T) {
+            let zero = val(0);
+            let pick = |rng: &mut Rng, n: usize| match rng.below(12) {
+                0 => zero,
+                1 => max,
+                _ => val(rng.below(n) as u32),
+            };
+            for _ in 0..600 {
+                let block: Vec<T> = (0..BLOCK).map(|_| pick(rng, 300)).collect();
+                let hi = pick(rng, 320);
+                let seed_on = rng.below(5) > 0;
+                let key = T::seed_key(seed_on.then_some(hi));
+                let seed = key.map_or(0, |k| k.to_bits32());
+                let tile = TileKeys { hi: hi.to_bits32(), seed_on, seed, ..TileKeys::default() };
+                let want = (0..BLOCK).fold(0u64, |m, i| m | (((seed_on && block[i] >= hi) as u64) << i));
+                if key.is_some() {
+                    assert_eq!(seeds_of_block(&block, tile), want);
+                } else {
+                    assert!(T::IS_INTEGER && seed_on && hi.to_bits32() == 0);
+                }
                 assert_eq!(seeds_of(&block, tile), want);
                 // A block that is not whole has no seeds by the whole-block path.
                 assert_eq!(seeds_of_block(&block[..BLOCK - 1], tile), 0);
             }
         }
         let mut rng = Rng(5);
-        check::<u8>(&mut rng, |v| v.min(255) as u8);
-        check::<u16>(&mut rng, |v| (v * 200) as u16);
-        check::<f32>(&mut rng, |v| v as f32 * 0.5);
+        check::<u8>(&mut rng, |v| v.min(255) as u8, u8::MAX);
+        check::<u16>(&mut rng, |v| (v * 200) as u16, u16::MAX);
+        check::<f32>(&mut rng, |v| v as f32 * 0.5, f32::INFINITY);
     }
 
     #[test]
