@@ -2622,15 +2622,13 @@ impl Detector {
             first_key: u64::MAX,
             ..Acc::default()
         };
-        // A row's pixels and the thresholds of its tiles.
-        let line = |y: usize| -> (&[T], &[TileKeys]) {
-            let t0 = tile_row.get(y).copied().unwrap_or(0);
-            (image.row(y), tile_keys.get(t0..t0 + n_tx).unwrap_or(&[]))
-        };
+        // A row's pixels and the index of its first tile, whose columns below `w` follow it (an
+        // index, not a slice of the row's tiles: fewer bounds and live registers per run).
+        let line = |y: usize| -> (&[T], usize) { (image.row(y), tile_row.get(y).copied().unwrap_or(0)) };
         // Tile of column x: x / BLOCK with tiles of BLOCK columns, else 0 (x < 2^16).
         let shift = if n_tx > 1 { BLOCK.trailing_zeros() } else { 16 };
-        let above = |(row, keys): (&[T], &[TileKeys]), x: usize| -> bool {
-            match (keys.get(x >> shift), row.get(x)) {
+        let above = |(row, t0): (&[T], usize), x: usize| -> bool {
+            match (tile_keys.get(t0 + (x >> shift)), row.get(x)) {
                 (Some(tile), Some(&v)) => above_low(v, tile),
                 _ => false,
             }
@@ -2734,7 +2732,7 @@ impl Detector {
                     'chunk: while xx < b {
                         // Pixels of one tile at a time: one threshold, no bounds check per pixel.
                         let end = b.min((xx | (BLOCK - 1)) + 1);
-                        let (Some(tile), Some(seg)) = (nl.1.get(xx >> shift), nl.0.get(xx..end)) else {
+                        let (Some(tile), Some(seg)) = (tile_keys.get(nl.1 + (xx >> shift)), nl.0.get(xx..end)) else {
                             xx = end;
                             continue;
                         };
