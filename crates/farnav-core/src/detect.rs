@@ -2627,6 +2627,8 @@ impl Detector {
         let line = |y: usize| -> (&[T], usize) { (image.row(y), tile_row.get(y).copied().unwrap_or(0)) };
         // Tile of column x: x / BLOCK with tiles of BLOCK columns, else 0 (x < 2^16).
         let shift = if n_tx > 1 { BLOCK.trailing_zeros() } else { 16 };
+        // False outside the row, so that the walks to a stretch's ends need no test of the row's
+        // ends (a column left of 0 is wrapped: `x >> shift` stays far from overflow).
         let above = |(row, t0): (&[T], usize), x: usize| -> bool {
             match (tile_keys.get(t0 + (x >> shift)), row.get(x)) {
                 (Some(tile), Some(&v)) => above_low(v, tile),
@@ -2657,10 +2659,10 @@ impl Detector {
         let ln = line(sy);
         if !marked(visited, sx, sy) && above(ln, sx) {
             let (mut x0, mut x1) = (sx, sx + 1);
-            while x0 > 0 && above(ln, x0 - 1) {
+            while above(ln, x0.wrapping_sub(1)) {
                 x0 -= 1;
             }
-            while x1 < w && above(ln, x1) {
+            while above(ln, x1) {
                 x1 += 1;
             }
             stack.push(Pending { x0: x0 as u32, x1: x1 as u32, y: sy as u32, from_y: NONE, px0: 0, px1: 0 });
@@ -2700,7 +2702,6 @@ impl Detector {
             acc.n += (x1 - x0) as u32;
             let (rx0, rx1, ry) = (x0 as u32, x1 as u32, y as u32);
             acc.bbox[0] = acc.bbox[0].min(rx0);
-            acc.bbox[1] = acc.bbox[1].min(ry);
             acc.bbox[2] = acc.bbox[2].max(rx1 - 1);
             acc.bbox[3] = acc.bbox[3].max(ry);
             acc.first_key = acc.first_key.min(((y as u64) << 32) | x0 as u64);
@@ -2708,7 +2709,8 @@ impl Detector {
             // so the scans below see every one that matters: the pixels they pass over are above
             // the threshold, and the ends of the run this one was seeded from were tested with it.
             let mut zero = if zero_below {
-                (x0 > 0 && is_zero(row, x0 - 1)) | (x1 < w && is_zero(row, x1))
+                // Outside the row (x0 - 1 wrapped, x1 = w) `get` finds no pixel.
+                is_zero(row, x0.wrapping_sub(1)) | is_zero(row, x1)
             } else {
                 zeros_around(x0, x1, y)
             };
@@ -2769,7 +2771,7 @@ impl Detector {
                                     break 'fill;
                                 }
                                 if s == a {
-                                    while s > 0 && above(nl, s - 1) {
+                                    while above(nl, s.wrapping_sub(1)) {
                                         s -= 1;
                                     }
                                 }
@@ -2797,6 +2799,10 @@ impl Detector {
             if zero {
                 acc.flags |= flags::ZERO_BORDER;
             }
+        }
+        if acc.n > 0 {
+            // The first pixel's row: the cluster's top.
+            acc.bbox[1] = (acc.first_key >> 32) as u32;
         }
         let b = acc.bbox;
         if acc.n > 0 && (b[0] == 0 || b[1] == 0 || b[2] as usize + 1 == w || b[3] as usize + 1 == h) {
