@@ -1448,15 +1448,21 @@ mod tests {
         (c, w, n, stats)
     }
 
+    /// The VBS camera with distortion `trial` of 12 kinds: barrel and pincushion, higher orders
+    /// and tangential terms of either sign.
+    fn distorted_camera(trial: usize) -> CameraModel {
+        let mut cam = CameraModel::vbs();
+        cam.radial = [[2.6e-8, -3e-7, 1e-7, 0.0][trial % 4], [0.0, 1e-13, -2e-13][trial % 3], [0.0, 1e-19][trial % 2]];
+        cam.tangential = [[0.0, 2e-5, -3e-5][trial % 3], [0.0, -1e-5][trial % 2]];
+        cam
+    }
+
     #[test]
     fn test_region_pretest_never_rejects_a_star_the_exact_test_keeps() {
         let mut rng = Lcg(77);
         let mut rejected = 0usize;
         for trial in 0..24 {
-            let mut cam = CameraModel::vbs();
-            // Barrel and pincushion, higher orders and tangential terms of either sign.
-            cam.radial = [[2.6e-8, -3e-7, 1e-7, 0.0][trial % 4], [0.0, 1e-13, -2e-13][trial % 3], [0.0, 1e-19][trial % 2]];
-            cam.tangential = [[0.0, 2e-5, -3e-5][trial % 3], [0.0, -1e-5][trial % 2]];
+            let mut cam = distorted_camera(trial);
             cam.cx = 396.0 + 40.0 * (rng.uniform() - 0.5);
             let margin_rad = [0.0, 1.2f64.to_radians(), 3f64.to_radians()][trial % 3];
             let half_angle = cam.half_diagonal_fov_rad() + margin_rad;
@@ -1485,9 +1491,7 @@ mod tests {
         let mut rng = Lcg(91);
         let mut decided = 0usize;
         for trial in 0..24 {
-            let mut cam = CameraModel::vbs();
-            cam.radial = [[2.6e-8, -3e-7, 1e-7, 0.0][trial % 4], [0.0, 1e-13, -2e-13][trial % 3], [0.0, 1e-19][trial % 2]];
-            cam.tangential = [[0.0, 2e-5, -3e-5][trial % 3], [0.0, -1e-5][trial % 2]];
+            let mut cam = distorted_camera(trial);
             cam.fy = cam.fx * [1.0, 0.9, 1.1][trial % 3];
             let half_angle = cam.half_diagonal_fov_rad() + [0.0, 1f64.to_radians(), 3f64.to_radians()][trial % 3];
             let (s_t, c_t) = half_angle.sin_cos();
