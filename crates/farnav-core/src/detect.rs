@@ -1285,6 +1285,27 @@ fn accumulate_run<T: Pixel>(acc: &mut Acc, row: &[T], x0: usize, x1: usize, y: u
     acc.gyy += dy * dy * len;
 }
 
+/// Exact zeros among the 8-neighbours of the run `[x0, x1)` of row `y`.
+// Cold: with `zero_below` (the common case) the fill calls it only at a cut; inlined, it takes
+// registers from the fill's loop.
+#[cold]
+#[inline(never)]
+fn zeros_around<T: Pixel>(image: &ImageView<'_, T>, x0: usize, x1: usize, y: usize) -> bool {
+    let (w, h) = (image.width, image.height);
+    let is_zero = |row: &[T], x: usize| row.get(x).is_some_and(|v| v.is_zero());
+    let row = image.row(y);
+    let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
+    let mut zero = (x0 > 0 && is_zero(row, x0 - 1)) | (x1 < w && is_zero(row, x1));
+    let any_zero = |r: &[T]| r.get(xa..xb).unwrap_or(&[]).iter().fold(false, |z, v| z | v.is_zero());
+    if y > 0 {
+        zero |= any_zero(image.row(y - 1));
+    }
+    if y + 1 < h {
+        zero |= any_zero(image.row(y + 1));
+    }
+    zero
+}
+
 /// Pixel `v` is above the low threshold of `tile`.
 #[inline(always)]
 fn above_low<T: Pixel>(v: T, tile: &TileKeys) -> bool {
@@ -2591,17 +2612,19 @@ impl Detector {
         zero_below: bool,
     ) -> bool {
         // One loop per kind of sums: the other kind's state stays out of its registers.
-        match int_sat {
-            Some(cap) => self.fill_with::<T, true>(image, sx, sy, n_runs, max_runs, cap, zero_below),
-            None => self.fill_with::<T, false>(image, sx, sy, n_runs, max_runs, 0, zero_below),
+        match (int_sat, zero_below) {
+            (Some(cap), true) => self.fill_with::<T, true, true>(image, sx, sy, n_runs, max_runs, cap),
+            (Some(cap), false) => self.fill_with::<T, true, false>(image, sx, sy, n_runs, max_runs, cap),
+            (None, true) => self.fill_with::<T, false, true>(image, sx, sy, n_runs, max_runs, 0),
+            (None, false) => self.fill_with::<T, false, false>(image, sx, sy, n_runs, max_runs, 0),
         }
     }
 
     /// [`Detector::fill`] with the moments in integers ([`IntSums`], values clipped at `cap`) if
-    /// `INT`, else in floating point.
+    /// `INT`, else in floating point; `ZERO_BELOW`: `zero_below`.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
-    fn fill_with<T: Pixel, const INT: bool>(
+    fn fill_with<T: Pixel, const INT: bool, const ZERO_BELOW: bool>(
         &mut self,
         image: &ImageView<'_, T>,
         sx: usize,
@@ -2609,8 +2632,8 @@ impl Detector {
         n_runs: &mut usize,
         max_runs: usize,
         cap: u32,
-        zero_below: bool,
     ) -> bool {
+        let zero_below = ZERO_BELOW;
         let (w, h, sat, wpr) = (self.width, self.height, self.saturation, self.visited_wpr);
         let n_tx = self.n_tx;
         let Self { accs, stack, visited, tile_keys, tile_row, .. } = self;
@@ -2639,20 +2662,11 @@ impl Detector {
             visited.get(y * wpr + x / 64).is_none_or(|wd| wd >> (x % 64) & 1 != 0)
         };
         let is_zero = |row: &[T], x: usize| row.get(x).is_some_and(|v| v.is_zero());
-        // Exact zeros among the 8-neighbours of the run [x0, x1) of row y.
-        let zeros_around = |x0: usize, x1: usize, y: usize| -> bool {
-            let row = image.row(y);
-            let (xa, xb) = (x0.saturating_sub(1), (x1 + 1).min(w));
-            let mut zero = (x0 > 0 && is_zero(row, x0 - 1)) | (x1 < w && is_zero(row, x1));
-            let any_zero = |r: &[T]| r.get(xa..xb).unwrap_or(&[]).iter().fold(false, |z, v| z | v.is_zero());
-            if y > 0 {
-                zero |= any_zero(image.row(y - 1));
-            }
-            if y + 1 < h {
-                zero |= any_zero(image.row(y + 1));
-            }
-            zero
-        };
+        let zeros_around = |x0: usize, x1: usize, y: usize| zeros_around(image, x0, x1, y);
+        // Integer pixels with `zero_below` (every low threshold above zero) are tested as v - 1
+        // against the threshold - 1: a zero wraps to the top, so that the common pixel, below
+        // the threshold and no zero, takes one test.
+        let bias = zero_below as u32;
         let mut sums = IntSums { peak: -1, ..IntSums::default() };
         let mut ok = true;
         stack.clear();
@@ -2739,16 +2753,31 @@ impl Detector {
                             continue;
                         };
                         let tile = *tile;
+                        let key = tile.lo_int.wrapping_sub(bias);
                         let mut i = 0;
                         while let Some(&v) = seg.get(i) {
                             i += 1;
-                            if !above_low(v, &tile) {
-                                // Without `zero_below`, `zeros_around` saw this pixel already.
+                            if T::IS_INTEGER {
+                                // Without `zero_below`, `zeros_around` saw the zeros already.
+                                if v.to_bits32().wrapping_sub(bias) < key {
+                                    continue;
+                                }
+                                if zero_below && v.is_zero() {
+                                    zero = true;
+                                    continue;
+                                }
+                            } else if !above_low(v, &tile) {
                                 zero |= v.is_zero();
                                 continue;
                             }
                             let mut s = xx + i - 1;
-                            while seg.get(i).is_some_and(|&v| above_low(v, &tile)) {
+                            // `above_low` by the key alone.
+                            let above_key = |v: T| match (T::IS_INTEGER, zero_below) {
+                                (true, true) => v.to_bits32() > key,
+                                (true, false) => v.to_bits32() >= key,
+                                _ => above_low(v, &tile),
+                            };
+                            while seg.get(i).is_some_and(|&v| above_key(v)) {
                                 i += 1;
                             }
                             let mut e = xx + i;
@@ -3189,6 +3218,65 @@ mod tests {
                 sat,
             );
             check_against_reference(&got, &want, sat, true, trial);
+        }
+    }
+
+    #[test]
+    fn test_fill_with_low_thresholds_admitting_zero_matches_brute_force_flood_fill() {
+        // Tiles whose low threshold admits a zero: the fill without `zero_below` (the plain
+        // threshold test, zeros found around each run), beside tiles with it, against a flood
+        // fill with the same tiles.
+        let mut rng = Rng(23);
+        let sat = 1000.0;
+        for trial in 0..30 {
+            let (w, h) = (20 + rng.below(200), 10 + rng.below(50));
+            let mut img = vec![0.0; w * h];
+            for v in img.iter_mut() {
+                *v = if rng.uniform() < 0.05 { 0.0 } else { (rng.uniform() * 100.0).round() };
+            }
+            for _ in 0..(1 + rng.below(20)) {
+                let (x0, y0) = (rng.uniform() * w as f64, rng.uniform() * h as f64);
+                add_star(&mut img, w, h, x0, y0, 0.5 + rng.uniform() * 2.5, 300.0 + rng.uniform() * 8000.0);
+            }
+            for v in img.iter_mut() {
+                *v = v.round().min(1100.0);
+            }
+            let img16 = to_u16(&img, 65535.0);
+            let view = ImageView::new(&img16, w, h, w).unwrap();
+            // Raw moments: a cluster of mostly background has weights I - B of no definite sign.
+            let cfg = DetectConfig {
+                min_pixels: 1,
+                mesh_px: 8,
+                sample_step: 2,
+                subtract_background: false,
+                ..DetectConfig::default()
+            };
+            let mut det = Detector::new(cfg, w, h, sat, DetectCapacity::default()).unwrap();
+            det.detect(&view, &mut Vec::new()).unwrap();
+            // Some tiles (the left one among them, so that their clusters reach the image's
+            // edges and other tiles) take every pixel, zeros too.
+            let n_tiles = det.tile_keys.len();
+            for (t, k) in det.tile_keys.iter_mut().enumerate() {
+                if t == 0 || rng.uniform() < 0.2 {
+                    (k.lo, k.lo_int, k.lo_on) = (0, 0, true);
+                }
+            }
+            assert!(n_tiles == 1 || det.tile_keys.iter().any(|k| k.lo_int > 0), "trial {trial}");
+            det.label(&view);
+            let (mut got, mut stats) = (Vec::new(), DetectStats::default());
+            det.emit(det.accs.len(), &mut got, &mut stats);
+            let tile =
+                |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + (x / BLOCK).min(det.n_tx - 1)];
+            let want = flood_fill_with(
+                &img,
+                w,
+                h,
+                |x, y, v| tile(x, y).lo_on && v as u16 >= u16::from_bits32(tile(x, y).lo),
+                |x, y, v| tile(x, y).seed_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
+                1,
+                sat,
+            );
+            check_against_reference(&got, &want, sat, false, trial);
         }
     }
 
