@@ -3168,24 +3168,42 @@ mod tests {
         -next_up_f32(-k)
     }
 
+    /// A random u16-valued image of 20-219 x 10-59 pixels: some exact zeros, a noisy floor and
+    /// random bright blobs, clipped at 1100.
+    fn blob_image(rng: &mut Rng) -> (Vec<f64>, usize, usize) {
+        let (w, h) = (20 + rng.below(200), 10 + rng.below(50));
+        let mut img: Vec<f64> =
+            (0..w * h).map(|_| if rng.uniform() < 0.05 { 0.0 } else { (rng.uniform() * 100.0).round() }).collect();
+        for _ in 0..(1 + rng.below(20)) {
+            let (x0, y0) = (rng.uniform() * w as f64, rng.uniform() * h as f64);
+            add_star(&mut img, w, h, x0, y0, 0.5 + rng.uniform() * 2.5, 300.0 + rng.uniform() * 8000.0);
+        }
+        for v in img.iter_mut() {
+            *v = v.round().min(1100.0);
+        }
+        (img, w, h)
+    }
+
+    /// The brute-force flood fill of a u16 image with the detector's own per-tile thresholds.
+    fn flood_fill_by_tiles(det: &Detector, img: &[f64], min_pixels: u32) -> Vec<Component> {
+        let tile = |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + (x / BLOCK).min(det.n_tx - 1)];
+        flood_fill_with(
+            img,
+            det.width,
+            det.height,
+            |x, y, v| tile(x, y).lo_on && v as u16 >= u16::from_bits32(tile(x, y).lo),
+            |x, y, v| tile(x, y).seed_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
+            min_pixels,
+            det.saturation,
+        )
+    }
+
     #[test]
     fn test_hysteresis_matches_brute_force_flood_fill_on_random_images() {
         let mut rng = Rng(11);
         let sat = 1000.0;
         for trial in 0..60 {
-            let (w, h) = (20 + rng.below(200), 10 + rng.below(50));
-            let mut img = vec![0.0; w * h];
-            for v in img.iter_mut() {
-                // Some exact zeros, a noisy floor, and random bright blobs.
-                *v = if rng.uniform() < 0.05 { 0.0 } else { (rng.uniform() * 100.0).round() };
-            }
-            for _ in 0..(1 + rng.below(20)) {
-                let (x0, y0) = (rng.uniform() * w as f64, rng.uniform() * h as f64);
-                add_star(&mut img, w, h, x0, y0, 0.5 + rng.uniform() * 2.5, 300.0 + rng.uniform() * 8000.0);
-            }
-            for v in img.iter_mut() {
-                *v = v.round().min(1100.0);
-            }
+            let (img, w, h) = blob_image(&mut rng);
             let t_lo = 60.0 + (rng.uniform() * 80.0).round() + 0.5 * (trial % 2) as f64;
             let t_hi = t_lo + rng.uniform() * 300.0;
             let min_pixels = 1 + (trial % 4) as u32;
@@ -3204,19 +3222,8 @@ mod tests {
             let mut got = Vec::new();
             det.detect(&ImageView::new(&img16, w, h, w).unwrap(), &mut got).unwrap();
             assert!(det.local);
-            let tile =
-                |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + (x / BLOCK).min(det.n_tx - 1)];
-            let keys: Vec<TileKeys> = det.tile_keys.clone();
-            assert!(keys.windows(2).any(|k| k[0].lo != k[1].lo), "thresholds vary over the tiles");
-            let want = flood_fill_with(
-                &img,
-                w,
-                h,
-                |x, y, v| tile(x, y).lo_on && v as u16 >= u16::from_bits32(tile(x, y).lo),
-                |x, y, v| tile(x, y).seed_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
-                min_pixels,
-                sat,
-            );
+            assert!(det.tile_keys.windows(2).any(|k| k[0].lo != k[1].lo), "thresholds vary over the tiles");
+            let want = flood_fill_by_tiles(&det, &img, min_pixels);
             check_against_reference(&got, &want, sat, true, trial);
         }
     }
@@ -3229,18 +3236,7 @@ mod tests {
         let mut rng = Rng(23);
         let sat = 1000.0;
         for trial in 0..30 {
-            let (w, h) = (20 + rng.below(200), 10 + rng.below(50));
-            let mut img = vec![0.0; w * h];
-            for v in img.iter_mut() {
-                *v = if rng.uniform() < 0.05 { 0.0 } else { (rng.uniform() * 100.0).round() };
-            }
-            for _ in 0..(1 + rng.below(20)) {
-                let (x0, y0) = (rng.uniform() * w as f64, rng.uniform() * h as f64);
-                add_star(&mut img, w, h, x0, y0, 0.5 + rng.uniform() * 2.5, 300.0 + rng.uniform() * 8000.0);
-            }
-            for v in img.iter_mut() {
-                *v = v.round().min(1100.0);
-            }
+            let (img, w, h) = blob_image(&mut rng);
             let img16 = to_u16(&img, 65535.0);
             let view = ImageView::new(&img16, w, h, w).unwrap();
             // Raw moments: a cluster of mostly background has weights I - B of no definite sign.
@@ -3265,17 +3261,7 @@ mod tests {
             det.label(&view);
             let (mut got, mut stats) = (Vec::new(), DetectStats::default());
             det.emit(det.accs.len(), &mut got, &mut stats);
-            let tile =
-                |x: usize, y: usize| det.tile_keys[(y / det.tile_h) * det.n_tx + (x / BLOCK).min(det.n_tx - 1)];
-            let want = flood_fill_with(
-                &img,
-                w,
-                h,
-                |x, y, v| tile(x, y).lo_on && v as u16 >= u16::from_bits32(tile(x, y).lo),
-                |x, y, v| tile(x, y).seed_on && v as u16 >= u16::from_bits32(tile(x, y).hi),
-                1,
-                sat,
-            );
+            let want = flood_fill_by_tiles(&det, &img, 1);
             check_against_reference(&got, &want, sat, false, trial);
         }
     }
