@@ -237,6 +237,21 @@ struct Lost {
     dt_frame: f64,
 }
 
+/// Where the followed target is expected in this frame.
+#[derive(Debug, Clone, Copy)]
+struct Predicted {
+    /// Time since the target's last position, s.
+    dt_t: f64,
+    /// Position predicted with the image-plane velocity, pixels.
+    p_img: [f64; 2],
+    /// The last position carried to this frame's attitude, pixels.
+    pr: [f64; 2],
+    /// Position predicted with the inertial velocity, pixels.
+    p_in: [f64; 2],
+    /// The prediction of the two with the smaller residual, pixels.
+    p_best: [f64; 2],
+}
+
 /// Target selector with state carried over frames.
 #[derive(Debug, Clone)]
 pub struct TargetSelector {
@@ -385,7 +400,6 @@ impl TargetSelector {
     /// Follow the confirmed target into this frame: measure, or coast, or lose it.
     fn follow(&mut self, frame: &TargetFrame<'_>, n: usize, dt: f64) -> Option<TargetChoice> {
         let mut tgt = self.target?;
-        let cfg = self.config.clone();
         let q = frame.q_cam_from_j2000;
         let dt_t = frame.t_j2000_s - tgt.t;
         if !(dt_t.is_finite() && dt_t > 0.0) {
@@ -398,8 +412,28 @@ impl TargetSelector {
         let p_img = [tgt.p[0] + tgt.v_img[0] * dt_t, tgt.p[1] + tgt.v_img[1] * dt_t];
         let pr = propagate(frame.camera, &tgt.q, q, tgt.p);
         let p_in = [pr[0] + tgt.v_in[0] * dt_t, pr[1] + tgt.v_in[1] * dt_t];
-        let gate = cfg.gate_px * (1.0 + 0.5 * tgt.misses as f64);
+        let gate = self.config.gate_px * (1.0 + 0.5 * tgt.misses as f64);
+        let best = self.follow_candidate(frame, n, &tgt, [p_img, p_in], gate);
+        let p_best = if tgt.res_in <= tgt.res_img && pr[0].is_finite() && pr[1].is_finite() { p_in } else { p_img };
+        let predicted = Predicted { dt_t, p_img, pr, p_in, p_best };
+        match best {
+            Some((j, _, d, merged)) => Some(self.follow_measured(frame, tgt, &predicted, j, d, merged)),
+            None => self.follow_coast(frame, tgt, p_best),
+        }
+    }
 
+    /// The cluster that continues the followed target `tgt` within `gate` pixels of either
+    /// prediction (image-plane and inertial velocity, `p`): `(j, key, distance, merged)` with the
+    /// smallest key, a merge with a star or the target's own track counting at half distance.
+    fn follow_candidate(
+        &mut self,
+        frame: &TargetFrame<'_>,
+        n: usize,
+        tgt: &Tgt,
+        p: [[f64; 2]; 2],
+        gate: f64,
+    ) -> Option<(usize, f64, f64, bool)> {
+        let [p_img, p_in] = p;
         let mut best: Option<(usize, f64, f64, bool)> = None; // (j, key, distance, merged)
         for j in 0..n {
             let tr = &frame.tracks[j];
@@ -414,7 +448,7 @@ impl TargetSelector {
             let same = tr.track_id == tgt.track_id && tr.track_id != 0;
             let mut merged = false;
             if frame.star.get(j).copied().flatten().is_some() {
-                if !self.merge_evidence(frame, n, j, &tgt) {
+                if !self.merge_evidence(frame, n, j, tgt) {
                     continue;
                 }
                 merged = true;
@@ -451,91 +485,98 @@ impl TargetSelector {
                 best = Some((j, key, d, merged));
             }
         }
+        best
+    }
 
-        let p_best = if tgt.res_in <= tgt.res_img && pr[0].is_finite() && pr[1].is_finite() { p_in } else { p_img };
-        match best {
-            Some((j, _, d, merged)) => {
-                let c = &frame.clusters[j];
-                let cj = [c.x, c.y];
-                if merged {
-                    // The centre is pulled toward the star: keep the motion model's position.
-                    tgt.p = p_best;
-                } else {
-                    let inst_img = [(cj[0] - tgt.p[0]) / dt_t, (cj[1] - tgt.p[1]) / dt_t];
-                    let inst_in = [(cj[0] - pr[0]) / dt_t, (cj[1] - pr[1]) / dt_t];
-                    for k in 0..2 {
-                        tgt.v_img[k] += VEL_GAIN * (inst_img[k] - tgt.v_img[k]);
-                        if inst_in[k].is_finite() {
-                            tgt.v_in[k] += VEL_GAIN * (inst_in[k] - tgt.v_in[k]);
-                        }
-                    }
-                    tgt.res_img += AVG_GAIN * (dist(cj, p_img).min(1e3) - tgt.res_img);
-                    tgt.res_in += AVG_GAIN * (dist(cj, p_in).min(1e3) - tgt.res_in);
-                    if c.weighted_size > 0.0 {
-                        tgt.s += AVG_GAIN * (c.weighted_size - tgt.s);
-                    }
-                    tgt.p = cj;
-                    tgt.track_id = frame.tracks[j].track_id;
-                }
-                tgt.q = *q;
-                tgt.t = frame.t_j2000_s;
-                tgt.last_cluster = Some(j as u32);
-                tgt.last_merged = merged;
-                tgt.age = tgt.age.saturating_add(1);
-                tgt.since_acq = tgt.since_acq.saturating_add(1);
-                tgt.misses = 0;
-                let mut fl = cluster_flags(c);
-                let (mut conf, x, y) = if merged {
-                    // The merged centre is biased toward the star: report the motion model's
-                    // position, which the merged frames did not update.
-                    fl |= flags::MERGED_STAR;
-                    (conf_age(tgt.age, cfg.confirm_frames) * MERGED_FACTOR * self.margin_factor(&tgt), p_best[0], p_best[1])
-                } else {
-                    (conf_age(tgt.age, cfg.confirm_frames) * conf_fit(d, cfg.gate_px) * self.margin_factor(&tgt), c.x, c.y)
-                };
-                if fl & flags::TRUNCATED != 0 {
-                    conf *= TRUNCATED_FACTOR;
-                }
-                tgt.conf = conf;
-                self.target = Some(tgt);
-                Some(TargetChoice { cluster: Some(j as u32), x_px: x, y_px: y, confidence: conf.clamp(0.0, 1.0), flags: fl })
-            }
-            None => {
-                tgt.misses = tgt.misses.saturating_add(1);
-                tgt.last_cluster = None;
-                tgt.last_merged = false;
-                let inside = frame.camera.in_image(&Vec2::new(p_best[0], p_best[1]), 0.0);
-                if tgt.misses > cfg.coast_frames || !inside {
-                    if tgt.age >= LOST_MIN_AGE {
-                        self.lost = Some(Lost {
-                        p: p_best,
-                        q: *q,
-                        t: frame.t_j2000_s,
-                        v_img: tgt.v_img,
-                        v_in: tgt.v_in,
-                        dt_frame: tgt.dt_frame,
-                        });
-                    }
-                    self.target = None;
-                    return None;
-                }
-                tgt.p = p_best;
-                tgt.q = *q;
-                tgt.t = frame.t_j2000_s;
-                tgt.conf *= COAST_DECAY;
-                self.target = Some(tgt);
-                if cfg.report_coasted {
-                    Some(TargetChoice {
-                        cluster: None,
-                        x_px: p_best[0],
-                        y_px: p_best[1],
-                        confidence: tgt.conf.clamp(0.0, 1.0),
-                        flags: flags::COASTED,
-                    })
-                } else {
-                    None
+    /// The followed target measured by cluster `j` at distance `d` from the prediction: update
+    /// its motion model (not from a centre merged with a star), and report it.
+    fn follow_measured(&mut self, frame: &TargetFrame<'_>, mut tgt: Tgt, at: &Predicted, j: usize, d: f64, merged: bool) -> TargetChoice {
+        let cfg = &self.config;
+        let Predicted { dt_t, p_img, pr, p_in, p_best } = *at;
+        let c = &frame.clusters[j];
+        let cj = [c.x, c.y];
+        if merged {
+            // The centre is pulled toward the star: keep the motion model's position.
+            tgt.p = p_best;
+        } else {
+            let inst_img = [(cj[0] - tgt.p[0]) / dt_t, (cj[1] - tgt.p[1]) / dt_t];
+            let inst_in = [(cj[0] - pr[0]) / dt_t, (cj[1] - pr[1]) / dt_t];
+            for k in 0..2 {
+                tgt.v_img[k] += VEL_GAIN * (inst_img[k] - tgt.v_img[k]);
+                if inst_in[k].is_finite() {
+                    tgt.v_in[k] += VEL_GAIN * (inst_in[k] - tgt.v_in[k]);
                 }
             }
+            tgt.res_img += AVG_GAIN * (dist(cj, p_img).min(1e3) - tgt.res_img);
+            tgt.res_in += AVG_GAIN * (dist(cj, p_in).min(1e3) - tgt.res_in);
+            if c.weighted_size > 0.0 {
+                tgt.s += AVG_GAIN * (c.weighted_size - tgt.s);
+            }
+            tgt.p = cj;
+            tgt.track_id = frame.tracks[j].track_id;
+        }
+        tgt.q = *frame.q_cam_from_j2000;
+        tgt.t = frame.t_j2000_s;
+        tgt.last_cluster = Some(j as u32);
+        tgt.last_merged = merged;
+        tgt.age = tgt.age.saturating_add(1);
+        tgt.since_acq = tgt.since_acq.saturating_add(1);
+        tgt.misses = 0;
+        let mut fl = cluster_flags(c);
+        let (mut conf, x, y) = if merged {
+            // The merged centre is biased toward the star: report the motion model's
+            // position, which the merged frames did not update.
+            fl |= flags::MERGED_STAR;
+            (conf_age(tgt.age, cfg.confirm_frames) * MERGED_FACTOR * self.margin_factor(&tgt), p_best[0], p_best[1])
+        } else {
+            (conf_age(tgt.age, cfg.confirm_frames) * conf_fit(d, cfg.gate_px) * self.margin_factor(&tgt), c.x, c.y)
+        };
+        if fl & flags::TRUNCATED != 0 {
+            conf *= TRUNCATED_FACTOR;
+        }
+        tgt.conf = conf;
+        self.target = Some(tgt);
+        TargetChoice { cluster: Some(j as u32), x_px: x, y_px: y, confidence: conf.clamp(0.0, 1.0), flags: fl }
+    }
+
+    /// No cluster continues the followed target: coast it at the predicted position `p_best`
+    /// (reported only with `report_coasted`), or lose it after `coast_frames` misses or when the
+    /// prediction leaves the image, remembering it for re-acquisition.
+    fn follow_coast(&mut self, frame: &TargetFrame<'_>, mut tgt: Tgt, p_best: [f64; 2]) -> Option<TargetChoice> {
+        let q = frame.q_cam_from_j2000;
+        tgt.misses = tgt.misses.saturating_add(1);
+        tgt.last_cluster = None;
+        tgt.last_merged = false;
+        let inside = frame.camera.in_image(&Vec2::new(p_best[0], p_best[1]), 0.0);
+        if tgt.misses > self.config.coast_frames || !inside {
+            if tgt.age >= LOST_MIN_AGE {
+                self.lost = Some(Lost {
+                    p: p_best,
+                    q: *q,
+                    t: frame.t_j2000_s,
+                    v_img: tgt.v_img,
+                    v_in: tgt.v_in,
+                    dt_frame: tgt.dt_frame,
+                });
+            }
+            self.target = None;
+            return None;
+        }
+        tgt.p = p_best;
+        tgt.q = *q;
+        tgt.t = frame.t_j2000_s;
+        tgt.conf *= COAST_DECAY;
+        self.target = Some(tgt);
+        if self.config.report_coasted {
+            Some(TargetChoice {
+                cluster: None,
+                x_px: p_best[0],
+                y_px: p_best[1],
+                confidence: tgt.conf.clamp(0.0, 1.0),
+                flags: flags::COASTED,
+            })
+        } else {
+            None
         }
     }
 

@@ -131,6 +131,48 @@ pub fn truncation_centre<T: Pixel>(
     saturation: f64,
     fy_over_fx: f64,
 ) -> Result<TruncationFix, Fallback> {
+    let b = checked_box(image, cluster, threshold, saturation, fy_over_fx)?;
+    let sums = BandProfiles { image, thr: b.thr, bg: b.bg, saturation };
+    let cut = cut_sides(&sums, &b)?;
+    let cross = cross_sections(&sums, cluster, &b, cut, fy_over_fx);
+    let (pc, pu) = (&cross.pc[..cross.nc], &cross.pu[..cross.nu]);
+    let cut_high = cross.cut_high;
+    let d_u = half_width(pu)?;
+    let (ic, pc_peak, pc_peak_pos) = cut_axis_peak(pc, cut_high)?;
+    let c_half = crossing(pc, ic, 0.5 * pc_peak, !cut_high).ok_or(Fallback::NoHalfMaximum)?;
+    let d_c = d_u * cross.scale;
+    let centre = if cut_high { c_half + d_c } else { c_half - d_c };
+    let toward_cut = if cut_high { centre - cross.raw_c } else { cross.raw_c - centre };
+    if !(centre.is_finite() && d_u > 0.0) || toward_cut < -MAX_BACKWARD_PX || (centre - pc_peak_pos).abs() > MAX_PEAK_OFFSET_PX {
+        return Err(Fallback::Implausible);
+    }
+    let cut_y = cut & (sides::TOP | sides::BOTTOM);
+    let (x_px, y_px) = if cut_y != 0 { (cluster.x, b.y0 as f64 + centre) } else { (b.x0 as f64 + centre, cluster.y) };
+    Ok(TruncationFix { x_px, y_px, cut, half_width_px: d_u })
+}
+
+/// A cluster's bounding box (first and last column and row, inclusive) with its size, and its
+/// low threshold and background in raw values.
+struct Bbox {
+    x0: usize,
+    y0: usize,
+    x1: usize,
+    y1: usize,
+    nx: usize,
+    ny: usize,
+    thr: f64,
+    bg: f64,
+}
+
+/// The cluster's box, checked: inside the image, finite inputs, between 3 and
+/// [`MAX_PROFILE_PX`] pixels along each axis.
+fn checked_box<T: Pixel>(
+    image: &ImageView<'_, T>,
+    cluster: &Cluster,
+    threshold: f64,
+    saturation: f64,
+    fy_over_fx: f64,
+) -> Result<Bbox, Fallback> {
     let (w, h) = (image.width(), image.height());
     let [bx0, by0, bx1, by1] = cluster.bbox.map(|v| v as usize);
     let thr = threshold * saturation;
@@ -154,9 +196,17 @@ pub fn truncation_centre<T: Pixel>(
     if !(cluster.x.is_finite() && cluster.y.is_finite()) {
         return Err(Fallback::BadInput);
     }
+    Ok(Bbox { x0: bx0, y0: by0, x1: bx1, y1: by1, nx, ny, thr, bg })
+}
 
-    // Row and column sums of I - B over the pixels above the low threshold: which sides are cut.
-    let sums = BandProfiles { image, thr, bg, saturation };
+/// The cut side of the box ([`sides`]), from the row and column sums of `I - B` over the pixels
+/// above the low threshold: a side is cut when its edge profile is significant and exact zeros
+/// (or the image border) lie beyond it. `Err` when no side, sides of both axes or both sides of
+/// one axis are cut.
+fn cut_sides<T: Pixel>(sums: &BandProfiles<'_, '_, T>, b: &Bbox) -> Result<u8, Fallback> {
+    let image = sums.image;
+    let (w, h) = (image.width(), image.height());
+    let (bx0, by0, bx1, by1, nx, ny, thr) = (b.x0, b.y0, b.x1, b.y1, b.nx, b.ny, b.thr);
     let mut p = [0.0f64; MAX_PROFILE_PX];
     let mut q = [0.0f64; MAX_PROFILE_PX];
     sums.sum((bx0, bx1), (by0, by1), true, &mut p);
@@ -218,14 +268,35 @@ pub fn truncation_centre<T: Pixel>(
     if cut_x == sides::LEFT | sides::RIGHT || cut_y == sides::TOP | sides::BOTTOM {
         return Err(Fallback::BothSidesCut);
     }
+    Ok(cut)
+}
 
-    // Cross-section profiles through the centre, BAND_HALF_PX either side: along the cut axis
-    // over the columns (rows) nearest the eq. 1 centre of the intact axis, along the intact axis
-    // over the rows (columns) nearest that profile's peak. For a round object both have the same
-    // shape whatever the cut, where the intact axis' full sums would be those of the cut object.
+/// The two cross-section profiles of a cut cluster, box-relative.
+struct CrossSections {
+    /// Profile along the cut axis, `nc` samples.
+    pc: [f64; MAX_PROFILE_PX],
+    /// Profile along the intact axis, `nu` samples.
+    pu: [f64; MAX_PROFILE_PX],
+    nc: usize,
+    nu: usize,
+    /// The cut is on the high side (right or bottom).
+    cut_high: bool,
+    /// The eq. 1 centre along the cut axis, relative to the box.
+    raw_c: f64,
+    /// Intact-axis pixels to cut-axis pixels (`fy / fx` for a cut along y).
+    scale: f64,
+}
+
+/// Cross-section profiles through the centre, BAND_HALF_PX either side: along the cut axis over
+/// the columns (rows) nearest the eq. 1 centre of the intact axis, along the intact axis over the
+/// rows (columns) nearest that profile's peak. For a round object both have the same shape
+/// whatever the cut, where the intact axis' full sums would be those of the cut object.
+fn cross_sections<T: Pixel>(profiles: &BandProfiles<'_, '_, T>, cluster: &Cluster, b: &Bbox, cut: u8, fy_over_fx: f64) -> CrossSections {
+    let (bx0, by0, bx1, by1, nx, ny) = (b.x0, b.y0, b.x1, b.y1, b.nx, b.ny);
+    let cut_x = cut & (sides::LEFT | sides::RIGHT);
+    let cut_y = cut & (sides::TOP | sides::BOTTOM);
     let band = |c: usize, lo: usize, hi: usize| (c.saturating_sub(BAND_HALF_PX).max(lo), (c + BAND_HALF_PX).min(hi));
     let nearest = |v: f64, lo: usize, hi: usize| (v.round().max(lo as f64).min(hi as f64)) as usize;
-    let profiles = sums;
     let mut pc = [0.0f64; MAX_PROFILE_PX];
     let mut pu = [0.0f64; MAX_PROFILE_PX];
     let (nc, nu, cut_high, raw_c, scale) = if cut_y != 0 {
@@ -241,17 +312,22 @@ pub fn truncation_centre<T: Pixel>(
         profiles.sum(cols, (by0, by1), true, &mut pu);
         (nx, ny, cut_x == sides::RIGHT, cluster.x - bx0 as f64, 1.0 / fy_over_fx)
     };
-    let (pc, pu) = (&pc[..nc], &pu[..nu]);
+    CrossSections { pc, pu, nc, nu, cut_high, raw_c, scale }
+}
 
-    // Half width at half maximum along the intact axis.
+/// Half width at half maximum of the intact axis' profile, its pixels.
+fn half_width(pu: &[f64]) -> Result<f64, Fallback> {
     let iu = argmax(pu);
     let (pu_peak, _) = refined_peak(pu, iu);
     let half_u = 0.5 * pu_peak;
     let lo = crossing(pu, iu, half_u, false).ok_or(Fallback::NoHalfMaximum)?;
     let hi = crossing(pu, iu, half_u, true).ok_or(Fallback::NoHalfMaximum)?;
-    let d_u = 0.5 * (hi - lo);
+    Ok(0.5 * (hi - lo))
+}
 
-    // The cut axis: its peak must be intact, its half-maximum crossing on the intact side.
+/// The peak of the cut axis' profile, which must be intact: `(sample index, value, sub-pixel
+/// position)`.
+fn cut_axis_peak(pc: &[f64], cut_high: bool) -> Result<(usize, f64, f64), Fallback> {
     let ic = argmax(pc);
     let last = pc.len() - 1;
     let edge = if cut_high { last } else { 0 };
@@ -268,15 +344,7 @@ pub fn truncation_centre<T: Pixel>(
         }
         (value, pos)
     };
-    let c_half = crossing(pc, ic, 0.5 * pc_peak, !cut_high).ok_or(Fallback::NoHalfMaximum)?;
-    let d_c = d_u * scale;
-    let centre = if cut_high { c_half + d_c } else { c_half - d_c };
-    let toward_cut = if cut_high { centre - raw_c } else { raw_c - centre };
-    if !(centre.is_finite() && d_u > 0.0) || toward_cut < -MAX_BACKWARD_PX || (centre - pc_peak_pos).abs() > MAX_PEAK_OFFSET_PX {
-        return Err(Fallback::Implausible);
-    }
-    let (x_px, y_px) = if cut_y != 0 { (cluster.x, by0 as f64 + centre) } else { (bx0 as f64 + centre, cluster.y) };
-    Ok(TruncationFix { x_px, y_px, cut, half_width_px: d_u })
+    Ok((ic, pc_peak, pc_peak_pos))
 }
 
 /// Sums of `I - B` over the pixels above the threshold of a rectangle of an image, raw units.
