@@ -227,6 +227,25 @@ pub fn vector_as<const N: usize>(obj: &Bound<'_, PyAny>, name: &str, kind: Kind)
     Ok(out)
 }
 
+/// [`vector`] without the `numpy.asarray` round trip for the common argument, a 1-D float64
+/// array of length `N` (its values as they are); anything else goes through [`vector`], with
+/// its conversions and messages.
+pub fn vector_fast<const N: usize>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<[f64; N]> {
+    if let Ok(a) = obj.cast::<PyArray1<f64>>() {
+        if let Ok(ro) = a.try_readonly() {
+            let v = ro.as_array();
+            if v.len() == N {
+                let mut out = [0.0; N];
+                for (o, x) in out.iter_mut().zip(v.iter()) {
+                    *o = *x;
+                }
+                return Ok(out);
+            }
+        }
+    }
+    vector::<N>(obj, name)
+}
+
 /// A 1-D array of numbers.
 pub fn vec1(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Vec<f64>> {
     let a = f64_array(obj, name)?;

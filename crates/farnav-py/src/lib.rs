@@ -11,6 +11,7 @@ use pyo3::prelude::*;
 mod arrays;
 mod camera;
 mod config;
+mod convert;
 mod errors;
 mod pipeline;
 mod stages;

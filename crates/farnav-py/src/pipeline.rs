@@ -2,47 +2,16 @@
 
 use farnav_core::detect::{ImageView, Pixel};
 use farnav_core::pipeline::{ClusterClass, FrameStatus};
-use farnav_core::{quat_from_xyzw, quat_to_xyzw, FrameInput, FrameProcessor, FrameResult, Quat, Vec3};
-use numpy::{PyArray1, PyArrayMethods};
+use farnav_core::{FrameInput, FrameProcessor, FrameResult, Quat, Vec3};
+use numpy::PyArray1;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::arrays::{borrow_image, rows, vector, ImageArg};
+use crate::arrays::{borrow_image, rows, vector_fast, ImageArg};
 use crate::camera::{PyCameraModel, PyStarCatalog};
 use crate::config::{capacities_from_dict, capacities_to_dict, pipeline_from_dict, pipeline_to_dict};
-use crate::errors::{err, IntoPyResult, Kind};
-
-/// A unit quaternion from an (x, y, z, w) array argument named `name`.
-/// [`vector`] without the `numpy.asarray` round trip for the common argument, a 1-D float64
-/// array of length `N` (its values as they are); anything else goes through [`vector`], with
-/// its conversions and messages.
-fn vector_fast<const N: usize>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<[f64; N]> {
-    if let Ok(a) = obj.cast::<PyArray1<f64>>() {
-        if let Ok(ro) = a.try_readonly() {
-            let v = ro.as_array();
-            if v.len() == N {
-                let mut out = [0.0; N];
-                for (o, x) in out.iter_mut().zip(v.iter()) {
-                    *o = *x;
-                }
-                return Ok(out);
-            }
-        }
-    }
-    vector::<N>(obj, name)
-}
-
-pub fn quat_arg(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Quat> {
-    let q = vector_fast::<4>(obj, name)?;
-    quat_from_xyzw(q).ok_or_else(|| {
-        err(Kind::Input, format!("{name} must be a finite, non-zero quaternion (x, y, z, w), got {q:?}"), Some(name))
-    })
-}
-
-/// (4,) numpy array of a quaternion, scalar last.
-pub fn quat_py<'py>(py: Python<'py>, q: &Quat) -> Bound<'py, PyArray1<f64>> {
-    PyArray1::from_slice(py, &quat_to_xyzw(q))
-}
+use crate::convert::{detect_stats_dict, quat_arg, quat_py, starid_stats_dict, track_stats_dict};
+use crate::errors::IntoPyResult;
 
 /// The pipeline of the paper's Fig. 1 with its state carried over frames.
 #[pyclass(name = "FrameProcessor", module = "farnav._core")]
@@ -59,7 +28,7 @@ fn run<T: Pixel>(
     let input = FrameInput { image, t_j2000_s, q_body_from_j2000, v_j2000_mps };
     // The result is cloned before the interpreter is re-acquired: the clone is a few small
     // per-cluster vectors, and the processor's buffers stay reusable for the next frame.
-    py.detach(|| fp.process_frame(&input).map(|r| r.clone())).py().map(PyFrameResult)
+    py.detach(|| fp.process_frame(&input).cloned()).py().map(PyFrameResult)
 }
 
 #[pymethods]
@@ -274,21 +243,9 @@ impl PyFrameResult {
     #[getter]
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        d.set_item("detect", crate::stages::detect_stats_dict(py, &self.0.detect)?)?;
-        let s = &self.0.starid;
-        let sd = PyDict::new(py);
-        sd.set_item("n_predicted", s.n_predicted)?;
-        sd.set_item("n_matched", s.n_matched)?;
-        sd.set_item("consensus_used", s.consensus_used)?;
-        sd.set_item("offset_px", (s.offset_px[0], s.offset_px[1]))?;
-        sd.set_item("overflow", s.overflow)?;
-        d.set_item("starid", sd)?;
-        let t = &self.0.track;
-        let td = PyDict::new(py);
-        td.set_item("n_linked", t.n_linked)?;
-        td.set_item("n_hot", t.n_hot)?;
-        td.set_item("overflow", t.overflow)?;
-        d.set_item("track", td)?;
+        d.set_item("detect", detect_stats_dict(py, &self.0.detect)?)?;
+        d.set_item("starid", starid_stats_dict(py, &self.0.starid)?)?;
+        d.set_item("track", track_stats_dict(py, &self.0.track)?)?;
         Ok(d)
     }
 

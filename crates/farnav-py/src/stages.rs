@@ -13,8 +13,8 @@ use pyo3::types::{PyDict, PyTuple};
 
 use crate::arrays::{borrow_image, matrix, rows, vec1, vector, ImageArg};
 use crate::config::{apply_detect, detect_capacity_from_dict, mode_defaults, pipeline_from_dict, pipeline_to_dict};
+use crate::convert::{detect_stats_dict, quat_arg, quat_py};
 use crate::errors::{err, IntoPyResult, Kind};
-use crate::pipeline::{quat_arg, quat_py};
 
 /// Nested dict of the defaults of `mode` ("robust" or "paper").
 #[pyfunction]
@@ -112,21 +112,6 @@ pub fn aberration_correction<'py>(
         return Err(err(Kind::Input, format!("v_j2000_mps must be finite, got {v:?}"), Some("v_j2000_mps")));
     }
     Ok(quat_py(py, &correction_quaternion(&q, &Vec3::new(v[0], v[1], v[2]))))
-}
-
-/// Dict of the detector statistics.
-pub fn detect_stats_dict<'py>(py: Python<'py>, s: &DetectStats) -> PyResult<Bound<'py, PyDict>> {
-    let DetectStats { background, noise, i1, i2, zero_fraction, cluster_overflow, run_overflow, n_found } = s;
-    let d = PyDict::new(py);
-    d.set_item("background", *background)?;
-    d.set_item("noise", *noise)?;
-    d.set_item("i1", *i1)?;
-    d.set_item("i2", *i2)?;
-    d.set_item("zero_fraction", *zero_fraction)?;
-    d.set_item("cluster_overflow", *cluster_overflow)?;
-    d.set_item("run_overflow", *run_overflow)?;
-    d.set_item("n_found", *n_found)?;
-    Ok(d)
 }
 
 fn clusters_dict<'py>(py: Python<'py>, cl: &[Cluster]) -> PyResult<Bound<'py, PyDict>> {
