@@ -1,0 +1,1092 @@
+"""CCSDS Navigation Data Messages: attitude (AEM) and orbit (OEM) in, TDM, OEM and AEM out.
+
+The spec's section "CCSDS interchange (version 2)": ``attitude.aem`` (504.0-B-2, KVN,
+``ATTITUDE_TYPE = QUATERNION``, EME2000 to the body frame) gives ``q_body_from_j2000`` at each
+frame time by rotation interpolation, ``orbit.oem`` (502.0-B-2/-B-3, KVN, EME2000, km, km/s) the
+chaser's orbit by the message's ``INTERPOLATION`` (Hermite by default).
+
+Reading: the message libraries compared in ``benchmarks/ccsds.md`` take 5 to 30 s for a one-day
+10 Hz AEM (864 000 lines), so the data lines are read here: metadata keyword by keyword, the epochs
+of all data lines at once from a byte matrix, and the numbers of a data line only when a line is
+needed (the lines around the requested times, or all of them when an array property is read).
+Writing goes through ``ccsds_ndm`` (the ccsds-ndm-py package), which writes and validates KVN.
+
+Quaternion convention (the spec's): with ``REF_FRAME_A = EME2000``, ``REF_FRAME_B`` the body and
+the rotation from A to B (the only direction of version 2; ``ATTITUDE_DIR = B2A`` of a message
+that still carries the keyword inverts it), the data line ``Q1 Q2 Q3 QC`` is ``q_body_from_j2000``
+as ``(x, y, z, w)`` in scipy's meaning. A message with the frames the other way round
+(``REF_FRAME_A`` the body, ``REF_FRAME_B = EME2000``) holds ``q_j2000_from_body``, which is
+inverted on reading.
+
+Every error about a message is a :class:`CcsdsError` naming the file, the line and the keyword.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import date
+from pathlib import Path
+
+import erfa
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .errors import InputError, SequenceError
+from .spec import atomic_write, format_utc
+
+AEM_VERSIONS = ("2.0",)
+"""Accepted ``CCSDS_AEM_VERS`` (504.0-B-2)."""
+
+OEM_VERSIONS = ("2.0", "3.0")
+"""Accepted ``CCSDS_OEM_VERS`` (502.0-B-2 and 502.0-B-3: the same KVN ephemeris lines)."""
+
+FRAME = "EME2000"
+"""The one inertial frame accepted (the spec's J2000)."""
+
+DEFAULT_HERMITE_DEGREE = 7
+"""Orbit interpolation degree when a message gives no ``INTERPOLATION_DEGREE``."""
+
+QUATERNION_NORM_TOLERANCE = 0.01
+"""Largest accepted | |q| - 1 | of a message quaternion (as for telemetry.csv)."""
+
+_TT_MINUS_TAI_S = 32.184
+_TAI_MINUS_GPS_S = 19.0
+_J2000_JD = 2451545.0
+_DAY_S = 86400.0
+_TIME_SYSTEMS = ("UTC", "TAI", "TT", "GPS")
+_ORBIT_INTERPOLATIONS = ("HERMITE", "LAGRANGE")
+_ATTITUDE_INTERPOLATIONS = ("LINEAR", "SLERP", "LAGRANGE", "HERMITE")
+
+
+class CcsdsError(SequenceError):
+    """A CCSDS message that farnav cannot use: names the file, the line and the keyword.
+
+    Attributes:
+        line: 1-based line of the file, or None.
+        keyword: the KVN keyword (or data column) concerned, or None.
+    """
+
+    def __init__(self, message: str, *, path: str | Path | None = None,
+                 line: int | None = None, keyword: str | None = None):
+        InputError.__init__(self, message, path=path, field=keyword)
+        self.line = line
+        self.keyword = keyword
+        where = [str(self.path)] if self.path is not None else []
+        if line is not None:
+            where.append(f"line {line}")
+        if keyword is not None:
+            where.append(f"keyword {keyword}")
+        prefix = ", ".join(where)
+        self.args = (f"{prefix}: {message}" if prefix else message,)
+
+
+# ------------------------------------------------------------------------------------------
+# Time
+
+
+def _tt_from_fields(path: Path, year: np.ndarray, month: np.ndarray, day: np.ndarray,
+                    sod: np.ndarray, time_system: str) -> np.ndarray:
+    """TT seconds since J2000.0 of calendar dates and seconds of day in ``time_system``.
+
+    The TAI - UTC offset is constant within a UTC day (a leap second ends the day), so one ERFA
+    call per distinct day converts every epoch, including those in a leap second (sod >= 86400).
+    """
+    key = (year.astype(np.int64) * 10000 + month.astype(np.int64) * 100 + day.astype(np.int64))
+    uniq, inv = np.unique(key, return_inverse=True)
+    day_tt = np.empty(len(uniq))
+    for i, k in enumerate(uniq.tolist()):
+        y, m, d = k // 10000, (k // 100) % 100, k % 100
+        try:
+            if time_system == "UTC":
+                u1, u2 = erfa.dtf2d("UTC", y, m, d, 0, 0, 0.0)
+                a1, a2 = erfa.utctai(u1, u2)
+            else:
+                a1, a2 = erfa.dtf2d("", y, m, d, 0, 0, 0.0)
+                if time_system == "TAI":
+                    pass
+                elif time_system == "GPS":
+                    a2 = a2 + _TAI_MINUS_GPS_S / _DAY_S
+                else:  # TT: back to TAI so that the sum below is uniform
+                    a2 = a2 - _TT_MINUS_TAI_S / _DAY_S
+        except (erfa.ErfaError, ValueError) as exc:
+            raise CcsdsError(f"{y:04d}-{m:02d}-{d:02d} is not a valid date ({exc})",
+                             path=path) from None
+        t1, t2 = erfa.taitt(a1, a2)
+        day_tt[i] = ((t1 - _J2000_JD) + t2) * _DAY_S
+    return day_tt[inv] + sod
+
+
+_EPOCH_RE = re.compile(
+    r"^(\d{4})-(?:(\d{2})-(\d{2})|(\d{3}))T(\d{2}):(\d{2}):(\d{2}(?:\.\d*)?)Z?$")
+
+
+def _epoch_fields(text: str) -> tuple[int, int, int, float] | None:
+    """(year, month, day, second of day) of a CCSDS ASCII epoch, or None if it is not one."""
+    m = _EPOCH_RE.match(text)
+    if m is None:
+        return None
+    y, mo, d, doy, hh, mi, ss = m.groups()
+    year = int(y)
+    if doy is not None:
+        try:
+            dd = date.fromordinal(date(year, 1, 1).toordinal() + int(doy) - 1)
+        except ValueError:
+            return None
+        if dd.year != year or int(doy) < 1:
+            return None
+        month, day = dd.month, dd.day
+    else:
+        month, day = int(mo), int(d)
+    h, mi_, s = int(hh), int(mi), float(ss)
+    if not (h < 24 and mi_ < 60 and s < 61.0):
+        return None
+    return year, month, day, h * 3600.0 + mi_ * 60.0 + s
+
+
+def parse_epoch(text: str, time_system: str, *, path: Path, line: int | None,
+                keyword: str) -> float:
+    """One CCSDS epoch (``YYYY-MM-DDThh:mm:ss[.d]`` or ``YYYY-DDDThh:mm:ss[.d]``) to TT s."""
+    f = _epoch_fields(text.strip())
+    if f is None:
+        raise CcsdsError(f"{text.strip()!r} is not a CCSDS epoch (YYYY-MM-DDThh:mm:ss.sss)",
+                         path=path, line=line, keyword=keyword)
+    return float(_tt_from_fields(path, *(np.array([v]) for v in f), time_system)[0])
+
+
+def ccsds_epoch(time_utc: str) -> str:
+    """The CCSDS form of a sequence-format time: the same digits without the trailing ``Z``."""
+    s = time_utc.strip()
+    return s[:-1] if s.endswith("Z") else s
+
+
+def ccsds_epoch_from_tt(t_j2000_s: float) -> str:
+    """TT seconds since J2000.0 as a CCSDS UTC epoch with microseconds."""
+    days = t_j2000_s / _DAY_S
+    tai1, tai2 = erfa.tttai(_J2000_JD, days)
+    utc1, utc2 = erfa.taiutc(tai1, tai2)
+    year, month, day, hmsf = erfa.d2dtf("UTC", 6, utc1, utc2)
+    h, m, s, f = (int(v) for v in hmsf)
+    return f"{int(year):04d}-{int(month):02d}-{int(day):02d}T{h:02d}:{m:02d}:{s:02d}.{f:06d}"
+
+
+# ------------------------------------------------------------------------------------------
+# KVN structure
+
+
+@dataclass
+class _Kvn:
+    """The keywords of one header or metadata block: keyword -> (value, line)."""
+
+    values: dict[str, tuple[str, int]] = field(default_factory=dict)
+    comments: list[str] = field(default_factory=list)
+
+    def get(self, key: str) -> str | None:
+        v = self.values.get(key)
+        return None if v is None else v[0]
+
+    def line(self, key: str) -> int | None:
+        v = self.values.get(key)
+        return None if v is None else v[1]
+
+
+def _line_of(text: bytes, offset: int) -> int:
+    return text.count(b"\n", 0, offset) + 1
+
+
+def _kvn_block(path: Path, text: bytes, start: int, stop: int, first_line: int) -> _Kvn:
+    """Parse ``KEY = VALUE`` and ``COMMENT`` lines of ``text[start:stop]``."""
+    out = _Kvn()
+    for i, raw in enumerate(text[start:stop].split(b"\n")):
+        line_no = first_line + i
+        s = raw.decode("utf-8", "replace").strip()
+        if not s:
+            continue
+        if s.startswith("COMMENT"):
+            out.comments.append(s[7:].strip())
+            continue
+        key, eq, value = s.partition("=")
+        key = key.strip()
+        if not eq or not key or " " in key:
+            raise CcsdsError(f"{s!r} is not a 'KEYWORD = value' line", path=path, line=line_no,
+                             keyword=key.split()[0] if key else None)
+        if key in out.values:
+            raise CcsdsError("keyword given twice in one block", path=path, line=line_no,
+                             keyword=key)
+        out.values[key] = (value.strip(), line_no)
+    return out
+
+
+def _find_marker(text: bytes, marker: bytes, start: int, stop: int | None = None) -> int:
+    """Offset of the first line ``marker`` (alone on its line) in ``text[start:stop]``, or -1."""
+    stop = len(text) if stop is None else stop
+    pos = start
+    while True:
+        i = text.find(marker, pos, stop)
+        if i < 0:
+            return -1
+        j = i + len(marker)
+        before = text[text.rfind(b"\n", 0, i) + 1:i]
+        after_end = text.find(b"\n", j)
+        after = text[j:after_end if after_end >= 0 else len(text)]
+        if not before.strip() and not after.strip():
+            return i
+        pos = j
+
+
+def _next_line(text: bytes, offset: int) -> int:
+    """Offset of the line after the one containing ``offset`` (len(text) at the end)."""
+    j = text.find(b"\n", offset)
+    return len(text) if j < 0 else j + 1
+
+
+def _read_text(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise CcsdsError("file is missing", path=path) from None
+    except OSError as exc:
+        raise CcsdsError(f"cannot read: {exc}", path=path) from None
+
+
+def _check_version(path: Path, text: bytes, key: str, accepted: Sequence[str]) -> tuple[_Kvn, int]:
+    """Header keywords and the offset of the first META_START; checks the version keyword."""
+    meta = _find_marker(text, b"META_START", 0)
+    if meta < 0:
+        raise CcsdsError("no META_START: not a KVN ephemeris message", path=path,
+                         line=_line_of(text, len(text)), keyword="META_START")
+    header = _kvn_block(path, text, 0, meta, 1)
+    first = next(iter(header.values), None)
+    version = header.get(key)
+    if version is None:
+        kw = first if first is not None else key
+        raise CcsdsError(f"the message does not start with {key}", path=path,
+                         line=header.line(first) if first else 1, keyword=kw)
+    if first != key:
+        raise CcsdsError(f"{key} must be the first keyword", path=path, line=header.line(key),
+                         keyword=key)
+    if version not in accepted:
+        raise CcsdsError(f"version {version} is not supported (accepted: {', '.join(accepted)})",
+                         path=path, line=header.line(key), keyword=key)
+    return header, meta
+
+
+# ------------------------------------------------------------------------------------------
+# Data lines
+
+
+@dataclass
+class _DataLines:
+    """The data lines of one segment: epochs parsed, numbers parsed on demand.
+
+    ``starts``/``ends`` are byte offsets of each data line in ``text``; ``lines`` the 1-based
+    file lines; ``values`` the numbers after the epoch (NaN rows not yet parsed).
+    """
+
+    path: Path
+    text: bytes
+    starts: np.ndarray
+    ends: np.ndarray
+    lines: np.ndarray
+    t_j2000_s: np.ndarray
+    n_values: tuple[int, ...]
+    columns: tuple[str, ...]
+    values: np.ndarray
+    parsed: np.ndarray
+
+    def rows(self, idx: np.ndarray) -> np.ndarray:
+        """The numbers of data lines ``idx`` (parsing the lines not yet parsed)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        todo = np.unique(idx[~self.parsed[idx]])
+        width = self.values.shape[1]
+        for i in todo.tolist():
+            raw = self.text[self.starts[i]:self.ends[i]].split()
+            if len(raw) - 1 not in self.n_values:
+                raise CcsdsError(
+                    f"data line has {len(raw) - 1} numbers after the epoch, expected "
+                    f"{' or '.join(map(str, self.n_values))} ({', '.join(self.columns)})",
+                    path=self.path, line=int(self.lines[i]), keyword=self.columns[0])
+            try:
+                nums = [float(v) for v in raw[1:width + 1]]
+            except ValueError:
+                bad = next(k for k, v in enumerate(raw[1:width + 1]) if not _is_float(v))
+                raise CcsdsError(f"{raw[bad + 1].decode('utf-8', 'replace')!r} is not a number",
+                                 path=self.path, line=int(self.lines[i]),
+                                 keyword=self.columns[bad]) from None
+            if not all(math.isfinite(v) for v in nums):
+                raise CcsdsError("data line has a non-finite number", path=self.path,
+                                 line=int(self.lines[i]), keyword=self.columns[0])
+            self.values[i, :len(nums)] = nums
+            self.parsed[i] = True
+        return self.values[idx]
+
+    def all_rows(self) -> np.ndarray:
+        return self.rows(np.arange(len(self.starts)))
+
+
+def _is_float(v: bytes) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
+
+
+def _data_lines(path: Path, text: bytes, start: int, stop: int, time_system: str,
+                n_values: tuple[int, ...], columns: tuple[str, ...]) -> tuple[_DataLines, list[str]]:
+    """The data lines of ``text[start:stop]`` (leading COMMENT lines returned separately).
+
+    The epochs are read from a byte matrix when every line starts with an epoch of one length
+    (the usual case); otherwise line by line, with the same result.
+    """
+    first_line = _line_of(text, start)
+    comments: list[str] = []
+    # Leading comments and blank lines.
+    pos = start
+    while pos < stop:
+        end = text.find(b"\n", pos, stop)
+        end = stop if end < 0 else end
+        s = text[pos:end].strip()
+        if s and not s.startswith(b"COMMENT"):
+            break
+        if s:
+            comments.append(s[7:].strip().decode("utf-8", "replace"))
+        pos = end + 1
+    first_line += text.count(b"\n", start, min(pos, stop))
+    buf = np.frombuffer(text, dtype=np.uint8, count=stop, offset=0)[pos:stop] if pos < stop \
+        else np.zeros(0, np.uint8)
+    nl = np.flatnonzero(buf == 10)
+    starts = np.concatenate(([0], nl + 1))
+    ends = np.concatenate((nl, [len(buf)]))
+    line_no = first_line + np.arange(len(starts))
+    # Drop blank lines ("" or "\r").
+    length = ends - starts
+    cr = np.zeros(len(starts), bool)
+    nz = length > 0
+    cr[nz] = buf[ends[nz] - 1] == 13
+    keep = (length - cr) > 0
+    starts, ends, line_no = starts[keep], ends[keep], line_no[keep]
+    ends = ends - cr[keep]
+    n = len(starts)
+    t = _epochs_fast(buf, starts, ends, path, time_system)
+    if t is None:
+        t = _epochs_slow(buf, starts, ends, line_no, path, time_system)
+    width = max(n_values)
+    data = _DataLines(path=path, text=text, starts=starts + pos, ends=ends + pos, lines=line_no,
+                      t_j2000_s=t, n_values=n_values, columns=columns,
+                      values=np.full((n, width), np.nan), parsed=np.zeros(n, bool))
+    return data, comments
+
+
+def _epochs_fast(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, path: Path,
+                 time_system: str) -> np.ndarray | None:
+    """Epochs of lines that all begin with ``YYYY-MM-DDThh:mm:ss[.f]`` of one length, else None."""
+    n = len(starts)
+    if n == 0:
+        return np.zeros(0)
+    first = bytes(buf[starts[0]:ends[0]])
+    tok = first.split()[0] if first.split() else b""
+    width = len(tok)
+    if (width < 19 or not first.startswith(tok) or np.any(ends - starts <= width)
+            or np.any(starts + width >= len(buf))):
+        return None
+    m = buf[starts[:, None] + np.arange(width + 1)]
+    # Punctuation at fixed places, a blank after the epoch.
+    punct = {4: 45, 7: 45, 10: 84, 13: 58, 16: 58}
+    ok = np.ones(n, bool)
+    for k, c in punct.items():
+        ok &= m[:, k] == c
+    ok &= (m[:, width] == 32) | (m[:, width] == 9)
+    digit_cols = [0, 1, 2, 3, 5, 6, 8, 9, 11, 12, 14, 15, 17, 18]
+    d = m[:, digit_cols].astype(np.int64) - 48
+    ok &= np.all((d >= 0) & (d <= 9), axis=1)
+    frac_w = 0
+    if width > 19:
+        ok &= m[:, 19] == 46
+        frac = m[:, 20:width].astype(np.int64) - 48
+        frac_w = frac.shape[1]
+        ok &= np.all((frac >= 0) & (frac <= 9), axis=1)
+    if not np.all(ok):
+        return None
+    year = d[:, 0] * 1000 + d[:, 1] * 100 + d[:, 2] * 10 + d[:, 3]
+    month = d[:, 4] * 10 + d[:, 5]
+    day = d[:, 6] * 10 + d[:, 7]
+    hh = d[:, 8] * 10 + d[:, 9]
+    mi = d[:, 10] * 10 + d[:, 11]
+    ss = d[:, 12] * 10 + d[:, 13]
+    if np.any((month < 1) | (month > 12) | (day < 1) | (day > 31) | (hh > 23) | (mi > 59)
+              | (ss > 60)):
+        return None
+    sod = hh * 3600.0 + mi * 60.0 + ss
+    if frac_w:
+        sod = sod + (frac @ (10.0 ** -np.arange(1, frac_w + 1)))
+    return _tt_from_fields(path, year, month, day, sod, time_system)
+
+
+def _epochs_slow(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, lines: np.ndarray,
+                 path: Path, time_system: str) -> np.ndarray:
+    fields = np.empty((len(starts), 4))
+    for i in range(len(starts)):
+        s = bytes(buf[starts[i]:ends[i]]).decode("utf-8", "replace")
+        tok = s.split()
+        f = _epoch_fields(tok[0]) if tok else None
+        if f is None:
+            raise CcsdsError(f"{s.strip()!r} does not start with a CCSDS epoch", path=path,
+                             line=int(lines[i]), keyword="EPOCH")
+        fields[i] = f
+    return _tt_from_fields(path, fields[:, 0], fields[:, 1], fields[:, 2], fields[:, 3],
+                           time_system)
+
+
+# ------------------------------------------------------------------------------------------
+# Segments and messages
+
+
+@dataclass
+class Segment:
+    """One segment of an ephemeris message.
+
+    Attributes:
+        metadata: the metadata keywords as written (keyword -> value).
+        comments: the metadata and data comments.
+        t_j2000_s: the epochs of the data lines, TT seconds since J2000.0.
+        start_s, stop_s: the coverage (USEABLE_START/STOP_TIME, else START/STOP_TIME, within
+            the data), TT seconds since J2000.0.
+        interpolation: the interpolation method used (upper case).
+        degree: the interpolation degree.
+        line: the file line of the segment's META_START.
+    """
+
+    metadata: dict[str, str]
+    comments: list[str]
+    t_j2000_s: np.ndarray
+    start_s: float
+    stop_s: float
+    interpolation: str
+    degree: int
+    line: int
+    _data: _DataLines = field(repr=False)
+
+    def covers(self, t: np.ndarray) -> np.ndarray:
+        return (t >= self.start_s) & (t <= self.stop_s)
+
+    def _window(self, t: np.ndarray, m: int) -> np.ndarray:
+        """Indices (len(t), m) of the ``m`` data lines around each time, inside the segment."""
+        n = len(self.t_j2000_s)
+        m = min(m, n)
+        k = np.searchsorted(self.t_j2000_s, t, side="right")
+        lo = np.clip(k - m // 2, 0, n - m)
+        return lo[:, None] + np.arange(m)
+
+
+def _segment_times(path: Path, meta: _Kvn, t: np.ndarray, time_system: str,
+                   meta_line: int, data_line: int) -> tuple[float, float]:
+    """Coverage of a segment; checks START/STOP_TIME against its data and the epoch order."""
+    def epoch(key: str) -> float | None:
+        v = meta.get(key)
+        return None if v is None else parse_epoch(v, time_system, path=path,
+                                                   line=meta.line(key), keyword=key)
+
+    start, stop = epoch("START_TIME"), epoch("STOP_TIME")
+    for key, v in (("START_TIME", start), ("STOP_TIME", stop)):
+        if v is None:
+            raise CcsdsError("mandatory keyword missing", path=path, line=meta_line, keyword=key)
+    if len(t) == 0:
+        raise CcsdsError("segment has no data lines", path=path, line=data_line, keyword="EPOCH")
+    return start, stop
+
+
+def _check_epochs(path: Path, data: _DataLines, start: float, stop: float,
+                  meta: _Kvn) -> None:
+    t = data.t_j2000_s
+    step = np.diff(t)
+    bad = np.flatnonzero(step <= 0)
+    if len(bad):
+        i = int(bad[0]) + 1
+        raise CcsdsError("epoch is not after the previous data line's; epochs must increase",
+                         path=path, line=int(data.lines[i]), keyword="EPOCH")
+    tol = 1e-6
+    if t[0] < start - tol:
+        raise CcsdsError("first data epoch lies before START_TIME", path=path,
+                         line=int(data.lines[0]), keyword="START_TIME")
+    if t[-1] > stop + tol:
+        raise CcsdsError("last data epoch lies after STOP_TIME", path=path,
+                         line=int(data.lines[-1]), keyword="STOP_TIME")
+
+
+def _interp_keywords(path: Path, meta: _Kvn, key: str, allowed: Sequence[str],
+                     default: str, default_degree: int) -> tuple[str, int]:
+    method = (meta.get(key) or default).upper()
+    if method not in allowed:
+        raise CcsdsError(f"interpolation {method!r} is not supported "
+                         f"(supported: {', '.join(allowed)})", path=path, line=meta.line(key),
+                         keyword=key)
+    deg_text = meta.get("INTERPOLATION_DEGREE")
+    if deg_text is None:
+        return method, default_degree
+    try:
+        degree = int(deg_text)
+    except ValueError:
+        degree = -1
+    if degree < 1:
+        raise CcsdsError(f"{deg_text!r} is not a positive integer degree", path=path,
+                         line=meta.line("INTERPOLATION_DEGREE"), keyword="INTERPOLATION_DEGREE")
+    return method, degree
+
+
+def _time_system(path: Path, meta: _Kvn, meta_line: int) -> str:
+    ts = meta.get("TIME_SYSTEM")
+    if ts is None:
+        raise CcsdsError("mandatory keyword missing", path=path, line=meta_line,
+                         keyword="TIME_SYSTEM")
+    if ts.upper() not in _TIME_SYSTEMS:
+        raise CcsdsError(f"time system {ts!r} has no conversion to UTC here "
+                         f"(supported: {', '.join(_TIME_SYSTEMS)})", path=path,
+                         line=meta.line("TIME_SYSTEM"), keyword="TIME_SYSTEM")
+    return ts.upper()
+
+
+def _segments(path: Path, text: bytes, meta_pos: int, kind: str) -> list[tuple[_Kvn, int, int, int]]:
+    """(metadata, META_START line, data start, data stop) of every segment of an AEM or OEM."""
+    out = []
+    pos = meta_pos
+    while pos >= 0:
+        meta_line = _line_of(text, pos)
+        stop_m = _find_marker(text, b"META_STOP", pos)
+        if stop_m < 0:
+            raise CcsdsError("META_START without META_STOP", path=path, line=meta_line,
+                             keyword="META_STOP")
+        meta = _kvn_block(path, text, _next_line(text, pos), stop_m, meta_line + 1)
+        body = _next_line(text, stop_m)
+        nxt = _find_marker(text, b"META_START", body)
+        end = len(text) if nxt < 0 else nxt
+        if kind == "AEM":
+            ds = _find_marker(text, b"DATA_START", body, end)
+            de = _find_marker(text, b"DATA_STOP", body, end)
+            if ds < 0 or de < 0 or de < ds:
+                raise CcsdsError("segment without DATA_START ... DATA_STOP", path=path,
+                                 line=_line_of(text, body), keyword="DATA_START")
+            out.append((meta, meta_line, _next_line(text, ds), de))
+        else:
+            cov = _find_marker(text, b"COVARIANCE_START", body, end)
+            out.append((meta, meta_line, body, cov if cov >= 0 else end))
+        pos = nxt
+    return out
+
+
+def _check_overlaps(path: Path, segs: Sequence[Segment]) -> None:
+    order = sorted(segs, key=lambda s: s.start_s)
+    for a, b in zip(order, order[1:]):
+        if b.start_s < a.stop_s:
+            raise CcsdsError(f"segment overlaps the segment of line {a.line} "
+                             f"({format_utc(b.start_s)} < {format_utc(a.stop_s)})",
+                             path=path, line=b.line, keyword="START_TIME")
+
+
+def _coverage(path: Path, meta: _Kvn, data: _DataLines, start: float, stop: float,
+              time_system: str) -> tuple[float, float]:
+    us, ue = meta.get("USEABLE_START_TIME"), meta.get("USEABLE_STOP_TIME")
+    a = start if us is None else parse_epoch(us, time_system, path=path,
+                                             line=meta.line("USEABLE_START_TIME"),
+                                             keyword="USEABLE_START_TIME")
+    b = stop if ue is None else parse_epoch(ue, time_system, path=path,
+                                            line=meta.line("USEABLE_STOP_TIME"),
+                                            keyword="USEABLE_STOP_TIME")
+    if b < a:
+        raise CcsdsError("coverage ends before it starts", path=path,
+                         line=meta.line("USEABLE_STOP_TIME") or meta.line("STOP_TIME"),
+                         keyword="USEABLE_STOP_TIME" if ue is not None else "STOP_TIME")
+    # One cannot interpolate beyond the data lines.
+    return max(a, float(data.t_j2000_s[0])), min(b, float(data.t_j2000_s[-1]))
+
+
+# ------------------------------------------------------------------------------------------
+# AEM
+
+
+@dataclass
+class AttitudeEphemeris:
+    """An Attitude Ephemeris Message read for farnav.
+
+    Attributes:
+        path: the file.
+        header: the header keywords (keyword -> value).
+        segments: the segments in file order; ``segments[i].metadata`` holds its keywords.
+    """
+
+    path: Path
+    header: dict[str, str]
+    segments: list[Segment]
+    _invert: list[bool] = field(repr=False)
+    _scalar_first: list[bool] = field(repr=False)
+
+    @property
+    def t_j2000_s(self) -> np.ndarray:
+        """Epochs of all data lines, TT seconds since J2000.0 (segments in file order)."""
+        return np.concatenate([s.t_j2000_s for s in self.segments])
+
+    @property
+    def q_body_from_j2000(self) -> np.ndarray:
+        """Attitude (n, 4) (x, y, z, w) of all data lines, normalised (parses every line)."""
+        return np.concatenate([self._quats(i, np.arange(len(s.t_j2000_s)))
+                               for i, s in enumerate(self.segments)])
+
+    def _quats(self, i: int, idx: np.ndarray) -> np.ndarray:
+        seg = self.segments[i]
+        raw = seg._data.rows(idx.ravel())
+        q = raw[:, [1, 2, 3, 0]] if self._scalar_first[i] else raw
+        norm = np.linalg.norm(q, axis=1)
+        bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE)
+        if len(bad):
+            k = int(idx.ravel()[bad[0]])
+            raise CcsdsError(f"quaternion has norm {norm[bad[0]]:.6g}, not 1", path=self.path,
+                             line=int(seg._data.lines[k]), keyword="QC")
+        q = q / norm[:, None]
+        if self._invert[i]:
+            q = q * np.array([-1.0, -1.0, -1.0, 1.0])
+        return q.reshape(idx.shape + (4,))
+
+    def attitude_at(self, t_j2000_s: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``q_body_from_j2000`` at the given TT times (s since J2000.0).
+
+        Returns:
+            (q, ok): q (n, 4) (x, y, z, w), NaN rows where no segment covers the time; ok (n,)
+            bool, True where a segment covers it. Inside a segment, by SLERP between the two
+            data lines around the time (``INTERPOLATION_METHOD`` LINEAR, SLERP, HERMITE without
+            rates, or none), or by Lagrange interpolation of the sign-aligned components over
+            ``INTERPOLATION_DEGREE + 1`` lines, normalised (LAGRANGE).
+        """
+        t = np.atleast_1d(np.asarray(t_j2000_s, dtype=float))
+        q = np.full((len(t), 4), np.nan)
+        ok = np.zeros(len(t), bool)
+        for i, seg in enumerate(self.segments):
+            sel = np.flatnonzero(seg.covers(t) & ~ok)
+            if not len(sel):
+                continue
+            ts = t[sel]
+            if seg.interpolation == "LAGRANGE" and len(seg.t_j2000_s) > 2:
+                idx = seg._window(ts, seg.degree + 1)
+                qw = self._quats(i, idx)
+                ref = qw[:, :1, :]
+                sign = np.where(np.sum(qw * ref, axis=2, keepdims=True) < 0, -1.0, 1.0)
+                w = _lagrange_weights(seg.t_j2000_s[idx], ts)
+                qi = np.einsum("nk,nkc->nc", w, qw * sign)
+                q[sel] = qi / np.linalg.norm(qi, axis=1)[:, None]
+            else:
+                idx = seg._window(ts, 2)
+                qw = self._quats(i, idx)
+                if idx.shape[1] == 1:
+                    q[sel] = qw[:, 0]
+                else:
+                    q[sel] = _slerp_pairs(seg.t_j2000_s[idx], qw, ts)
+            ok[sel] = True
+        return q, ok
+
+
+def _slerp_pairs(tt: np.ndarray, qq: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """SLERP at ``t`` between the pairs of attitudes ``qq`` (n, 2, 4) at times ``tt`` (n, 2)."""
+    r0 = Rotation.from_quat(qq[:, 0])
+    r1 = Rotation.from_quat(qq[:, 1])
+    delta = (r0.inv() * r1).as_rotvec()
+    f = (t - tt[:, 0]) / (tt[:, 1] - tt[:, 0])
+    return (r0 * Rotation.from_rotvec(delta * f[:, None])).as_quat()
+
+
+def read_aem(path: str | Path) -> AttitudeEphemeris:
+    """Read an Attitude Ephemeris Message (CCSDS 504.0-B-2, KVN) of ``q_body_from_j2000``.
+
+    Raises:
+        CcsdsError: another version, frames other than EME2000 and a body frame, an attitude
+            type other than QUATERNION, a time system without conversion (not UTC, TAI, TT,
+            GPS), overlapping segments, non-increasing epochs, a malformed line; the message
+            names the file, the line and the keyword.
+    """
+    path = Path(path)
+    text = _read_text(path)
+    header, meta_pos = _check_version(path, text, "CCSDS_AEM_VERS", AEM_VERSIONS)
+    segs: list[Segment] = []
+    invert: list[bool] = []
+    scalar_first: list[bool] = []
+    for meta, meta_line, ds, de in _segments(path, text, meta_pos, "AEM"):
+        for key in ("OBJECT_NAME", "REF_FRAME_A", "REF_FRAME_B", "ATTITUDE_TYPE"):
+            if meta.get(key) is None:
+                raise CcsdsError("mandatory keyword missing", path=path, line=meta_line,
+                                 keyword=key)
+        atype = meta.get("ATTITUDE_TYPE").upper()
+        if atype != "QUATERNION":
+            raise CcsdsError(f"attitude type {atype!r} is not supported (QUATERNION only)",
+                             path=path, line=meta.line("ATTITUDE_TYPE"), keyword="ATTITUDE_TYPE")
+        fa, fb = meta.get("REF_FRAME_A").upper(), meta.get("REF_FRAME_B").upper()
+        if fa == FRAME and fb != FRAME:
+            inv = False
+        elif fb == FRAME and fa != FRAME:
+            inv = True
+        else:
+            key = "REF_FRAME_A" if fa != FRAME else "REF_FRAME_B"
+            raise CcsdsError(f"frames {fa} -> {fb}: one of REF_FRAME_A and REF_FRAME_B must be "
+                             f"{FRAME} and the other the body frame", path=path,
+                             line=meta.line(key), keyword=key)
+        direction = (meta.get("ATTITUDE_DIR") or "A2B").upper()
+        if direction not in ("A2B", "B2A"):
+            raise CcsdsError(f"{direction!r} is neither A2B nor B2A", path=path,
+                             line=meta.line("ATTITUDE_DIR"), keyword="ATTITUDE_DIR")
+        inv ^= direction == "B2A"
+        qtype = (meta.get("QUATERNION_TYPE") or "LAST").upper()
+        if qtype not in ("FIRST", "LAST"):
+            raise CcsdsError(f"{qtype!r} is neither FIRST nor LAST", path=path,
+                             line=meta.line("QUATERNION_TYPE"), keyword="QUATERNION_TYPE")
+        ts = _time_system(path, meta, meta_line)
+        cols = (("QC", "Q1", "Q2", "Q3") if qtype == "FIRST" else ("Q1", "Q2", "Q3", "QC"))
+        data, dcom = _data_lines(path, text, ds, de, ts, (4,), cols)
+        start, stop = _segment_times(path, meta, data.t_j2000_s, ts, meta_line,
+                                     _line_of(text, ds))
+        _check_epochs(path, data, start, stop, meta)
+        method, degree = _interp_keywords(path, meta, "INTERPOLATION_METHOD",
+                                          _ATTITUDE_INTERPOLATIONS, "LINEAR", 1)
+        a, b = _coverage(path, meta, data, start, stop, ts)
+        segs.append(Segment(metadata={k: v for k, (v, _) in meta.values.items()},
+                            comments=meta.comments + dcom, t_j2000_s=data.t_j2000_s,
+                            start_s=a, stop_s=b, interpolation=method, degree=degree,
+                            line=meta_line, _data=data))
+        invert.append(inv)
+        scalar_first.append(qtype == "FIRST")
+    _check_overlaps(path, segs)
+    return AttitudeEphemeris(path=path, header={k: v for k, (v, _) in header.values.items()},
+                             segments=segs, _invert=invert, _scalar_first=scalar_first)
+
+
+# ------------------------------------------------------------------------------------------
+# OEM
+
+
+@dataclass
+class OrbitEphemeris:
+    """An Orbit Ephemeris Message read for farnav (positions and velocities in EME2000).
+
+    Attributes:
+        path: the file.
+        header: the header keywords.
+        segments: the segments in file order.
+    """
+
+    path: Path
+    header: dict[str, str]
+    segments: list[Segment]
+
+    @property
+    def t_j2000_s(self) -> np.ndarray:
+        """Epochs of all data lines, TT seconds since J2000.0."""
+        return np.concatenate([s.t_j2000_s for s in self.segments])
+
+    def _states(self, i: int, idx: np.ndarray) -> np.ndarray:
+        raw = self.segments[i]._data.rows(idx.ravel())[:, :6] * 1000.0  # km, km/s -> m, m/s
+        return raw.reshape(idx.shape + (6,))
+
+    @property
+    def r_m(self) -> np.ndarray:
+        """Positions (n, 3), m, EME2000, of all data lines."""
+        return np.concatenate([self._states(i, np.arange(len(s.t_j2000_s)))[:, :3]
+                               for i, s in enumerate(self.segments)])
+
+    @property
+    def v_mps(self) -> np.ndarray:
+        """Velocities (n, 3), m/s, EME2000, of all data lines."""
+        return np.concatenate([self._states(i, np.arange(len(s.t_j2000_s)))[:, 3:]
+                               for i, s in enumerate(self.segments)])
+
+    def state_at(self, t_j2000_s: Sequence[float] | np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position and velocity at the given TT times (s since J2000.0).
+
+        Returns:
+            (r_m, v_mps, ok): (n, 3) each, NaN rows where no segment covers the time; ok (n,)
+            bool. Inside a segment by the segment's INTERPOLATION: HERMITE (positions and
+            velocities, ``ceil((degree + 1) / 2)`` lines, at least 2) or LAGRANGE (each
+            component over ``degree + 1`` lines); HERMITE of degree 7 without the keyword.
+        """
+        t = np.atleast_1d(np.asarray(t_j2000_s, dtype=float))
+        r = np.full((len(t), 3), np.nan)
+        v = np.full((len(t), 3), np.nan)
+        ok = np.zeros(len(t), bool)
+        for i, seg in enumerate(self.segments):
+            sel = np.flatnonzero(seg.covers(t) & ~ok)
+            if not len(sel):
+                continue
+            ts = t[sel]
+            if seg.interpolation == "LAGRANGE":
+                idx = seg._window(ts, seg.degree + 1)
+                s = self._states(i, idx)
+                w = _lagrange_weights(seg.t_j2000_s[idx], ts)
+                y = np.einsum("nk,nkc->nc", w, s)
+                r[sel], v[sel] = y[:, :3], y[:, 3:]
+            else:
+                idx = seg._window(ts, max(2, (seg.degree + 2) // 2))
+                s = self._states(i, idx)
+                r[sel], v[sel] = hermite(seg.t_j2000_s[idx], s[:, :, :3], s[:, :, 3:], ts)
+            ok[sel] = True
+        return r, v, ok
+
+
+def read_oem(path: str | Path) -> OrbitEphemeris:
+    """Read an Orbit Ephemeris Message (CCSDS 502.0, KVN, version 2.0 or 3.0) in EME2000.
+
+    Raises:
+        CcsdsError: another version, a frame other than EME2000, a time system without
+            conversion, overlapping segments, non-increasing epochs, a malformed line (names
+            the file, the line and the keyword).
+    """
+    path = Path(path)
+    text = _read_text(path)
+    header, meta_pos = _check_version(path, text, "CCSDS_OEM_VERS", OEM_VERSIONS)
+    segs: list[Segment] = []
+    for meta, meta_line, ds, de in _segments(path, text, meta_pos, "OEM"):
+        for key in ("OBJECT_NAME", "CENTER_NAME", "REF_FRAME"):
+            if meta.get(key) is None:
+                raise CcsdsError("mandatory keyword missing", path=path, line=meta_line,
+                                 keyword=key)
+        frame = meta.get("REF_FRAME").upper()
+        if frame != FRAME:
+            raise CcsdsError(f"frame {frame!r} is not {FRAME}", path=path,
+                             line=meta.line("REF_FRAME"), keyword="REF_FRAME")
+        center = meta.get("CENTER_NAME").upper()
+        if center != "EARTH":
+            raise CcsdsError(f"center {center!r} is not EARTH", path=path,
+                             line=meta.line("CENTER_NAME"), keyword="CENTER_NAME")
+        ts = _time_system(path, meta, meta_line)
+        data, dcom = _data_lines(path, text, ds, de, ts, (6, 9),
+                                 ("X", "Y", "Z", "X_DOT", "Y_DOT", "Z_DOT", "X_DDOT", "Y_DDOT",
+                                  "Z_DDOT"))
+        start, stop = _segment_times(path, meta, data.t_j2000_s, ts, meta_line,
+                                     _line_of(text, ds))
+        _check_epochs(path, data, start, stop, meta)
+        method, degree = _interp_keywords(path, meta, "INTERPOLATION", _ORBIT_INTERPOLATIONS,
+                                          "HERMITE", DEFAULT_HERMITE_DEGREE)
+        a, b = _coverage(path, meta, data, start, stop, ts)
+        segs.append(Segment(metadata={k: v for k, (v, _) in meta.values.items()},
+                            comments=meta.comments + dcom, t_j2000_s=data.t_j2000_s,
+                            start_s=a, stop_s=b, interpolation=method, degree=degree,
+                            line=meta_line, _data=data))
+    _check_overlaps(path, segs)
+    return OrbitEphemeris(path=path, header={k: v for k, (v, _) in header.values.items()},
+                          segments=segs)
+
+
+# ------------------------------------------------------------------------------------------
+# Interpolation
+
+
+def _lagrange_weights(tn: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Lagrange basis weights (n, m) at times ``t`` (n,) for nodes ``tn`` (n, m)."""
+    # Centre the times on the window for conditioning (TT seconds since J2000 are ~4e8).
+    c = tn[:, :1]
+    x = tn - c
+    u = (t[:, None] - c)[:, 0]
+    m = tn.shape[1]
+    w = np.ones((len(t), m))
+    for i in range(m):
+        for j in range(m):
+            if j != i:
+                w[:, i] *= (u - x[:, j]) / (x[:, i] - x[:, j])
+    return w
+
+
+def hermite(tn: np.ndarray, r: np.ndarray, v: np.ndarray, t: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Hermite interpolation of positions with their velocities.
+
+    Args:
+        tn: node times (n, m), s.
+        r: positions at the nodes (n, m, 3).
+        v: velocities at the nodes (n, m, 3) (the derivatives of r).
+        t: the times (n,), s.
+
+    Returns:
+        (position (n, 3), velocity (n, 3)) of the degree 2m - 1 polynomial through the nodes.
+    """
+    c0 = tn[:, :1]
+    x = tn - c0
+    u = t - c0[:, 0]
+    n, m = tn.shape
+    L = np.ones((n, m))
+    dL = np.zeros((n, m))
+    cc = np.zeros((n, m))
+    for i in range(m):
+        for k in range(m):
+            if k == i:
+                continue
+            cc[:, i] += 1.0 / (x[:, i] - x[:, k])
+            L[:, i] *= (u - x[:, k]) / (x[:, i] - x[:, k])
+            term = 1.0 / (x[:, i] - x[:, k])
+            for j in range(m):
+                if j != i and j != k:
+                    term = term * (u - x[:, j]) / (x[:, i] - x[:, j])
+            dL[:, i] += term
+    d = u[:, None] - x
+    h = (1.0 - 2.0 * cc * d) * L**2
+    g = d * L**2
+    dh = -2.0 * cc * L**2 + (1.0 - 2.0 * cc * d) * 2.0 * L * dL
+    dg = L**2 + d * 2.0 * L * dL
+    pos = np.einsum("nk,nkc->nc", h, r) + np.einsum("nk,nkc->nc", g, v)
+    vel = np.einsum("nk,nkc->nc", dh, r) + np.einsum("nk,nkc->nc", dg, v)
+    return pos, vel
+
+
+# ------------------------------------------------------------------------------------------
+# Writers
+
+
+def _creation_date() -> str:
+    from datetime import datetime, timezone
+
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
+
+
+def _write_kvn(path: Path, text: str) -> None:
+    with atomic_write(path) as fh:
+        fh.write(text)
+
+
+def radec_deg(los_j2000: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Right ascension in [0, 360) and declination of unit vectors (n, 3), degrees."""
+    los = np.atleast_2d(np.asarray(los_j2000, dtype=float))
+    ra = np.degrees(np.arctan2(los[:, 1], los[:, 0])) % 360.0
+    dec = np.degrees(np.arctan2(los[:, 2], np.hypot(los[:, 0], los[:, 1])))
+    return ra, dec
+
+
+def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray, *,
+              participant_1: str = "CHASER", participant_2: str = "TARGET",
+              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+    """Write lines of sight as a Tracking Data Message (CCSDS 503.0-B-2, KVN), atomically.
+
+    ``TIME_SYSTEM = UTC``, ``MODE = SEQUENTIAL``, ``PATH = 2,1`` (target to chaser),
+    ``ANGLE_TYPE = RADEC``, ``REFERENCE_FRAME = EME2000``; per time ``ANGLE_1`` (right
+    ascension) and ``ANGLE_2`` (declination), degrees at full double precision.
+
+    Args:
+        path: the file.
+        times_utc: ISO 8601 UTC times of the sequence format (one per line of sight).
+        los_j2000: unit lines of sight (n, 3), J2000.
+        participant_1: the chaser's name.
+        participant_2: the target's name.
+        originator: the ORIGINATOR of the header.
+        comments: header comment lines.
+    """
+    import ccsds_ndm as ndm
+
+    los = np.asarray(los_j2000, dtype=float).reshape(-1, 3)
+    if len(los) != len(times_utc):
+        raise ValueError(f"{len(times_utc)} times for {len(los)} lines of sight")
+    ra, dec = radec_deg(los)
+    epochs = [ccsds_epoch(t) for t in times_utc]
+    obs = []
+    for e, a, d in zip(epochs, ra.tolist(), dec.tolist()):
+        obs.append(ndm.TdmObservation(epoch=e, keyword="ANGLE_1", value=float(a)))
+        obs.append(ndm.TdmObservation(epoch=e, keyword="ANGLE_2", value=float(d)))
+    md = ndm.TdmMetadata(participant_1=participant_1, participant_2=participant_2,
+                         time_system="UTC", mode="SEQUENTIAL", path="2,1", angle_type="RADEC",
+                         reference_frame=FRAME,
+                         start_time=epochs[0] if epochs else None,
+                         stop_time=epochs[-1] if epochs else None)
+    head = ndm.TdmHeader(originator=originator, creation_date=_creation_date(),
+                         comment=list(comments) or None)
+    msg = ndm.Tdm(header=head, body=ndm.TdmBody(segments=[ndm.TdmSegment(
+        metadata=md, data=ndm.TdmData(observations=obs))]))
+    path = Path(path)
+    _write_kvn(path, msg.to_str("kvn"))
+    return path
+
+
+def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: np.ndarray,
+              object_name: str, center: str = "EARTH", *, object_id: str = "UNKNOWN",
+              interpolation: str | None = "HERMITE", interpolation_degree: int | None = 7,
+              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+    """Write states as an Orbit Ephemeris Message (CCSDS 502.0-B-3, KVN, EME2000, UTC).
+
+    Args:
+        path: the file (written atomically).
+        t_j2000_s: epochs (n,), TT seconds since J2000.0, strictly increasing.
+        r_m: positions (n, 3), m, J2000 (written in km).
+        v_mps: velocities (n, 3), m/s, J2000 (written in km/s).
+        object_name: OBJECT_NAME (e.g. the target's name).
+        center: CENTER_NAME, the origin of the states (EARTH for inertial states).
+        object_id: OBJECT_ID.
+        interpolation: INTERPOLATION (HERMITE, LAGRANGE) or None for none.
+        interpolation_degree: INTERPOLATION_DEGREE (with ``interpolation``).
+        originator: ORIGINATOR.
+        comments: metadata comment lines.
+    """
+    import ccsds_ndm as ndm
+
+    t = np.asarray(t_j2000_s, dtype=float).ravel()
+    r = np.asarray(r_m, dtype=float).reshape(-1, 3)
+    v = np.asarray(v_mps, dtype=float).reshape(-1, 3)
+    if not (len(t) == len(r) == len(v)) or len(t) == 0:
+        raise ValueError("write_oem needs as many epochs as positions and velocities (>= 1)")
+    if np.any(np.diff(t) <= 0):
+        raise ValueError("write_oem needs strictly increasing epochs")
+    epochs = [ccsds_epoch_from_tt(x) for x in t.tolist()]
+    md = ndm.OemMetadata(object_name=object_name, object_id=object_id, start_time=epochs[0],
+                         stop_time=epochs[-1], center_name=center, ref_frame=FRAME,
+                         time_system="UTC", interpolation=interpolation,
+                         interpolation_degree=interpolation_degree if interpolation else None,
+                         comment=list(comments) or None)
+    data = ndm.OemData.from_numpy(epochs, np.hstack([r, v]) / 1000.0)
+    msg = ndm.Oem(ndm.OdmHeader(creation_date=_creation_date(), originator=originator),
+                  [ndm.OemSegment(md, data)])
+    path = Path(path)
+    _write_kvn(path, msg.to_str("kvn"))
+    return path
+
+
+def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.ndarray,
+              object_name: str, *, object_id: str = "UNKNOWN", body_frame: str = "SC_BODY_1",
+              interpolation: str | None = None, interpolation_degree: int | None = None,
+              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+    """Write attitudes as an Attitude Ephemeris Message (CCSDS 504.0-B-2, KVN), atomically.
+
+    ``REF_FRAME_A = EME2000``, ``REF_FRAME_B = body_frame``, ``ATTITUDE_TYPE = QUATERNION``,
+    ``TIME_SYSTEM = UTC``; data lines ``EPOCH Q1 Q2 Q3 QC`` = ``q_body_from_j2000`` (x, y, z, w).
+
+    Args:
+        path: the file.
+        t_j2000_s: epochs (n,), TT seconds since J2000.0, strictly increasing.
+        q_body_from_j2000: attitudes (n, 4) (x, y, z, w).
+        object_name: OBJECT_NAME.
+        object_id: OBJECT_ID.
+        body_frame: REF_FRAME_B.
+        interpolation: INTERPOLATION_METHOD (e.g. LINEAR, LAGRANGE) or None.
+        interpolation_degree: INTERPOLATION_DEGREE (with ``interpolation``).
+        originator: ORIGINATOR.
+        comments: metadata comment lines.
+    """
+    import ccsds_ndm as ndm
+
+    t = np.asarray(t_j2000_s, dtype=float).ravel()
+    q = np.asarray(q_body_from_j2000, dtype=float).reshape(-1, 4)
+    if len(t) != len(q) or len(t) == 0:
+        raise ValueError("write_aem needs as many epochs as quaternions (>= 1)")
+    if np.any(np.diff(t) <= 0):
+        raise ValueError("write_aem needs strictly increasing epochs")
+    q = q / np.linalg.norm(q, axis=1)[:, None]
+    epochs = [ccsds_epoch_from_tt(x) for x in t.tolist()]
+    md = ndm.AemMetadata(object_name=object_name, object_id=object_id, ref_frame_a=FRAME,
+                         ref_frame_b=body_frame, start_time=epochs[0], stop_time=epochs[-1],
+                         time_system="UTC", attitude_type="QUATERNION",
+                         interpolation_method=interpolation,
+                         interpolation_degree=(interpolation_degree if interpolation
+                                               else None),
+                         comment=list(comments) or None)
+    data = ndm.AemData.from_numpy(epochs, q, attitude_type="QUATERNION")
+    msg = ndm.Aem(ndm.AdmHeader(creation_date=_creation_date(), originator=originator),
+                  [ndm.AemSegment(md, data)])
+    path = Path(path)
+    _write_kvn(path, msg.to_str("kvn"))
+    return path
+
+
+__all__ = ["AttitudeEphemeris", "CcsdsError", "OrbitEphemeris", "Segment", "hermite",
+           "parse_epoch", "radec_deg", "read_aem", "read_oem", "write_aem", "write_oem",
+           "write_tdm"]
