@@ -393,35 +393,36 @@ def _epochs_fast(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, path: Pa
             or np.any(starts + width >= len(buf))):
         return None
     m = buf[starts[:, None] + np.arange(width + 1)]
-    # Punctuation at fixed places, a blank after the epoch.
-    punct = {4: 45, 7: 45, 10: 84, 13: 58, 16: 58}
-    ok = np.ones(n, bool)
-    for k, c in punct.items():
-        ok &= m[:, k] == c
-    ok &= (m[:, width] == 32) | (m[:, width] == 9)
+    # Punctuation at fixed places, a blank after the epoch, digits elsewhere (uint8 arithmetic:
+    # a byte below '0' wraps above 9).
+    ok = (m[:, 4] == 45) & (m[:, 7] == 45) & (m[:, 10] == 84) & (m[:, 13] == 58)
+    ok &= (m[:, 16] == 58) & ((m[:, width] == 32) | (m[:, width] == 9))
     digit_cols = [0, 1, 2, 3, 5, 6, 8, 9, 11, 12, 14, 15, 17, 18]
-    d = m[:, digit_cols].astype(np.int64) - 48
-    ok &= np.all((d >= 0) & (d <= 9), axis=1)
+    d = m[:, digit_cols] - np.uint8(48)
+    ok &= np.all(d <= 9, axis=1)
     frac_w = 0
     if width > 19:
         ok &= m[:, 19] == 46
-        frac = m[:, 20:width].astype(np.int64) - 48
+        frac = m[:, 20:width] - np.uint8(48)
         frac_w = frac.shape[1]
-        ok &= np.all((frac >= 0) & (frac <= 9), axis=1)
+        ok &= np.all(frac <= 9, axis=1)
     if not np.all(ok):
         return None
-    year = d[:, 0] * 1000 + d[:, 1] * 100 + d[:, 2] * 10 + d[:, 3]
-    month = d[:, 4] * 10 + d[:, 5]
-    day = d[:, 6] * 10 + d[:, 7]
-    hh = d[:, 8] * 10 + d[:, 9]
-    mi = d[:, 10] * 10 + d[:, 11]
-    ss = d[:, 12] * 10 + d[:, 13]
+
+    def num(*cols: int) -> np.ndarray:
+        out = np.zeros(n, np.int32)
+        for c in cols:
+            out = out * 10 + d[:, c]
+        return out
+
+    year, month, day = num(0, 1, 2, 3), num(4, 5), num(6, 7)
+    hh, mi, ss = num(8, 9), num(10, 11), num(12, 13)
     if np.any((month < 1) | (month > 12) | (day < 1) | (day > 31) | (hh > 23) | (mi > 59)
               | (ss > 60)):
         return None
-    sod = hh * 3600.0 + mi * 60.0 + ss
+    sod = (hh * 3600 + mi * 60 + ss).astype(np.float64)
     if frac_w:
-        sod = sod + (frac @ (10.0 ** -np.arange(1, frac_w + 1)))
+        sod += frac @ (10.0 ** -np.arange(1, frac_w + 1))
     return _tt_from_fields(path, year, month, day, sod, time_system)
 
 
@@ -560,16 +561,19 @@ def _segments(path: Path, text: bytes, meta_pos: int, kind: str) -> list[tuple[_
                              keyword="META_STOP")
         meta = _kvn_block(path, text, _next_line(text, pos), stop_m, meta_line + 1)
         body = _next_line(text, stop_m)
-        nxt = _find_marker(text, b"META_START", body)
-        end = len(text) if nxt < 0 else nxt
         if kind == "AEM":
-            ds = _find_marker(text, b"DATA_START", body, end)
-            de = _find_marker(text, b"DATA_STOP", body, end)
-            if ds < 0 or de < 0 or de < ds:
+            # The data block first: the next META_START is searched after it only.
+            ds = _find_marker(text, b"DATA_START", body)
+            de = _find_marker(text, b"DATA_STOP", ds) if ds >= 0 else -1
+            early = _find_marker(text, b"META_START", body, ds) if ds >= 0 else -1
+            nxt = _find_marker(text, b"META_START", de) if de >= 0 else -1
+            if ds < 0 or de < 0 or early >= 0 or _find_marker(text, b"META_START", ds, de) >= 0:
                 raise CcsdsError("segment without DATA_START ... DATA_STOP", path=path,
                                  line=_line_of(text, body), keyword="DATA_START")
             out.append((meta, meta_line, _next_line(text, ds), de))
         else:
+            nxt = _find_marker(text, b"META_START", body)
+            end = len(text) if nxt < 0 else nxt
             cov = _find_marker(text, b"COVARIANCE_START", body, end)
             out.append((meta, meta_line, body, cov if cov >= 0 else end))
         pos = nxt

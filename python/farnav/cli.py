@@ -27,7 +27,8 @@ def _cmd_track(a: argparse.Namespace) -> int:
     from .track import track_sequence
 
     summary = track_sequence(a.sequence, results_path=a.output, config_path=a.config,
-                             clusters_path=a.clusters, mode=a.mode, progress=not a.quiet)
+                             clusters_path=a.clusters, mode=a.mode, progress=not a.quiet,
+                             tdm_path=a.tdm)
     print(summary.format())
     return 0
 
@@ -121,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write a per-cluster CSV (what the pipeline saw)")
     t.add_argument("--mode", choices=("paper", "robust"), default=None,
                    help="override the config's mode")
+    t.add_argument("--tdm", type=Path, default=None,
+                   help="also write the lines of sight as a CCSDS TDM (KVN, RADEC, EME2000)")
     t.set_defaults(func=_cmd_track)
 
     s = sub.add_parser("simulate", help="render a scenario into a sequence directory")

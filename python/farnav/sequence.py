@@ -7,6 +7,7 @@ which also checks the image size against ``camera.toml``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -40,8 +41,10 @@ class FrameRecord:
         path: the frame file.
         time_utc: the time as written (ISO 8601 UTC).
         t_j2000_s: the same time, TT seconds since J2000.0.
-        q_body_from_j2000: spacecraft attitude (x, y, z, w), normalised.
-        v_j2000_mps: spacecraft orbital velocity in J2000, m/s, or None when not given.
+        q_body_from_j2000: spacecraft attitude (x, y, z, w), normalised, or None when the
+            attitude system gave none (empty fields, or a time outside attitude.aem).
+        v_j2000_mps: spacecraft orbital velocity in J2000, m/s, or None when not given
+            (empty fields, or a time outside orbit.oem).
     """
 
     index: int
@@ -50,7 +53,7 @@ class FrameRecord:
     path: Path
     time_utc: str
     t_j2000_s: float
-    q_body_from_j2000: np.ndarray
+    q_body_from_j2000: np.ndarray | None
     v_j2000_mps: np.ndarray | None
 
 
@@ -86,11 +89,16 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
         raise SequenceError(f"time {time_utc} is not after the previous row's {t_prev[1]}; "
                             "times must be strictly increasing", path=tel, row=row,
                             field="time_utc")
-    q = np.array([_number(rec.get(f), path=tel, row=row, field=f) for f in _Q_FIELDS])
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise SequenceError(f"quaternion {q.tolist()} (x, y, z, w) has norm {norm:.6g}, not 1",
-                            path=tel, row=row, field="q_body_from_j2000_*")
+    q_texts = [(rec.get(f) or "").strip() for f in _Q_FIELDS]
+    if not any(q_texts):
+        q = None  # no attitude for this frame (spec v2)
+    else:
+        q = np.array([_number(rec.get(f), path=tel, row=row, field=f) for f in _Q_FIELDS])
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise SequenceError(f"quaternion {q.tolist()} (x, y, z, w) has norm {norm:.6g}, "
+                                "not 1", path=tel, row=row, field="q_body_from_j2000_*")
+        q = q / norm
     texts = [(rec.get(f) or "").strip() for f in _V_FIELDS]
     if not any(texts):
         v = None
@@ -102,7 +110,34 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
         v = np.array([_number(text, path=tel, row=row, field=f)
                       for f, text in zip(_V_FIELDS, texts)])
     return FrameRecord(index=index, row=row, frame=frame, path=fpath, time_utc=time_utc,
-                       t_j2000_s=t, q_body_from_j2000=q / norm, v_j2000_mps=v)
+                       t_j2000_s=t, q_body_from_j2000=q, v_j2000_mps=v)
+
+
+def _from_messages(root: Path, frames: list[FrameRecord]) -> list[FrameRecord]:
+    """Attitude from attitude.aem and velocity from orbit.oem, when present (spec: CCSDS).
+
+    A message present is the source of its quantity; a frame outside its coverage has none.
+    """
+    aem, oem = root / "attitude.aem", root / "orbit.oem"
+    if not aem.is_file() and not oem.is_file():
+        return frames
+    from .ccsds import read_aem, read_oem
+
+    t = np.array([fr.t_j2000_s for fr in frames])
+    q = ok_q = v = ok_v = None
+    if aem.is_file():
+        q, ok_q = read_aem(aem).attitude_at(t)
+    if oem.is_file():
+        _, v, ok_v = read_oem(oem).state_at(t)
+    out = []
+    for k, fr in enumerate(frames):
+        change = {}
+        if q is not None:
+            change["q_body_from_j2000"] = q[k].copy() if ok_q[k] else None
+        if v is not None:
+            change["v_j2000_mps"] = v[k].copy() if ok_v[k] else None
+        out.append(dataclasses.replace(fr, **change))
+    return out
 
 
 def _read_hotspots(path: Path) -> np.ndarray:
@@ -171,6 +206,7 @@ class Sequence:
             fr = _parse_row(root, tel, i, rec, prev, times[i])
             frames.append(fr)
             prev = (fr.t_j2000_s, fr.time_utc)
+        frames = _from_messages(root, frames)
         hot = root / "hotspots.csv"
         hotspots = _read_hotspots(hot) if hot.is_file() else np.empty((0, 2))
         truth_path = root / "truth.csv"

@@ -46,6 +46,11 @@ CLUSTER_CLASSES = ("unknown", "star", "target", "hotspot")
 
 _UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
 
+NO_ATTITUDE_STATUS = "no_attitude"
+"""Status of a frame without spacecraft attitude (empty telemetry, outside attitude.aem): it is
+not given to the core (lost-in-space identification does not exist yet) and the tracker state is
+kept."""
+
 
 @dataclass(frozen=True)
 class TrackSummary:
@@ -184,6 +189,15 @@ def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
     return row
 
 
+def _no_attitude_row(frame: str, time_utc: str, q_cam_last: Any) -> list[str]:
+    """The row of a frame without attitude: no target, the last camera attitude (or none)."""
+    row = [frame, time_utc, "0"] + [""] * 5 + _fmt_vec(q_cam_last, 4) + ["0", "0", "0"]
+    row += [""] * (len(RESULTS_ALL_COLUMNS) - len(row))
+    row[RESULTS_ALL_COLUMNS.index("attitude_updated")] = "0"
+    row[RESULTS_ALL_COLUMNS.index("status")] = NO_ATTITUDE_STATUS
+    return row
+
+
 def _write_clusters(writer: Any, frame: str, clusters: dict[str, np.ndarray]) -> None:
     cols = [np.asarray(clusters[k]) for k in ("x", "y", "weighted_size", "n_pixels", "peak",
                                                "class", "hip", "track_id", "flags")]
@@ -205,7 +219,8 @@ def _resolve_config(config_path: str | Path | None, mode: str | None) -> Pipelin
 def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    config_path: str | Path | None = None,
                    clusters_path: str | Path | None = None, mode: str | None = None,
-                   progress: bool = True, *, workers: int | None = None) -> TrackSummary:
+                   progress: bool = True, *, workers: int | None = None,
+                   tdm_path: str | Path | None = None) -> TrackSummary:
     """Run the pipeline over every frame of a sequence, in telemetry order.
 
     Args:
@@ -217,6 +232,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         mode: ``"paper"`` or ``"robust"``; overrides the config file's mode.
         progress: show a progress bar on stderr.
         workers: frame decoding threads; default ``min(4, cpu count)``.
+        tdm_path: also write the lines of sight as a CCSDS TDM here (:func:`farnav.ccsds.write_tdm`).
 
     Returns:
         Counts and timings of the run.
@@ -249,6 +265,9 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
 
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
+    q_cam_last = None
+    tdm_times: list[str] = []
+    tdm_los: list[np.ndarray] = []
     core_s = 0.0
     t_loop = time.perf_counter()
     clusters_cm = (atomic_write(clusters_path) if clusters_path is not None
@@ -263,6 +282,11 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         bar = tqdm(total=len(seq), desc="track", unit="frame", disable=not progress)
         try:
             for fr, image in zip(seq.frames, decoded):
+                if fr.q_body_from_j2000 is None:
+                    rw.writerow(_no_attitude_row(fr.frame, fr.time_utc, q_cam_last))
+                    n_stars.append(0)
+                    bar.update(1)
+                    continue
                 t0 = time.perf_counter()
                 try:
                     r = pipe.process(image, fr.t_j2000_s, fr.q_body_from_j2000, fr.v_j2000_mps)
@@ -273,6 +297,10 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                                         path=seq.telemetry_path, row=fr.row) from exc
                 core_s += time.perf_counter() - t0
                 rw.writerow(_results_row(fr.frame, fr.time_utc, r))
+                q_cam_last = r.q_cam_from_j2000
+                if tdm_path is not None and r.target_found:
+                    tdm_times.append(fr.time_utc)
+                    tdm_los.append(np.asarray(r.los_j2000, dtype=float))
                 if cw is not None:
                     _write_clusters(cw, fr.frame, r.clusters)
                 n_found += bool(r.target_found)
@@ -283,6 +311,10 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                 bar.update(1)
         finally:
             bar.close()
+    if tdm_path is not None:
+        from .ccsds import write_tdm
+
+        write_tdm(tdm_path, tdm_times, np.reshape(tdm_los, (-1, 3)))
     t_end = time.perf_counter()
     return TrackSummary(
         sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
