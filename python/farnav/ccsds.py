@@ -49,6 +49,10 @@ FRAME = "EME2000"
 DEFAULT_HERMITE_DEGREE = 7
 """Orbit interpolation degree when a message gives no ``INTERPOLATION_DEGREE``."""
 
+EPOCH_TOLERANCE_S = 1e-6
+"""A time this close to a coverage edge is inside: epochs written to the microsecond, read back
+as TT seconds since J2000.0 (resolution 6e-8 s), must cover the times they were written for."""
+
 QUATERNION_NORM_TOLERANCE = 0.01
 """Largest accepted | |q| - 1 | of a message quaternion (as for telemetry.csv)."""
 
@@ -335,7 +339,8 @@ def _is_float(v: bytes) -> bool:
 
 
 def _data_lines(path: Path, text: bytes, start: int, stop: int, time_system: str,
-                n_values: tuple[int, ...], columns: tuple[str, ...]) -> tuple[_DataLines, list[str]]:
+                n_values: tuple[int, ...], columns: tuple[str, ...]
+                ) -> tuple[_DataLines, list[str]]:
     """The data lines of ``text[start:stop]`` (leading COMMENT lines returned separately).
 
     The epochs are read from a byte matrix when every line starts with an epoch of one length
@@ -458,6 +463,7 @@ class Segment:
         interpolation: the interpolation method used (upper case).
         degree: the interpolation degree.
         line: the file line of the segment's META_START.
+        keyword_lines: the file line of each metadata keyword.
     """
 
     metadata: dict[str, str]
@@ -468,10 +474,12 @@ class Segment:
     interpolation: str
     degree: int
     line: int
+    keyword_lines: dict[str, int]
     _data: _DataLines = field(repr=False)
 
     def covers(self, t: np.ndarray) -> np.ndarray:
-        return (t >= self.start_s) & (t <= self.stop_s)
+        """Which of the TT times ``t`` (s) lie in the coverage (to within a microsecond)."""
+        return (t >= self.start_s - EPOCH_TOLERANCE_S) & (t <= self.stop_s + EPOCH_TOLERANCE_S)
 
     def _window(self, t: np.ndarray, m: int) -> np.ndarray:
         """Indices (len(t), m) of the ``m`` data lines around each time, inside the segment."""
@@ -508,7 +516,7 @@ def _check_epochs(path: Path, data: _DataLines, start: float, stop: float,
         i = int(bad[0]) + 1
         raise CcsdsError("epoch is not after the previous data line's; epochs must increase",
                          path=path, line=int(data.lines[i]), keyword="EPOCH")
-    tol = 1e-6
+    tol = EPOCH_TOLERANCE_S
     if t[0] < start - tol:
         raise CcsdsError("first data epoch lies before START_TIME", path=path,
                          line=int(data.lines[0]), keyword="START_TIME")
@@ -549,7 +557,8 @@ def _time_system(path: Path, meta: _Kvn, meta_line: int) -> str:
     return ts.upper()
 
 
-def _segments(path: Path, text: bytes, meta_pos: int, kind: str) -> list[tuple[_Kvn, int, int, int]]:
+def _segments(path: Path, text: bytes, meta_pos: int,
+              kind: str) -> list[tuple[_Kvn, int, int, int]]:
     """(metadata, META_START line, data start, data stop) of every segment of an AEM or OEM."""
     out = []
     pos = meta_pos
@@ -584,9 +593,10 @@ def _check_overlaps(path: Path, segs: Sequence[Segment]) -> None:
     order = sorted(segs, key=lambda s: s.start_s)
     for a, b in zip(order, order[1:]):
         if b.start_s < a.stop_s:
+            key = "USEABLE_START_TIME" if "USEABLE_START_TIME" in b.keyword_lines else "START_TIME"
             raise CcsdsError(f"segment overlaps the segment of line {a.line} "
                              f"({format_utc(b.start_s)} < {format_utc(a.stop_s)})",
-                             path=path, line=b.line, keyword="START_TIME")
+                             path=path, line=b.keyword_lines.get(key, b.line), keyword=key)
 
 
 def _coverage(path: Path, meta: _Kvn, data: _DataLines, start: float, stop: float,
@@ -753,7 +763,9 @@ def read_aem(path: str | Path) -> AttitudeEphemeris:
         segs.append(Segment(metadata={k: v for k, (v, _) in meta.values.items()},
                             comments=meta.comments + dcom, t_j2000_s=data.t_j2000_s,
                             start_s=a, stop_s=b, interpolation=method, degree=degree,
-                            line=meta_line, _data=data))
+                            line=meta_line,
+                            keyword_lines={k: n for k, (_, n) in meta.values.items()},
+                            _data=data))
         invert.append(inv)
         scalar_first.append(qtype == "FIRST")
     _check_overlaps(path, segs)
@@ -871,7 +883,9 @@ def read_oem(path: str | Path) -> OrbitEphemeris:
         segs.append(Segment(metadata={k: v for k, (v, _) in meta.values.items()},
                             comments=meta.comments + dcom, t_j2000_s=data.t_j2000_s,
                             start_s=a, stop_s=b, interpolation=method, degree=degree,
-                            line=meta_line, _data=data))
+                            line=meta_line,
+                            keyword_lines={k: n for k, (_, n) in meta.values.items()},
+                            _data=data))
     _check_overlaps(path, segs)
     return OrbitEphemeris(path=path, header={k: v for k, (v, _) in header.values.items()},
                           segments=segs)
@@ -962,7 +976,8 @@ def radec_deg(los_j2000: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray, *,
               participant_1: str = "CHASER", participant_2: str = "TARGET",
-              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+              originator: str = "FARNAV", comments: Sequence[str] = (),
+              creation_date: str | None = None) -> Path:
     """Write lines of sight as a Tracking Data Message (CCSDS 503.0-B-2, KVN), atomically.
 
     ``TIME_SYSTEM = UTC``, ``MODE = SEQUENTIAL``, ``PATH = 2,1`` (target to chaser),
@@ -977,6 +992,7 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
         participant_2: the target's name.
         originator: the ORIGINATOR of the header.
         comments: header comment lines.
+        creation_date: CREATION_DATE (CCSDS epoch); default now (UTC).
     """
     import ccsds_ndm as ndm
 
@@ -994,7 +1010,8 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
                          reference_frame=FRAME,
                          start_time=epochs[0] if epochs else None,
                          stop_time=epochs[-1] if epochs else None)
-    head = ndm.TdmHeader(originator=originator, creation_date=_creation_date(),
+    head = ndm.TdmHeader(originator=originator,
+                         creation_date=creation_date or _creation_date(),
                          comment=list(comments) or None)
     msg = ndm.Tdm(header=head, body=ndm.TdmBody(segments=[ndm.TdmSegment(
         metadata=md, data=ndm.TdmData(observations=obs))]))
@@ -1006,7 +1023,8 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
 def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: np.ndarray,
               object_name: str, center: str = "EARTH", *, object_id: str = "UNKNOWN",
               interpolation: str | None = "HERMITE", interpolation_degree: int | None = 7,
-              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+              originator: str = "FARNAV", comments: Sequence[str] = (),
+              creation_date: str | None = None) -> Path:
     """Write states as an Orbit Ephemeris Message (CCSDS 502.0-B-3, KVN, EME2000, UTC).
 
     Args:
@@ -1021,6 +1039,7 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
         interpolation_degree: INTERPOLATION_DEGREE (with ``interpolation``).
         originator: ORIGINATOR.
         comments: metadata comment lines.
+        creation_date: CREATION_DATE (CCSDS epoch); default now (UTC).
     """
     import ccsds_ndm as ndm
 
@@ -1038,7 +1057,8 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
                          interpolation_degree=interpolation_degree if interpolation else None,
                          comment=list(comments) or None)
     data = ndm.OemData.from_numpy(epochs, np.hstack([r, v]) / 1000.0)
-    msg = ndm.Oem(ndm.OdmHeader(creation_date=_creation_date(), originator=originator),
+    msg = ndm.Oem(ndm.OdmHeader(creation_date=creation_date or _creation_date(),
+                                originator=originator),
                   [ndm.OemSegment(md, data)])
     path = Path(path)
     _write_kvn(path, msg.to_str("kvn"))
@@ -1048,7 +1068,8 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
 def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.ndarray,
               object_name: str, *, object_id: str = "UNKNOWN", body_frame: str = "SC_BODY_1",
               interpolation: str | None = None, interpolation_degree: int | None = None,
-              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+              originator: str = "FARNAV", comments: Sequence[str] = (),
+              creation_date: str | None = None) -> Path:
     """Write attitudes as an Attitude Ephemeris Message (CCSDS 504.0-B-2, KVN), atomically.
 
     ``REF_FRAME_A = EME2000``, ``REF_FRAME_B = body_frame``, ``ATTITUDE_TYPE = QUATERNION``,
@@ -1065,6 +1086,7 @@ def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.nda
         interpolation_degree: INTERPOLATION_DEGREE (with ``interpolation``).
         originator: ORIGINATOR.
         comments: metadata comment lines.
+        creation_date: CREATION_DATE (CCSDS epoch); default now (UTC).
     """
     import ccsds_ndm as ndm
 
@@ -1084,7 +1106,8 @@ def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.nda
                                                else None),
                          comment=list(comments) or None)
     data = ndm.AemData.from_numpy(epochs, q, attitude_type="QUATERNION")
-    msg = ndm.Aem(ndm.AdmHeader(creation_date=_creation_date(), originator=originator),
+    msg = ndm.Aem(ndm.AdmHeader(creation_date=creation_date or _creation_date(),
+                                originator=originator),
                   [ndm.AemSegment(md, data)])
     path = Path(path)
     _write_kvn(path, msg.to_str("kvn"))

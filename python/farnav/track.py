@@ -232,7 +232,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         mode: ``"paper"`` or ``"robust"``; overrides the config file's mode.
         progress: show a progress bar on stderr.
         workers: frame decoding threads; default ``min(4, cpu count)``.
-        tdm_path: also write the lines of sight as a CCSDS TDM here (:func:`farnav.ccsds.write_tdm`).
+        tdm_path: also write the lines of sight as a CCSDS TDM here
+            (:func:`farnav.ccsds.write_tdm`).
 
     Returns:
         Counts and timings of the run.

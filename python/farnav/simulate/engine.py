@@ -28,6 +28,7 @@ from ..errors import ConfigError
 from ..frames import write_frame
 from .orbit import (ChaserOrbit, RelativeMotion, aberration_velocity, argument_of_latitude,
                     in_earth_shadow, rtn_axes, sun_earth_state)
+from .messages import write_messages
 from .render import Sensor, add_stamps, centred_peak_fraction, render_stamps, roi_extract
 from .scenario import CameraConfig, Scenario, save_scenario
 
@@ -567,6 +568,7 @@ def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True)
     _write_csv(out_dir / "telemetry.csv", spec.TELEMETRY_COLUMNS, tel_rows)
     _write_csv(out_dir / "truth.csv", spec.TRUTH_COLUMNS + TRUTH_EXTRA_COLUMNS, truth_rows)
     _write_csv(out_dir / "maneuvers.csv", MANEUVER_COLUMNS, sim.maneuver_rows())
+    write_messages(sim, out_dir)  # attitude.aem, orbit.oem (simulate/messages.py)
     if sc.sequence.write_hotspots:
         s = sim.w.sensor
         rows = [[str(int(x)), str(int(y))] for x, y in zip(s.hot_x, s.hot_y, strict=True)]
