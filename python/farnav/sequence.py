@@ -183,7 +183,8 @@ class Sequence:
 
         Raises:
             SequenceError: a missing file, missing column, bad row (names file, row, field),
-                or no frames at all.
+                or no frames at all; a bad attitude.aem or orbit.oem (``CcsdsError``, names
+                file, line, keyword).
             ConfigError: an invalid camera.toml.
         """
         root = Path(root)
