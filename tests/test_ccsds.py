@@ -488,6 +488,16 @@ def test_simulator_writes_messages_of_the_telemetry(sim_seq):
     np.testing.assert_allclose(v, v_tel, atol=1e-6)
 
 
+def test_simulator_messages_are_reproducible(sim_seq, tmp_path):
+    seq, sc = sim_seq
+    from farnav.simulate.engine import SequenceSimulator, World
+    from farnav.simulate.messages import write_messages
+
+    write_messages(SequenceSimulator(World(sc), 0), tmp_path)
+    for name in ("attitude.aem", "orbit.oem"):
+        assert (tmp_path / name).read_bytes() == (seq / name).read_bytes(), name
+
+
 def test_los_same_from_csv_and_from_messages_at_another_cadence(sim_seq, tmp_path):
     seq, sc = sim_seq
     a = _copy(seq, tmp_path / "csv", messages=False)

@@ -172,8 +172,8 @@ def test_simulation_is_deterministic(tmp_path):
 def test_hotspots_file_only_when_the_user_knows_them(tmp_path):
     (seq,) = simulate(_small(sequence={"n_frames": 1}), tmp_path / "s", progress=False)
     assert not (seq / "hotspots.csv").exists()
-    assert sorted(os.listdir(seq)) == ["camera.toml", "frames", "maneuvers.csv", "scenario.toml",
-                                       "telemetry.csv", "truth.csv"]
+    assert sorted(os.listdir(seq)) == ["attitude.aem", "camera.toml", "frames", "maneuvers.csv",
+                                       "orbit.oem", "scenario.toml", "telemetry.csv", "truth.csv"]
 
 
 @pytest.mark.parametrize("fmt,suffix", [("tiff", ".tif"), ("fits", ".fits")])
