@@ -327,14 +327,17 @@ def main(argv: list[str] | None = None) -> int:
                 "ccsds-ndm-py": ver("ccsds-ndm-py"), "ccsds-ndm": "-"}
     if a.pure_path:
         meta = list(Path(a.pure_path).glob("ccsds_ndm-*.dist-info"))
-        versions["ccsds-ndm"] = meta[0].name.split("-")[1] if meta else "?"
+        versions["ccsds-ndm"] = (meta[0].name.removesuffix(".dist-info").split("-")[1]
+                                 if meta else "?")
     tmp_ctx = tempfile.TemporaryDirectory() if a.work is None else None
     work = Path(tmp_ctx.name) if tmp_ctx else a.work
     work.mkdir(parents=True, exist_ok=True)
 
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     lines = ["# CCSDS readers compared", "",
-             f"Produced by `benchmarks/ccsds_readers.py` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-             f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start. "
+             f"Produced by `benchmarks/ccsds_readers.py` on {stamp}, {os.cpu_count()} cores, "
+             f"load average {os.getloadavg()[0]:.1f} at the start (a shared machine: the CPU "
+             "seconds are the comparable figures). "
              "Versions: " + ", ".join(f"{k} {v}" for k, v in versions.items()) + ".", ""]
     # Correctness.
     lines += ["## Correctness", "",
@@ -357,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
                              f"{'/'.join(res['interp'])})")
             else:
                 cells.append("rejected: " + res["error"].replace("|", "/")[:90])
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {'accept' if accept else 'reject'} |")
+        need = "accept" if accept else "reject"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {need} |")
     # Speed.
     lines += ["", "## Speed", "",
               "Reading a file to numpy arrays of epochs and values, CPU seconds of the reading "
@@ -404,11 +408,14 @@ def main(argv: list[str] | None = None) -> int:
 
 CHOICE = """\
 - **farnav reads the messages itself** (`farnav.ccsds.read_aem`, `read_oem`): the keyword lines
-  one by one, the epochs of every data line at once from a byte matrix, the numbers of a data
-  line when it is needed. The libraries build one object per state and take seconds on a one-day
-  10 Hz AEM, where the spec's goal is under one second added to a run; none checks what the spec
-  demands (EME2000 only, QUATERNION only, time system with a conversion, no overlapping segments,
-  epochs increasing), and the errors farnav raises name the file, the line and the keyword.
+  one by one, the epochs of every data line at once from byte columns, the numbers of a data line
+  when it is needed (all at once with numpy's text reader when most are). The libraries build one
+  object per state: brahe, the fastest on the one-day 10 Hz AEM, takes several times the spec's
+  budget of one second added to a run, ccsds-ndm-py more. Neither checks what the spec demands:
+  brahe rejects a version 1 AEM and AEM epochs that do not increase, but takes frames other than
+  EME2000, other attitude types, overlapping segments, OEM epochs that do not increase and
+  other time systems (UT1 ends in a panic without Earth orientation data); ccsds-ndm-py takes all
+  of them. farnav rejects each, naming the file, the line and the keyword.
 - **ccsds-ndm-py writes** the TDM, OEM and AEM (`write_tdm`, `write_oem`, `write_aem`): it is the
   only one of the three that writes a TDM, it validates what it writes and prints numbers at full
   double precision. It is farnav's runtime dependency.

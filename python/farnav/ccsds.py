@@ -305,6 +305,8 @@ class _DataLines:
         idx = np.asarray(idx, dtype=np.int64)
         todo = np.unique(idx[~self.parsed[idx]])
         width = self.values.shape[1]
+        if len(todo) > max(1000, len(self.starts) // 8) and self._parse_all():
+            return self.values[idx]
         for i in todo.tolist():
             raw = self.text[self.starts[i]:self.ends[i]].split()
             if len(raw) - 1 not in self.n_values:
@@ -326,8 +328,26 @@ class _DataLines:
             self.parsed[i] = True
         return self.values[idx]
 
-    def all_rows(self) -> np.ndarray:
-        return self.rows(np.arange(len(self.starts)))
+
+    def _parse_all(self) -> bool:
+        """Every line at once (numpy's text reader); False if some line is irregular."""
+        import io
+        import warnings
+
+        width = min(self.n_values)
+        region = self.text[self.starts[0]:self.ends[-1]]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                vals = np.loadtxt(io.BytesIO(region), usecols=range(1, width + 1),
+                                  dtype=np.float64, ndmin=2)
+        except ValueError:
+            return False
+        if vals.shape != (len(self.starts), width) or not np.all(np.isfinite(vals)):
+            return False
+        self.values[:, :width] = vals
+        self.parsed[:] = True
+        return True
 
 
 def _is_float(v: bytes) -> bool:
@@ -397,37 +417,37 @@ def _epochs_fast(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, path: Pa
     if (width < 19 or not first.startswith(tok) or np.any(ends - starts <= width)
             or np.any(starts + width >= len(buf))):
         return None
-    m = buf[starts[:, None] + np.arange(width + 1)]
+    # One byte column at a time (a full index matrix would be 8 bytes per character).
+    col = [buf[starts + k] for k in range(width + 1)]
     # Punctuation at fixed places, a blank after the epoch, digits elsewhere (uint8 arithmetic:
     # a byte below '0' wraps above 9).
-    ok = (m[:, 4] == 45) & (m[:, 7] == 45) & (m[:, 10] == 84) & (m[:, 13] == 58)
-    ok &= (m[:, 16] == 58) & ((m[:, width] == 32) | (m[:, width] == 9))
+    ok = (col[4] == 45) & (col[7] == 45) & (col[10] == 84) & (col[13] == 58) & (col[16] == 58)
+    ok &= (col[width] == 32) | (col[width] == 9)
     digit_cols = [0, 1, 2, 3, 5, 6, 8, 9, 11, 12, 14, 15, 17, 18]
-    d = m[:, digit_cols] - np.uint8(48)
-    ok &= np.all(d <= 9, axis=1)
-    frac_w = 0
     if width > 19:
-        ok &= m[:, 19] == 46
-        frac = m[:, 20:width] - np.uint8(48)
-        frac_w = frac.shape[1]
-        ok &= np.all(frac <= 9, axis=1)
+        ok &= col[19] == 46
+        digit_cols += list(range(20, width))
+    d = {}
+    for k in digit_cols:
+        d[k] = col[k] - np.uint8(48)
+        ok &= d[k] <= 9
     if not np.all(ok):
         return None
 
     def num(*cols: int) -> np.ndarray:
         out = np.zeros(n, np.int32)
         for c in cols:
-            out = out * 10 + d[:, c]
+            out = out * 10 + d[c]
         return out
 
-    year, month, day = num(0, 1, 2, 3), num(4, 5), num(6, 7)
-    hh, mi, ss = num(8, 9), num(10, 11), num(12, 13)
+    year, month, day = num(0, 1, 2, 3), num(5, 6), num(8, 9)
+    hh, mi, ss = num(11, 12), num(14, 15), num(17, 18)
     if np.any((month < 1) | (month > 12) | (day < 1) | (day > 31) | (hh > 23) | (mi > 59)
               | (ss > 60)):
         return None
     sod = (hh * 3600 + mi * 60 + ss).astype(np.float64)
-    if frac_w:
-        sod += frac @ (10.0 ** -np.arange(1, frac_w + 1))
+    for j, k in enumerate(range(20, width)):
+        sod += d[k] * 10.0 ** -(j + 1)
     return _tt_from_fields(path, year, month, day, sod, time_system)
 
 
