@@ -267,6 +267,44 @@ def _read(reader: str, kind: str, path: str) -> dict:
     return info
 
 
+def open_sequence_cost(aem: Path, work: Path, n_frames: int = 100, repeat: int = 3
+                       ) -> tuple[float, float]:
+    """CPU seconds of ``Sequence.open`` without and with the one-day AEM (frames over the day).
+
+    The frames are empty files: opening a sequence checks that they exist, not their pixels.
+    """
+    from farnav.camera import Camera
+    from farnav.sequence import Sequence
+    from farnav.spec import TELEMETRY_COLUMNS, write_camera_toml
+
+    seq = work / "seq_day"
+    (seq / "frames").mkdir(parents=True, exist_ok=True)
+    write_camera_toml(seq / "camera.toml", Camera.vbs(), [0.0, 0.0, 0.0, 1.0])
+    rows = [",".join(TELEMETRY_COLUMNS)]
+    for k in range(n_frames):
+        name = f"frames/{k:06d}.png"
+        (seq / name).touch()
+        t = T0 + timedelta(seconds=30.0 + k * 86000.0 / n_frames)
+        rows.append(f"{name},{t.isoformat(timespec='milliseconds')}Z" + "," * 7)
+    (seq / "telemetry.csv").write_text("\n".join(rows) + "\n")
+
+    def cost() -> float:
+        best = math.inf
+        for _ in range(repeat):
+            t0 = time.process_time()
+            s = Sequence.open(seq)
+            best = min(best, time.process_time() - t0)
+        return best, s
+
+    (seq / "attitude.aem").unlink(missing_ok=True)
+    without, s = cost()
+    assert all(f.q_body_from_j2000 is None for f in s.frames)
+    (seq / "attitude.aem").symlink_to(aem.resolve())
+    with_aem, s = cost()
+    assert all(f.q_body_from_j2000 is not None for f in s.frames)
+    return without, with_aem
+
+
 def worker(reader: str, kind: str, path: str) -> None:
     t0, w0 = time.process_time(), time.perf_counter()
     try:
@@ -398,6 +436,12 @@ def main(argv: list[str] | None = None) -> int:
         size = f"{p.stat().st_size / 1e6:.0f} MB"
         lines.append(f"| {label} | {size} | " + " | ".join(cells)
                      + (f" | {run_cpu:.2f} s |" if math.isfinite(run_cpu) else " | - |"))
+    big = big_files(work)
+    without, with_aem = open_sequence_cost(big["AEM 864 000 states (1 day at 10 Hz)"], work)
+    lines += ["", "What the one-day AEM adds to a run: `Sequence.open` of a 100-frame sequence "
+              f"spread over the day takes {without:.2f} s CPU without attitude.aem and "
+              f"{with_aem:.2f} s with it (+{with_aem - without:.2f} s; best of 3, in this "
+              "process)."]
     lines += ["", "## Choice", "", CHOICE, ""]
     a.out.write_text("\n".join(lines))
     print(a.out)
