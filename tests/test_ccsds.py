@@ -386,6 +386,12 @@ def test_tdm_round_trip(tmp_path):
     np.testing.assert_allclose(np.radians(dec), dec_e, atol=1e-14)
 
 
+def test_tdm_needs_a_line_of_sight(tmp_path):
+    with pytest.raises(ValueError, match="at least one"):
+        ccsds.write_tdm(tmp_path / "los.tdm", [], np.zeros((0, 3)))
+    assert not (tmp_path / "los.tdm").exists()
+
+
 def test_oem_round_trip_through_brahe(tmp_path):
     bccsds = pytest.importorskip("brahe.ccsds")
     import brahe

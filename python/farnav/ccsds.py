@@ -1019,6 +1019,8 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
     los = np.asarray(los_j2000, dtype=float).reshape(-1, 3)
     if len(los) != len(times_utc):
         raise ValueError(f"{len(times_utc)} times for {len(los)} lines of sight")
+    if len(los) == 0:
+        raise ValueError("a TDM needs at least one line of sight")
     ra, dec = radec_deg(los)
     epochs = [ccsds_epoch(t) for t in times_utc]
     obs = []

@@ -12,6 +12,7 @@ import contextlib
 import csv
 import os
 import statistics
+import sys
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -312,10 +313,12 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                 bar.update(1)
         finally:
             bar.close()
-    if tdm_path is not None:
+    if tdm_path is not None and tdm_times:
         from .ccsds import write_tdm
 
         write_tdm(tdm_path, tdm_times, np.reshape(tdm_los, (-1, 3)))
+    elif tdm_path is not None:  # a TDM holds at least one observation
+        print(f"farnav: no target in any frame, {tdm_path} not written", file=sys.stderr)
     t_end = time.perf_counter()
     return TrackSummary(
         sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
