@@ -454,12 +454,15 @@ CHOICE = """\
 - **farnav reads the messages itself** (`farnav.ccsds.read_aem`, `read_oem`): the keyword lines
   one by one, the epochs of every data line at once from byte columns, the numbers of a data line
   when it is needed (all at once with numpy's text reader when most are). The libraries build one
-  object per state: brahe, the fastest on the one-day 10 Hz AEM, takes several times the spec's
-  budget of one second added to a run, ccsds-ndm-py more. Neither checks what the spec demands:
-  brahe rejects a version 1 AEM and AEM epochs that do not increase, but takes frames other than
-  EME2000, other attitude types, overlapping segments, OEM epochs that do not increase and
-  other time systems (UT1 ends in a panic without Earth orientation data); ccsds-ndm-py takes all
-  of them. farnav rejects each, naming the file, the line and the keyword.
+  object per state and have no partial reading: on the one-day 10 Hz AEM brahe, the fastest,
+  takes over three times the spec's budget of one second added to a run and ccsds-ndm-py eleven
+  times; farnav's reading for a run takes about half a second. (For all numbers of the 100 000-line
+  OEM ccsds-ndm-py is the fastest; a run needs only the lines around its frames.) Neither library
+  checks what the spec demands: brahe rejects a version 1 AEM and AEM epochs that do not
+  increase, but takes frames other than EME2000, other attitude types, overlapping segments, OEM
+  epochs that do not increase and other time systems (UT1 ends in a panic without Earth
+  orientation data); ccsds-ndm-py takes all of them. farnav rejects each, naming the file, the
+  line and the keyword.
 - **ccsds-ndm-py writes** the TDM, OEM and AEM (`write_tdm`, `write_oem`, `write_aem`): it is the
   only one of the three that writes a TDM, it validates what it writes and prints numbers at full
   double precision. It is farnav's runtime dependency.
