@@ -227,6 +227,21 @@ def test_oem_lagrange_segments_and_gap(tmp_path):
     np.testing.assert_allclose(oem.r_m[:len(t1)], 1000.0 * _kepler(t1)[:, :3])
 
 
+def test_oem_accelerations_and_covariance(tmp_path):
+    """Nine numbers a line (with accelerations) and a covariance section after the data."""
+    t = np.arange(0.0, 600.0, 60.0)
+    y = _kepler(t)
+    acc = np.column_stack([y, -y[:, :3] * 1e-6])
+    text = _oem([{"t": t, "y": acc}])
+    cov = ["COVARIANCE_START", f"EPOCH = {_epoch(0.0)}", "COV_REF_FRAME = EME2000"]
+    cov += [" ".join(["1.0e-3"] * (k + 1)) for k in range(6)] + ["COVARIANCE_STOP", ""]
+    path = _write(tmp_path, "o.oem", text + "\n".join(cov) + "\n")
+    oem = ccsds.read_oem(path)
+    np.testing.assert_allclose(oem.r_m, 1000.0 * y[:, :3])
+    np.testing.assert_allclose(oem.v_mps, 1000.0 * y[:, 3:])
+    assert len(oem.t_j2000_s) == len(t)
+
+
 def test_epochs_day_of_year_and_time_systems(tmp_path):
     """Day-of-year epochs and TAI, TT, GPS are converted like ERFA does."""
     t = np.arange(0.0, 3.0)
