@@ -434,6 +434,16 @@ def test_oem_round_trip_through_brahe(tmp_path):
     np.testing.assert_allclose(back.r_m, y[:, :3], rtol=1e-15, atol=1e-9)
 
 
+def test_oem_leaves_out_states_without_estimate(tmp_path):
+    t = T0_S + np.arange(0.0, 300.0, 60.0)
+    y = _kepler(t - T0_S) * 1000.0
+    y[:2] = np.nan
+    back = ccsds.read_oem(ccsds.write_oem(tmp_path / "t.oem", t, y[:, :3], y[:, 3:], "TARGET"))
+    np.testing.assert_allclose(back.t_j2000_s, t[2:], atol=1e-6)
+    with pytest.raises(ValueError, match="finite"):
+        ccsds.write_oem(tmp_path / "u.oem", t[:2], y[:2, :3], y[:2, 3:], "TARGET")
+
+
 def test_aem_round_trip_through_brahe(tmp_path):
     bccsds = pytest.importorskip("brahe.ccsds")
     t = T0_S + np.arange(0.0, 20.0, 0.1)

@@ -1049,6 +1049,9 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
               creation_date: str | None = None) -> Path:
     """Write states as an Orbit Ephemeris Message (CCSDS 502.0-B-3, KVN, EME2000, UTC).
 
+    States with a non-finite component (e.g. a filter's rows before its first estimate) are left
+    out.
+
     Args:
         path: the file (written atomically).
         t_j2000_s: epochs (n,), TT seconds since J2000.0, strictly increasing.
@@ -1068,8 +1071,12 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
     t = np.asarray(t_j2000_s, dtype=float).ravel()
     r = np.asarray(r_m, dtype=float).reshape(-1, 3)
     v = np.asarray(v_mps, dtype=float).reshape(-1, 3)
-    if not (len(t) == len(r) == len(v)) or len(t) == 0:
-        raise ValueError("write_oem needs as many epochs as positions and velocities (>= 1)")
+    if not (len(t) == len(r) == len(v)):
+        raise ValueError("write_oem needs as many epochs as positions and velocities")
+    keep = np.isfinite(r).all(axis=1) & np.isfinite(v).all(axis=1)
+    t, r, v = t[keep], r[keep], v[keep]
+    if len(t) == 0:
+        raise ValueError("write_oem needs at least one finite state")
     if np.any(np.diff(t) <= 0):
         raise ValueError("write_oem needs strictly increasing epochs")
     epochs = [ccsds_epoch_from_tt(x) for x in t.tolist()]
