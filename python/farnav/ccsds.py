@@ -527,8 +527,7 @@ def _segment_times(path: Path, meta: _Kvn, t: np.ndarray, time_system: str,
     return start, stop
 
 
-def _check_epochs(path: Path, data: _DataLines, start: float, stop: float,
-                  meta: _Kvn) -> None:
+def _check_epochs(path: Path, data: _DataLines, start: float, stop: float) -> None:
     t = data.t_j2000_s
     step = np.diff(t)
     bad = np.flatnonzero(step <= 0)
@@ -776,7 +775,7 @@ def read_aem(path: str | Path) -> AttitudeEphemeris:
         data, dcom = _data_lines(path, text, ds, de, ts, (4,), cols)
         start, stop = _segment_times(path, meta, data.t_j2000_s, ts, meta_line,
                                      _line_of(text, ds))
-        _check_epochs(path, data, start, stop, meta)
+        _check_epochs(path, data, start, stop)
         method, degree = _interp_keywords(path, meta, "INTERPOLATION_METHOD",
                                           _ATTITUDE_INTERPOLATIONS, "LINEAR", 1)
         a, b = _coverage(path, meta, data, start, stop, ts)
@@ -896,7 +895,7 @@ def read_oem(path: str | Path) -> OrbitEphemeris:
                                   "Z_DDOT"))
         start, stop = _segment_times(path, meta, data.t_j2000_s, ts, meta_line,
                                      _line_of(text, ds))
-        _check_epochs(path, data, start, stop, meta)
+        _check_epochs(path, data, start, stop)
         method, degree = _interp_keywords(path, meta, "INTERPOLATION", _ORBIT_INTERPOLATIONS,
                                           "HERMITE", DEFAULT_HERMITE_DEGREE)
         a, b = _coverage(path, meta, data, start, stop, ts)
