@@ -12,6 +12,7 @@ mod arrays;
 mod camera;
 mod config;
 mod errors;
+mod nav;
 mod pipeline;
 mod stages;
 
@@ -30,5 +31,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stages::annual_velocity_j2000, m)?)?;
     m.add_function(wrap_pyfunction!(stages::aberration_correction, m)?)?;
     m.add_function(wrap_pyfunction!(stages::detect, m)?)?;
+    nav::register(m)?;
     Ok(())
 }
