@@ -29,6 +29,7 @@ from ..frames import write_frame
 from .orbit import (ChaserOrbit, RelativeMotion, aberration_velocity, argument_of_latitude,
                     in_earth_shadow, rtn_axes, sun_earth_state)
 from .render import Sensor, add_stamps, centred_peak_fraction, render_stamps, roi_extract
+from .formation import Formation, uses_formation, write_navigation_inputs
 from .scenario import CameraConfig, Scenario, save_scenario
 
 ARCSEC = math.pi / (180.0 * 3600.0)
@@ -144,6 +145,11 @@ class World:
             t_end = max(t_end, max(events) + 2.0 * 86400.0 / 14.0)
         self.orbit = ChaserOrbit(sc.orbit, self.epoch_j2000_s, t_end)
         self.relative = RelativeMotion(sc.relative, self.orbit)
+        # Both spacecraft propagated with J2; the chaser then flies its maneuvers.
+        self.formation = None
+        if uses_formation(sc.relative, sc.navigation):
+            self.formation = Formation(self.orbit, self.relative, sc.navigation, self.seed)
+            self.orbit = self.formation.chaser
         self.camera = build_camera(sc.camera)
         self.rot_mount_apriori = Rotation.from_matrix(DCM_CAM_FROM_BODY_APRIORI)
         axis = np.asarray(sc.camera.mount_error_axis, float)
@@ -183,13 +189,19 @@ class World:
         r_c, v_c = self.orbit.state(t)
         dcm = rtn_axes(r_c, v_c)
         u = argument_of_latitude(r_c, v_c)
-        rel, vel = self.relative.rtn_state(t, u, np.linalg.norm(r_c, axis=1))
+        rel, vel = self._relative_rtn(t, u, r_c)
         rel_j = np.einsum("nji,nj->ni", dcm, rel)   # dcm rows are RTN axes in J2000
         rng = np.linalg.norm(rel_j, axis=1)
         se = sun_earth_state(self.epoch_j2000_s + t)
         shadow = in_earth_shadow(r_c + rel_j, se["sun_dir"])
         return Geometry(t, r_c, v_c, dcm, u, rel, vel, rel_j, rng, rel_j / rng[:, None],
                         se["sun_dir"], se["sun_dist_au"], se["v_earth_m_s"], shadow)
+
+    def _relative_rtn(self, t: np.ndarray, u: np.ndarray,
+                      r_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.formation is not None:
+            return self.formation.rtn_state(t)
+        return self.relative.rtn_state(t, u, np.linalg.norm(r_c, axis=1))
 
     def along_track_sign(self, t0: float) -> float:
         s = self.sc.attitude.along_track_sign
@@ -266,7 +278,7 @@ class World:
         r_c, v_c = self.orbit.state(t_s)
         dcm = rtn_axes(r_c, v_c)
         u = argument_of_latitude(r_c, v_c)
-        rel, _ = self.relative.rtn_state(t_s, u, np.linalg.norm(r_c, axis=1))
+        rel, _ = self._relative_rtn(t_s, u, r_c)
         rel_j = np.einsum("nji,nj->ni", dcm, rel)
         return rel_j / np.linalg.norm(rel_j, axis=1)[:, None]
 
@@ -567,6 +579,7 @@ def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True)
     _write_csv(out_dir / "telemetry.csv", spec.TELEMETRY_COLUMNS, tel_rows)
     _write_csv(out_dir / "truth.csv", spec.TRUTH_COLUMNS + TRUTH_EXTRA_COLUMNS, truth_rows)
     _write_csv(out_dir / "maneuvers.csv", MANEUVER_COLUMNS, sim.maneuver_rows())
+    write_navigation_inputs(sim, out_dir, _write_csv)
     if sc.sequence.write_hotspots:
         s = sim.w.sensor
         rows = [[str(int(x)), str(int(y))] for x, y in zip(s.hot_x, s.hot_y, strict=True)]

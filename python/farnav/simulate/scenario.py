@@ -430,6 +430,35 @@ class CampaignConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class NavigationConfig:
+    """Physics of the relative motion and the navigation inputs the simulator writes.
+
+    Attributes:
+        propagation: "numerical" propagates chaser and target each with J2 (``solve_ivp``,
+            DOP853), the target started on the chaser's own orbit ``dlambda`` ahead plus the
+            other ROE, the chaser's maneuvers executed with errors; "linear" keeps the
+            piecewise-linear ROE model of ``[relative]`` (no maneuver errors). Default
+            "numerical".
+        gnss_cadence_s: time between two ``orbit.csv`` states, s. Default 10.
+        gnss_sigma_r_m: 1-sigma per axis of the GNSS position noise, m. Default 3.
+        gnss_sigma_v_mps: 1-sigma per axis of the GNSS velocity noise, m/s. Default 0.03.
+        maneuver_error_frac: 1-sigma execution error of a maneuver's magnitude, fraction.
+            Default 0.03.
+        maneuver_error_deg: 1-sigma pointing error of a maneuver per axis, deg. Default 1.
+        prior_range_error_frac: ``target_prior.toml`` is the true relative state at the first
+            frame scaled by 1 +- this (sign from the seed); 0 writes no prior. Default 0.2.
+    """
+
+    propagation: str = "numerical"
+    gnss_cadence_s: float = 10.0
+    gnss_sigma_r_m: float = 3.0
+    gnss_sigma_v_mps: float = 0.03
+    maneuver_error_frac: float = 0.03
+    maneuver_error_deg: float = 1.0
+    prior_range_error_frac: float = 0.2
+
+
+@dataclass(frozen=True, kw_only=True)
 class Scenario:
     """A complete simulator input. See each table's class for its fields."""
 
@@ -445,6 +474,7 @@ class Scenario:
     roi: RoiConfig = field(default_factory=RoiConfig)
     special: SpecialConfig = field(default_factory=SpecialConfig)
     campaign: CampaignConfig = field(default_factory=CampaignConfig)
+    navigation: NavigationConfig = field(default_factory=NavigationConfig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -455,6 +485,7 @@ _CHOICES = {
     ("relative", "model"): ("roe", "hcw"),
     ("attitude", "mode"): ("orbit_fixed", "target_pointing", "inertial"),
     ("camera", "scale_mode"): ("pixel_scale", "fov"),
+    ("navigation", "propagation"): ("numerical", "linear"),
 }
 
 
