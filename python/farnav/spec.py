@@ -43,6 +43,21 @@ TRUTH_COLUMNS = (
     "range_m",
 )
 HOTSPOT_COLUMNS = ("x", "y")
+ORBIT_COLUMNS = ("time_utc", "r_j2000_x", "r_j2000_y", "r_j2000_z",
+                 "v_j2000_x", "v_j2000_y", "v_j2000_z")
+MANEUVER_COLUMNS = ("time_utc", "dv_rtn_x", "dv_rtn_y", "dv_rtn_z")
+NAV_COLUMNS = (
+    "time_utc", "r_rtn_x", "r_rtn_y", "r_rtn_z", "v_rtn_x", "v_rtn_y", "v_rtn_z",
+    "sigma_r_rtn_x", "sigma_r_rtn_y", "sigma_r_rtn_z", "range_m", "sigma_range_m",
+    "measurement_used", "status",
+)
+NAV_TRUTH_COLUMNS = (
+    "r_target_rtn_x", "r_target_rtn_y", "r_target_rtn_z",
+    "v_target_rtn_x", "v_target_rtn_y", "v_target_rtn_z",
+    "r_chaser_j2000_x", "r_chaser_j2000_y", "r_chaser_j2000_z",
+    "v_chaser_j2000_x", "v_chaser_j2000_y", "v_chaser_j2000_z",
+)
+"""Navigation truth columns of ``truth.csv`` (simulated sequences)."""
 
 # The process's umask, read once at import (setting it is the only portable way to read it,
 # and doing so later could race with threads creating files).

@@ -235,3 +235,83 @@ def write_navigation_inputs(sim, out_dir: Path, write_csv) -> None:
             fh.write(text)
     elif prior.exists():
         prior.unlink()
+
+
+# --------------------------------------------------------------------------------------------
+# Synthetic lines of sight (navigation without the image pipeline)
+
+
+def write_synthetic_sequences(scenario, out_dir: str | Path, *, sigma_los_arcsec: float = 20.0,
+                              false_target_rate: float = 0.0, progress: bool = False) -> list[Path]:
+    """Navigation inputs of a scenario with lines of sight made from the truth, no frames.
+
+    Each sequence directory gets ``results.csv`` (the true line of sight plus ``sigma_los_arcsec``
+    of white noise per axis where the target is visible; with ``false_target_rate`` a row
+    reports instead a false target 0.2 to 2 deg off), ``truth.csv`` (the navigation truth
+    columns), ``orbit.csv``, ``maneuvers.csv`` and ``target_prior.toml``. The stars are not
+    needed and not loaded.
+
+    Returns:
+        The sequence directories written.
+    """
+    import csv as _csv
+
+    from .engine import MANEUVER_COLUMNS, SequenceSimulator, World
+    from .scenario import replace
+
+    sc = replace(scenario, stars={"enabled": False})
+    world = World(sc)
+    out = Path(out_dir)
+    written = []
+    arcsec = math.pi / (180.0 * 3600.0)
+
+    def write_csv(path: Path, header, rows) -> None:
+        with spec.atomic_write(path) as fh:
+            wr = _csv.writer(fh, lineterminator="\n")
+            wr.writerow(header)
+            wr.writerows(rows)
+
+    for day, (name, _, _, _) in enumerate(world.days):
+        sim = SequenceSimulator(world, day)
+        target = out / name if name else out
+        target.mkdir(parents=True, exist_ok=True)
+        g = sim.geom
+        n = sim.n_frames
+        rng = np.random.default_rng([world.seed, day, 503])
+        los = g.los.copy()
+        e1 = np.cross(los, [0.0, 0.0, 1.0])
+        e1 /= np.linalg.norm(e1, axis=1)[:, None]
+        e2 = np.cross(los, e1)
+        noise = rng.standard_normal((n, 2)) * sigma_los_arcsec * arcsec
+        meas = los + e1 * noise[:, :1] + e2 * noise[:, 1:]
+        false = rng.random(n) < false_target_rate
+        off = np.radians(rng.uniform(0.2, 2.0, n))
+        ang = rng.uniform(0, 2 * math.pi, n)
+        fdir = los + np.tan(off)[:, None] * (np.cos(ang)[:, None] * e1 + np.sin(ang)[:, None] * e2)
+        meas = np.where(false[:, None], fdir, meas)
+        meas /= np.linalg.norm(meas, axis=1)[:, None]
+        found = sim.target_visible | false
+        f = spec.format_float
+        res_rows, truth_rows = [], []
+        for k in range(n):
+            frame = f"frames/{k:06d}.png"
+            tu = sim.frame_time_utc(k)
+            q = sim.cam_quat[k]
+            lo = [f(float(x), 15) for x in meas[k]] if found[k] else ["", "", ""]
+            res_rows.append([frame, tu, "1" if found[k] else "0", "", "", *lo,
+                             *(f(float(x), 12) for x in q), "0", "0", "0"])
+            truth_rows.append([frame, tu, "1" if sim.target_visible[k] else "0",
+                               *(f(float(x), 12) for x in g.los[k]), f(float(g.range_m[k])),
+                               "1" if sim.eclipse[k] else "0", "1" if false[k] else "0",
+                               *(f(float(x)) for x in g.rel_rtn[k]),
+                               *(f(float(x)) for x in g.vel_rtn[k]),
+                               *(f(float(x), 13) for x in g.r_c[k]),
+                               *(f(float(x), 12) for x in g.v_c[k])])
+        write_csv(target / "results.csv", spec.RESULTS_COLUMNS, res_rows)
+        write_csv(target / "truth.csv",
+                  ("frame", "time_utc", "target_visible", "los_x", "los_y", "los_z", "range_m",
+                   "eclipse", "false_target", *spec.NAV_TRUTH_COLUMNS), truth_rows)
+        write_csv(target / "maneuvers.csv", MANEUVER_COLUMNS, sim.maneuver_rows())
+        write_navigation_inputs(sim, target, write_csv)
+        written.append(target)
+    return written
