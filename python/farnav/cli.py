@@ -81,6 +81,13 @@ def _cmd_report(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_navigate(a: argparse.Namespace) -> int:
+    from .navigate import navigate
+
+    print(navigate(a.sequence, results=a.results, out=a.output, config=a.config).format())
+    return 0
+
+
 def _cmd_demo(a: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -145,6 +152,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", type=Path, default=None,
                    help="HTML file (default SEQUENCE/report.html)")
     r.set_defaults(func=_cmd_report)
+
+    nv = sub.add_parser("navigate", help="estimate the target's relative orbit from the lines "
+                        "of sight (writes nav.csv)")
+    nv.add_argument("sequence", type=Path, help="sequence directory (orbit.csv, maneuvers.csv)")
+    nv.add_argument("--results", type=Path, default=None,
+                    help="results CSV (default SEQUENCE/results.csv)")
+    nv.add_argument("-o", "--output", type=Path, default=None,
+                    help="nav CSV (default SEQUENCE/nav.csv)")
+    nv.add_argument("--config", type=Path, default=None, help="navigation TOML ([navigation])")
+    nv.set_defaults(func=_cmd_navigate)
 
     d = sub.add_parser("demo", help="simulate, track, evaluate and report an ARGON-like sequence")
     d.add_argument("--out", type=Path, default=None, help="work directory (default ./farnav-demo)")

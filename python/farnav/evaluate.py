@@ -692,6 +692,13 @@ class Evaluation:
             if i == 6:
                 lines.append("")
             lines.append("  ".join([label.ljust(w0)] + [c.rjust(w) for c, w in zip(cells, widths)]))
+        dicts = [self.per_sequence[c] for c in cols if c in self.per_sequence]
+        if any("nav_n_rows" in d for d in dicts):
+            lines.append("")
+            for label, key, kind in NAV_TABLE_ROWS:
+                cells = [format_value(d.get(key), kind) for d in dicts]
+                lines.append("  ".join([label.ljust(w0)] + [c.rjust(w) for c, w in
+                                                           zip(cells, widths)]))
         return "\n".join(lines)
 
 
@@ -706,6 +713,72 @@ def _unique_names(pairs: Sequence[tuple[Path, Path]]) -> list[str]:
             k += 1
         names.append(name)
     return names
+
+
+NAV_TABLE_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("Nav rows with estimate", "nav_n_estimates", "int"),
+    ("Range error median (%)", "nav_range_err_median_pct", "num"),
+    ("Range error p95 (%)", "nav_range_err_p95_pct", "num"),
+    ("Range err 2nd half med (%)", "nav_range_err_median_2nd_half_pct", "num"),
+    ("Range err 2nd half p95 (%)", "nav_range_err_p95_2nd_half_pct", "num"),
+    ("R error median |.| (m)", "nav_err_r_median_m", "num"),
+    ("T error median |.| (m)", "nav_err_t_median_m", "num"),
+    ("N error median |.| (m)", "nav_err_n_median_m", "num"),
+    ("Within 3 sigma RTN (%)", "nav_within_3sigma_pct", "pct"),
+)
+
+
+def navigation_metrics(nav_path: str | Path, truth_path: str | Path) -> dict:
+    """The spec's navigation metrics of a ``nav.csv`` against the truth's RTN columns.
+
+    Rows are matched by ``time_utc``. Range error ``| |r| - |r_true| | / |r_true|`` in percent,
+    median and 95th percentile over all rows with an estimate and over those in the second half
+    of the sequence in time; the median |error| per RTN axis (m); the share of rows with an
+    estimate whose error is within 3 sigma on all three axes (%).
+    """
+    from .navigate import read_nav_csv
+    from .spec import NAV_TRUTH_COLUMNS
+
+    nav = read_nav_csv(nav_path)
+    truth_path = Path(truth_path)
+    rows = read_csv_rows(truth_path, ("time_utc", *NAV_TRUTH_COLUMNS[:3]))
+    by_time = {r["time_utc"]: r for r in rows}
+    n = len(nav["time_utc"])
+    tru = np.full((n, 3), np.nan)
+    for k, tu in enumerate(nav["time_utc"]):
+        r = by_time.get(tu)
+        if r is not None:
+            tru[k] = [float(r[c]) if r[c] else np.nan for c in NAV_TRUTH_COLUMNS[:3]]
+    est = np.stack([nav["r_rtn_x"], nav["r_rtn_y"], nav["r_rtn_z"]], axis=1)
+    sig = np.stack([nav["sigma_r_rtn_x"], nav["sigma_r_rtn_y"], nav["sigma_r_rtn_z"]], axis=1)
+    ok = np.isfinite(est).all(axis=1) & np.isfinite(tru).all(axis=1)
+    t = np.array([_parse_time_or_nan(x) for x in nav["time_utc"]])
+    half = t >= (np.nanmin(t) + 0.5 * (np.nanmax(t) - np.nanmin(t))) if n else np.zeros(0, bool)
+    rt = np.linalg.norm(tru, axis=1)
+    rerr = np.abs(np.linalg.norm(est, axis=1) - rt) / np.where(rt > 0, rt, np.nan) * 100.0
+    err = np.abs(est - tru)
+
+    def stat(f, x):
+        return float(f(x)) if x.size else math.nan
+
+    m = {"nav_n_rows": int(n), "nav_n_estimates": int(ok.sum())}
+    for tag, sel in (("", ok), ("_2nd_half", ok & half)):
+        m[f"nav_range_err_median{tag}_pct"] = stat(np.median, rerr[sel])
+        m[f"nav_range_err_p95{tag}_pct"] = stat(lambda x: np.percentile(x, 95), rerr[sel])
+    for k, axis in enumerate("rtn"):
+        m[f"nav_err_{axis}_median_m"] = stat(np.median, err[ok, k])
+    within = np.all(err <= 3.0 * sig, axis=1)
+    m["nav_within_3sigma_pct"] = stat(np.mean, within[ok]) * 100.0 if ok.any() else math.nan
+    return m
+
+
+def _parse_time_or_nan(text: str) -> float:
+    from .spec import parse_utc
+
+    try:
+        return parse_utc(text)
+    except ValueError:
+        return math.nan
 
 
 def evaluate_runs(runs: Sequence[Run]) -> Evaluation:
@@ -744,6 +817,11 @@ def evaluate_sequences(pairs: Sequence[tuple[str | Path, str | Path | None]],
     names = _unique_names(resolved)
     runs = [load_run(s, r, name=n, require_truth=True) for (s, r), n in zip(resolved, names)]
     ev = evaluate_runs(runs)
+    for run in runs:
+        nav_path = run.seq_dir / "nav.csv"
+        if nav_path.exists():
+            ev.per_sequence[run.name].update(
+                navigation_metrics(nav_path, run.seq_dir / "truth.csv"))
     if write_json:
         groups: dict[Path, list[int]] = {}
         for i, run in enumerate(runs):

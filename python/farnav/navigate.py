@@ -200,18 +200,31 @@ def read_orbit_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
     rows = spec.read_csv_rows(path, spec.ORBIT_COLUMNS)
     if len(rows) < 2:
         raise SequenceError("needs at least two states", path=path)
-    t = np.empty(len(rows))
-    y = np.empty((len(rows), 6))
-    for i, row in enumerate(rows, start=1):
-        t[i - 1] = _time(row["time_utc"], path, i)
-        for k, col in enumerate(spec.ORBIT_COLUMNS[1:]):
-            y[i - 1, k] = _number(row[col], path, i, col)
-        if i > 1 and not t[i - 1] > t[i - 2]:
-            raise SequenceError("times must increase", path=path, row=i, field="time_utc")
-        rn = float(np.linalg.norm(y[i - 1, :3]))
-        if not 0.9 * R_EARTH < rn < 1e9:
-            raise SequenceError(f"|r| = {rn:.0f} m is not an Earth orbit", path=path, row=i,
-                                field="r_j2000_x")
+    try:
+        t = spec.parse_utc_many([r["time_utc"] for r in rows])
+    except (ValueError, TypeError):
+        for i, row in enumerate(rows, start=1):
+            _time(row["time_utc"], path, i)
+        raise
+    try:
+        y = np.array([[float(r[c]) for c in spec.ORBIT_COLUMNS[1:]] for r in rows])
+        bad = not np.all(np.isfinite(y))
+    except (TypeError, ValueError):
+        bad = True
+    if bad:
+        for i, row in enumerate(rows, start=1):
+            for col in spec.ORBIT_COLUMNS[1:]:
+                _number(row[col], path, i, col)
+    steps = np.flatnonzero(~(np.diff(t) > 0))
+    if steps.size:
+        raise SequenceError("times must increase", path=path, row=int(steps[0]) + 2,
+                            field="time_utc")
+    rn = np.linalg.norm(y[:, :3], axis=1)
+    off = np.flatnonzero(~((rn > 0.9 * R_EARTH) & (rn < 1e9)))
+    if off.size:
+        i = int(off[0])
+        raise SequenceError(f"|r| = {rn[i]:.0f} m is not an Earth orbit", path=path, row=i + 1,
+                            field="r_j2000_x")
     return t, y[:, :3].copy(), y[:, 3:].copy()
 
 
@@ -366,7 +379,7 @@ class OrbitSmoother:
         self.cfg = cfg
         w = cfg.orbit_window_s
         span = self.t[-1] - self.t[0]
-        n_nodes = max(1, int(math.ceil(span / (w / 3.0))) + 1)
+        n_nodes = max(1, int(math.ceil(span / (w / 2.0))) + 1)
         self.nodes = np.linspace(self.t[0], self.t[-1], n_nodes) if n_nodes > 1 else self.t[:1]
         self._fits: dict[int, tuple] = {}
 
@@ -388,8 +401,8 @@ class OrbitSmoother:
         sols = []
         for end in (lo, hi):
             if end != t0:
-                sols.append(solve_ivp(_accel, (t0, end), y0, method="DOP853", rtol=1e-10,
-                                      atol=1e-4, dense_output=True).sol)
+                sols.append(solve_ivp(_accel, (t0, end), y0, method="DOP853", rtol=1e-9,
+                                      atol=1e-3, dense_output=True).sol)
         fit = (t0, sols, None)
         ref = self._ref(fit, self.t[sel])
         tau = (self.t[sel] - t0) / half
