@@ -343,6 +343,7 @@ impl NavFilter {
         }
         self.check_time(t)?;
         let b = impulse_matrix(g.u_rad, g.n_rad_s);
+        let var = self.cfg.maneuver_covariance(dv_rtn)[(0, 0)];
         let cov = b * self.cfg.maneuver_covariance(dv_rtn) * b.transpose();
         let d = b * dv_rtn;
         if self.initialised {
@@ -350,11 +351,11 @@ impl NavFilter {
             self.x += d;
             self.p += cov;
             if self.batch_phase {
-                self.iod.push_maneuver(t, &d, &cov);
+                self.iod.push_maneuver(t, &b, dv_rtn, var);
             }
         } else {
             self.t = self.t.max(t);
-            self.iod.push_maneuver(t, &d, &cov);
+            self.iod.push_maneuver(t, &b, dv_rtn, var);
         }
         Ok(())
     }

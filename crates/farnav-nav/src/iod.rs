@@ -18,7 +18,7 @@
 use crate::filter::{gnomonic, tangent_basis, NavConfig};
 use crate::roe::{curvilinear_matrix, roe_to_position, stm_j2, ChaserGeometry};
 use crate::{Mat3, Mat6, Vec3, Vec6};
-use nalgebra::{Matrix2, Vector2};
+use nalgebra::Vector2;
 
 #[derive(Debug, Clone, Copy)]
 struct Meas {
@@ -32,8 +32,12 @@ struct Meas {
 #[derive(Debug, Clone, Copy)]
 struct Man {
     t: f64,
-    d: Vec6,
-    cov: Mat6,
+    /// Gauss matrix of the impulse (ROE change per m/s of chaser dv, RTN).
+    b: nalgebra::Matrix6x3<f64>,
+    /// Commanded dv, m/s.
+    dv: Vec3,
+    /// Variance of its execution error per axis, (m/s)^2.
+    var: f64,
 }
 
 /// The batch's buffers (allocated once) and state.
@@ -60,6 +64,15 @@ pub struct Solution {
     pub p: Mat6,
     /// The solution meets the acceptance criteria (the filter may take over).
     pub accepted: bool,
+}
+
+/// A batch fit: truncated chi-square, parameters (elements at the epoch, then the execution
+/// error of each maneuver, m/s), the Cholesky factor of the normal matrix, lines of sight used.
+struct Fit {
+    cost: f64,
+    params: nalgebra::DVector<f64>,
+    chol: nalgebra::Cholesky<f64, nalgebra::Dyn>,
+    used: usize,
 }
 
 const RANGE_GRID_M: [f64; 7] = [500.0, 1500.0, 4000.0, 10000.0, 25000.0, 60000.0, 150000.0];
@@ -109,7 +122,7 @@ impl Iod {
         self.meas.push(Meas { t, m: *m_rtn, g: *g, c: Vec6::zeros() });
     }
 
-    pub(crate) fn push_maneuver(&mut self, t: f64, d: &Vec6, cov: &Mat6) {
+    pub(crate) fn push_maneuver(&mut self, t: f64, b: &nalgebra::Matrix6x3<f64>, dv: &Vec3, var: f64) {
         if (self.meas.is_empty() && self.prior.is_none()) || self.closed {
             return; // before the batch epoch: the batch estimates the elements after it
         }
@@ -117,7 +130,7 @@ impl Iod {
             self.closed = true; // later lines of sight would need this maneuver: stop collecting
             return;
         }
-        self.mans.push(Man { t, d: *d, cov: *cov });
+        self.mans.push(Man { t, b: *b, dv: *dv, var });
     }
 
     /// Try the batch at time `t_now` (the time of the last line of sight, geometry `g_now`).
@@ -139,20 +152,21 @@ impl Iod {
         }
         self.last_attempt = t_now;
         let a = cfg.semi_major_axis_m;
+        let m = self.mans.len();
         let mut any_c = false;
         for k in 0..n {
             let mk = self.meas[k];
             let mut c = Vec6::zeros();
-            for man in self.mans.iter().filter(|m| m.t <= mk.t) {
-                c += stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * man.d;
+            for man in self.mans.iter().filter(|mm| mm.t <= mk.t) {
+                c += stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * (man.b * man.dv);
             }
             any_c |= c.norm() > 0.0;
             self.meas[k].c = c;
         }
-        let mut best: Option<(f64, Vec6, Mat6, usize)> = None;
+        let mut best: Option<Fit> = None;
         let mut consider = |x: Vec6, me: &Self| {
             if let Some(fit) = me.gauss_newton(x, cfg, t0) {
-                if best.as_ref().is_none_or(|b| fit.0 < b.0) {
+                if best.as_ref().is_none_or(|b| fit.cost < b.cost) {
                     best = Some(fit);
                 }
             }
@@ -172,24 +186,33 @@ impl Iod {
                 }
             }
         }
-        let (cost, x0, n_inv, used) = best?;
+        let fit = best?;
+        let x0: Vec6 = fit.params.fixed_rows::<6>(0).into_owned();
         self.last_x0 = Some(x0);
-        let dof = (2 * used).saturating_sub(6).max(1) as f64;
-        let fits = used >= cfg.iod_min_measurements && cost / dof <= cfg.iod_max_chi2_dof
+        let dof = (2 * fit.used).saturating_sub(6).max(1) as f64;
+        let fits = fit.used >= cfg.iod_min_measurements && fit.cost / dof <= cfg.iod_max_chi2_dof
             && t_now - t0 >= cfg.iod_min_span_s;
         if !fits && !with_prior {
             return None;
         }
-        // Elements and covariance at t_now: the batch's, the maneuvers' execution errors, and
-        // the process noise over the span, all inflated for the model errors the batch ignores.
+        // Elements at t_now are linear in the parameters (x0 and the maneuvers' execution
+        // errors): x = G p + const, so their covariance is G N^-1 G^T.
+        let np = 6 + 3 * m;
         let phi = stm_j2(a, g_now.inclination_rad, t_now - t0);
+        let mut g = nalgebra::DMatrix::<f64>::zeros(6, np);
+        g.view_mut((0, 0), (6, 6)).copy_from(&phi);
         let mut x = phi * x0;
-        let mut p = phi * n_inv * phi.transpose() * cfg.iod_covariance_inflation;
-        for man in self.mans.iter().filter(|m| m.t <= t_now) {
-            let pm = stm_j2(a, g_now.inclination_rad, t_now - man.t);
-            x += pm * man.d;
-            p += pm * man.cov * pm.transpose();
+        for (j, man) in self.mans.iter().enumerate() {
+            if man.t <= t_now {
+                let pb = stm_j2(a, g_now.inclination_rad, t_now - man.t) * man.b;
+                let dvj = Vec3::new(fit.params[6 + 3 * j], fit.params[7 + 3 * j], fit.params[8 + 3 * j]);
+                x += pb * (man.dv + dvj);
+                g.view_mut((0, 6 + 3 * j), (6, 3)).copy_from(&pb);
+            }
         }
+        let z = fit.chol.solve(&g.transpose());
+        let pg = &g * z;
+        let mut p = Mat6::from_fn(|i, j| pg[(i, j)]) * cfg.iod_covariance_inflation;
         p += cfg.process_noise(t_now - t0);
         let (pos, j) = roe_to_position(&x, g_now);
         let range = pos.norm();
@@ -238,22 +261,35 @@ impl Iod {
         Some((lin, null))
     }
 
-    /// Gauss-Newton from `x` on the gnomonic residuals; returns (truncated chi-square, x0, its
-    /// covariance, lines of sight used).
-    fn gauss_newton(&self, mut x: Vec6, cfg: &NavConfig, t0: f64) -> Option<(f64, Vec6, Mat6, usize)> {
+    /// Gauss-Newton from `x` on the gnomonic residuals, with the maneuvers' execution errors as
+    /// parameters beside the elements at the batch epoch (a batch that took the maneuvers as
+    /// exact would fix the range to better than their execution allows).
+    fn gauss_newton(&self, x: Vec6, cfg: &NavConfig, t0: f64) -> Option<Fit> {
         let a = cfg.semi_major_axis_m;
         let sig = cfg.sigma_los_rad();
         let w = 1.0 / (sig * sig);
         let cut2 = cfg.iod_outlier_sigma * cfg.iod_outlier_sigma;
-        let mut result = None;
+        let m = self.mans.len();
+        let np = 6 + 3 * m;
+        let mut params = nalgebra::DVector::<f64>::zeros(np);
+        params.fixed_rows_mut::<6>(0).copy_from(&x);
+        let mut jac = nalgebra::DMatrix::<f64>::zeros(2, np);
+        let mut result: Option<Fit> = None;
         for it in 0..cfg.iod_max_iterations {
-            let mut nrm = Mat6::zeros();
-            let mut rhs = Vec6::zeros();
+            let x0: Vec6 = params.fixed_rows::<6>(0).into_owned();
+            let mut nrm = nalgebra::DMatrix::<f64>::zeros(np, np);
+            let mut rhs = nalgebra::DVector::<f64>::zeros(np);
             let mut cost = 0.0;
             let mut used = 0usize;
             for mk in &self.meas {
                 let phi = stm_j2(a, mk.g.inclination_rad, mk.t - t0);
-                let roe = phi * x + mk.c;
+                let mut roe = phi * x0;
+                for (j, man) in self.mans.iter().enumerate() {
+                    if man.t <= mk.t {
+                        let dvj = Vec3::new(params[6 + 3 * j], params[7 + 3 * j], params[8 + 3 * j]);
+                        roe += stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * (man.b * (man.dv + dvj));
+                    }
+                }
                 let (p, _) = roe_to_position(&roe, &mk.g);
                 let rho = p.norm();
                 if !(rho > 1.0) {
@@ -275,28 +311,48 @@ impl Iod {
                 }
                 cost += r2.min(cut2);
                 used += 1;
-                let hp = h * phi;
-                nrm += hp.transpose() * Matrix2::identity() * hp * w;
-                rhs += hp.transpose() * y * w;
+                jac.fill(0.0);
+                jac.view_mut((0, 0), (2, 6)).copy_from(&(h * phi));
+                for (j, man) in self.mans.iter().enumerate() {
+                    if man.t <= mk.t {
+                        let hb = h * stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * man.b;
+                        jac.view_mut((0, 6 + 3 * j), (2, 3)).copy_from(&hb);
+                    }
+                }
+                nrm.gemm_tr(w, &jac, &jac, 1.0);
+                let yv = nalgebra::DVector::from_column_slice(y.as_slice());
+                rhs.gemv_tr(w, &jac, &yv, 1.0);
+            }
+            for (j, man) in self.mans.iter().enumerate() {
+                let info = 1.0 / man.var.max(1e-12);
+                for k in 0..3 {
+                    let i = 6 + 3 * j + k;
+                    nrm[(i, i)] += info;
+                    rhs[i] -= info * params[i];
+                    cost += info * params[i] * params[i];
+                }
             }
             if let Some((_, xp, info)) = &self.prior {
-                let d = x - xp;
+                let d = x0 - xp;
                 cost += (d.transpose() * info * d)[(0, 0)];
-                nrm += info;
-                rhs -= info * d;
+                let mut blk = nrm.view_mut((0, 0), (6, 6));
+                blk += info;
+                let mut r6 = rhs.rows_mut(0, 6);
+                r6 -= info * d;
             }
             let chol = nrm.cholesky()?;
             let dx = chol.solve(&rhs);
-            let n_inv = chol.inverse();
             if !dx.iter().all(|v| v.is_finite()) {
                 return None;
             }
             // A step may not flip or more than double the scale: the angles constrain it weakly.
-            let xn = x.norm().max(1.0);
-            let step = if dx.norm() > xn { dx * (xn / dx.norm()) } else { dx };
-            result = Some((cost, x, n_inv, used));
-            x += step;
-            if step.norm() < 1e-6 * xn {
+            let xn = x0.norm().max(1.0);
+            let dn = dx.rows(0, 6).norm();
+            let step = if dn > xn { dx * (xn / dn) } else { dx };
+            let small = step.rows(0, 6).norm() < 1e-6 * xn;
+            result = Some(Fit { cost, params: params.clone(), chol, used });
+            params += step;
+            if small {
                 break;
             }
         }
