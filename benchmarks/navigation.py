@@ -1,0 +1,110 @@
+"""Navigation goals measured on the simulator's sequences (issue: relative navigation).
+
+Lines of sight are synthetic: the simulator's true line of sight (both spacecraft propagated
+with J2) plus 20 arcsec of white noise per axis where the target is visible (eclipses and the
+field of view respected), and 2 % of rows reporting a false target 0.2 to 2 deg off; the image
+pipeline is not run. The chaser's orbit carries GNSS noise (3 m, 3 cm/s) and the maneuvers
+execution errors (3 %, 1 deg). Each case is navigated with the prior the simulator writes (20 %
+off in range) and without it.
+
+Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from farnav.evaluate import navigation_metrics
+from farnav.navigate import navigate
+from farnav.simulate.formation import write_synthetic_sequences
+from farnav.simulate.scenario import Day, Waypoint, preset_scenario, replace
+
+
+def _cases(seed: int) -> dict:
+    argon = preset_scenario("argon-campaign")
+    argon = dataclasses.replace(argon, sequence=dataclasses.replace(argon.sequence, seed=seed))
+    # One day of approach with eclipses (LTAN 21 h: about 30 min of shadow per orbit), the
+    # relative orbit reshaped and a drift from 30 km to about 20 km by 1-3 cm/s maneuvers.
+    day = replace(argon, orbit={"ltan_h": 21.0})
+    day = dataclasses.replace(
+        day,
+        relative=dataclasses.replace(day.relative, waypoints=(
+            Waypoint(time_s=3600.0, dlambda_m=30000.0, de_m=300.0, di_m=400.0),
+            Waypoint(time_s=43200.0, dlambda_m=24000.0, de_m=250.0, di_m=300.0),
+            Waypoint(time_s=86400.0, dlambda_m=20000.0, de_m=200.0, di_m=250.0))),
+        campaign=dataclasses.replace(day.campaign, days=(
+            Day(name="approach", start_offset_s=0.0, n_frames=2880, cadence_s=30.0),)))
+    # Two days without any maneuver, 30 km, eclipses.
+    still = replace(argon, orbit={"ltan_h": 21.0})
+    still = dataclasses.replace(
+        still, relative=dataclasses.replace(still.relative, waypoints=()),
+        campaign=dataclasses.replace(still.campaign, days=(
+            Day(name="no-maneuvers", start_offset_s=0.0, n_frames=5760, cadence_s=30.0),)))
+    return {"argon-campaign": argon, "approach-day": day, "two-days-no-maneuvers": still}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[23, 24, 25])
+    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("navigation.md"))
+    a = ap.parse_args()
+    rows = []
+    work = Path(tempfile.mkdtemp(prefix="farnav-nav-bench-"))
+    try:
+        jobs = [(s, name, sc) for s in a.seeds for name, sc in _cases(s).items()]
+        for seed, name, sc in tqdm(jobs, desc="navigation", unit="case"):
+            dirs = write_synthetic_sequences(sc, work / f"{name}-{seed}", sigma_los_arcsec=20.0,
+                                             false_target_rate=0.02)
+            for d in dirs:
+                for prior in (True, False):
+                    if not prior:
+                        (d / "target_prior.toml").unlink(missing_ok=True)
+                    t0 = time.perf_counter()
+                    s = navigate(d, out=d / "nav.csv")
+                    dt = time.perf_counter() - t0
+                    m = navigation_metrics(d / "nav.csv", d / "truth.csv")
+                    rows.append(dict(case=name, seq=d.name, seed=seed, prior=prior,
+                                     rows=s.rows, secs=dt, **m))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    lines = ["# Navigation benchmark", "",
+             "Produced by `benchmarks/navigation.py` (synthetic lines of sight from the simulator's "
+             "J2 truth, 20 arcsec, 2 % false targets, GNSS noise 3 m / 3 cm/s, maneuver execution "
+             "errors 3 % / 1 deg; see the script's doc). Seeds: "
+             + ", ".join(map(str, a.seeds)) + ".", "",
+             "| case | sequence | seed | prior | rows | estimates | range err median % | p95 % "
+             "| 2nd half median % | 2nd half p95 % | within 3 sigma % | time s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['case']} | {r['seq']} | {r['seed']} | {'yes' if r['prior'] else 'no'} "
+            f"| {r['rows']} | {r['nav_n_estimates']} | {r['nav_range_err_median_pct']:.2f} "
+            f"| {r['nav_range_err_p95_pct']:.2f} | {r['nav_range_err_median_2nd_half_pct']:.2f} "
+            f"| {r['nav_range_err_p95_2nd_half_pct']:.2f} | {r['nav_within_3sigma_pct']:.1f} "
+            f"| {r['secs']:.1f} |")
+    lines += ["", "## Summary (median over sequences and seeds)", "",
+              "| case | prior | 2nd half median range error % | within 3 sigma % | "
+              "rows/s |", "|---|---|---|---|---|"]
+    for case in dict.fromkeys(r["case"] for r in rows):
+        for prior in (True, False):
+            sel = [r for r in rows if r["case"] == case and r["prior"] == prior]
+            med = np.nanmedian([r["nav_range_err_median_2nd_half_pct"] for r in sel])
+            win = np.nanmedian([r["nav_within_3sigma_pct"] for r in sel])
+            rate = sum(r["rows"] for r in sel) / sum(r["secs"] for r in sel)
+            lines.append(f"| {case} | {'yes' if prior else 'no'} | {med:.2f} | {win:.1f} "
+                         f"| {rate:.0f} |")
+    a.out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
