@@ -172,8 +172,9 @@ def test_simulation_is_deterministic(tmp_path):
 def test_hotspots_file_only_when_the_user_knows_them(tmp_path):
     (seq,) = simulate(_small(sequence={"n_frames": 1}), tmp_path / "s", progress=False)
     assert not (seq / "hotspots.csv").exists()
-    assert sorted(os.listdir(seq)) == ["camera.toml", "frames", "maneuvers.csv", "scenario.toml",
-                                       "telemetry.csv", "truth.csv"]
+    assert sorted(os.listdir(seq)) == ["camera.toml", "frames", "maneuvers.csv", "orbit.csv",
+                                       "scenario.toml", "target_prior.toml", "telemetry.csv",
+                                       "truth.csv"]
 
 
 @pytest.mark.parametrize("fmt,suffix", [("tiff", ".tif"), ("fits", ".fits")])
@@ -198,4 +199,6 @@ def test_campaign_days_render_a_few_frames_each(tmp_path):
         ranges.append(float(truth[0]["range_m"]))
         assert (seq / "frames" / "000002.png").is_file()
     assert ranges == sorted(ranges, reverse=True)
-    assert 27000 < ranges[0] < 31000 and 3000 < ranges[-1] < 4500
+    # The guidance plans with the linear ROE model; flown with J2 on both spacecraft and
+    # execution errors the approach ends a little farther out.
+    assert 27000 < ranges[0] < 31000 and 3000 < ranges[-1] < 5000

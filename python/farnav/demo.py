@@ -1,7 +1,7 @@
 """``farnav demo``: the embedded default scenario, end to end, with no arguments and no network.
 
 Simulates a short ARGON-like far range sequence (hot pixels, cosmic rays, a mount error), tracks
-it with the default (robust) pipeline, scores it against the truth, prints the paper's Tab. 2 and
+it with the default (robust) pipeline, navigates from its lines of sight, scores it against the truth, prints the paper's Tab. 2 and
 writes the HTML report.
 """
 
@@ -37,7 +37,10 @@ def run_demo(out_dir: str | Path | None = None, progress: bool = True) -> Path:
                              progress=progress)
     print(summary.format())
 
-    print("[3/4] evaluating against the truth (the paper's Tab. 2)")
+    print("[3/4] navigating (nav.csv) and evaluating against the truth (the paper's Tab. 2)")
+    from .navigate import navigate
+
+    print(navigate(seq, results=results).format())
     evaluation = evaluate_sequences([(seq, results)], write_json=True)
     print(evaluation.format_table())
 

@@ -281,3 +281,49 @@ def annotated_frame(image: np.ndarray, *, clusters: Mapping[str, np.ndarray] | N
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=8, framealpha=0.7)
     return fig
+
+
+def navigation_errors(t_s: np.ndarray, err_rtn_m: np.ndarray, sigma_rtn_m: np.ndarray,
+                      range_err_pct: np.ndarray, *, maneuver_t_s: np.ndarray | None = None,
+                      eclipse: np.ndarray | None = None) -> Figure:
+    """Fig. 10: relative navigation errors R, T, N (m) with their 3-sigma bounds and the range
+    error (%) over time; maneuvers as vertical lines, eclipses shaded.
+
+    Args:
+        t_s: seconds since the first row (n,).
+        err_rtn_m: estimate minus truth, RTN (n, 3), NaN without an estimate.
+        sigma_rtn_m: 1-sigma per axis (n, 3).
+        range_err_pct: signed range error in percent of the true range (n,).
+        maneuver_t_s: maneuver times, seconds since the first row.
+        eclipse: rows in eclipse (n,).
+    """
+    t, tlabel = time_axis(t_s)
+    scale = (t[-1] / t_s[-1]) if len(t) > 1 and t_s[-1] else 1.0
+    fig = new_figure(8.0, 8.0)
+    axes = fig.subplots(4, 1, sharex=True)
+    names = ("R", "T", "N")
+    for k, ax in enumerate(axes[:3]):
+        ax.plot(t, err_rtn_m[:, k], color="tab:blue", lw=0.8, label="error")
+        ax.plot(t, 3 * sigma_rtn_m[:, k], color="tab:red", lw=0.8, ls="--", label="±3 sigma")
+        ax.plot(t, -3 * sigma_rtn_m[:, k], color="tab:red", lw=0.8, ls="--")
+        ax.set_ylabel(f"{names[k]} error (m)")
+        lim = np.nanpercentile(np.abs(np.r_[err_rtn_m[:, k], 3 * sigma_rtn_m[:, k]]), 98) \
+            if np.isfinite(err_rtn_m[:, k]).any() else 1.0
+        ax.set_ylim(-1.3 * lim, 1.3 * lim)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[3].plot(t, range_err_pct, color="tab:green", lw=0.8)
+    axes[3].axhline(0.0, color="k", lw=0.5)
+    axes[3].set_ylabel("range error (%)")
+    if np.isfinite(range_err_pct).any():
+        lim = np.nanpercentile(np.abs(range_err_pct), 98)
+        axes[3].set_ylim(-1.3 * lim, 1.3 * lim)
+    axes[3].set_xlabel(tlabel)
+    for ax in axes:
+        if maneuver_t_s is not None:
+            for tm in np.asarray(maneuver_t_s, float) * scale:
+                ax.axvline(tm, color="tab:purple", lw=0.8, alpha=0.7)
+        if eclipse is not None and np.any(eclipse):
+            ax.fill_between(t, 0, 1, where=np.asarray(eclipse, bool), color="0.85",
+                            transform=ax.get_xaxis_transform(), step="mid", lw=0)
+        ax.grid(alpha=0.3)
+    return fig

@@ -207,6 +207,42 @@ def _fig9(run: Run, fe: FrameErrors | None) -> Figure | str:
                               title="Aberration correction angles (Euler 1-2-3)")
 
 
+def _fig10(run: Run) -> Figure | str:
+    """Fig. 10 from ``nav.csv`` and the truth's RTN columns, when both exist."""
+    from .navigate import read_maneuvers, read_nav_csv
+    from .spec import NAV_TRUTH_COLUMNS, parse_utc_many, read_csv_rows
+
+    nav_path = run.seq_dir / "nav.csv"
+    truth_path = run.seq_dir / "truth.csv"
+    if not nav_path.is_file():
+        return "no nav.csv in the sequence (run farnav navigate)"
+    if not truth_path.is_file():
+        return "no truth.csv"
+    nav = read_nav_csv(nav_path)
+    try:
+        rows = read_csv_rows(truth_path, ("time_utc", *NAV_TRUTH_COLUMNS[:3]))
+    except SequenceError:
+        return "truth.csv has no navigation truth columns"
+    by_time = {r["time_utc"]: r for r in rows}
+    n = len(nav["time_utc"])
+    tru = np.full((n, 3), np.nan)
+    ecl = np.zeros(n, bool)
+    for k, tu in enumerate(nav["time_utc"]):
+        r = by_time.get(tu)
+        if r is not None:
+            tru[k] = [float(r[c]) if r[c] else np.nan for c in NAV_TRUTH_COLUMNS[:3]]
+            ecl[k] = r.get("eclipse", "0") == "1"
+    est = np.stack([nav["r_rtn_x"], nav["r_rtn_y"], nav["r_rtn_z"]], axis=1)
+    sig = np.stack([nav["sigma_r_rtn_x"], nav["sigma_r_rtn_y"], nav["sigma_r_rtn_z"]], axis=1)
+    t = parse_utc_many(list(nav["time_utc"])) if n else np.zeros(0)
+    t_s = t - t[0] if n else t
+    rt = np.linalg.norm(tru, axis=1)
+    rerr = (np.linalg.norm(est, axis=1) - rt) / rt * 100.0
+    mt, _ = read_maneuvers(run.seq_dir / "maneuvers.csv")
+    return plots.navigation_errors(t_s, est - tru, sig, rerr, maneuver_t_s=mt - t[0] if n else mt,
+                                   eclipse=ecl)
+
+
 def _frame_figure(run: Run, clusters: Clusters | None) -> tuple[Figure | str, str]:
     res, tru = run.results, run.truth
     counts = clusters.counts if clusters is not None else res.n_clusters
@@ -342,6 +378,10 @@ def write_report(seq_dir: str | Path, results_path: str | Path | None = None,
          "1-2-3 of q_aberration (eq. 24) from the results, with the exact correction from "
          "truth (the inverse of q_aberration_true, fitted to erfa.ab directions) when present, "
          "degrees.", lambda: _fig9(run, fe)),
+        ("fig-10", "Relative navigation", "Fig. 10: relative navigation errors (nav.csv "
+         "minus truth) in the chaser's R, T, N axes with the filter's 3-sigma bounds (dashed), "
+         "and the range error in percent of the true range; maneuvers as purple lines, "
+         "eclipses shaded.", lambda: _fig10(run)),
     ]
     blocks: list[FigureBlock] = []
     with tqdm(total=len(specs) + 1, desc="report", unit="fig", disable=not progress) as bar:
