@@ -48,6 +48,10 @@ class NavConfig:
         sigma_los_arcsec: 1-sigma of each line-of-sight angle, arcsec. Default 20.
         gate_chi2: innovation gate, chi-square with 2 dof. Default 16.
         process_noise_m2_s: process noise per ROE (da, dlambda, dex, dey, dix, diy), m^2/s.
+        scale_noise_per_s: relative variance per second added along the state (a random walk
+            of the range scale the angles cannot see), 1/s. Default 4.6e-9 (2 %/sqrt(day)).
+        batch_until_accepted: stop re-running the batch once accepted (the EKF goes on alone);
+            false keeps re-anchoring the filter on the batch. Default false.
         maneuver_error_frac: 1-sigma execution error per axis, fraction of |dv|. Default 0.05.
         maneuver_error_floor_mps: added 1-sigma execution error per axis, m/s. Default 0.0005.
         update_iterations: iterations of the iterated EKF update. Default 3.
@@ -77,6 +81,8 @@ class NavConfig:
     sigma_los_arcsec: float = 20.0
     gate_chi2: float = 16.0
     process_noise_m2_s: tuple[float, ...] = (2e-6, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5)
+    scale_noise_per_s: float = 4.6e-9
+    batch_until_accepted: bool = False
     maneuver_error_frac: float = 0.05
     maneuver_error_floor_mps: float = 0.0005
     update_iterations: int = 3
@@ -140,7 +146,10 @@ class NavConfig:
                     value = tuple(float(v) for v in value)
                     if len(value) != 6:
                         raise ValueError
-                elif isinstance(default, bool) or not isinstance(value, (int, float)):
+                elif isinstance(default, bool):
+                    if not isinstance(value, bool):
+                        raise ValueError
+                elif isinstance(value, bool) or not isinstance(value, (int, float)):
                     raise ValueError
                 elif isinstance(default, int) and not isinstance(default, bool):
                     if int(value) != value:

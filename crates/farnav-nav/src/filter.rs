@@ -28,6 +28,12 @@ pub struct NavConfig {
     /// `q dt` per step: differential perturbations the model leaves out. Default
     /// (2e-6, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5).
     pub process_noise_m2_s: [f64; 6],
+    /// Relative variance per second added along the state (a random walk of the scale),
+    /// 1/s. Default 4.6e-9 (2 % per square root of a day).
+    pub scale_noise_per_s: f64,
+    /// Stop re-running the batch once it is accepted (then the EKF alone goes on); false keeps
+    /// re-anchoring the filter on the batch until the batch's buffer is full. Default false.
+    pub batch_until_accepted: bool,
     /// 1-sigma execution error of a maneuver per RTN axis, as a fraction of its magnitude.
     /// Default 0.05.
     pub maneuver_error_frac: f64,
@@ -74,6 +80,8 @@ impl Default for NavConfig {
             sigma_los_arcsec: 20.0,
             gate_chi2: 16.0,
             process_noise_m2_s: [2e-6, 2e-4, 2e-5, 2e-5, 2e-5, 2e-5],
+            scale_noise_per_s: 4.6e-9,
+            batch_until_accepted: false,
             maneuver_error_frac: 0.05,
             maneuver_error_floor_mps: 0.0005,
             update_iterations: 3,
@@ -104,7 +112,8 @@ impl NavConfig {
             (pos(self.sigma_los_arcsec), "sigma_los_arcsec"),
             (pos(self.gate_chi2), "gate_chi2"),
             (self.process_noise_m2_s.iter().all(|q| *q >= 0.0 && q.is_finite()), "process_noise_m2_s"),
-            (self.maneuver_error_frac >= 0.0 && self.maneuver_error_frac.is_finite(), "maneuver_error_frac"),
+            (self.maneuver_error_frac >= 0.0 && self.maneuver_error_frac.is_finite()
+             && self.scale_noise_per_s >= 0.0 && self.scale_noise_per_s.is_finite(), "maneuver_error_frac"),
             (self.maneuver_error_floor_mps >= 0.0 && self.maneuver_error_floor_mps.is_finite(),
              "maneuver_error_floor_mps"),
             ((1..=20).contains(&self.update_iterations), "update_iterations"),
@@ -221,9 +230,9 @@ pub struct NavFilter {
     p_init: Mat6,
     t: f64,
     initialised: bool,
-    /// Started from a prior and the batch has not yet fixed the range: the batch is rerun and
-    /// replaces the filter's state (an EKF alone would gain range information from its own
-    /// changing linearisation point, the classic angles-only collapse).
+    /// The batch is rerun every `iod_prior_interval_s` over all lines of sight so far and
+    /// replaces the filter's state (an EKF alone gains range information from its own changing
+    /// linearisation point, the classic angles-only collapse), until its buffer is full.
     batch_phase: bool,
     started: bool,
     rejections: usize,
@@ -328,7 +337,10 @@ impl NavFilter {
             if self.initialised {
                 let phi = stm_j2(self.cfg.semi_major_axis_m, inclination, dt);
                 self.x = phi * self.x;
-                let p = phi * self.p * phi.transpose() + self.cfg.process_noise(dt);
+                let mut p = phi * self.p * phi.transpose() + self.cfg.process_noise(dt);
+                // Scale noise along the state itself: angles say nothing about the scale, so an
+                // EKF would otherwise keep, and grow, what its moving linearisation invents.
+                p += self.x * self.x.transpose() * (self.cfg.scale_noise_per_s * dt);
                 self.p = 0.5 * (p + p.transpose());
             }
             self.t = t;
@@ -385,6 +397,7 @@ impl NavFilter {
                 self.p = sol.p;
                 self.p_init = sol.p;
                 self.initialised = true;
+                self.batch_phase = true;
                 let mut e = self.estimate(g, Status::Ok);
                 e.measurement_used = true;
                 return Ok(e);
@@ -431,7 +444,7 @@ impl NavFilter {
                 if let Some(sol) = self.iod.attempt(t, g, &self.cfg) {
                     self.x = sol.x;
                     self.p = sol.p;
-                    self.batch_phase = !sol.accepted;
+                    self.batch_phase = !(sol.accepted && self.cfg.batch_until_accepted);
                 }
             }
         }
@@ -688,6 +701,7 @@ mod diag {
     #[ignore]
     fn print_run() {
         let mut cfg = super::NavConfig::default();
+        if let Ok(v) = std::env::var("NAV_SCALE") { cfg.scale_noise_per_s = v.parse().unwrap(); }
         if let Ok(v) = std::env::var("NAV_IT") { cfg.update_iterations = v.parse().unwrap(); }
         if let Ok(v) = std::env::var("NAV_QA") { cfg.process_noise_m2_s[0] = v.parse().unwrap(); }
         let (_, out) = super::tests::run_with(cfg, true, true, 3, 24.0);

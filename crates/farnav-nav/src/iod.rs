@@ -53,6 +53,8 @@ pub struct Iod {
     prior: Option<(f64, Vec6, Mat6)>,
     /// The last solution at the batch epoch, the next attempt's starting point.
     last_x0: Option<Vec6>,
+    /// A solution was accepted: later attempts re-anchor the filter from the last one.
+    anchored: bool,
 }
 
 /// A batch solution propagated to the time of the attempt.
@@ -89,6 +91,7 @@ impl Iod {
             last_attempt: f64::NEG_INFINITY,
             prior: None,
             last_x0: None,
+            anchored: false,
         }
     }
 
@@ -102,6 +105,14 @@ impl Iod {
                 true
             }
             None => false,
+        }
+    }
+
+    /// The batch epoch: the prior's time, else the first line of sight's.
+    fn epoch(&self) -> f64 {
+        match self.prior {
+            Some((tp, _, _)) => tp,
+            None => self.meas.first().map_or(0.0, |m| m.t),
         }
     }
 
@@ -138,16 +149,14 @@ impl Iod {
     pub(crate) fn attempt(&mut self, t_now: f64, g_now: &ChaserGeometry, cfg: &NavConfig)
         -> Option<Solution> {
         let n = self.meas.len();
-        let with_prior = self.prior.is_some();
+        let with_prior = self.prior.is_some() || self.anchored;
         if n < if with_prior { 4 } else { cfg.iod_min_measurements } {
             return None;
         }
-        let t0 = match self.prior {
-            Some((tp, _, _)) => tp,
-            None => self.meas[0].t,
-        };
+        let t0 = self.epoch();
         let interval = if with_prior { cfg.iod_prior_interval_s } else { cfg.iod_interval_s };
-        if (!with_prior && t_now - t0 < cfg.iod_min_span_s) || t_now - self.last_attempt < interval {
+        if (!with_prior && t_now - t0 < cfg.iod_min_span_s) || t_now - self.last_attempt < interval
+            || self.closed || self.meas.len() >= self.cap_meas {
             return None;
         }
         self.last_attempt = t_now;
@@ -220,6 +229,7 @@ impl Iod {
         let pr: Mat3 = j * p * j.transpose();
         let sig = (uhat.transpose() * pr * uhat)[(0, 0)].max(0.0).sqrt();
         let accepted = fits && range > 1.0 && sig / range <= cfg.iod_max_rel_sigma_range;
+        self.anchored |= accepted;
         if !(accepted || with_prior) || !(range > 1.0) {
             return None;
         }

@@ -51,6 +51,8 @@ fn config_to_dict<'py>(py: Python<'py>, c: &NavConfig) -> PyResult<Bound<'py, Py
     d.set_item("sigma_los_arcsec", c.sigma_los_arcsec)?;
     d.set_item("gate_chi2", c.gate_chi2)?;
     d.set_item("process_noise_m2_s", c.process_noise_m2_s.to_vec())?;
+    d.set_item("scale_noise_per_s", c.scale_noise_per_s)?;
+    d.set_item("batch_until_accepted", c.batch_until_accepted)?;
     d.set_item("maneuver_error_frac", c.maneuver_error_frac)?;
     d.set_item("maneuver_error_floor_mps", c.maneuver_error_floor_mps)?;
     d.set_item("update_iterations", c.update_iterations)?;
@@ -88,6 +90,10 @@ fn config_from_dict(obj: Option<&Bound<'_, PyDict>>) -> PyResult<NavConfig> {
             "process_noise_m2_s" => {
                 let q: Vec<f64> = v.extract().map_err(|_| config_field_error(&key, "must be 6 numbers"))?;
                 c.process_noise_m2_s = q.try_into().map_err(|_| config_field_error(&key, "must be 6 numbers"))?;
+            }
+            "scale_noise_per_s" => c.scale_noise_per_s = f()?,
+            "batch_until_accepted" => {
+                c.batch_until_accepted = v.extract::<bool>().map_err(|_| config_field_error(&key, "must be true or false"))?
             }
             "maneuver_error_frac" => c.maneuver_error_frac = f()?,
             "maneuver_error_floor_mps" => c.maneuver_error_floor_mps = f()?,
