@@ -322,3 +322,68 @@ def detect(image: _Image, saturation: float, detect_config: dict | None = None,
         FrameError: wrong dtype, shape or layout.
         ConfigError: unknown or invalid detection key.
     """
+
+# ---------------------------------------------------------------------------------------------
+# Relative navigation (crate farnav-nav)
+
+def default_nav_config() -> dict:
+    """The navigation filter's defaults as a dict of the Rust ``NavConfig`` field names."""
+
+class NavFilter:
+    """Angles-only relative navigation filter: ROE state (m), J2 secular dynamics, maneuvers by
+    the Gauss equations, gated iterated EKF, batch start-up and re-anchoring."""
+
+    def __init__(self, config: dict | None = None) -> None:
+        """A filter with every buffer allocated.
+
+        Raises:
+            ConfigError: unknown key or a value out of range (``field`` names it).
+        """
+
+    def config(self) -> dict:
+        """The configuration in use, as a dict."""
+
+    def set_prior(self, t_j2000_s: float, r_j2000: list[float], v_j2000: list[float],
+                  r_rtn: list[float], v_rtn: list[float], sigma_r: list[float],
+                  sigma_v: list[float]) -> None:
+        """Start from an a-priori relative state (RTN, m and m/s, 1-sigma per axis) at
+        ``t_j2000_s`` (TT s since J2000), the chaser then at ``r_j2000`` (m), ``v_j2000`` (m/s).
+
+        Raises:
+            InputError: non-finite values, sigmas not positive, a bad chaser state.
+        """
+
+    def run(self, t_j2000_s: npt.NDArray, r_j2000: npt.NDArray, v_j2000: npt.NDArray,
+            los_j2000: npt.NDArray, man_t_j2000_s: npt.NDArray, man_r_j2000: npt.NDArray,
+            man_v_j2000: npt.NDArray, man_dv_rtn: npt.NDArray) -> dict:
+        """Run the filter over rows, GIL released.
+
+        Args:
+            t_j2000_s: (n,) row times, non-decreasing.
+            r_j2000, v_j2000: (n, 3) chaser states at the rows, m and m/s.
+            los_j2000: (n, 3) unit lines of sight, NaN rows where there is none.
+            man_t_j2000_s: (m,) maneuver times; man_r_j2000, man_v_j2000 (m, 3) the chaser
+                then; man_dv_rtn (m, 3) the commanded impulses, m/s, RTN.
+
+        Returns:
+            dict of per-row arrays: ``status`` (list of str), ``measurement_used``,
+            ``has_estimate`` (bool), ``r_rtn``, ``v_rtn``, ``sigma_r_rtn`` (n, 3), ``roe``,
+            ``sigma_roe`` (n, 6), ``range_m``, ``sigma_range_m``, ``nis`` (n,).
+
+        Raises:
+            InputError: wrong shapes, times going backwards, a bad state or line of sight.
+        """
+
+def roe_to_rtn(roe_m: list[float], r_j2000: list[float], v_j2000: list[float],
+               a_m: float) -> tuple[list[float], list[float]]:
+    """ROE (m) to the Cartesian RTN relative state (m, rotating-frame m/s): the filter's map."""
+
+def rtn_to_roe(r_rtn: list[float], v_rtn: list[float], r_j2000: list[float],
+               v_j2000: list[float], a_m: float) -> list[float]:
+    """Inverse of :func:`roe_to_rtn`."""
+
+def roe_stm_j2(a_m: float, inclination_rad: float, dt_s: float) -> list[list[float]]:
+    """The J2 secular state transition matrix of the ROE (6 x 6 rows)."""
+
+def roe_impulse_matrix(u_rad: float, n_rad_s: float) -> list[list[float]]:
+    """Gauss matrix (6 x 3): ROE change (m) per chaser impulse (m/s, RTN) at latitude ``u_rad``."""
