@@ -11,9 +11,19 @@
 //! - the null direction of the homogeneous system scaled to a grid of ranges, whose scale only
 //!   the curvature and J2 can fix (weakly: Woffinden and Geller 2009).
 //!
+//! The maneuvers' execution errors are parameters of the fit beside `x0`, with the commanded
+//! execution covariance as their prior; a prior state (`target_prior`) enters as an information
+//! term on `x0`.
+//!
 //! The best fit is handed to the filter once the data span an orbit, its range is determined to
 //! `iod_max_rel_sigma_range` and its residuals fit the noise. Until then the filter reports
-//! `initialising`. A full buffer keeps the first lines of sight (the batch epoch stays fixed).
+//! `initialising`. After that (and from the start with a prior) the batch is rerun every
+//! `iod_prior_interval_s`, warm-started, and re-anchors the filter. A full buffer keeps the first
+//! lines of sight and ends the re-anchoring (the EKF goes on alone).
+//!
+//! Allocation: the buffers are sized at construction; an attempt (at most one per interval)
+//! allocates its normal matrix, whose size depends on the number of maneuvers. The filter's
+//! update between attempts does not allocate.
 
 use crate::filter::{gnomonic, tangent_basis, NavConfig};
 use crate::roe::{curvilinear_matrix, roe_to_position, stm_j2, ChaserGeometry};
