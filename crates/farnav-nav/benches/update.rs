@@ -25,7 +25,9 @@ fn bench_update(c: &mut Criterion) {
     let (r0, v0) = geometry_at(0.0);
     let g0 = ChaserGeometry::new(&r0, &v0, a).unwrap();
     let (pr, pv) = roe_to_rtn(&truth, &g0);
-    let cfg = NavConfig { iod_max_rel_sigma_range: 1.0, ..NavConfig::default() };
+    // The EKF update alone (the batch re-anchoring, once per iod_prior_interval_s, is measured
+    // by benchmarks/navigation.py as rows per second of whole sequences).
+    let cfg = NavConfig { iod_max_rel_sigma_range: 1.0, batch_until_accepted: true, ..NavConfig::default() };
     let mut f = NavFilter::new(cfg).unwrap();
     f.set_prior(0.0, &g0, &(pr * 1.01), &pv, &Vec3::new(50.0, 300.0, 50.0), &Vec3::repeat(0.01))
         .unwrap();
