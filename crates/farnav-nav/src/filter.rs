@@ -594,9 +594,7 @@ mod tests {
         let (si, ci) = inc.sin_cos();
         let r = a * Vec3::new(cu, su * ci, su * si);
         let vv = v * Vec3::new(-su, cu * ci, cu * si);
-        let mut g = ChaserGeometry::new(&r, &vv, a).unwrap();
-        if std::env::var("NAV_FLAT").is_ok() { g.radius_m = 1e13; g.v_r_mps = 0.0; }
-        g
+        ChaserGeometry::new(&r, &vv, a).unwrap()
     }
 
     /// Lines of sight of a target moving by the filter's own model, with maneuvers, 20 arcsec.
@@ -693,20 +691,5 @@ mod tests {
         assert!(f.set_prior(20.0, &g, &Vec3::new(0.0, f64::INFINITY, 0.0), &z, &Vec3::repeat(1.0), &Vec3::repeat(1.0)).is_err());
         let bad = NavConfig { sigma_los_arcsec: -1.0, ..NavConfig::default() };
         assert!(matches!(NavFilter::new(bad), Err(crate::Error::Config { field: "sigma_los_arcsec", .. })));
-    }
-}
-#[cfg(test)]
-mod diag {
-    #[test]
-    #[ignore]
-    fn print_run() {
-        let mut cfg = super::NavConfig::default();
-        if let Ok(v) = std::env::var("NAV_SCALE") { cfg.scale_noise_per_s = v.parse().unwrap(); }
-        if let Ok(v) = std::env::var("NAV_IT") { cfg.update_iterations = v.parse().unwrap(); }
-        if let Ok(v) = std::env::var("NAV_QA") { cfg.process_noise_m2_s[0] = v.parse().unwrap(); }
-        let (_, out) = super::tests::run_with(cfg, true, true, 3, 24.0);
-        for (t, e, p) in out.iter().step_by(120) {
-            println!("{t:8.0} {:8.0} {:8.0} err {:6.2}% sig {:6.2}% nis {:.2} {:?}", e.range_m, p.norm(), 100.0*(e.range_m - p.norm())/p.norm(), 100.0*e.sigma_range_m/p.norm(), e.nis, e.status);
-        }
     }
 }
