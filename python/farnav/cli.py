@@ -89,12 +89,45 @@ def _cmd_demo(a: argparse.Namespace) -> int:
 
 
 def _cmd_campaign(a: argparse.Namespace) -> int:
-    from .campaign import DEFAULT_PRESETS, run_campaign
+    from .campaign import load_campaign, preset_campaign, run_campaign
 
-    presets = a.presets or list(DEFAULT_PRESETS)
-    result = run_campaign(a.out, presets=presets, n_frames=a.frames, workers=a.workers,
+    if a.preset is not None:
+        if a.out is not None:
+            raise FarnavError("give either --preset NAME OUT or CAMPAIGN.toml OUT, not both")
+        spec = preset_campaign(a.preset, frames=a.frames)
+        out = Path(a.campaign)
+    elif a.out is None:
+        path = Path(a.campaign)
+        if path.suffix.lower() == ".toml" or path.is_file():
+            raise FarnavError("usage: farnav campaign CAMPAIGN.toml OUT/ or --preset NAME OUT/")
+        # `farnav campaign OUT/`: the README's table of every preset in both modes.
+        spec = preset_campaign("presets", frames=a.frames)
+        out = path
+    else:
+        spec = load_campaign(a.campaign, frames=a.frames)
+        out = a.out
+    result = run_campaign(spec, out, scheduler=a.scheduler, workers=a.workers,
                           progress=not a.quiet)
-    print(result.format_table())
+    print(result.markdown)
+    return 1 if result.n_failed else 0
+
+
+def _cmd_visibility(a: argparse.Namespace) -> int:
+    from . import simulate
+    from .visibility import analyse_visibility
+
+    if a.preset:
+        if a.out is not None:
+            raise FarnavError("give either --preset NAME OUT or SCENARIO.toml OUT, not both")
+        scenario = simulate.preset_scenario(a.preset)
+        out = Path(a.scenario) if a.scenario else Path(f"visibility-{a.preset}")
+    else:
+        scenario = simulate.load_scenario(a.scenario)
+        out = a.out if a.out is not None else Path(a.scenario).with_suffix("")
+    if a.frames is not None:
+        scenario = simulate.override(scenario, n_frames=a.frames)
+    result = analyse_visibility(scenario, out, progress=not a.quiet)
+    print(result.format())
     return 0
 
 
@@ -150,12 +183,30 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=None, help="work directory (default ./farnav-demo)")
     d.set_defaults(func=_cmd_demo)
 
-    c = sub.add_parser("campaign", help="simulate presets, track in paper and robust mode, compare")
-    c.add_argument("out", type=Path, help="output directory")
-    c.add_argument("--presets", nargs="*", default=None, help="presets (default: all but the demo)")
-    c.add_argument("--frames", type=int, default=None, help="override frames per preset")
-    c.add_argument("--workers", type=int, default=2, help="dask worker processes")
+    c = sub.add_parser("campaign", help=(
+        "Monte Carlo: simulate runs, track each in paper and robust mode, score, tabulate "
+        "(on a dask cluster)"))
+    c.add_argument("campaign", help="campaign TOML (see farnav.campaign.spec), or OUT with "
+                                    "--preset, or OUT alone for every simulator preset")
+    c.add_argument("out", nargs="?", type=Path, default=None, help="output directory")
+    c.add_argument("--preset", default=None,
+                   help="a shipped campaign: presets, argon, dispersed-16km")
+    c.add_argument("--scheduler", default=None,
+                   help="address of an existing dask scheduler, tcp://HOST:PORT (starts nothing)")
+    c.add_argument("--workers", type=int, default=2,
+                   help="LocalCluster worker processes without --scheduler (default 2)")
+    c.add_argument("--frames", type=int, default=None, help="override the frames per run")
     c.set_defaults(func=_cmd_campaign)
+
+    v = sub.add_parser("visibility", help=(
+        "radiometric visibility: expected target and star SNR per time step, and the verdict"))
+    v.add_argument("scenario", nargs="?", default=None,
+                   help="scenario TOML, or OUT when --preset is given")
+    v.add_argument("out", nargs="?", type=Path, default=None,
+                   help="output directory for visibility.csv and visibility.png")
+    v.add_argument("--preset", default=None, help="a simulator preset")
+    v.add_argument("--frames", type=int, default=None, help="override the number of frames")
+    v.set_defaults(func=_cmd_visibility)
 
     b = sub.add_parser("bench", add_help=False,
                        help="performance harness against peers, in one run "

@@ -582,6 +582,12 @@ def _metrics(parts: Sequence[tuple[Run, FrameErrors]]) -> dict[str, float | int 
     return m
 
 
+def pooled_metrics(parts: Sequence[tuple[Run, FrameErrors]]) -> dict[str, float | int | None]:
+    """Metrics pooled over the frames of several runs (Tab. 2's "1-5" column); only each
+    run's ``camera`` is used besides its frame errors."""
+    return _metrics(parts)
+
+
 def metrics_for(run: Run, errors: FrameErrors | None = None) -> dict[str, float | int | None]:
     """The metrics of one run (computing its frame errors when not given)."""
     return _metrics([(run, errors if errors is not None else compute_frame_errors(run))])

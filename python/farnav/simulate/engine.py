@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from ..errors import ConfigError
 from ..frames import write_frame
 from .orbit import (ChaserOrbit, RelativeMotion, aberration_velocity, argument_of_latitude,
                     in_earth_shadow, rtn_axes, sun_earth_state)
-from .render import Sensor, add_stamps, centred_peak_fraction, render_stamps, roi_extract
+from .render import Sensor, centred_peak_fraction, roi_extract
 from .scenario import CameraConfig, Scenario, save_scenario
 
 ARCSEC = math.pi / (180.0 * 3600.0)
@@ -123,9 +124,12 @@ class World:
     Args:
         scenario: the scenario.
         stars: a star table to use instead of loading Hipparcos (tests).
+        fast_render: draw sources and read out the detector in Rust (``farnav._core``):
+            statistically the same images as the Python reference, several times faster.
     """
 
-    def __init__(self, scenario: Scenario, stars: StarTable | None = None):
+    def __init__(self, scenario: Scenario, stars: StarTable | None = None, *,
+                 fast_render: bool = False):
         self.sc = sc = scenario
         seq = sc.sequence
         self.seed = seq.seed
@@ -153,7 +157,8 @@ class World:
         self.rot_mount_error = Rotation.from_rotvec(math.radians(sc.camera.mount_error_deg) * axis)
         self.rot_mount_true = self.rot_mount_error * self.rot_mount_apriori
         self.sensor = Sensor(sc.sensor, self.camera.width, self.camera.height,
-                             self.camera.saturation, np.random.default_rng([self.seed, 101]))
+                             self.camera.saturation, np.random.default_rng([self.seed, 101]),
+                             fast=fast_render)
         if stars is None and sc.stars.enabled:
             mid = self.epoch_j2000_s + 0.5 * t_end
             stars = load_hipparcos(sc.stars.mag_limit, spec.julian_epoch_year(mid))
@@ -425,11 +430,9 @@ class SequenceSimulator:
             near, pa, pb, pm = near[ok], pa[ok], pb[ok], pm[ok]
             flux = (sc.stars.flux_mag0_dn_per_s * 10.0 ** (-0.4 * w.stars.mag[near]) * e
                     * sensor.vignetting_at(pm[:, 0], pm[:, 1]))
-            st = render_stamps(pa[:, 0], pa[:, 1], pb[:, 0], pb[:, 1], flux, sig,
-                               sc.sensor.defocus_radius_px)
-            add_stamps(signal, st)
+            peaks = sensor.draw(signal, pa[:, 0], pa[:, 1], pb[:, 0], pb[:, 1], flux, sig)
             inside = cam.in_image(pm)
-            info["n_stars_visible"] = int(np.sum(inside & (st.peaks > 5.0 * noise)))
+            info["n_stars_visible"] = int(np.sum(inside & (peaks > 5.0 * noise)))
             star_px, star_rows = pm[inside], near[inside]
         # Target.
         if self.target_lit[k] and not np.isnan(self.target_px[k]).any():
@@ -447,10 +450,8 @@ class SequenceSimulator:
             flux = (self.target_rate_dn_s[k] * e
                     * float(sensor.vignetting_at(mid[0], mid[1])))
             if np.isfinite(a).all() and np.isfinite(b).all() and flux > 0:
-                st = render_stamps(np.array([a[0]]), np.array([a[1]]), np.array([b[0]]),
-                                   np.array([b[1]]), np.array([flux]),
-                                   float(self.target_sigma_px[k]), sc.sensor.defocus_radius_px)
-                add_stamps(signal, st)
+                sensor.draw(signal, np.array([a[0]]), np.array([a[1]]), np.array([b[0]]),
+                            np.array([b[1]]), np.array([flux]), float(self.target_sigma_px[k]))
             if star_px.shape[0]:
                 dd = np.hypot(*(star_px - self.target_px[k]).T)
                 j = int(np.argmin(dd))
@@ -467,10 +468,8 @@ class SequenceSimulator:
             y = intr.y0_px + intr.vy_px_per_s * dt
             hx, hy = 0.5 * e * intr.vx_px_per_s, 0.5 * e * intr.vy_px_per_s
             flux = sc.stars.flux_mag0_dn_per_s * 10.0 ** (-0.4 * intr.mag) * e
-            st = render_stamps(np.array([x - hx]), np.array([y - hy]), np.array([x + hx]),
-                               np.array([y + hy]), np.array([flux]), sig,
-                               sc.sensor.defocus_radius_px)
-            add_stamps(signal, st)
+            sensor.draw(signal, np.array([x - hx]), np.array([y - hy]), np.array([x + hx]),
+                        np.array([y + hy]), np.array([flux]), sig)
             if math.isnan(info["intruder_x"]) and cam.in_image(np.array([x, y])):
                 info["intruder_x"], info["intruder_y"] = x, y
         rng = np.random.default_rng([w.seed, self.day, 3, k])
@@ -542,6 +541,17 @@ def _write_csv(path: Path, header: tuple[str, ...], rows: list[list[str]]) -> No
         wr = csv.writer(fh, lineterminator="\n")
         wr.writerow(header)
         wr.writerows(rows)
+
+
+def iter_frames(sim: SequenceSimulator) -> Iterator[tuple[int, np.ndarray, dict]]:
+    """The frames of ``sim`` rendered one at a time in memory: ``(index, image, truth info)``.
+
+    What :func:`write_sequence` writes, without files (campaigns track these directly); the
+    telemetry and truth of frame ``k`` are ``sim.telemetry_row(k, ...)``, ``sim.truth_row``.
+    """
+    for k in range(sim.n_frames):
+        img, info = sim.render(k)
+        yield k, img, info
 
 
 def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True) -> Path:

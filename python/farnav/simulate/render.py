@@ -128,11 +128,14 @@ class Sensor:
         width, height: image size, px.
         saturation: full-scale value, DN.
         hot_rng: generator for the fixed hot pixels (drawn once for the whole sequence).
+        fast: draw and read out in Rust (``farnav._core``) rather than with this module's numpy
+            reference; the same distributions, not the same bytes.
     """
 
     def __init__(self, cfg: SensorConfig, width: int, height: int, saturation: float,
-                 hot_rng: np.random.Generator):
+                 hot_rng: np.random.Generator, *, fast: bool = False):
         self.cfg = cfg
+        self.fast = bool(fast)
         self.width, self.height = width, height
         self.saturation = float(saturation)
         yy, xx = np.mgrid[0:height, 0:width].astype(float)
@@ -166,6 +169,21 @@ class Sensor:
             lv.append(0.6 * level[i])
         return np.asarray(xs, int), np.asarray(ys, int), np.asarray(lv, float)
 
+    def draw(self, signal_dn: np.ndarray, x_start: np.ndarray, y_start: np.ndarray,
+             x_end: np.ndarray, y_end: np.ndarray, total_dn: np.ndarray,
+             sigma_px: float) -> np.ndarray:
+        """Add the pixel-integrated stamps of a batch of sources to ``signal_dn`` in place
+        (:func:`render_stamps`, :func:`add_stamps`); returns each stamp's peak (n,), DN."""
+        if self.fast:
+            from .fast import draw_sources
+
+            return draw_sources(signal_dn, x_start, y_start, x_end, y_end, total_dn, sigma_px,
+                                self.cfg.defocus_radius_px)
+        st = render_stamps(x_start, y_start, x_end, y_end, total_dn, sigma_px,
+                           self.cfg.defocus_radius_px)
+        add_stamps(signal_dn, st)
+        return st.peaks
+
     def hot_pixel_values(self, exposure_s: float) -> np.ndarray:
         """Hot pixel signal for one exposure: a fixed level plus a part growing with time, DN."""
         return self.hot_level + self.cfg.hot_rate_dn_per_s * exposure_s
@@ -196,6 +214,10 @@ class Sensor:
         Then bias, hot pixels and cosmic rays are added, and the result quantised and clipped at
         full scale.
         """
+        if self.fast:
+            from .fast import read_out
+
+            return read_out(self, signal_dn, exposure_s, rng)
         c = self.cfg
         g = c.gain_dn_per_e
         h, w = signal_dn.shape
