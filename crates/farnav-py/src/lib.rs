@@ -13,6 +13,7 @@ mod camera;
 mod config;
 mod errors;
 mod pipeline;
+mod render;
 mod stages;
 
 #[pymodule]
@@ -30,5 +31,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stages::annual_velocity_j2000, m)?)?;
     m.add_function(wrap_pyfunction!(stages::aberration_correction, m)?)?;
     m.add_function(wrap_pyfunction!(stages::detect, m)?)?;
+    render::register(m)?;
     Ok(())
 }

@@ -1,0 +1,253 @@
+//! The detector readout: an expected signal image in, a 16-bit frame out.
+//!
+//! Mirrors `Sensor.read_out` of `simulate/render.py`: source photons get exact Poisson noise
+//! (in electrons, gain applied), the smooth background (sky, vignetted, plus dark plus any static
+//! map) gets the Gaussian limit of its shot noise plus read noise; then bias, hot pixels and
+//! cosmic rays are added and the result rounded (half to even) and clipped to
+//! `[0, saturation]`.
+
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Poisson, StandardNormal};
+
+use crate::SimError;
+
+/// Cosmic-ray hits: a Poisson number of straight streaks per frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CosmicRays {
+    /// Mean hits per frame.
+    pub per_frame: f64,
+    /// Mean deposit per hit pixel, DN (each pixel gets `dn * U(0.5, 1.5)`).
+    pub dn: f64,
+    /// Longest streak, px (lengths are `U(0, max_len_px)`).
+    pub max_len_px: f64,
+}
+
+/// Readout parameters of one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Readout {
+    /// DN per photo-electron.
+    pub gain_dn_per_e: f64,
+    /// Read noise, DN rms.
+    pub read_noise_dn: f64,
+    /// Constant offset, DN.
+    pub bias_dn: f64,
+    /// Diffuse sky signal in this exposure at full transmission, DN.
+    pub sky_dn: f64,
+    /// Dark signal in this exposure, DN.
+    pub dark_dn: f64,
+    /// Full scale, DN.
+    pub saturation: f64,
+    /// Cosmic rays.
+    pub cosmic: CosmicRays,
+}
+
+/// Read out `signal_dn` (expected source signal, vignetting applied; row-major `width` x
+/// `height`) into a 16-bit frame.
+///
+/// `vignetting`: per-pixel sky transmission or None (1); `static_bg`: an extra background map,
+/// DN, or None; `hot`: hot pixels `(x, y, signal DN)` added after the noise; `seed`: the noise
+/// generator's seed.
+#[allow(clippy::too_many_arguments)]
+pub fn read_out(
+    signal_dn: &[f64],
+    width: usize,
+    height: usize,
+    p: &Readout,
+    vignetting: Option<&[f64]>,
+    static_bg: Option<&[f64]>,
+    hot: &[(usize, usize, f64)],
+    seed: u64,
+) -> Result<Vec<u16>, SimError> {
+    let n = width * height;
+    if signal_dn.len() != n {
+        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
+    }
+    for (what, map) in [("vignetting", vignetting), ("static_bg", static_bg)] {
+        if let Some(m) = map {
+            if m.len() != n {
+                return Err(SimError::Length { what, expected: n, got: m.len() });
+            }
+        }
+    }
+    if !(p.gain_dn_per_e > 0.0) {
+        return Err(SimError::Parameter { what: "gain_dn_per_e", value: p.gain_dn_per_e });
+    }
+    let g = p.gain_dn_per_e;
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let mut img = vec![0.0f64; n];
+    // Source photons: exact Poisson in electrons.
+    for (o, &s) in img.iter_mut().zip(signal_dn) {
+        if s > 0.0 {
+            *o = poisson(s / g, &mut rng) * g;
+        }
+    }
+    let read2 = p.read_noise_dn * p.read_noise_dn;
+    if vignetting.is_none() && static_bg.is_none() {
+        let bg = p.sky_dn + p.dark_dn;
+        let level = bg + p.bias_dn;
+        let sd = (read2 + g * bg).sqrt();
+        for o in img.iter_mut() {
+            let z: f64 = rng.sample(StandardNormal);
+            *o += level + z * sd;
+        }
+    } else {
+        for (i, o) in img.iter_mut().enumerate() {
+            let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
+            if let Some(s) = static_bg {
+                bg += s[i];
+            }
+            let z: f64 = rng.sample(StandardNormal);
+            *o += bg + p.bias_dn + z * (read2 + g * bg).max(0.0).sqrt();
+        }
+    }
+    for &(x, y, v) in hot {
+        if x < width && y < height {
+            img[y * width + x] += v;
+        }
+    }
+    add_cosmic_rays(&mut img, width, height, &p.cosmic, &mut rng);
+    let sat = p.saturation;
+    Ok(img
+        .iter()
+        .map(|&v| {
+            let r = v.round_ties_even();
+            if r.is_nan() {
+                0
+            } else {
+                r.clamp(0.0, sat.min(65535.0)) as u16
+            }
+        })
+        .collect())
+}
+
+/// Below this mean a Poisson count is drawn by inversion (one uniform, one exp, a few steps):
+/// most source pixels are faint stamp wings, where setting up the general sampler costs more than
+/// the draw.
+const POISSON_INVERSION_MAX: f64 = 10.0;
+
+/// An exact Poisson draw of mean `lam` (>= 0).
+fn poisson(lam: f64, rng: &mut SmallRng) -> f64 {
+    if lam < POISSON_INVERSION_MAX {
+        let u: f64 = rng.random();
+        let mut p = (-lam).exp();
+        let mut cum = p;
+        let mut k = 0.0;
+        // The tail beyond k = 60 has probability < 1e-30 for lam < 10.
+        while u > cum && k < 60.0 {
+            k += 1.0;
+            p *= lam / k;
+            cum += p;
+        }
+        return k;
+    }
+    match Poisson::new(lam) {
+        Ok(d) => d.sample(rng),
+        Err(_) => lam, // beyond the sampler's range (> 1e19 e-): the mean is exact enough
+    }
+}
+
+fn add_cosmic_rays(img: &mut [f64], width: usize, height: usize, c: &CosmicRays, rng: &mut SmallRng) {
+    if !(c.per_frame > 0.0) || width == 0 || height == 0 {
+        return;
+    }
+    let count = match Poisson::new(c.per_frame) {
+        Ok(d) => d.sample(rng) as usize,
+        Err(_) => 0,
+    };
+    let (wf, hf) = ((width - 1) as f64, (height - 1) as f64);
+    let mut pix: Vec<usize> = Vec::new();
+    for _ in 0..count {
+        let x = rng.random::<f64>() * wf;
+        let y = rng.random::<f64>() * hf;
+        let length = rng.random::<f64>() * c.max_len_px.max(0.0);
+        let ang = rng.random::<f64>() * std::f64::consts::TAU;
+        let m = 1usize.max((length / 0.5).ceil() as usize + 1);
+        pix.clear();
+        for i in 0..m {
+            let t = if m > 1 { length * i as f64 / (m - 1) as f64 } else { 0.0 };
+            let xi = (x + t * ang.cos()).round_ties_even().clamp(0.0, wf) as usize;
+            let yi = (y + t * ang.sin()).round_ties_even().clamp(0.0, hf) as usize;
+            pix.push(yi * width + xi);
+        }
+        pix.sort_unstable();
+        pix.dedup();
+        for &i in &pix {
+            img[i] += c.dn * (0.5 + rng.random::<f64>());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params() -> Readout {
+        Readout {
+            gain_dn_per_e: 1.0,
+            read_noise_dn: 2.0,
+            bias_dn: 10.0,
+            sky_dn: 20.0,
+            dark_dn: 5.0,
+            saturation: 4095.0,
+            cosmic: CosmicRays { per_frame: 0.0, dn: 1500.0, max_len_px: 6.0 },
+        }
+    }
+
+    #[test]
+    fn flat_background_has_the_expected_mean_and_variance() {
+        let (w, h) = (200, 200);
+        let img = read_out(&vec![0.0; w * h], w, h, &params(), None, None, &[], 7).unwrap();
+        let n = img.len() as f64;
+        let mean = img.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let var = img.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+        // 35 DN; variance 4 + 25 plus 1/12 from rounding.
+        assert!((mean - 35.0).abs() < 0.05, "{mean}");
+        assert!((var - (29.0 + 1.0 / 12.0)).abs() < 0.6, "{var}");
+    }
+
+    #[test]
+    fn source_pixels_get_poisson_noise_and_saturate() {
+        let (w, h) = (100, 100);
+        let mut p = params();
+        p.read_noise_dn = 0.0;
+        p.sky_dn = 0.0;
+        p.dark_dn = 0.0;
+        let img = read_out(&vec![400.0; w * h], w, h, &p, None, None, &[(3, 4, 1e6)], 1).unwrap();
+        let vals: Vec<f64> =
+            img.iter().enumerate().filter(|(i, _)| *i != 4 * w + 3).map(|(_, &v)| v as f64).collect();
+        let n = vals.len() as f64;
+        let mean = vals.iter().sum::<f64>() / n;
+        let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
+        assert!((mean - 410.0).abs() < 1.0, "{mean}");
+        assert!((var - 400.0).abs() < 30.0, "{var}");
+        assert_eq!(img[4 * w + 3], 4095);
+    }
+
+    #[test]
+    fn faint_and_bright_poisson_draws_have_their_mean_and_variance() {
+        let mut rng = SmallRng::seed_from_u64(3);
+        for lam in [0.01, 0.7, 3.0, 9.9, 10.0, 250.0] {
+            let n = 200_000;
+            let v: Vec<f64> = (0..n).map(|_| poisson(lam, &mut rng)).collect();
+            let mean = v.iter().sum::<f64>() / n as f64;
+            let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+            let tol = 5.0 * (lam / n as f64).sqrt();
+            assert!((mean - lam).abs() < tol, "{lam}: mean {mean}");
+            assert!((var - lam).abs() < 10.0 * tol * (1.0 + lam).sqrt(), "{lam}: var {var}");
+        }
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_frame() {
+        let (w, h) = (30, 20);
+        let mut p = params();
+        p.cosmic.per_frame = 3.0;
+        let a = read_out(&vec![1.0; w * h], w, h, &p, None, None, &[], 5).unwrap();
+        let b = read_out(&vec![1.0; w * h], w, h, &p, None, None, &[], 5).unwrap();
+        let c = read_out(&vec![1.0; w * h], w, h, &p, None, None, &[], 6).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        assert!(read_out(&[0.0; 3], w, h, &p, None, None, &[], 5).is_err());
+    }
+}

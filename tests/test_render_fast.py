@@ -1,0 +1,141 @@
+"""The fast (Rust) renderer against the numpy reference of simulate/render.py: the same noiseless
+stamps, statistically the same readout (per-pixel mean and variance over seeds, hot pixels,
+cosmic rays), and the same truth and star fluxes and centroids in simulated frames."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from farnav.simulate import World, override, preset_scenario
+from farnav.simulate.engine import SequenceSimulator
+from farnav.simulate.fast import draw_sources
+from farnav.simulate.render import Sensor, add_stamps, render_stamps
+from farnav.simulate.scenario import SensorConfig
+
+
+@pytest.mark.parametrize("sigma, blur, defocus", [(0.9, 0.0, 0.0), (1.3, 7.5, 0.0),
+                                                  (0.7, 2.0, 1.6), (1.0, 80.0, 0.0)])
+def test_noiseless_stamps_equal_the_reference(sigma, blur, defocus):
+    rng = np.random.default_rng(4)
+    n = 40
+    xs = rng.uniform(-5, 69, n)   # some beyond the borders: clipped
+    ys = rng.uniform(-5, 53, n)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    xe, ye = xs + blur * np.cos(ang), ys + blur * np.sin(ang)
+    flux = rng.uniform(10, 5e4, n)
+    ref = np.zeros((48, 64))
+    st = render_stamps(xs, ys, xe, ye, flux, sigma, defocus)
+    add_stamps(ref, st)
+    fast = np.zeros((48, 64))
+    peaks = draw_sources(fast, xs, ys, xe, ye, flux, sigma, defocus)
+    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(peaks, st.peaks, rtol=1e-12, atol=1e-12)
+
+
+def _sensor(fast: bool, **cfg) -> Sensor:
+    c = dataclasses.replace(SensorConfig(), **cfg)
+    return Sensor(c, 40, 30, 4095.0, np.random.default_rng(11), fast=fast)
+
+
+@pytest.mark.parametrize("cfg", [{}, {"vignetting": 0.4, "gradient_dn": 30.0, "glow_dn": 20.0,
+                                      "gain_dn_per_e": 2.5, "read_noise_dn": 4.0}])
+def test_the_readout_has_the_reference_mean_and_variance_per_pixel(cfg):
+    cfg = {"cosmic_rays_per_frame": 0.0, **cfg}
+    ref, fast = _sensor(False, **cfg), _sensor(True, **cfg)
+    np.testing.assert_array_equal(ref.hot_x, fast.hot_x)  # fixed defects: same draw
+    signal = np.zeros((30, 40))
+    draw_sources(signal, np.array([12.3, 30.0]), np.array([9.6, 20.2]),
+                 np.array([12.3, 31.0]), np.array([9.6, 21.0]), np.array([3000.0, 800.0]), 0.9)
+    n = 600
+    a = np.stack([ref.read_out(signal, 0.7, np.random.default_rng([1, k])) for k in range(n)])
+    b = np.stack([fast.read_out(signal, 0.7, np.random.default_rng([2, k])) for k in range(n)])
+    a, b = a.astype(float), b.astype(float)
+    var = a.var(axis=0) + 1e-9
+    # Mean: within 5.5 standard errors per pixel; the ratio of two variance estimates of 600
+    # samples each scatters by sqrt(2 * 2 / 600) = 8.2 % rms: within 5.5 of those per pixel, and
+    # the ratio of the mean variances over the 1200 pixels within 2 %.
+    z = (a.mean(0) - b.mean(0)) / np.sqrt((a.var(0) + b.var(0)) / n + 1e-12)
+    assert np.abs(z).max() < 5.5
+    assert np.abs(b.var(axis=0) / var - 1).max() < 5.5 * np.sqrt(4 / n)
+    assert abs(b.var(axis=0).mean() / var.mean() - 1) < 0.02
+    # The same hot pixels at the same level (plus noise).
+    hot = (ref.hot_y, ref.hot_x)
+    np.testing.assert_allclose(b.mean(0)[hot], a.mean(0)[hot], rtol=0.01)
+
+
+def test_cosmic_rays_hit_as_often_and_as_hard():
+    cfg = {"cosmic_rays_per_frame": 3.0, "n_hot_pixels": 0}
+    ref, fast = _sensor(False, **cfg), _sensor(True, **cfg)
+    signal = np.zeros((30, 40))
+    n = 300
+    a = np.stack([ref.read_out(signal, 0.5, np.random.default_rng([3, k])) for k in range(n)])
+    b = np.stack([fast.read_out(signal, 0.5, np.random.default_rng([4, k])) for k in range(n)])
+    ha, hb = (a > 300).sum(axis=(1, 2)), (b > 300).sum(axis=(1, 2))
+    assert abs(ha.mean() - hb.mean()) < 5 * np.sqrt((ha.var() + hb.var()) / n)
+    assert abs(a[a > 300].mean() / b[b > 300].mean() - 1) < 0.05
+
+
+def test_the_fast_renderer_is_reproducible_and_seeded():
+    s = _sensor(True, cosmic_rays_per_frame=2.0)
+    sig = np.zeros((30, 40))
+    x = s.read_out(sig, 0.5, np.random.default_rng(5))
+    y = s.read_out(sig, 0.5, np.random.default_rng(5))
+    z = s.read_out(sig, 0.5, np.random.default_rng(6))
+    assert x.dtype == np.uint16 and x.shape == (30, 40)
+    np.testing.assert_array_equal(x, y)
+    assert (x != z).any()
+
+
+def _frame_signals(fast: bool, k: int = 3):
+    sc = override(preset_scenario("far-16km"), n_frames=6)
+    world = World(sc, fast_render=fast)
+    sim = SequenceSimulator(world, 0)
+    captured = {}
+    real = world.sensor.read_out
+
+    def spy(signal, e, rng):
+        captured["signal"] = signal.copy()
+        captured["e"] = e
+        return real(signal, e, rng)
+
+    world.sensor.read_out = spy
+    img, info = sim.render(k)
+    return sim, img, info, captured
+
+
+def test_simulated_frames_have_the_same_truth_stars_fluxes_and_centroids():
+    ref_sim, ref_img, ref_info, ref_cap = _frame_signals(False)
+    fast_sim, fast_img, fast_info, fast_cap = _frame_signals(True)
+    assert ref_sim.truth_row(3, "f", ref_info) == fast_sim.truth_row(3, "f", fast_info)
+    np.testing.assert_allclose(fast_cap["signal"], ref_cap["signal"], rtol=1e-12, atol=1e-9)
+    # Star images of the noisy frames: flux and centroid in windows around the brightest stars.
+    sig = ref_cap["signal"]
+    e = ref_cap["e"]
+    sensor = ref_sim.w.sensor
+    bg = sensor.cfg.bias_dn + sensor.background_rate() * e
+    order = np.argsort(sig.ravel())[::-1]
+    centres = []
+    for idx in order:
+        y, x = divmod(int(idx), sig.shape[1])
+        if 6 <= x < sig.shape[1] - 6 and 6 <= y < sig.shape[0] - 6 and \
+                all(abs(x - cx) > 12 or abs(y - cy) > 12 for cx, cy in centres):
+            centres.append((x, y))
+        if len(centres) == 5:
+            break
+    yy, xx = np.mgrid[-5:6, -5:6]
+    for x, y in centres:
+        win = (slice(y - 5, y + 6), slice(x - 5, x + 6))
+        stats = []
+        for img in (ref_img, fast_img, sig + bg):
+            w = img[win].astype(float) - bg
+            f = w.sum()
+            stats.append((f, (w * xx).sum() / f, (w * yy).sum() / f))
+        (fr, xr, yr), (ff, xf, yf), (ft, xt, yt) = stats
+        noise = np.sqrt(ft + 121 * (sensor.cfg.read_noise_dn ** 2 + sensor.background_rate() * e))
+        assert abs(ff - ft) < 5 * noise and abs(fr - ft) < 5 * noise
+        tol = 5 * noise / ft * 3.0 + 0.02
+        assert abs(xf - xt) < tol and abs(yf - yt) < tol
+        assert abs(xr - xt) < tol and abs(yr - yt) < tol
