@@ -31,8 +31,9 @@ def test_noiseless_stamps_equal_the_reference(sigma, blur, defocus):
     add_stamps(ref, st)
     fast = np.zeros((48, 64))
     peaks = draw_sources(fast, xs, ys, xe, ye, flux, sigma, defocus)
-    np.testing.assert_allclose(fast, ref, rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(peaks, st.peaks, rtol=1e-12, atol=1e-12)
+    # The fast path's tabulated erf is within 1e-10 of erf: pixels within 1e-9 of the flux.
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9 * flux.max())
+    np.testing.assert_allclose(peaks, st.peaks, rtol=1e-9, atol=1e-9 * flux.max())
 
 
 def _sensor(fast: bool, **cfg) -> Sensor:
@@ -110,7 +111,7 @@ def test_simulated_frames_have_the_same_truth_stars_fluxes_and_centroids():
     ref_sim, ref_img, ref_info, ref_cap = _frame_signals(False)
     fast_sim, fast_img, fast_info, fast_cap = _frame_signals(True)
     assert ref_sim.truth_row(3, "f", ref_info) == fast_sim.truth_row(3, "f", fast_info)
-    np.testing.assert_allclose(fast_cap["signal"], ref_cap["signal"], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(fast_cap["signal"], ref_cap["signal"], rtol=1e-8, atol=1e-6)
     # Star images of the noisy frames: flux and centroid in windows around the brightest stars.
     sig = ref_cap["signal"]
     e = ref_cap["e"]

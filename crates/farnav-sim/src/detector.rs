@@ -75,50 +75,124 @@ pub fn read_out(
     }
     let g = p.gain_dn_per_e;
     let mut rng = SmallRng::seed_from_u64(seed);
-    let mut img = vec![0.0f64; n];
-    // Source photons: exact Poisson in electrons.
-    for (o, &s) in img.iter_mut().zip(signal_dn) {
-        if s > 0.0 {
-            *o = poisson(s / g, &mut rng) * g;
-        }
-    }
+    let sat = p.saturation.clamp(0.0, 65535.0);
     let read2 = p.read_noise_dn * p.read_noise_dn;
-    if vignetting.is_none() && static_bg.is_none() {
+    // Hot pixels and cosmic-ray deposits, sorted by pixel, added before quantisation.
+    let mut extras: Vec<(usize, f64)> =
+        hot.iter().filter(|&&(x, y, _)| x < width && y < height).map(|&(x, y, v)| (y * width + x, v)).collect();
+    add_cosmic_rays(&mut extras, width, height, &p.cosmic, &mut rng);
+    extras.sort_by_key(|e| e.0);
+    let flat = vignetting.is_none() && static_bg.is_none();
+    let bg_at = |i: usize| -> f64 {
+        let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
+        if let Some(s) = static_bg {
+            bg += s[i];
+        }
+        bg
+    };
+    let mut out = vec![0u16; n];
+    if flat {
+        // Pixels with nothing but the flat background: their quantised value drawn directly
+        // from its discrete distribution (the same law as rounding level + sd * z).
         let bg = p.sky_dn + p.dark_dn;
-        let level = bg + p.bias_dn;
-        let sd = (read2 + g * bg).sqrt();
-        for o in img.iter_mut() {
-            let z: f64 = rng.sample(StandardNormal);
-            *o += level + z * sd;
+        let table = RoundedGaussian::new(bg + p.bias_dn, (read2 + g * bg).sqrt(), sat);
+        for o in out.iter_mut() {
+            *o = table.sample(&mut rng);
         }
+    }
+    // Every other pixel: Poisson source photons, Gaussian background, extras, then rounding.
+    let mut e = 0;
+    for i in 0..n {
+        let s = signal_dn[i];
+        let mut extra = 0.0;
+        let mut special = s > 0.0 || !flat;
+        while e < extras.len() && extras[e].0 == i {
+            extra += extras[e].1;
+            e += 1;
+            special = true;
+        }
+        if !special {
+            continue;
+        }
+        let bg = bg_at(i);
+        let z: f64 = rng.sample(StandardNormal);
+        let photons = if s > 0.0 { poisson(s / g, &mut rng) * g } else { 0.0 };
+        let v = photons + bg + p.bias_dn + z * (read2 + g * bg).max(0.0).sqrt() + extra;
+        out[i] = quantise(v, sat);
+    }
+    Ok(out)
+}
+
+fn quantise(v: f64, sat: f64) -> u16 {
+    let r = v.round_ties_even();
+    if r.is_nan() {
+        0
     } else {
-        for (i, o) in img.iter_mut().enumerate() {
-            let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
-            if let Some(s) = static_bg {
-                bg += s[i];
-            }
-            let z: f64 = rng.sample(StandardNormal);
-            *o += bg + p.bias_dn + z * (read2 + g * bg).max(0.0).sqrt();
-        }
+        r.clamp(0.0, sat) as u16
     }
-    for &(x, y, v) in hot {
-        if x < width && y < height {
-            img[y * width + x] += v;
-        }
-    }
-    add_cosmic_rays(&mut img, width, height, &p.cosmic, &mut rng);
-    let sat = p.saturation;
-    Ok(img
-        .iter()
-        .map(|&v| {
-            let r = v.round_ties_even();
-            if r.is_nan() {
-                0
+}
+
+/// The law of `clip(rint(level + sd * z), 0, sat)` for a standard normal `z`, as a Walker alias
+/// table over `level +- 10 sd` (the mass beyond is below 1e-23): one 64-bit draw per sample.
+struct RoundedGaussian {
+    lo: i64,
+    threshold: Vec<u32>,
+    alias: Vec<u32>,
+}
+
+impl RoundedGaussian {
+    fn new(level: f64, sd: f64, sat: f64) -> Self {
+        let lo = ((level - 10.0 * sd).floor().max(0.0)) as i64;
+        let hi = ((level + 10.0 * sd).ceil().min(sat)).max(lo as f64) as i64;
+        let m = (hi - lo + 1) as usize;
+        let cdf = |x: f64| -> f64 {
+            if sd > 0.0 {
+                0.5 * libm::erfc(-(x - level) / (sd * std::f64::consts::SQRT_2))
+            } else if x >= level {
+                1.0
             } else {
-                r.clamp(0.0, sat.min(65535.0)) as u16
+                0.0
             }
-        })
-        .collect())
+        };
+        // Cell k holds [k - 0.5, k + 0.5); the end cells take the clipped tails.
+        let mut prob: Vec<f64> = (0..m)
+            .map(|j| {
+                let k = (lo + j as i64) as f64;
+                let a = if j == 0 { 0.0 } else { cdf(k - 0.5) };
+                let b = if j + 1 == m { 1.0 } else { cdf(k + 0.5) };
+                (b - a).max(0.0)
+            })
+            .collect();
+        let total: f64 = prob.iter().sum();
+        prob.iter_mut().for_each(|q| *q *= m as f64 / total);
+        // Vose's alias method.
+        let mut alias = vec![0u32; m];
+        let mut threshold = vec![u32::MAX; m];
+        let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..m).partition(|&j| prob[j] < 1.0);
+        while let (Some(s), Some(&l)) = (small.pop(), large.last()) {
+            threshold[s] = (prob[s] * 4294967296.0).min(4294967295.0) as u32;
+            alias[s] = l as u32;
+            prob[l] -= 1.0 - prob[s];
+            if prob[l] < 1.0 {
+                large.pop();
+                small.push(l);
+            }
+        }
+        for j in large.into_iter().chain(small) {
+            threshold[j] = u32::MAX;
+            alias[j] = j as u32;
+        }
+        RoundedGaussian { lo, threshold, alias }
+    }
+
+    #[inline]
+    fn sample(&self, rng: &mut SmallRng) -> u16 {
+        let r: u64 = rng.random();
+        let m = self.threshold.len() as u64;
+        let j = (((r >> 32) * m) >> 32) as usize;
+        let k = if (r as u32) < self.threshold[j] { j } else { self.alias[j] as usize };
+        (self.lo + k as i64) as u16
+    }
 }
 
 /// Below this mean a Poisson count is drawn by inversion (one uniform, one exp, a few steps):
@@ -141,13 +215,48 @@ fn poisson(lam: f64, rng: &mut SmallRng) -> f64 {
         }
         return k;
     }
+    if lam < 1e15 {
+        return ptrs(lam, rng);
+    }
     match Poisson::new(lam) {
         Ok(d) => d.sample(rng),
         Err(_) => lam, // beyond the sampler's range (> 1e19 e-): the mean is exact enough
     }
 }
 
-fn add_cosmic_rays(img: &mut [f64], width: usize, height: usize, c: &CosmicRays, rng: &mut SmallRng) {
+/// Hormann's transformed rejection with squeeze (PTRS, 1993), exact for `lam >= 10`: cheap to set
+/// up per pixel, accepted without a logarithm about 86 % of the time.
+fn ptrs(lam: f64, rng: &mut SmallRng) -> f64 {
+    let slam = lam.sqrt();
+    let loglam = lam.ln();
+    let b = 0.931 + 2.53 * slam;
+    let a = -0.059 + 0.02483 * b;
+    let inv_alpha = 1.1239 + 1.1328 / (b - 3.4);
+    let vr = 0.9277 - 3.6224 / (b - 2.0);
+    loop {
+        let u = rng.random::<f64>() - 0.5;
+        let v: f64 = rng.random();
+        let us = 0.5 - u.abs();
+        let k = ((2.0 * a / us + b) * u + lam + 0.43).floor();
+        if us >= 0.07 && v <= vr {
+            return k;
+        }
+        if k < 0.0 || (us < 0.013 && v > us) {
+            continue;
+        }
+        if (v * inv_alpha / (a / (us * us) + b)).ln() <= -lam + k * loglam - libm::lgamma(k + 1.0) {
+            return k;
+        }
+    }
+}
+
+fn add_cosmic_rays(
+    extras: &mut Vec<(usize, f64)>,
+    width: usize,
+    height: usize,
+    c: &CosmicRays,
+    rng: &mut SmallRng,
+) {
     if !(c.per_frame > 0.0) || width == 0 || height == 0 {
         return;
     }
@@ -173,7 +282,7 @@ fn add_cosmic_rays(img: &mut [f64], width: usize, height: usize, c: &CosmicRays,
         pix.sort_unstable();
         pix.dedup();
         for &i in &pix {
-            img[i] += c.dn * (0.5 + rng.random::<f64>());
+            extras.push((i, c.dn * (0.5 + rng.random::<f64>())));
         }
     }
 }
@@ -227,7 +336,7 @@ mod tests {
     #[test]
     fn faint_and_bright_poisson_draws_have_their_mean_and_variance() {
         let mut rng = SmallRng::seed_from_u64(3);
-        for lam in [0.01, 0.7, 3.0, 9.9, 10.0, 250.0] {
+        for lam in [0.01, 0.7, 3.0, 9.9, 10.0, 37.5, 250.0, 4.0e4] {
             let n = 200_000;
             let v: Vec<f64> = (0..n).map(|_| poisson(lam, &mut rng)).collect();
             let mean = v.iter().sum::<f64>() / n as f64;
@@ -235,6 +344,31 @@ mod tests {
             let tol = 5.0 * (lam / n as f64).sqrt();
             assert!((mean - lam).abs() < tol, "{lam}: mean {mean}");
             assert!((var - lam).abs() < 10.0 * tol * (1.0 + lam).sqrt(), "{lam}: var {var}");
+        }
+    }
+
+    #[test]
+    fn the_alias_table_draws_the_rounded_clipped_gaussian() {
+        let mut rng = SmallRng::seed_from_u64(9);
+        for (level, sd, sat) in [(35.0, 5.385, 4095.0), (3.2, 2.0, 4095.0), (4093.0, 3.0, 4095.0), (7.0, 0.0, 10.0)] {
+            let t = RoundedGaussian::new(level, sd, sat);
+            let n = 400_000;
+            let mut counts = std::collections::BTreeMap::new();
+            for _ in 0..n {
+                *counts.entry(t.sample(&mut rng)).or_insert(0usize) += 1;
+            }
+            // Against rounding and clipping normal draws.
+            let mut ref_counts = std::collections::BTreeMap::new();
+            for _ in 0..n {
+                let z: f64 = rng.sample(StandardNormal);
+                *ref_counts.entry(quantise(level + sd * z, sat)).or_insert(0usize) += 1;
+            }
+            let keys: std::collections::BTreeSet<u16> = counts.keys().chain(ref_counts.keys()).cloned().collect();
+            for k in keys {
+                let a = *counts.get(&k).unwrap_or(&0) as f64;
+                let b = *ref_counts.get(&k).unwrap_or(&0) as f64;
+                assert!((a - b).abs() <= 6.0 * (a + b + 1.0).sqrt(), "{level} {sd}: {k}: {a} vs {b}");
+            }
         }
     }
 

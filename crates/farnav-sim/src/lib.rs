@@ -5,7 +5,7 @@
 //! (and over a defocus pillbox), then the readout: Poisson photon noise of the sources, Gaussian
 //! shot and read noise of the smooth background, bias, hot pixels, cosmic-ray streaks,
 //! quantisation and saturation. Given the same inputs the noiseless stamps agree with the
-//! reference to rounding; the noise is drawn from its own generator (xoshiro, seeded by the
+//! reference to 1e-9 of their flux (`erf` is tabulated); the noise is drawn from its own generator (xoshiro, seeded by the
 //! caller), so images agree in distribution, not in bytes.
 //!
 //! Images are row-major `f64` (signal, DN) or `u16` (frames), rows = y, pixel centres at integers.

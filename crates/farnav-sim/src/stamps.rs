@@ -9,6 +9,52 @@ use crate::SimError;
 
 const SQRT2: f64 = std::f64::consts::SQRT_2;
 
+/// `erf` tabulated on [-ERF_MAX, ERF_MAX] every 1 / ERF_STEPS with its derivative, for cubic
+/// Hermite interpolation: within 1e-10 of `libm::erf` and several times faster, which matters at
+/// about 200 evaluations per star per frame. Beyond the table erf is +-1 to 1e-17.
+const ERF_MAX: f64 = 6.0;
+const ERF_STEPS: f64 = 128.0;
+
+struct ErfTable {
+    value: Vec<f64>,
+    slope: Vec<f64>,
+}
+
+impl ErfTable {
+    fn new() -> Self {
+        let n = (2.0 * ERF_MAX * ERF_STEPS) as usize + 1;
+        let h = 1.0 / ERF_STEPS;
+        let two_over_sqrt_pi = 2.0 / std::f64::consts::PI.sqrt();
+        let xs = (0..n).map(|i| -ERF_MAX + i as f64 * h);
+        let value = xs.clone().map(libm::erf).collect();
+        // Derivatives scaled by the step, as the Hermite basis wants them.
+        let slope = xs.map(|x| two_over_sqrt_pi * (-x * x).exp() * h).collect();
+        ErfTable { value, slope }
+    }
+
+    #[inline]
+    fn erf(&self, x: f64) -> f64 {
+        let u = (x + ERF_MAX) * ERF_STEPS;
+        if !(u >= 0.0) {
+            return -1.0;
+        }
+        let i = u as usize;
+        if i + 1 >= self.value.len() {
+            return 1.0;
+        }
+        let t = u - i as f64;
+        let (p0, p1, m0, m1) = (self.value[i], self.value[i + 1], self.slope[i], self.slope[i + 1]);
+        let t2 = t * t;
+        let t3 = t2 * t;
+        (2.0 * t3 - 3.0 * t2 + 1.0) * p0 + (t3 - 2.0 * t2 + t) * m0 + (-2.0 * t3 + 3.0 * t2) * p1 + (t3 - t2) * m1
+    }
+}
+
+fn erf_table() -> &'static ErfTable {
+    static TABLE: std::sync::OnceLock<ErfTable> = std::sync::OnceLock::new();
+    TABLE.get_or_init(ErfTable::new)
+}
+
 /// One source of a batch: positions at the start and end of the exposure (px) and its total
 /// signal (DN).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -77,6 +123,7 @@ pub fn draw_stamps(
     let mut ey = vec![0.0; size + 1];
     let mut stamp = vec![0.0; size * size];
     let (w, h) = (width as i64, height as i64);
+    let table = erf_table();
     for s in sources {
         if !finite(s) {
             peaks.push(0.0);
@@ -96,8 +143,8 @@ pub fn draw_stamps(
                 let idx = j * offsets.len() + m;
                 for e in 0..=size {
                     let edge = e as f64 - 0.5;
-                    ex[e] = libm::erf((edge + (x0 as f64 - sx)) * scale);
-                    ey[e] = libm::erf((edge + (y0 as f64 - sy)) * scale);
+                    ex[e] = table.erf((edge + (x0 as f64 - sx)) * scale);
+                    ey[e] = table.erf((edge + (y0 as f64 - sy)) * scale);
                 }
                 let rx = &mut px[idx * size..(idx + 1) * size];
                 let ry = &mut py[idx * size..(idx + 1) * size];
@@ -174,6 +221,19 @@ mod tests {
         // A source on the corner pixel keeps the part beyond its outer edges, Phi(0.5 / sigma)^2.
         let keep = 0.5 * (1.0 + libm::erf(0.5 / SQRT2));
         assert!((part - 100.0 * keep * keep).abs() < 1e-3, "{part}");
+    }
+
+    #[test]
+    fn the_erf_table_is_within_1e_10_of_erf() {
+        let t = erf_table();
+        let mut worst = 0.0_f64;
+        for i in 0..200_001 {
+            let x = -8.0 + 16.0 * i as f64 / 200_000.0;
+            worst = worst.max((t.erf(x) - libm::erf(x)).abs());
+        }
+        assert!(worst < 1e-10, "{worst}");
+        assert_eq!(t.erf(f64::NEG_INFINITY), -1.0);
+        assert_eq!(t.erf(f64::NAN), -1.0);
     }
 
     #[test]

@@ -181,6 +181,16 @@ class World:
         self.cos_fov = math.cos(float(np.max(np.arccos(np.clip(dirs[:, 2], -1, 1))))
                                 + math.radians(0.5))
 
+    def aberration_grid_cam(self) -> np.ndarray:
+        """Directions (9, 3), camera frame, of a 3 x 3 grid of pixels spanning the image: where
+        the aberration rotation of the truth is fitted (the same every frame, so kept)."""
+        if getattr(self, "_aberration_grid", None) is None:
+            cam = self.camera
+            xs = np.linspace(0, cam.width - 1, 3)
+            ys = np.linspace(0, cam.height - 1, 3)
+            self._aberration_grid = cam.unproject(np.array([[x, y] for x in xs for y in ys]))
+        return self._aberration_grid
+
     # ---------------------------------------------------------------------------------------
     def geometry(self, t_s: np.ndarray) -> Geometry:
         """Chaser, target, Sun and shadow at times ``t_s`` (s after the epoch)."""
@@ -484,11 +494,7 @@ class SequenceSimulator:
         """Best rotation (camera frame) from geometric to apparent directions over the field."""
         if not self.sc.stars.aberration:
             return np.array([0.0, 0.0, 0.0, 1.0])
-        cam = self.w.camera
-        xs = np.linspace(0, cam.width - 1, 3)
-        ys = np.linspace(0, cam.height - 1, 3)
-        pix = np.array([[x, y] for x in xs for y in ys])
-        d_cam = cam.unproject(pix)
+        d_cam = self.w.aberration_grid_cam()
         rc = Rotation.from_quat(self.cam_quat[k])
         p = rc.inv().apply(d_cam)
         app = rc.apply(self.w.apparent(p, self.geom, k))
