@@ -91,11 +91,11 @@ pub fn read_out(
         bg
     };
     let mut out = vec![0u16; n];
+    // Pixels with nothing but the flat background: their quantised value drawn directly from
+    // its discrete distribution (the same law as rounding level + sd * z).
+    let flat_bg = p.sky_dn + p.dark_dn;
+    let table = RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + g * flat_bg).sqrt(), sat);
     if flat {
-        // Pixels with nothing but the flat background: their quantised value drawn directly
-        // from its discrete distribution (the same law as rounding level + sd * z).
-        let bg = p.sky_dn + p.dark_dn;
-        let table = RoundedGaussian::new(bg + p.bias_dn, (read2 + g * bg).sqrt(), sat);
         for o in out.iter_mut() {
             *o = table.sample(&mut rng);
         }
@@ -114,9 +114,14 @@ pub fn read_out(
         if !special {
             continue;
         }
+        let photons = if s > 0.0 { poisson(s / g, &mut rng) * g } else { 0.0 };
+        if flat && photons == 0.0 && extra == 0.0 {
+            // A faint stamp wing that caught no photon: a background pixel after all.
+            out[i] = table.sample(&mut rng);
+            continue;
+        }
         let bg = bg_at(i);
         let z: f64 = rng.sample(StandardNormal);
-        let photons = if s > 0.0 { poisson(s / g, &mut rng) * g } else { 0.0 };
         let v = photons + bg + p.bias_dn + z * (read2 + g * bg).max(0.0).sqrt() + extra;
         out[i] = quantise(v, sat);
     }
