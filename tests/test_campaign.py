@@ -333,3 +333,46 @@ def test_a_task_that_kills_its_worker_is_retried_and_a_failing_one_is_reported(t
     assert res.n_failed == 1
     md = (out / "campaign.md").read_text()
     assert "Failed runs: 1" in md and "far-16km-s3" in md
+
+
+# --------------------------------------------------------------------------------------------
+# The summary's statistics
+
+
+@pytest.mark.parametrize("k, n", [(0, 10), (3, 10), (95, 100), (100, 100), (937, 1000)])
+def test_wilson_intervals_match_scipy(k, n):
+    from scipy.stats import binomtest
+
+    from farnav.campaign.tables import wilson_interval
+
+    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    lo, hi = wilson_interval(k, n)
+    assert lo == pytest.approx(100 * ci.low, abs=1e-9)
+    assert hi == pytest.approx(100 * ci.high, abs=1e-9)
+
+
+def test_sensitivities_are_spearman_correlations_over_runs():
+    import pyarrow as pa
+    from scipy.stats import spearmanr
+
+    from farnav.campaign.engine import EngineInfo
+    from farnav.campaign.report import Summary
+    from farnav.simulate.engine import build_camera
+
+    spec = campaign_from_dict({"campaign": {"frames": 3, "modes": ["robust"]},
+                               "run": [{"preset": "far-16km", "n_seeds": 12, "dispersions": {
+                                   "sensor.read_noise_dn": {"uniform": [1.0, 8.0]}}}]})
+    rng = np.random.default_rng(0)
+    x = np.array([r.params["sensor.read_noise_dn"] for r in spec.runs])
+    hit = 100 - 3 * x + rng.normal(0, 2, x.size)
+    runs = pa.table({"run_id": [r.run_id for r in spec.runs], "preset": ["far-16km"] * 12,
+                     "mode": ["robust"] * 12, "status": ["ok"] * 12, "error": [""] * 12,
+                     "hit_rate_pct": hit, "sensor.read_noise_dn": x})
+    frames = pa.table({"frame": pa.array([], pa.int64())})
+    s = Summary(spec, frames, runs, EngineInfo(), build_camera(spec.runs[0].scenario.camera))
+    (row,) = [r for r in s.sensitivities() if r[2] == "hit_rate_pct"]
+    ref = spearmanr(x, hit)
+    assert row[:2] == ("robust", "sensor.read_noise_dn")
+    assert row[3] == pytest.approx(ref.statistic) and row[4] == pytest.approx(ref.pvalue)
+    assert row[3] < -0.8
+    assert "Sensitivities" in s.markdown()
