@@ -105,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=8)
     ap.add_argument("--run-frames", type=int, default=150)
     ap.add_argument("--argon", action="store_true", help="also run the ARGON campaign")
+    ap.add_argument("--argon-wall-s", type=float, default=None,
+                    help="quote an ARGON wall time measured separately instead of running it")
+    ap.add_argument("--no-scaling", action="store_true", help="skip the scaling measurement")
     ap.add_argument("--out", type=Path, default=HERE / "campaign.md")
     a = ap.parse_args(argv)
     lines = ["# Campaign throughput", "",
@@ -125,9 +128,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{'met' if r['ratio'] <= 1.0 else 'missed'}); each timed twice, alternately "
                   f"(decode, task): {', '.join(f'({d:.1f} s, {t:.1f} s)' for d, t in r['pairs'])}; "
                   f"robust hit rate {r['hit_rate_pct']:.2f} %.", ""]
-        print("scaling ...", file=sys.stderr)
-        s = bench_scaling(a.runs, a.run_frames, tmp)
-        lines += ["## Scaling: one worker against two", "",
+        s = None if a.no_scaling else bench_scaling(a.runs, a.run_frames, tmp)
+        lines += [] if s is None else ["## Scaling: one worker against two", "",
                   f"{s['runs']} far-16km runs of {s['run_frames']} frames, robust mode, "
                   "LocalCluster, submission to last result, best of two:", "",
                   "| workers | s |", "|---|---|", f"| 1 | {s['one_s']:.2f} |",
@@ -135,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"Speed-up {s['speedup']:.2f} (goal >= 1.8: "
                   f"{'met' if s['speedup'] >= 1.8 else 'missed'}); all runs "
                   f"{ {k: [round(x, 1) for x in v] for k, v in s['all'].items()} }.", ""]
+        if a.argon_wall_s is not None:
+            lines += ["## The ARGON campaign", "",
+                      f"`farnav campaign --preset argon OUT --workers 2`, measured separately: "
+                      f"16077 frames, each tracked in paper and robust mode: wall time "
+                      f"{a.argon_wall_s:.0f} s ({a.argon_wall_s / 60:.1f} min).", ""]
         if a.argon:
             print("argon ...", file=sys.stderr)
             g = bench_argon(tmp)

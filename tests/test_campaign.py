@@ -202,7 +202,7 @@ def _tables(out: Path):
 
 
 def _comparable(frames: dict, runs: dict) -> tuple[dict, dict]:
-    runs = {k: v for k, v in runs.items() if k not in ("seconds", "worker_pid")}
+    runs = {k: v for k, v in runs.items() if k not in ("seconds", "cpu_seconds", "worker_pid")}
     return frames, runs
 
 
@@ -315,12 +315,13 @@ def test_an_external_scheduler_with_a_worker_elsewhere_gives_the_same_tables(loc
                 p.kill()
 
 
-def test_a_task_that_kills_its_worker_is_retried_and_a_failing_one_is_reported(tmp_path):
+def test_a_task_that_kills_its_worker_is_retried_and_a_failing_one_is_reported(tmp_path,
+                                                                              capfd):
     spec = campaign_from_dict({"campaign": {"frames": 4, "modes": ["robust"]},
                                "run": [{"preset": "far-16km", "seeds": [1, 2, 3]}]})
     marker = tmp_path / "killed"
     out = tmp_path / "out"
-    res = run_campaign(spec, out, workers=1, progress=False,
+    res = run_campaign(spec, out, workers=1, progress=True,
                        fault={"kill_once": str(marker), "run_id": "far-16km-s2",
                               "raise": "far-16km-s3"})
     assert marker.exists()  # the worker did die once
@@ -333,6 +334,8 @@ def test_a_task_that_kills_its_worker_is_retried_and_a_failing_one_is_reported(t
     assert res.n_failed == 1
     md = (out / "campaign.md").read_text()
     assert "Failed runs: 1" in md and "far-16km-s3" in md
+    # The progress bar counted every frame once, the lost attempt's included only once.
+    assert "12/12" in capfd.readouterr().err.replace(" ", "")
 
 
 # --------------------------------------------------------------------------------------------

@@ -90,22 +90,43 @@ def run_tasks(spec: CampaignSpec, client: Any, info: EngineInfo, progress: bool 
               retries: int = 2, fault: dict | None = None) -> list[TaskOutcome]:
     """Submit every run of ``spec`` to ``client`` and collect the outcomes, in run order.
 
-    The progress bar (stderr) counts frames, updated as runs complete.
+    The progress bar (stderr) counts frames: tasks report every few hundred frames through dask's
+    event log, and each run's remainder is counted when it completes.
     """
+    import threading
+    import uuid
+
     from dask.distributed import as_completed
     from tqdm import tqdm
 
     order = sorted(range(len(spec.runs)), key=lambda i: -spec.runs[i].n_frames)
+    bar = tqdm(total=spec.n_frames, desc=f"campaign {spec.name}", unit="frame",
+               disable=not progress)
+    counted: dict[str, int] = {}
+    lock = threading.Lock()
+    topic = f"farnav-campaign-progress-{uuid.uuid4().hex}"
+
+    def on_progress(event: Any) -> None:
+        msg = event[1] if isinstance(event, tuple) else event
+        with lock:
+            rid = msg["run_id"]
+            cap = next(r.n_frames for r in spec.runs if r.run_id == rid)
+            n = min(msg["frames"], cap - counted.get(rid, 0))
+            if n > 0:
+                counted[rid] = counted.get(rid, 0) + n
+                bar.update(n)
+
+    if progress:
+        client.subscribe_topic(topic, on_progress)
     futures = {}
     t0 = time.perf_counter()
     for i in order:
         run = spec.runs[i]
-        fut = client.submit(run_task, run, spec.modes, spec.renderer, fault, pure=False,
-                            retries=retries, key=f"farnav-campaign-{run.run_id}-{id(spec):x}")
+        fut = client.submit(run_task, run, spec.modes, spec.renderer, fault,
+                            topic if progress else None, pure=False, retries=retries,
+                            key=f"farnav-campaign-{run.run_id}-{uuid.uuid4().hex[:8]}")
         futures[fut] = i
     outcomes = [TaskOutcome(run=r) for r in spec.runs]
-    bar = tqdm(total=spec.n_frames, desc=f"campaign {spec.name}", unit="frame",
-               disable=not progress)
     try:
         for fut in as_completed(list(futures)):
             i = futures[fut]
@@ -115,8 +136,14 @@ def run_tasks(spec: CampaignSpec, client: Any, info: EngineInfo, progress: bool 
                 info.worker_pids.add(res.get("worker_pid"))
             except Exception as exc:  # any task error is reported, the rest completes
                 outcomes[i].error = format_exception(exc)
-            bar.update(spec.runs[i].n_frames)
+            run = spec.runs[i]
+            with lock:
+                rest = run.n_frames - counted.get(run.run_id, 0)
+                counted[run.run_id] = run.n_frames
+                bar.update(max(rest, 0))
     finally:
+        if progress:
+            client.unsubscribe_topic(topic)
         bar.close()
     info.wall_time_s = time.perf_counter() - t0
     return outcomes

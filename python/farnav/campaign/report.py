@@ -178,6 +178,14 @@ class Summary:
                      f"workers; wall time {e.wall_time_s:.1f} s "
                      f"({s.n_frames / max(e.wall_time_s, 1e-9):.1f} frames/s simulated, "
                      f"each tracked in {len(s.modes)} modes).")
+        cpu = [c for c, st in zip(self.rc.get("cpu_seconds", []), self.rc["status"])
+               if st == "ok" and c == c]
+        if cpu:
+            # One row per mode repeats each run's task time.
+            total_cpu = sum(cpu) / max(len(s.modes), 1)
+            lines.append(f"Task CPU time {total_cpu:.1f} s in all "
+                         f"({1e3 * total_cpu / max(s.n_frames, 1):.2f} ms per frame simulated "
+                         f"and tracked in {len(s.modes)} modes).")
         lines.append("")
         lines.append("Rates pooled over frames, 95 % Wilson intervals in brackets; the attitude "
                      "error is the pooled median, with the mean of the per-run medians and its "

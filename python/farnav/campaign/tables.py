@@ -22,7 +22,7 @@ from .spec import CampaignSpec
 from .tasks import ARCSEC_PER_RAD, FRAME_COLUMNS
 
 RUN_COLUMNS = ("run_id", "preset", "day", "seed", "mode", "status", "error", "n_frames",
-               "seconds", "worker_pid")
+               "seconds", "cpu_seconds", "worker_pid")
 """Columns of ``runs.parquet`` before the metrics of ``farnav.evaluate`` and the dispersed
 parameters."""
 
@@ -87,6 +87,7 @@ def runs_table(spec: CampaignSpec, outcomes: Sequence[TaskOutcome]) -> Any:
                    "status": "ok" if o.result is not None else "failed", "error": o.error,
                    "n_frames": o.run.n_frames,
                    "seconds": o.result["seconds"] if o.result else math.nan,
+                   "cpu_seconds": o.result.get("cpu_seconds", math.nan) if o.result else math.nan,
                    "worker_pid": o.result["worker_pid"] if o.result else -1}
             if o.result is not None:
                 m = o.result["metrics"][mode]

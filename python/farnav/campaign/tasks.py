@@ -172,8 +172,33 @@ def navigation_columns(run: Run, errors: FrameErrors, sim: Any) -> dict[str, np.
     return {}
 
 
+PROGRESS_EVERY = 100
+"""A task reports its progress to the client every this many frames."""
+
+
+def _progress_reporter(topic: str | None, run_id: str) -> Any:
+    """A function ``report(n_frames)`` logging progress events to the client through the dask
+    worker's event log, or doing nothing outside a worker."""
+    if topic is None:
+        return lambda n: None
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except (ImportError, ValueError):
+        return lambda n: None
+
+    def report(n: int) -> None:
+        try:
+            worker.log_event(topic, {"run_id": run_id, "frames": int(n)})
+        except Exception:  # progress is cosmetic: never fail a run over it
+            pass
+
+    return report
+
+
 def run_task(run: Any, modes: tuple[str, ...], renderer: str,
-             fault: dict | None = None) -> dict:
+             fault: dict | None = None, progress_topic: str | None = None) -> dict:
     """Simulate one run in memory, track it in each mode, score it.
 
     Args:
@@ -182,14 +207,17 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
         renderer: "fast" or "reference".
         fault: test hook: ``{"kill_once": path}`` kills the worker process the first time (when
             ``path`` does not exist yet, creating it), ``{"raise": run_id}`` raises in that run.
+        progress_topic: dask event topic to report frames done on (every
+            :data:`PROGRESS_EVERY`), or None.
 
     Returns:
         ``{"run_id", "frames": {column: array}, "metrics": {mode: evaluate metrics},
-        "n_frames", "seconds", "worker_pid"}``.
+        "n_frames", "seconds", "cpu_seconds", "worker_pid"}`` (wall and CPU time of the task).
     """
     if fault:
         _inject(fault, run.run_id)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     from ..simulate.engine import SequenceSimulator, World
 
     world = World(run.scenario, fast_render=(renderer == "fast"))
@@ -198,9 +226,13 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
     pipelines = {m: _pipeline(PipelineConfig.for_mode(m), sim) for m in modes}
     n_stars_visible = np.zeros(n)
 
+    report = _progress_reporter(progress_topic, run.run_id)
+
     def frames() -> Iterator[SimulatedFrame]:
         for fr in simulated_frames(sim):
             n_stars_visible[fr.index] = fr.info["n_stars_visible"]
+            if fr.index and fr.index % PROGRESS_EVERY == 0:
+                report(PROGRESS_EVERY)
             yield fr
 
     tracked = track_frames(frames(), pipelines, n)
@@ -249,7 +281,8 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
     out = {c: _concat(v) for c, v in cols.items()}
     out.update({c: _concat(v) for c, v in extra.items()})
     return {"run_id": run.run_id, "frames": out, "metrics": metrics, "n_frames": n,
-            "seconds": time.perf_counter() - t0, "worker_pid": os.getpid()}
+            "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+            "worker_pid": os.getpid()}
 
 
 def _concat(parts: list) -> Any:
