@@ -48,24 +48,26 @@ def bench_one_worker(n_frames: int, tmp: Path) -> dict:
     frames = sorted((seq / "frames").glob("*.png"))
     run_task(_spec(5, [1], ["robust"]).runs[0], ("robust",), "fast")  # warm the catalog cache
 
-    def decode() -> float:
-        t0 = time.perf_counter()
+    def decode() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         for f in frames:
             read_frame(f)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    def task() -> tuple[float, dict]:
-        t0 = time.perf_counter()
+    def task() -> tuple[float, float, dict]:
+        t0, c0 = time.perf_counter(), time.process_time()
         res = run_task(run, ("robust",), "fast")
-        return time.perf_counter() - t0, res
+        return time.perf_counter() - t0, time.process_time() - c0, res
 
-    d1 = decode()
-    t1, res = task()
-    d2 = decode()
-    t2, _ = task()
+    d1, dc1 = decode()
+    t1, tc1, res = task()
+    d2, dc2 = decode()
+    t2, tc2, _ = task()
     dec, sim = min(d1, d2), min(t1, t2)
+    dec_cpu, sim_cpu = min(dc1, dc2), min(tc1, tc2)
     m = res["metrics"]["robust"]
     return {"frames": len(frames), "decode_s": dec, "task_s": sim, "ratio": sim / dec,
+            "decode_cpu_s": dec_cpu, "task_cpu_s": sim_cpu, "cpu_ratio": sim_cpu / dec_cpu,
             "hit_rate_pct": m["hit_rate_pct"], "pairs": [(d1, t1), (d2, t2)]}
 
 
@@ -118,16 +120,24 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(td)
         print("one worker ...", file=sys.stderr)
         r = bench_one_worker(a.frames, tmp)
+        nf = r["frames"]
         lines += ["## One worker: simulate + track + score against PNG decoding", "",
-                  "| | frames | s | ms / frame |", "|---|---|---|---|",
-                  f"| decode the PNG frames (read_frame) | {r['frames']} | {r['decode_s']:.2f} | "
-                  f"{1e3 * r['decode_s'] / r['frames']:.2f} |",
-                  f"| simulate in memory + track (robust) + score | {r['frames']} | "
-                  f"{r['task_s']:.2f} | {1e3 * r['task_s'] / r['frames']:.2f} |", "",
-                  f"Ratio {r['ratio']:.2f} (goal <= 1.0: "
-                  f"{'met' if r['ratio'] <= 1.0 else 'missed'}); each timed twice, alternately "
-                  f"(decode, task): {', '.join(f'({d:.1f} s, {t:.1f} s)' for d, t in r['pairs'])}; "
-                  f"robust hit rate {r['hit_rate_pct']:.2f} %.", ""]
+                  "| | frames | wall s | wall ms / frame | CPU s | CPU ms / frame |",
+                  "|---|---|---|---|---|---|",
+                  f"| decode the PNG frames (read_frame) | {nf} | {r['decode_s']:.2f} | "
+                  f"{1e3 * r['decode_s'] / nf:.2f} | {r['decode_cpu_s']:.2f} | "
+                  f"{1e3 * r['decode_cpu_s'] / nf:.2f} |",
+                  f"| simulate in memory + track (robust) + score | {nf} | "
+                  f"{r['task_s']:.2f} | {1e3 * r['task_s'] / nf:.2f} | {r['task_cpu_s']:.2f} | "
+                  f"{1e3 * r['task_cpu_s'] / nf:.2f} |", "",
+                  f"Ratio task / decode: CPU time {r['cpu_ratio']:.2f}, wall time "
+                  f"{r['ratio']:.2f} (goal <= 1.0: "
+                  f"{'met' if r['cpu_ratio'] <= 1.0 else 'missed'} in CPU time, which a loaded "
+                  f"machine disturbs far less than wall time); each timed twice, alternately, "
+                  f"best of each kept; wall (decode, task): "
+                  f"{', '.join(f'({d:.1f} s, {t:.1f} s)' for d, t in r['pairs'])}; "
+                  f"robust hit rate {r['hit_rate_pct']:.2f} %. The task includes building the "
+                  "world (orbit, catalog) and the pipeline.", ""]
         s = None if a.no_scaling else bench_scaling(a.runs, a.run_frames, tmp)
         lines += [] if s is None else ["## Scaling: one worker against two", "",
                   f"{s['runs']} far-16km runs of {s['run_frames']} frames, robust mode, "
