@@ -251,12 +251,15 @@ class Summary:
                 for i, (col, lab) in enumerate((("x_err_px", "x (RA) error, px"),
                                                 ("y_err_px", "y (Dec) error, px"))):
                     v = np.asarray(self.fc[col][m], float)
+                    v = v[np.isfinite(v)]
+                    lim = float(np.clip(np.percentile(np.abs(v), 99.5), 0.25, 3.0)) if v.size \
+                        else 3.0
                     ax = axes[i][j]
-                    ax.hist(np.clip(v, -3, 3), bins=60, range=(-3, 3), color="C0")
+                    ax.hist(np.clip(v, -lim, lim), bins=60, range=(-lim, lim), color="C0")
                     ax.set_xlabel(lab)
                     if i == 0:
                         ax.set_title(d or "all runs")
-            fig.suptitle(f"Errors of hits, {mode} mode (clipped at 3 px)")
+            fig.suptitle(f"Errors of hits, {mode} mode (the outer 0.5 % piled at the edges)")
             fig.tight_layout()
             figs.append((f"Error histograms, {mode} mode", _png(fig)))
             plt.close(fig)
