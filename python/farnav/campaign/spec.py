@@ -198,7 +198,7 @@ def set_parameter(sc: scn.Scenario, path: str, value: Any, source: Path | None =
 
 
 def _plain(value: Any) -> Any:
-    """numpy scalars as Python ones, and whole-valued floats as ints for int fields."""
+    """numpy scalars (and lists of them) as Python values, for the scenario's type checks."""
     if isinstance(value, np.generic):
         value = value.item()
     if isinstance(value, list):
