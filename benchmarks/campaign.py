@@ -72,13 +72,19 @@ def bench_one_worker(n_frames: int, tmp: Path) -> dict:
 
 
 def bench_scaling(n_runs: int, run_frames: int, tmp: Path) -> dict:
-    from farnav.campaign import run_campaign
+    """Submission to last result on warm workers (imports and catalog loaded by a first, tiny
+    campaign on the same cluster), so that the figure is the throughput, not the start-up."""
+    from farnav.campaign.engine import open_client, run_tasks
 
     spec = _spec(run_frames, list(range(1, n_runs + 1)), ["robust"])
-    out = {}
-    for w in (1, 2, 1, 2):
-        res = run_campaign(spec, tmp / f"scale{w}", workers=w, progress=False)
-        out.setdefault(w, []).append(res.engine.wall_time_s)
+    out: dict[int, list[float]] = {}
+    for w in (1, 2):
+        with open_client(None, w) as (client, info):
+            run_tasks(_spec(2, list(range(100, 100 + w)), ["robust"]), client, info,
+                      progress=False)
+            for _ in range(2):
+                run_tasks(spec, client, info, progress=False)
+                out.setdefault(w, []).append(info.wall_time_s)
     one, two = min(out[1]), min(out[2])
     return {"runs": n_runs, "run_frames": run_frames, "one_s": one, "two_s": two,
             "speedup": one / two, "all": out}
@@ -141,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         s = None if a.no_scaling else bench_scaling(a.runs, a.run_frames, tmp)
         lines += [] if s is None else ["## Scaling: one worker against two", "",
                   f"{s['runs']} far-16km runs of {s['run_frames']} frames, robust mode, "
-                  "LocalCluster, submission to last result, best of two:", "",
+                  "LocalCluster, warm workers, submission to last result, best of two:", "",
                   "| workers | s |", "|---|---|", f"| 1 | {s['one_s']:.2f} |",
                   f"| 2 | {s['two_s']:.2f} |", "",
                   f"Speed-up {s['speedup']:.2f} (goal >= 1.8: "
