@@ -11,6 +11,8 @@
 //! Images are row-major `f64` (signal, DN) or `u16` (frames), rows = y, pixel centres at integers.
 
 #![forbid(unsafe_code)]
+// `!(x > 0.0)` is meant: it also refuses NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod detector;
 pub mod stamps;

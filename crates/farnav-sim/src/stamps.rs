@@ -74,6 +74,7 @@ pub struct Source {
 /// `(0, 0)` without defocus), as `defocus_offsets` of the reference makes them;
 /// `defocus_radius_px` the pillbox radius (sets the stamp size); `max_blur_steps` the cap on the
 /// samples along the motion.
+#[allow(clippy::too_many_arguments)]
 pub fn draw_stamps(
     image: &mut [f64],
     width: usize,
