@@ -345,3 +345,361 @@ class StarDatabase:
 
 def _meta_path(path: Path) -> Path:
     return path.with_name(path.name + ".json")
+
+
+# --- Cold start: the attitude prior the core is given when the telemetry has none or is wrong ---
+
+ARCSEC_RAD = math.pi / (180.0 * 3600.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ColdStartConfig:
+    """How lost-in-space identification and the sparse-star mount filter aid the core.
+
+    Attributes:
+        enabled: run lost-in-space on frames without attitude and to check the mount.
+        min_matches: fewest matched stars for a lost-in-space solution to be trusted.
+        mount_check_deg: a lost-in-space mount farther than this from the current estimate
+            replaces it (the core's consensus absorbs errors below about 1 deg), degrees.
+        check_frames: frames in a row without any star identified (while clusters are seen)
+            before the mount is checked again by lost-in-space.
+        stack_frames: frames of the telemetry-joined stack tried when one frame alone does
+            not solve.
+        stack_merge_px: sightings of one star in the stack closer than this merge, pixels.
+        centroid_sigma_px: centroid noise of an identified star in the mount filter, pixels.
+        mount_sigma0_deg: a-priori uncertainty of the camera.toml mount, degrees.
+        lis_sigma_arcsec: uncertainty of a mount from one lost-in-space solution, arcsec.
+        mount_drift_arcsec: random walk of the mount per frame (thermal drift), arcsec.
+        vote_frames: frames whose candidate star offsets vote for a mount shift when no star
+            is identified and lost-in-space cannot solve (one to three stars a frame).
+        vote_radius_px: largest offset between a predicted star and a cluster that votes.
+        vote_min: fewest votes, from at least three frames, for a shift to be taken.
+    """
+
+    enabled: bool = True
+    min_matches: int = 5
+    mount_check_deg: float = 0.3
+    check_frames: int = 3
+    stack_frames: int = 6
+    stack_merge_px: float = 3.0
+    centroid_sigma_px: float = 0.3
+    mount_sigma0_deg: float = 0.5
+    lis_sigma_arcsec: float = 60.0
+    mount_drift_arcsec: float = 0.2
+    vote_frames: int = 12
+    vote_radius_px: float = 60.0
+    vote_min: int = 6
+
+
+def _rot(q) -> Rotation:
+    return Rotation.from_quat(np.asarray(q, dtype=float))
+
+
+def _cross_matrix(p: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) matrices [p]x with [p]x v = p x v."""
+    z = np.zeros(len(p))
+    return np.stack([np.stack([z, -p[:, 2], p[:, 1]], -1),
+                     np.stack([p[:, 2], z, -p[:, 0]], -1),
+                     np.stack([-p[:, 1], p[:, 0], z], -1)], 1)
+
+
+@dataclass
+class FrameAid:
+    """What the cold start did for one frame.
+
+    Attributes:
+        q_body_for_core: the attitude given to the core (x, y, z, w), or None: no attitude
+            by any means (the frame is a ``no_attitude`` result).
+        source: ``"telemetry"``, ``"lost_in_space"``, ``"stacked"``, ``"propagated"`` or
+            ``"none"``.
+        n_matches: stars matched by lost-in-space, 0 when it did not run or failed.
+    """
+
+    q_body_for_core: np.ndarray | None
+    source: str
+    n_matches: int = 0
+
+
+class ColdStart:
+    """The ground segment's aid to the core: attitude for frames without telemetry attitude,
+    the mount when the a-priori one is degrees off, and a mount filter that learns from one or
+    two identified stars a frame.
+
+    The core is given ``q_body = M_core^-1 * q_cam_guess`` (``M_core`` its own mount estimate),
+    so that its prior camera attitude is the guess whatever its mount filter holds; the core's
+    own refinement on the frame (its mount moving from ``M_core`` to ``M_core'``) is applied to
+    the effective mount ``M`` on frames with telemetry attitude: the reported mount is ``M``.
+
+    Args:
+        camera: the camera model.
+        database: the lost-in-space database of this camera (None: no lost-in-space).
+        stars: the star table the core identifies against (for the mount filter and votes).
+        q_cam_from_body_prior: the a-priori mount of camera.toml (x, y, z, w).
+        config: the cold-start parameters.
+        detect: ``image -> clusters`` (dict with ``x``, ``y``, ``peak``, ``n_pixels``), the
+            core's detector, run before the core only on frames that need lost-in-space.
+    """
+
+    def __init__(self, camera: Camera, database: StarDatabase | None, stars,
+                 q_cam_from_body_prior, config: ColdStartConfig | None = None, detect=None):
+        self.camera = camera
+        self.db = database
+        self.config = config or ColdStartConfig()
+        self._detect = detect
+        self.mount = _rot(q_cam_from_body_prior)
+        self._hip_row = {int(h): i for i, h in enumerate(stars.hip)}
+        self._los = stars.los_j2000()
+        self._mag = np.asarray(stars.mag, dtype=float)
+        self._sigma_rad = self.config.centroid_sigma_px / camera.fx
+        self._info = np.eye(3) / math.radians(self.config.mount_sigma0_deg) ** 2
+        self.verified = False
+        self._n_dark = 0
+        self._stack: list[tuple[np.ndarray, np.ndarray, Rotation]] = []
+        self._votes: list[np.ndarray] = []
+        self._last: list[tuple[float, Rotation]] = []
+
+    # -- before the core --
+
+    def before(self, image: np.ndarray, t_j2000_s: float, q_body_from_j2000,
+               q_core_mount) -> FrameAid:
+        """The attitude to give the core for this frame."""
+        m_core = _rot(q_core_mount)
+        if q_body_from_j2000 is None:
+            return self._without_attitude(image, t_j2000_s, m_core)
+        q_tel = _rot(q_body_from_j2000)
+        aid_source, n = "telemetry", 0
+        if self.config.enabled and self.db is not None and not self.verified:
+            cl = self._clusters(image)
+            sol, how = self._solve(cl, q_tel)
+            if sol is not None:
+                n = sol.n_matches
+                m_lis = _rot(sol.q_cam_from_j2000) * q_tel.inv()
+                if (m_lis * self.mount.inv()).magnitude() > math.radians(
+                        self.config.mount_check_deg):
+                    self.mount = m_lis
+                    self._info = np.eye(3) / (self.config.lis_sigma_arcsec * ARCSEC_RAD) ** 2
+                    self._votes.clear()
+                    aid_source = how
+                self.verified = True
+        q_feed = m_core.inv() * self.mount * q_tel
+        return FrameAid(q_feed.as_quat(), aid_source, n)
+
+    def _clusters(self, image: np.ndarray) -> dict:
+        if self._detect is None:
+            return {"x": np.empty(0), "y": np.empty(0), "peak": np.empty(0),
+                    "n_pixels": np.empty(0)}
+        return self._detect(image)
+
+    def _solve(self, cl: dict, q_tel: Rotation | None) -> tuple[Solution | None, str]:
+        xy = np.column_stack([cl["x"], cl["y"]])
+        b = np.asarray(cl["peak"], dtype=float) * np.asarray(cl["n_pixels"], dtype=float)
+        sol = self.db.solve(xy, b) if len(xy) >= 4 else None
+        if sol is not None and sol.n_matches >= self.config.min_matches:
+            return sol, "lost_in_space"
+        if q_tel is None:
+            return None, "none"
+        # Stack this frame with the previous ones, joined by the telemetry's relative rotation.
+        self._stack.append((xy, b, q_tel))
+        del self._stack[:-self.config.stack_frames]
+        if len(self._stack) < 2:
+            return None, "none"
+        sol = self._solve_stack()
+        if sol is not None and sol.n_matches >= self.config.min_matches:
+            return sol, "stacked"
+        return None, "none"
+
+    def _solve_stack(self) -> Solution | None:
+        """Lost-in-space on the union of the stacked frames in the last frame's pinhole frame."""
+        q_ref = self._stack[-1][2]
+        cam = self.camera
+        pts, bright, count = [], [], []
+        for xy, b, q_tel in self._stack:
+            d = cam.unproject(xy)
+            # Camera k to the last camera through the body: M q_ref q_k^-1 M^-1.
+            rel = self.mount * q_ref * q_tel.inv() * self.mount.inv()
+            d0 = rel.apply(d)
+            ok = d0[:, 2] > 0
+            uv = np.column_stack([cam.fx * d0[ok, 0] / d0[ok, 2], cam.fx * d0[ok, 1] / d0[ok, 2]])
+            for p, bb in zip(uv, b[ok]):
+                if pts:
+                    dist = np.hypot(*(np.asarray(pts) - p).T)
+                    i = int(np.argmin(dist))
+                    if dist[i] < self.config.stack_merge_px:
+                        count[i] += 1
+                        bright[i] = max(bright[i], bb)
+                        continue
+                pts.append(p)
+                bright.append(bb)
+                count.append(1)
+        if len(pts) < 4:
+            return None
+        uv = np.asarray(pts)
+        rank = np.asarray(count) * 1e6 + np.asarray(bright) / max(max(bright), 1e-12)
+        order = np.argsort(-rank, kind="stable")
+        half_w = max(cam.width / 2.0, float(np.max(np.abs(uv[:, 0]))) + 2.0)
+        half_h = max(cam.height / 2.0, float(np.max(np.abs(uv[:, 1]))) + 2.0)
+        return self.db.solve_pinhole(np.column_stack([uv[order], rank[order]]),
+                                     width=int(2 * half_w) + 1, height=int(2 * half_h) + 1)
+
+    def _without_attitude(self, image, t: float, m_core: Rotation) -> FrameAid:
+        if self.config.enabled and self.db is not None:
+            sol, how = self._solve(self._clusters(image), None)
+            if sol is not None:
+                q = _rot(sol.q_cam_from_j2000)
+                return FrameAid((m_core.inv() * q).as_quat(), how, sol.n_matches)
+        q = self._propagate(t)
+        if q is None:
+            return FrameAid(None, "none")
+        return FrameAid((m_core.inv() * q).as_quat(), "propagated")
+
+    def _propagate(self, t: float) -> Rotation | None:
+        """The camera attitude at ``t`` at the rate of the last two frames (constant rate)."""
+        if not self._last:
+            return None
+        t1, q1 = self._last[-1]
+        if len(self._last) < 2:
+            return q1
+        t0, q0 = self._last[-2]
+        if not t1 > t0:
+            return q1
+        rate = (q1 * q0.inv()).as_rotvec() / (t1 - t0)
+        return Rotation.from_rotvec(rate * (t - t1)) * q1
+
+    # -- after the core --
+
+    def after(self, t_j2000_s: float, q_body_from_j2000, aid: FrameAid, result,
+              q_core_mount_before, q_core_mount_after) -> dict:
+        """Learn from the core's result; returns the values to report: ``q_cam_from_j2000``,
+        ``los_j2000`` (or None to keep the core's), ``q_cam_from_body`` and
+        ``mount_sigma_arcsec``."""
+        d_core = _rot(q_core_mount_after) * _rot(q_core_mount_before).inv()
+        cl = result.clusters
+        hip = np.asarray(cl["hip"])
+        stars = np.flatnonzero(hip > 0)
+        q_ab = _rot(result.q_aberration)
+        out = {"q_cam_from_j2000": None, "los_j2000": None}
+        if q_body_from_j2000 is not None:
+            q_tel = _rot(q_body_from_j2000)
+            self.mount = d_core * self.mount
+            q_cam = self.mount * q_tel
+            if stars.size:
+                self._n_dark = 0
+                self.verified = True
+                self._filter(cl, stars, q_ab, q_tel)
+            else:
+                self._dark_frame(cl, q_ab, q_tel)
+            out["q_cam_from_body"] = self.mount.as_quat()
+        else:
+            # No telemetry: the attitude is the fit to this frame's identified stars.
+            q_cam = _rot(result.q_cam_from_j2000)
+            if stars.size >= 2:
+                q_cam = q_ab * self._fit(cl, stars)
+                out["q_cam_from_j2000"] = q_cam.as_quat()
+                if result.target_found:
+                    r_cam = self.camera.unproject(np.array([[result.target_x, result.target_y]]))
+                    out["los_j2000"] = q_cam.inv().apply(r_cam[0])
+            out["q_cam_from_body"] = self.mount.as_quat()
+        self._last.append((t_j2000_s, q_cam))
+        del self._last[:-2]
+        out["mount_sigma_arcsec"] = self.mount_sigma_arcsec()
+        return out
+
+    def mount_sigma_arcsec(self) -> float:
+        """1-sigma uncertainty of the mount along its worst axis, arcsec."""
+        cov = np.linalg.inv(self._info)
+        return float(math.sqrt(max(np.linalg.eigvalsh(cov)))) / ARCSEC_RAD
+
+    def _dirs(self, cl: dict, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Measured camera directions and J2000 star directions of identified clusters."""
+        xy = np.column_stack([np.asarray(cl["x"])[rows], np.asarray(cl["y"])[rows]])
+        hip = np.asarray(cl["hip"])[rows]
+        keep = np.array([int(h) in self._hip_row for h in hip], dtype=bool)
+        r = np.array([self._los[self._hip_row[int(h)]] for h in hip[keep]]).reshape(-1, 3)
+        return self.camera.unproject(xy[keep]), r
+
+    def _fit(self, cl: dict, rows: np.ndarray) -> Rotation:
+        u, r = self._dirs(cl, rows)
+        rot, _ = Rotation.align_vectors(u, r)
+        return rot
+
+    def _filter(self, cl: dict, rows: np.ndarray, q_ab: Rotation, q_tel: Rotation) -> None:
+        """One step of the mount filter: each identified star gives two constraints on the
+        small rotation ``theta`` (camera frame) of ``M <- exp(theta) M``."""
+        u, r = self._dirs(cl, rows)
+        if not len(u):
+            return
+        drift = (self.config.mount_drift_arcsec * ARCSEC_RAD) ** 2
+        self._info = np.linalg.inv(np.linalg.inv(self._info) + drift * np.eye(3))
+        p = (q_ab.inv() * self.mount * q_tel).apply(r)
+        a = -_cross_matrix(p)  # u - p = theta x p = -[p]x theta
+        w = 1.0 / self._sigma_rad ** 2
+        h = w * np.einsum("nji,njk->ik", a, a)
+        g = w * np.einsum("nji,nj->i", a, u - p)
+        theta = np.linalg.solve(self._info + h, g)
+        self._info = self._info + h
+        self.mount = Rotation.from_rotvec(theta) * self.mount
+
+    def _dark_frame(self, cl: dict, q_ab: Rotation, q_tel: Rotation) -> None:
+        """A frame with telemetry but no star identified: count it, and let its cluster-to-
+        predicted-star offsets vote for a mount shift."""
+        x, y = np.asarray(cl["x"], dtype=float), np.asarray(cl["y"], dtype=float)
+        if x.size == 0:
+            return
+        self._n_dark += 1
+        if self._n_dark >= self.config.check_frames:
+            self.verified = False
+        q_app = q_ab.inv() * self.mount * q_tel
+        cam = self.camera
+        d = q_app.apply(self._los)
+        vis = d[:, 2] > 0.5
+        px = cam.project(d[vis])
+        on = cam.in_image(px, -self.config.vote_radius_px)
+        pred = px[on]
+        if not len(pred):
+            return
+        off = (np.column_stack([x, y])[:, None, :] - pred[None, :, :]).reshape(-1, 2)
+        off = off[np.hypot(off[:, 0], off[:, 1]) <= self.config.vote_radius_px]
+        self._votes.append(off)
+        del self._votes[:-self.config.vote_frames]
+        self._try_votes()
+
+    def _try_votes(self) -> None:
+        if len(self._votes) < 3:
+            return
+        bin_px = 2.0
+        r = self.config.vote_radius_px
+        edges = np.arange(-r, r + bin_px, bin_px)
+        hist = np.zeros((len(edges) - 1, len(edges) - 1))
+        frames = np.zeros_like(hist)
+        for off in self._votes:
+            h, _, _ = np.histogram2d(off[:, 0], off[:, 1], bins=[edges, edges])
+            # Smooth over neighbour bins: an offset near a bin edge still counts.
+            hs = h.copy()
+            hs[1:] += h[:-1]
+            hs[:-1] += h[1:]
+            hs2 = hs.copy()
+            hs2[:, 1:] += hs[:, :-1]
+            hs2[:, :-1] += hs[:, 1:]
+            hist += hs2
+            frames += hs2 > 0
+        i, j = np.unravel_index(int(np.argmax(hist)), hist.shape)
+        if hist[i, j] < self.config.vote_min or frames[i, j] < 3:
+            return
+        dx = 0.5 * (edges[i] + edges[i + 1])
+        dy = 0.5 * (edges[j] + edges[j + 1])
+        # Refine with the offsets in the winning cell.
+        allv = np.concatenate(self._votes)
+        near = np.hypot(allv[:, 0] - dx, allv[:, 1] - dy) <= 1.5 * bin_px
+        if np.count_nonzero(near) >= self.config.vote_min:
+            dx, dy = np.median(allv[near], axis=0)
+        if math.hypot(dx, dy) < 1.0:
+            return
+        cam = self.camera
+        c = np.array([[cam.principal_point[0], cam.principal_point[1]]])
+        a = cam.unproject(c)[0]
+        b = cam.unproject(c + np.array([[dx, dy]]))[0]
+        rot, _ = Rotation.align_vectors(b[None, :], a[None, :])
+        self.mount = rot * self.mount
+        self._info = np.eye(3) / (2.0 * bin_px / cam.fx) ** 2
+        self._votes.clear()
+        self._n_dark = 0

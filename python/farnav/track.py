@@ -26,12 +26,12 @@ from tqdm import tqdm
 from .config import PipelineConfig, load_config
 from .errors import ConfigError, FrameError, InputError, SequenceError
 from .sequence import Sequence
-from .spec import RESULTS_COLUMNS, atomic_write, format_float
+from .spec import RESULTS_COLUMNS, atomic_write, format_float, julian_epoch_year
 
 RESULTS_EXTRA_COLUMNS = (
     "q_cam_from_body_x", "q_cam_from_body_y", "q_cam_from_body_z", "q_cam_from_body_w",
     "q_aberration_x", "q_aberration_y", "q_aberration_z", "q_aberration_w",
-    "attitude_updated", "target_confidence", "target_flags", "status",
+    "attitude_updated", "target_confidence", "target_flags", "status", "mount_sigma_arcsec",
 )
 """Columns farnav writes after the spec's required ones (docs/design.md)."""
 
@@ -47,9 +47,9 @@ CLUSTER_CLASSES = ("unknown", "star", "target", "hotspot")
 _UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
 
 NO_ATTITUDE_STATUS = "no_attitude"
-"""Status of a frame without spacecraft attitude (empty telemetry, outside attitude.aem): it is
-not given to the core (lost-in-space identification does not exist yet) and the tracker state is
-kept."""
+"""Status of a frame whose camera attitude nothing gives: no telemetry attitude (empty fields,
+outside attitude.aem), lost-in-space finds no pattern and no earlier frame to propagate from. It
+is not given to the core, no line of sight is reported and the tracker state is kept."""
 
 
 @dataclass(frozen=True)
@@ -168,17 +168,23 @@ def _fmt_vec(v: Any, n: int) -> list[str]:
     return [format_float(float(x), _UNIT_DIGITS) for x in np.asarray(v, dtype=float)]
 
 
-def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
+def _results_row(frame: str, time_utc: str, r: Any, aid: dict | None = None) -> list[str]:
+    """A results row of the core's result ``r``; ``aid``: the cold start's values
+    (:meth:`farnav.lost_in_space.ColdStart.after`), which replace the core's where not None."""
+    aid = aid or {}
     found = bool(r.target_found)
     row = [frame, time_utc, "1" if found else "0"]
     if found:
         row += [format_float(float(r.target_x)), format_float(float(r.target_y))]
-        row += _fmt_vec(r.los_j2000, 3)
+        los = aid.get("los_j2000")
+        row += _fmt_vec(r.los_j2000 if los is None else los, 3)
     else:
         row += [""] * 5
-    row += _fmt_vec(r.q_cam_from_j2000, 4)
+    q_cam = aid.get("q_cam_from_j2000")
+    row += _fmt_vec(r.q_cam_from_j2000 if q_cam is None else q_cam, 4)
     row += [str(int(r.n_clusters)), str(int(r.n_stars)), str(int(r.n_hotspots))]
-    row += _fmt_vec(r.q_cam_from_body, 4)
+    q_mount = aid.get("q_cam_from_body")
+    row += _fmt_vec(r.q_cam_from_body if q_mount is None else q_mount, 4)
     row += _fmt_vec(r.q_aberration, 4)
     row.append("1" if r.attitude_updated else "0")
     if found:
@@ -186,6 +192,8 @@ def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
     else:
         row += ["", ""]
     row.append(str(r.status))
+    sigma = aid.get("mount_sigma_arcsec")
+    row.append("" if sigma is None else format_float(float(sigma), 6))
     return row
 
 
@@ -263,6 +271,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         decoded.close()
         raise
 
+    cold = _cold_start(pipe, seq, config)
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
     q_cam_last = None
@@ -282,22 +291,28 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         bar = tqdm(total=len(seq), desc="track", unit="frame", disable=not progress)
         try:
             for fr, image in zip(seq.frames, decoded):
-                if fr.q_body_from_j2000 is None:
+                t0 = time.perf_counter()
+                aid = cold.before(image, fr.t_j2000_s, fr.q_body_from_j2000,
+                                  pipe.q_cam_from_body)
+                if aid.q_body_for_core is None:
                     rw.writerow(_no_attitude_row(fr.frame, fr.time_utc, q_cam_last))
                     n_stars.append(0)
                     bar.update(1)
                     continue
-                t0 = time.perf_counter()
+                q_mount_before = pipe.q_cam_from_body
                 try:
-                    r = pipe.process(image, fr.t_j2000_s, fr.q_body_from_j2000, fr.v_j2000_mps)
+                    r = pipe.process(image, fr.t_j2000_s, aid.q_body_for_core, fr.v_j2000_mps)
                 except FrameError as exc:
                     raise FrameError(f"rejected by the pipeline: {exc}", path=fr.path) from exc
                 except InputError as exc:
                     raise SequenceError(f"rejected by the pipeline: {exc}",
                                         path=seq.telemetry_path, row=fr.row) from exc
                 core_s += time.perf_counter() - t0
-                rw.writerow(_results_row(fr.frame, fr.time_utc, r))
-                q_cam_last = r.q_cam_from_j2000
+                extra = cold.after(fr.t_j2000_s, fr.q_body_from_j2000, aid, r, q_mount_before,
+                                   pipe.q_cam_from_body)
+                rw.writerow(_results_row(fr.frame, fr.time_utc, r, extra))
+                q_cam_last = (r.q_cam_from_j2000 if extra.get("q_cam_from_j2000") is None
+                              else extra["q_cam_from_j2000"])
                 if tdm_path is not None and r.target_found:
                     tdm_times.append(fr.time_utc)
                     tdm_los.append(np.asarray(r.los_j2000, dtype=float))
@@ -325,6 +340,29 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=decoded.wait_s,
         workers=workers)
 
+
+
+def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig) -> Any:
+    """The lost-in-space and sparse-star aid of a run, its database loaded (built and cached on
+    first use) for the sequence's camera at the epoch of its first frame."""
+    from . import _core
+    from .lost_in_space import ColdStart, StarDatabase
+    from .pipeline import capacities_for, load_star_catalog
+
+    epoch = julian_epoch_year(seq.frames[0].t_j2000_s)
+    db = StarDatabase.cached(seq.camera, epoch)
+    detect_cfg = config.to_core_dict()["detect"]
+    caps = capacities_for(seq.camera)
+    saturation = float(seq.camera.saturation)
+
+    def detect(image: np.ndarray) -> dict:
+        clusters, _ = _core.detect(image, saturation, detect_cfg,
+                                   {"max_clusters": caps["max_clusters"],
+                                    "max_runs": caps["max_runs"]})
+        return clusters
+
+    return ColdStart(seq.camera, db, load_star_catalog(config, seq.frames[0].t_j2000_s),
+                     seq.q_cam_from_body, detect=detect)
 
 
 _CAMERA_KEYS = ("width", "height", "principal_point", "focal_length_mm", "pixel_size_um",
