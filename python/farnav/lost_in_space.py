@@ -57,6 +57,8 @@ MAX_PATTERNS_CHECKED = 20000
 """Image 4-star patterns tested before a solve gives up: bounds the time by work, not by clock,
 so the outcome is the same on every machine."""
 
+ARCSEC_RAD = math.pi / (180.0 * 3600.0)
+
 # The solver's camera frame is +x right, +y down, +z boresight, as farnav's; checked by
 # tests/test_lost_in_space.py against simulated frames of known attitude.
 
@@ -333,13 +335,27 @@ class StarDatabase:
         dt_ms = 1e3 * (time.perf_counter() - t0)
         if not res:
             return None
-        dcm = np.asarray(res.rotation_matrix_icrs_to_camera, dtype=float)
-        q = Rotation.from_matrix(dcm).as_quat()
         matched = np.asarray(res.matched_centroids, dtype=int)
-        return Solution(q_cam_from_j2000=q, n_matches=int(res.num_matches),
-                        matched_hip=np.asarray(res.matched_catalog_ids, dtype=np.int64),
-                        matched_index=idx[matched] if matched.size else matched,
-                        rmse_arcsec=float(res.rmse_arcsec), probability=float(res.probability),
+        hip = np.asarray(res.matched_catalog_ids, dtype=np.int64)
+        rot = Rotation.from_matrix(np.asarray(res.rotation_matrix_icrs_to_camera, dtype=float))
+        rmse = float(res.rmse_arcsec)
+        if matched.size >= 2:
+            # The solver also fits the plate scale; with the camera's focal length known, the
+            # rotation alone is fitted to the matches (q-method, as eq. 14).
+            fx = self.camera.fx
+            d = np.column_stack([cents[matched, 0] / fx, cents[matched, 1] / fx,
+                                 np.ones(matched.size)])
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            stars = [self._db.get_star_by_id(int(h)) for h in hip]
+            ra = np.radians([st.ra_deg for st in stars])
+            dec = np.radians([st.dec_deg for st in stars])
+            r = np.column_stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)])
+            rot, _ = Rotation.align_vectors(d, r)
+            cosang = np.clip(np.sum(rot.apply(r) * d, axis=1), -1.0, 1.0)
+            rmse = float(np.sqrt(np.mean(np.arccos(cosang) ** 2))) / ARCSEC_RAD
+        return Solution(q_cam_from_j2000=rot.as_quat(), n_matches=int(res.num_matches),
+                        matched_hip=hip, matched_index=idx[matched] if matched.size else matched,
+                        rmse_arcsec=rmse, probability=float(res.probability),
                         solve_time_ms=dt_ms)
 
 
@@ -348,8 +364,6 @@ def _meta_path(path: Path) -> Path:
 
 
 # --- Cold start: the attitude prior the core is given when the telemetry has none or is wrong ---
-
-ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -373,7 +387,13 @@ class ColdStartConfig:
         vote_frames: frames whose candidate star offsets vote for a mount shift when no star
             is identified and lost-in-space cannot solve (one to three stars a frame).
         vote_radius_px: largest offset between a predicted star and a cluster that votes.
-        vote_min: fewest votes, from at least three frames, for a shift to be taken.
+        vote_stars: predicted stars per frame that vote, the brightest in the field.
+        vote_min: fewest votes for a shift to be taken.
+        vote_min_frames: fewest frames those votes come from.
+        gate_px: an identified star farther than this from its prediction (and than three
+            sigma of the mount) does not update the mount filter, pixels.
+        core_trust_stars: fewest identified stars for the core's own mount update to be taken
+            (below, the sparse-star filter alone updates the mount).
     """
 
     enabled: bool = True
@@ -388,7 +408,11 @@ class ColdStartConfig:
     mount_drift_arcsec: float = 0.2
     vote_frames: int = 12
     vote_radius_px: float = 60.0
-    vote_min: int = 6
+    vote_stars: int = 6
+    vote_min: int = 8
+    vote_min_frames: int = 4
+    gate_px: float = 3.0
+    core_trust_stars: int = 8
 
 
 def _rot(q) -> Rotation:
@@ -580,14 +604,22 @@ class ColdStart:
         out = {"q_cam_from_j2000": None, "los_j2000": None}
         if q_body_from_j2000 is not None:
             q_tel = _rot(q_body_from_j2000)
-            self.mount = d_core * self.mount
-            q_cam = self.mount * q_tel
+            # The core's own mount step is taken when its fit had stars enough; with fewer its
+            # start-up schedule would jump to a few-star measurement, which the filter below
+            # weighs against what earlier frames taught instead.
+            if result.attitude_updated and int(result.n_stars) >= self.config.core_trust_stars:
+                self.mount = d_core * self.mount
             if stars.size:
                 self._n_dark = 0
                 self.verified = True
                 self._filter(cl, stars, q_ab, q_tel)
             else:
                 self._dark_frame(cl, q_ab, q_tel)
+            q_cam = self.mount * q_tel
+            out["q_cam_from_j2000"] = q_cam.as_quat()
+            if result.target_found:
+                r_cam = self.camera.unproject(np.array([[result.target_x, result.target_y]]))
+                out["los_j2000"] = q_cam.inv().apply(r_cam[0])
             out["q_cam_from_body"] = self.mount.as_quat()
         else:
             # No telemetry: the attitude is the fit to this frame's identified stars.
@@ -631,6 +663,14 @@ class ColdStart:
         drift = (self.config.mount_drift_arcsec * ARCSEC_RAD) ** 2
         self._info = np.linalg.inv(np.linalg.inv(self._info) + drift * np.eye(3))
         p = (q_ab.inv() * self.mount * q_tel).apply(r)
+        # Gate: a star the mount's uncertainty cannot explain is a wrong identification.
+        res = np.linalg.norm(u - p, axis=1)
+        gate = max(self.config.gate_px / self.camera.fx,
+                   3.0 * self.mount_sigma_arcsec() * ARCSEC_RAD)
+        ok = res <= gate
+        if not ok.any():
+            return
+        u, p = u[ok], p[ok]
         a = -_cross_matrix(p)  # u - p = theta x p = -[p]x theta
         w = 1.0 / self._sigma_rad ** 2
         h = w * np.einsum("nji,njk->ik", a, a)
@@ -640,9 +680,12 @@ class ColdStart:
         self.mount = Rotation.from_rotvec(theta) * self.mount
 
     def _dark_frame(self, cl: dict, q_ab: Rotation, q_tel: Rotation) -> None:
-        """A frame with telemetry but no star identified: count it, and let its cluster-to-
-        predicted-star offsets vote for a mount shift."""
-        x, y = np.asarray(cl["x"], dtype=float), np.asarray(cl["y"], dtype=float)
+        """A frame with telemetry but no star identified: count it, and let the offsets from
+        its brightest predicted stars to its unexplained clusters vote for a mount shift."""
+        cls = np.asarray(cl["class"])
+        free = cls == 0  # neither star, nor target, nor hot spot
+        x = np.asarray(cl["x"], dtype=float)[free]
+        y = np.asarray(cl["y"], dtype=float)[free]
         if x.size == 0:
             return
         self._n_dark += 1
@@ -651,12 +694,14 @@ class ColdStart:
         q_app = q_ab.inv() * self.mount * q_tel
         cam = self.camera
         d = q_app.apply(self._los)
-        vis = d[:, 2] > 0.5
+        vis = np.flatnonzero(d[:, 2] > 0.5)
         px = cam.project(d[vis])
-        on = cam.in_image(px, -self.config.vote_radius_px)
-        pred = px[on]
-        if not len(pred):
+        on = np.flatnonzero(cam.in_image(px, -self.config.vote_radius_px))
+        if not on.size:
             return
+        # Only the brightest predicted stars: as many as a short exposure can show.
+        on = on[np.argsort(self._mag[vis[on]], kind="stable")][:self.config.vote_stars]
+        pred = px[on]
         off = (np.column_stack([x, y])[:, None, :] - pred[None, :, :]).reshape(-1, 2)
         off = off[np.hypot(off[:, 0], off[:, 1]) <= self.config.vote_radius_px]
         self._votes.append(off)
@@ -683,7 +728,12 @@ class ColdStart:
             hist += hs2
             frames += hs2 > 0
         i, j = np.unravel_index(int(np.argmax(hist)), hist.shape)
-        if hist[i, j] < self.config.vote_min or frames[i, j] < 3:
+        if hist[i, j] < self.config.vote_min or frames[i, j] < self.config.vote_min_frames:
+            return
+        # The peak must stand out: no other cell away from it with half its votes.
+        far = np.ones_like(hist, dtype=bool)
+        far[max(0, i - 3):i + 4, max(0, j - 3):j + 4] = False
+        if far.any() and hist[far].max() > 0.5 * hist[i, j]:
             return
         dx = 0.5 * (edges[i] + edges[i + 1])
         dy = 0.5 * (edges[j] + edges[j + 1])

@@ -1,0 +1,243 @@
+"""Cold start: lost-in-space identification, mount errors of degrees, attitude outages, sparse-star
+mount calibration (``farnav.lost_in_space`` and ``farnav track``).
+
+References are independent of farnav: simulated frames against the simulator's truth (scipy
+rotations), the real night-sky frames against cedar-solve's solution
+(``tests/data/real_sky_reference.json``, made by ``tests/data/make_real_sky_reference.py``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from farnav.camera import Camera
+from farnav.catalog import load_hipparcos
+from farnav.errors import ConfigError
+from farnav.evaluate import evaluate_sequences
+from farnav.lost_in_space import Fingerprint, StarDatabase
+from farnav.simulate import override, preset_scenario, replace, simulate
+from farnav.track import NO_ATTITUDE_STATUS, track_sequence
+
+DATA = Path(__file__).parent / "data"
+REAL_SKY = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-sky"
+if not REAL_SKY.is_dir():
+    REAL_SKY = Path("/work/shared/data/real-sky")
+ARCSEC = math.pi / (180.0 * 3600.0)
+EPOCH = 2012.3
+_Q = ("q_body_from_j2000_x", "q_body_from_j2000_y", "q_body_from_j2000_z", "q_body_from_j2000_w")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _private_cache(tmp_path_factory):
+    """Databases built into a cache of this module, not the user's."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FARNAV_CACHE", str(tmp_path_factory.mktemp("cache")))
+        yield
+
+
+@pytest.fixture(scope="module")
+def vbs_db() -> StarDatabase:
+    return StarDatabase.cached(Camera.vbs(), EPOCH)
+
+
+def _field(camera: Camera, q: Rotation, n_stars: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """The ``n_stars`` brightest stars of the field of ``q`` (0.1 px noise) plus 3 false points."""
+    stars = load_hipparcos(7.0, EPOCH)
+    d = q.apply(stars.los_j2000())
+    px = camera.project(d)
+    m = np.flatnonzero((d[:, 2] > 0) & camera.in_image(px, 2.0))
+    m = m[np.argsort(stars.mag[m])][:n_stars]
+    xy = np.vstack([px[m] + rng.normal(0, 0.1, (len(m), 2)),
+                    rng.uniform([0, 0], [camera.width - 1, camera.height - 1], (3, 2))])
+    b = np.concatenate([10 ** (-0.4 * stars.mag[m]), np.full(3, 10 ** (-0.4 * 4.0))])
+    return xy, b
+
+
+def _boresight_arcsec(q_a, q_b) -> float:
+    """Angle between the J2000 boresights (+z) of two camera attitudes, arcsec."""
+    za = Rotation.from_quat(q_a).inv().apply([0.0, 0.0, 1.0])
+    zb = Rotation.from_quat(q_b).inv().apply([0.0, 0.0, 1.0])
+    return math.atan2(np.linalg.norm(np.cross(za, zb)), float(np.dot(za, zb))) / ARCSEC
+
+
+def test_lost_in_space_solves_simulated_fields(vbs_db):
+    """Random attitudes, 10 stars and 3 false points: every field solved, boresight within
+    10 arcsec and the attitude within 60 arcsec of the truth."""
+    rng = np.random.default_rng(140)
+    cam = Camera.vbs()
+    for _ in range(20):
+        q = Rotation.random(random_state=int(rng.integers(1 << 31)))
+        xy, b = _field(cam, q, 10, rng)
+        sol = vbs_db.solve(xy, b)
+        assert sol is not None
+        assert sol.n_matches >= 8
+        assert _boresight_arcsec(sol.q_cam_from_j2000, q.as_quat()) < 10.0
+        err = (Rotation.from_quat(sol.q_cam_from_j2000) * q.inv()).magnitude() / ARCSEC
+        assert err < 60.0
+        # The false points are not matched.
+        assert np.all(sol.matched_index < len(xy) - 3)
+
+
+def test_lost_in_space_needs_a_pattern(vbs_db):
+    """Three points are no pattern: no solution, no exception."""
+    assert vbs_db.solve(np.array([[10.0, 10.0], [100.0, 50.0], [300.0, 400.0]])) is None
+    assert vbs_db.solve(np.empty((0, 2))) is None
+
+
+def test_database_for_another_camera_or_catalog_is_refused(vbs_db, tmp_path):
+    path = tmp_path / "vbs.bin"
+    vbs_db.save(path)
+    assert StarDatabase.load(path, Camera.vbs(), EPOCH).fingerprint == vbs_db.fingerprint
+    other = Camera(focal_length_mm=50.0)
+    with pytest.raises(ConfigError, match="another camera or catalog.*fx_px"):
+        StarDatabase.load(path, other, EPOCH)
+    meta = json.loads((tmp_path / "vbs.bin.json").read_text())
+    meta["catalog_sha1"] = "0" * 40
+    (tmp_path / "vbs.bin.json").write_text(json.dumps(meta))
+    with pytest.raises(ConfigError, match="catalog_sha1"):
+        StarDatabase.load(path, Camera.vbs(), EPOCH)
+    (tmp_path / "vbs.bin.json").unlink()
+    with pytest.raises(ConfigError, match="not a farnav lost-in-space database"):
+        StarDatabase.load(path, Camera.vbs(), EPOCH)
+
+
+def test_fingerprint_names_what_differs():
+    a = Fingerprint.of(Camera.vbs(), EPOCH, 7.5)
+    b = Fingerprint.of(Camera(width=640), EPOCH, 7.5)
+    assert any(t.startswith("width") for t in a.mismatch(b))
+    assert a.key() != b.key()
+    assert not a.mismatch(Fingerprint.of(Camera.vbs(), EPOCH + 0.01, 7.5))
+
+
+@pytest.mark.skipif(not REAL_SKY.is_dir(), reason="shared real-sky frames not present")
+@pytest.mark.parametrize("name", ["Alt40_Azi-45", "Alt60_Azi135"])
+def test_real_sky_frames_without_prior_match_cedar_solve(name, tmp_path):
+    """The real frames, no attitude at all: farnav's apparent camera attitude (aberration
+    correction taken back out) within 10 arcsec of cedar-solve's."""
+    ref = json.loads((DATA / "real_sky_reference.json").read_text())["frames"][name]
+    seq = tmp_path / name
+    shutil.copytree(REAL_SKY / name, seq)
+    for p in seq.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    track_sequence(seq, progress=False)
+    row = next(csv.DictReader(open(seq / "results.csv", newline="")))
+    assert row["status"] != NO_ATTITUDE_STATUS
+    assert int(row["n_stars"]) >= 10
+    q_cam = Rotation.from_quat([float(row[f"q_cam_from_j2000_{k}"]) for k in "xyzw"])
+    q_ab = Rotation.from_quat([float(row[f"q_aberration_{k}"]) for k in "xyzw"])
+    apparent = q_ab.inv() * q_cam
+    err = (apparent * Rotation.from_quat(ref["q_cam_from_j2000"]).inv()).magnitude() / ARCSEC
+    assert err <= 10.0, f"{name}: {err:.1f} arcsec from cedar-solve"
+
+
+# --- whole sequences ---
+
+
+def _scenario(preset: str, n_frames: int, seed: int, **tables):
+    sc = override(preset_scenario(preset), n_frames=n_frames, seed=seed)
+    tables["sequence"] = {"frame_format": "tiff", **tables.get("sequence", {})}
+    return replace(sc, **tables)
+
+
+def _blank_attitude(seq_dir: Path, frames) -> None:
+    tel = seq_dir / "telemetry.csv"
+    with open(tel, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for i in frames:
+        for k in _Q:
+            rows[i][k] = ""
+    with open(tel, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _metrics(seq_dir: Path, results: Path) -> dict:
+    return evaluate_sequences([(seq_dir, results)], write_json=False).total
+
+
+def _within_1px(seq_dir: Path, results: Path) -> np.ndarray:
+    """Per frame: a hit with both line-of-sight axes within 1 px."""
+    fe = evaluate_sequences([(seq_dir, results)], write_json=False).frame_errors[0]
+    with np.errstate(invalid="ignore"):
+        return fe.hit & (np.abs(fe.err_x_px) < 1.0) & (np.abs(fe.err_y_px) < 1.0)
+
+
+def test_5_deg_mount_error_costs_no_frame(tmp_path):
+    """A 5 deg mount error: lost-in-space on the first frame gives the mount, the core tracks."""
+    sc = _scenario("far-16km", 12, 1405, camera={"mount_error_deg": 5.0})
+    seq = simulate(sc, tmp_path / "seq", progress=False)[0]
+    track_sequence(seq, progress=False)
+    m = _metrics(seq, seq / "results.csv")
+    assert m["hit_rate_pct"] >= 90.0
+    assert m["n_false_targets"] == 0
+    assert m["xy_err_lt_1px_pct"] == 100.0
+    assert m["mount_err_final_arcsec"] < 20.0
+
+
+def test_attitude_outage_first_15_and_middle_5_percent(tmp_path):
+    """Telemetry without attitude for the first 15 % and 5 % in the middle: those frames are
+    solved from the image, none is a no_attitude row, every line of sight within 1 px."""
+    n = 40
+    sc = _scenario("far-16km", n, 1406, camera={"mount_error_deg": 0.3})
+    full = simulate(sc, tmp_path / "seq", progress=False)[0]
+    blank = tmp_path / "blank"
+    shutil.copytree(full, blank)
+    gap = list(range(int(0.15 * n))) + list(range(n // 2, n // 2 + max(1, int(0.05 * n))))
+    _blank_attitude(blank, gap)
+    results = full / "results_outage.csv"
+    track_sequence(blank, results_path=results, progress=False)
+    rows = list(csv.DictReader(open(results, newline="")))
+    assert all(r["status"] != NO_ATTITUDE_STATUS for r in rows)
+    m = _metrics(full, results)
+    assert m["hit_rate_pct"] >= 95.0
+    assert m["n_false_targets"] == 0
+    assert m["xy_err_lt_1px_pct"] == 100.0
+
+
+def test_frame_that_nothing_solves_is_a_no_attitude_row(tmp_path):
+    """No attitude in the telemetry and no stars in the image: a no_attitude row with no line of
+    sight, no exception."""
+    sc = _scenario("far-16km", 3, 1408, stars={"enabled": False})
+    seq = simulate(sc, tmp_path / "seq", progress=False)[0]
+    _blank_attitude(seq, range(3))
+    track_sequence(seq, progress=False)
+    rows = list(csv.DictReader(open(seq / "results.csv", newline="")))
+    assert [r["status"] for r in rows] == [NO_ATTITUDE_STATUS] * 3
+    assert all(r["los_j2000_x"] == "" and r["target_found"] == "0" for r in rows)
+
+
+def test_sparse_star_mount_calibration(tmp_path):
+    """Close range, short exposures: 0 to 3 stars a frame, 0.25 deg mount error. Offsets vote
+    for the mount shift, the sparse-star filter refines it from single stars; the reported
+    sigma shrinks and the lines of sight of the calibrated frames are within 1 px."""
+    n = 60
+    sc = _scenario("far-3km", n, 1407, camera={"mount_error_deg": 0.25},
+                   exposure={"auto": False, "fixed_s": 0.005})
+    seq = simulate(sc, tmp_path / "seq", progress=False)[0]
+    truth = list(csv.DictReader(open(seq / "truth.csv", newline="")))
+    assert max(int(r["n_stars_visible"]) for r in truth) <= 6
+    assert np.mean([int(r["n_stars_visible"]) for r in truth]) < 2.0
+    track_sequence(seq, progress=False)
+    rows = list(csv.DictReader(open(seq / "results.csv", newline="")))
+    sigma = np.array([float(r["mount_sigma_arcsec"]) for r in rows])
+    assert sigma[-1] < 0.1 * sigma[0]
+    q_mount = Rotation.from_quat([[float(r[f"q_cam_from_body_{k}"]) for k in "xyzw"]
+                                  for r in rows])
+    q_true = Rotation.from_quat([[float(r[f"q_cam_from_body_{k}"]) for k in "xyzw"]
+                                 for r in truth])
+    err = (q_mount * q_true.inv())
+    # The boresight of the mount (what moves a line of sight near the centre) within 20 arcsec.
+    z = err.apply([0.0, 0.0, 1.0])
+    bore = np.degrees(np.arctan2(np.hypot(z[:, 0], z[:, 1]), z[:, 2])) * 3600
+    assert bore[-1] < 20.0
+    ok = _within_1px(seq, seq / "results.csv")
+    assert np.mean(ok[n // 2:]) >= 0.98
