@@ -241,22 +241,203 @@ def _summary(rows: list[dict]) -> dict:
             "time_median_ms": float(np.median([r["time_ms"] for r in rows])) if rows else 0.0}
 
 
+# --- Goals: whole sequences the project has not seen, defaults only ---
+
+GOAL_SEED = 90_014
+"""Seeds of the goal sequences (none of them used by a test or preset)."""
+
+
+def _blank_attitude(seq_dir: Path, frames) -> None:
+    import csv
+
+    tel = seq_dir / "telemetry.csv"
+    with open(tel, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for i in frames:
+        for k in "xyzw":
+            rows[i][f"q_body_from_j2000_{k}"] = ""
+    with open(tel, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _goal_scores(seq_dir: Path, results: Path, after: int = 0) -> dict:
+    """Hit, false and x/y-within-1-px rates of a run, over the frames from ``after`` on."""
+    import csv
+
+    from farnav.errors import SequenceError
+    from farnav.evaluate import evaluate_sequences
+
+    sl = slice(after, None)
+    try:
+        fe = evaluate_sequences([(seq_dir, results)], write_json=False).frame_errors[0]
+    except SequenceError:
+        # Rows without any camera attitude (no_attitude) cannot be scored by the evaluator.
+        with open(results, newline="") as fh:
+            rows = list(csv.DictReader(fh))[sl]
+        return {"frames": len(rows), "hit_pct": math.nan, "false_pct": math.nan,
+                "xy_1px_pct": math.nan,
+                "no_attitude": sum(r["status"] == "no_attitude" for r in rows),
+                "mount_sigma_final_arcsec": math.nan}
+    vis, hit, false = fe.visible[sl], fe.hit[sl], fe.false_target[sl]
+    with np.errstate(invalid="ignore"):
+        ok = hit & (np.abs(fe.err_x_px[sl]) < 1.0) & (np.abs(fe.err_y_px[sl]) < 1.0)
+    found = fe.found[sl]
+    with open(results, newline="") as fh:
+        rows = list(csv.DictReader(fh))[sl]
+    sig = [float(r["mount_sigma_arcsec"]) for r in rows if r.get("mount_sigma_arcsec")]
+    return {"frames": int(len(vis)), "hit_pct": 100.0 * hit.sum() / max(1, vis.sum()),
+            "false_pct": 100.0 * false.sum() / max(1, found.sum()),
+            "xy_1px_pct": 100.0 * ok.sum() / max(1, vis.sum()),
+            "no_attitude": sum(r["status"] == "no_attitude" for r in rows),
+            "mount_sigma_final_arcsec": sig[-1] if sig else math.nan}
+
+
+def run_goals(root: Path, n_frames: int) -> dict:
+    """Simulate, track (with and without the cold start) and score the goal sequences."""
+    import shutil
+
+    from tqdm import tqdm
+
+    from farnav.simulate import override, preset_scenario, replace, simulate
+    from farnav.track import track_sequence
+
+    def scenario(preset, seed, **tables):
+        sc = override(preset_scenario(preset), n_frames=n_frames, seed=seed)
+        tables["sequence"] = {"frame_format": "tiff", **tables.get("sequence", {})}
+        return replace(sc, **tables)
+
+    cases = {
+        "mount 5 deg (far-16km)": (scenario("far-16km", GOAL_SEED + 1,
+                                            camera={"mount_error_deg": 5.0}), None),
+        "mount 5 deg (target-pointing)": (scenario("target-pointing", GOAL_SEED + 2,
+                                                   camera={"mount_error_deg": 5.0}), None),
+        "attitude outage 15 % + 5 % (far-16km, mount 0.3 deg)": (
+            scenario("far-16km", GOAL_SEED + 3, camera={"mount_error_deg": 0.3}), "outage"),
+        "attitude outage 15 % + 5 % (far-8km)": (scenario("far-8km", GOAL_SEED + 4), "outage"),
+        "close range, 0-3 stars a frame, mount 0.25 deg": (
+            scenario("far-3km", GOAL_SEED + 5, camera={"mount_error_deg": 0.25},
+                     exposure={"auto": False, "fixed_s": 0.005}), "sparse"),
+    }
+    out = {}
+    for name, (sc, kind) in tqdm(cases.items(), desc="goal sequences", file=sys.stderr):
+        d = root / f"seq{len(out)}"
+        seq = simulate(sc, d / "full", progress=False)[0]
+        track_dir = seq
+        if kind == "outage":
+            track_dir = d / "blank"
+            shutil.copytree(seq, track_dir)
+            n = n_frames
+            _blank_attitude(track_dir, list(range(int(0.15 * n)))
+                            + list(range(n // 2, n // 2 + max(1, int(0.05 * n)))))
+        row = {}
+        for label, cold in (("farnav", True), ("without cold start", False)):
+            res = d / f"results_{cold}.csv"
+            t0 = time.perf_counter()
+            track_sequence(track_dir, results_path=res, progress=False, cold_start=cold)
+            row[label] = _goal_scores(seq, res)
+            row[label]["time_s"] = time.perf_counter() - t0
+            if kind == "sparse":
+                # After calibration: from the first frame whose mount sigma is below 1 px.
+                import csv
+
+                with open(res, newline="") as fh:
+                    sig = [float(r["mount_sigma_arcsec"] or "nan") for r in csv.DictReader(fh)]
+                from farnav.camera import Camera
+
+                px = 3600.0 * math.degrees(math.atan(1.0 / Camera.vbs().fx))
+                first = next((i for i, v in enumerate(sig) if v < px), len(sig))
+                row[label + ", calibrated"] = _goal_scores(seq, res, after=first)
+                row[label + ", calibrated"]["from_frame"] = first
+        import csv
+
+        with open(seq / "truth.csv", newline="") as fh:
+            nvis = [int(r["n_stars_visible"]) for r in csv.DictReader(fh)]
+        row["stars_visible_median"] = float(np.median(nvis))
+        out[name] = row
+    return out
+
+
+def run_real_sky(root: Path) -> dict:
+    """The shared real night-sky frames without any prior, against the cedar-solve reference."""
+    import csv
+    import shutil
+
+    from scipy.spatial.transform import Rotation
+
+    from farnav.track import track_sequence
+
+    here = Path(__file__).resolve().parents[1]
+    ref = json.loads((here / "tests" / "data" / "real_sky_reference.json").read_text())["frames"]
+    src = here.parents[1] / "shared" / "data" / "real-sky"
+    if not src.is_dir():
+        src = Path("/work/shared/data/real-sky")
+    out = {}
+    for name, r in ref.items():
+        seq = root / name
+        shutil.copytree(src / name, seq)
+        for p in seq.rglob("*"):
+            p.chmod(0o755 if p.is_dir() else 0o644)
+        t0 = time.perf_counter()
+        track_sequence(seq, progress=False)
+        dt = time.perf_counter() - t0
+        with open(seq / "results.csv", newline="") as fh:
+            row = next(csv.DictReader(fh))
+        q = Rotation.from_quat([float(row[f"q_cam_from_j2000_{k}"]) for k in "xyzw"])
+        qab = Rotation.from_quat([float(row[f"q_aberration_{k}"]) for k in "xyzw"])
+        e = (qab.inv() * q) * Rotation.from_quat(r["q_cam_from_j2000"]).inv()
+        bore, roll = _attitude_error_arcsec((qab.inv() * q).as_quat(), r["q_cam_from_j2000"])
+        out[name] = {"status": row["status"], "n_stars": int(row["n_stars"]),
+                     "err_arcsec": float(e.magnitude() * 180 / math.pi * 3600),
+                     "boresight_arcsec": bore, "roll_arcsec": roll, "time_s": dt}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--part", choices=("solvers", "goals", "real", "all"), default="all")
     ap.add_argument("--trials", type=int, default=300)
     ap.add_argument("--stars", type=int, nargs="+", default=[5, 6, 8])
-    ap.add_argument("--stack", type=int, default=4, help="frames stacked by farnav")
+    ap.add_argument("--stack", type=int, default=6, help="frames stacked by farnav")
     ap.add_argument("--step-deg", type=float, default=2.0, help="camera turn between frames")
     ap.add_argument("--seed", type=int, default=14)
+    ap.add_argument("--frames", type=int, default=200, help="frames of each goal sequence")
     ap.add_argument("--cedar-python", default=None, help="interpreter with cedar-solve")
-    ap.add_argument("--cache", default=None, help="database cache directory")
-    ap.add_argument("-o", "--output", default=None, help="write the markdown table here")
+    ap.add_argument("-o", "--output", default=None,
+                    help="markdown file; the figures go to the same name with .json, where the "
+                         "parts not run this time are kept")
     ap.add_argument("--cedar-worker", nargs=3, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.cedar_worker:
         cedar_worker(*args.cedar_worker)
         return 0
 
+    parts: dict = {}
+    if args.output and Path(args.output).with_suffix(".json").is_file():
+        parts = json.loads(Path(args.output).with_suffix(".json").read_text())
+    with tempfile.TemporaryDirectory(prefix="farnav-lis-bench-") as tmp:
+        if args.part in ("solvers", "all"):
+            parts["solvers"] = run_solvers(args, Path(tmp))
+        if args.part in ("goals", "all"):
+            parts["goals"] = {"frames": args.frames,
+                              "cases": run_goals(Path(tmp) / "goals", args.frames)}
+        if args.part in ("real", "all"):
+            parts["real"] = run_real_sky(Path(tmp) / "real")
+    text = format_markdown(parts)
+    print(text)
+    if args.output:
+        from farnav.spec import atomic_write
+
+        with atomic_write(args.output) as fh:
+            fh.write(text)
+        with atomic_write(Path(args.output).with_suffix(".json")) as fh:
+            json.dump(parts, fh, indent=1)
+    return 0
+
+
+def run_solvers(args, tmp: Path) -> dict:
+    """Both solvers and the stacked variant on the same synthetic fields."""
     from tqdm import tqdm
 
     from farnav.camera import Camera
@@ -272,14 +453,12 @@ def main(argv: list[str] | None = None) -> int:
     _STARS_BY_HIP.update({int(h): v for h, v in zip(stars.hip, stars.los_j2000())})
     build_cedar_s = math.nan
     cedar_db = None
-    tmpdir = tempfile.TemporaryDirectory()
     if args.cedar_python:
-        cedar_db = Path(tmpdir.name) / "cedar.npz"
+        cedar_db = tmp / "cedar.npz"
         t0 = time.perf_counter()
         cedar_build(args.cedar_python, camera, load_hipparcos(DEFAULT_MAG_LIMIT, epoch),
                     cedar_db)
         build_cedar_s = time.perf_counter() - t0
-
     table = []
     for n in tqdm(args.stars, desc="lost in space", unit="star count", file=sys.stderr):
         trials = _trials(camera, stars, n, args.trials, args.stack, args.step_deg,
@@ -289,48 +468,76 @@ def main(argv: list[str] | None = None) -> int:
         if cedar_db is not None:
             row["cedar"] = _summary(run_cedar(args.cedar_python, camera, cedar_db, trials))
         table.append(row)
-    result = {"camera": "VBS 752 x 580, 18.2 x 13.6 deg", "false_points": N_FALSE,
-              "noise_px": NOISE_PX, "trials": args.trials, "stack": args.stack,
-              "step_deg": args.step_deg, "build_tetra3rs_s": build_t3rs_s,
-              "build_cedar_s": build_cedar_s, "rows": table}
-    text = format_markdown(result)
-    print(text)
-    if args.output:
-        from farnav.spec import atomic_write
-
-        with atomic_write(args.output) as fh:
-            fh.write(text)
-        with atomic_write(Path(args.output).with_suffix(".json")) as fh:
-            json.dump(result, fh, indent=1)
-    return 0
+    return {"camera": "VBS 752 x 580, 18.2 x 13.6 deg", "false_points": N_FALSE,
+            "noise_px": NOISE_PX, "trials": args.trials, "stack": args.stack,
+            "step_deg": args.step_deg, "build_tetra3rs_s": build_t3rs_s,
+            "build_cedar_s": build_cedar_s, "rows": table}
 
 
-def format_markdown(r: dict) -> str:
-    lines = [
-        f"Per star count, {r['trials']} random attitudes; each frame holds that many stars plus "
-        f"{r['false_points']} false points, centroid noise {r['noise_px']} px. "
-        f"'stacked': {r['stack']} frames {r['step_deg']} deg apart, joined by the telemetry's "
-        "relative rotation. Solved = a solution returned; within 10\" = boresight error at most "
-        "10 arcsec (of all trials); wrong = solutions whose boresight is more than "
-        f"{WRONG_ARCSEC:.0f}\" off (false identifications); errors are medians of the solved, "
-        "boresight and roll about it.",
-        "",
-        "| stars | solver | solved % | within 10\" % | wrong | boresight \" | roll \" "
-        "| median time ms |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for row in r["rows"]:
-        for key, name in (("cedar", "cedar-solve"), ("tetra3rs", "tetra3rs"),
-                          ("farnav_stacked", f"tetra3rs, {r['stack']} frames stacked")):
-            if key not in row:
-                continue
-            s = row[key]
-            lines.append(f"| {row['stars']} | {name} | {s['solved_pct']:.1f} | "
-                         f"{s['within10_pct']:.1f} | {s['wrong']} | "
-                         f"{s['bore_median_arcsec']:.2f} | {s['roll_median_arcsec']:.1f} | "
-                         f"{s['time_median_ms']:.2f} |")
-    lines += ["", f"Database build for the VBS field: tetra3rs {r['build_tetra3rs_s']:.1f} s, "
-              f"cedar-solve {r['build_cedar_s']:.1f} s.", ""]
+def format_markdown(parts: dict) -> str:
+    lines = ["# Lost-in-space identification and cold start", "",
+             "Made by `benchmarks/lost_in_space.py` (figures in `lost_in_space.json`).", ""]
+    r = parts.get("solvers")
+    if r:
+        lines += [
+            "## Solvers on the same star fields", "",
+            f"Per star count, {r['trials']} random attitudes of the VBS camera; each frame "
+            f"holds that many stars plus {r['false_points']} false points, centroid noise "
+            f"{r['noise_px']} px. 'stacked': {r['stack']} frames {r['step_deg']} deg apart, "
+            "joined by the telemetry's relative rotation. Solved = a solution returned; within "
+            "10\" = boresight error at most 10 arcsec (of all trials); wrong = solutions whose "
+            f"boresight is more than {WRONG_ARCSEC:.0f}\" off (false identifications); errors "
+            "are medians of the solved, boresight and roll about it.",
+            "",
+            "| stars | solver | solved % | within 10\" % | wrong | boresight \" | roll \" "
+            "| median time ms |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for row in r["rows"]:
+            for key, name in (("cedar", "cedar-solve"), ("tetra3rs", "tetra3rs"),
+                              ("farnav_stacked", f"tetra3rs, {r['stack']} frames stacked")):
+                if key not in row:
+                    continue
+                t = row[key]
+                lines.append(f"| {row['stars']} | {name} | {t['solved_pct']:.1f} | "
+                             f"{t['within10_pct']:.1f} | {t['wrong']} | "
+                             f"{t['bore_median_arcsec']:.2f} | {t['roll_median_arcsec']:.1f} | "
+                             f"{t['time_median_ms']:.2f} |")
+        lines += ["", f"Database build for the VBS field: tetra3rs {r['build_tetra3rs_s']:.1f} s, "
+                  f"cedar-solve {r['build_cedar_s']:.1f} s.", ""]
+    g = parts.get("goals")
+    if g:
+        lines += [
+            "## Goal sequences", "",
+            f"Simulated sequences of {g['frames']} frames with seeds no test or preset uses, "
+            "default configuration; 'without cold start' gives the core the telemetry as it is "
+            "(`track_sequence(..., cold_start=False)`). hit and x & y within 1 px are of the "
+            "frames with the target visible, false of the frames reported. 'calibrated': from "
+            "the first frame whose mount sigma is below one pixel.", "",
+            "| sequence | run | frames | hit % | false % | x & y < 1 px % | no_attitude rows "
+            "| final mount sigma \" |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for name, row in g["cases"].items():
+            for label, t in row.items():
+                if not isinstance(t, dict):
+                    continue
+                extra = f" (from frame {t['from_frame']})" if "from_frame" in t else ""
+                lines.append(f"| {name} | {label}{extra} | {t['frames']} | {t['hit_pct']:.1f} | "
+                             f"{t['false_pct']:.1f} | {t['xy_1px_pct']:.1f} | "
+                             f"{t['no_attitude']} | {t['mount_sigma_final_arcsec']:.1f} |")
+        lines.append("")
+    rr = parts.get("real")
+    if rr:
+        lines += ["## Real night-sky frames, no prior", "",
+                  "farnav's apparent camera attitude against cedar-solve's "
+                  "(`tests/data/real_sky_reference.json`).", "",
+                  "| frame | status | stars identified | attitude difference \" "
+                  "| boresight \" | roll \" |", "|---|---|---|---|---|---|"]
+        for name, t in rr.items():
+            lines.append(f"| {name} | {t['status']} | {t['n_stars']} | {t['err_arcsec']:.1f} | "
+                         f"{t['boresight_arcsec']:.1f} | {t['roll_arcsec']:.1f} |")
+        lines.append("")
     return "\n".join(lines)
 
 

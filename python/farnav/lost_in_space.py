@@ -444,6 +444,20 @@ class FrameAid:
     n_matches: int = 0
 
 
+class PassThrough:
+    """The stand-in of :class:`ColdStart` that aids nothing: the telemetry attitude goes to the
+    core as it is and the core's results are reported unchanged."""
+
+    def before(self, image, t_j2000_s, q_body_from_j2000, q_core_mount) -> FrameAid:
+        if q_body_from_j2000 is None:
+            return FrameAid(None, "none")
+        return FrameAid(np.asarray(q_body_from_j2000, dtype=float), "telemetry")
+
+    def after(self, t_j2000_s, q_body_from_j2000, aid, result, q_core_mount_before,
+              q_core_mount_after) -> dict:
+        return {}
+
+
 class ColdStart:
     """The ground segment's aid to the core: attitude for frames without telemetry attitude,
     the mount when the a-priori one is degrees off, and a mount filter that learns from one or

@@ -228,7 +228,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    config_path: str | Path | None = None,
                    clusters_path: str | Path | None = None, mode: str | None = None,
                    progress: bool = True, *, workers: int | None = None,
-                   tdm_path: str | Path | None = None) -> TrackSummary:
+                   tdm_path: str | Path | None = None,
+                   cold_start: bool = True) -> TrackSummary:
     """Run the pipeline over every frame of a sequence, in telemetry order.
 
     Args:
@@ -241,6 +242,9 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         progress: show a progress bar on stderr.
         workers: frame decoding threads; default ``min(4, cpu count)``.
         tdm_path: also write the lines of sight as a CCSDS TDM here (:func:`farnav.ccsds.write_tdm`).
+        cold_start: aid the core with lost-in-space identification and the sparse-star mount
+            filter (:mod:`farnav.lost_in_space`); False gives the core the telemetry as it is
+            (frames without attitude become ``no_attitude`` rows), for comparisons.
 
     Returns:
         Counts and timings of the run.
@@ -271,7 +275,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         decoded.close()
         raise
 
-    cold = _cold_start(pipe, seq, config)
+    cold = _cold_start(pipe, seq, config, enabled=cold_start)
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
     q_cam_last = None
@@ -342,13 +346,16 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
 
 
 
-def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig) -> Any:
+def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool = True) -> Any:
     """The lost-in-space and sparse-star aid of a run, its database loaded (built and cached on
-    first use) for the sequence's camera at the epoch of its first frame."""
+    first use) for the sequence's camera at the epoch of its first frame; when not ``enabled``,
+    a stand-in that passes the telemetry through."""
     from . import _core
-    from .lost_in_space import ColdStart, StarDatabase
+    from .lost_in_space import ColdStart, PassThrough, StarDatabase
     from .pipeline import capacities_for, load_star_catalog
 
+    if not enabled:
+        return PassThrough()
     epoch = julian_epoch_year(seq.frames[0].t_j2000_s)
     db = StarDatabase.cached(seq.camera, epoch)
     detect_cfg = config.to_core_dict()["detect"]
