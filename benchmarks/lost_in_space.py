@@ -520,7 +520,7 @@ def format_markdown(parts: dict) -> str:
         ]
         for name, row in g["cases"].items():
             for label, t in row.items():
-                if not isinstance(t, dict):
+                if not isinstance(t, dict) or not t["frames"]:
                     continue
                 extra = f" (from frame {t['from_frame']})" if "from_frame" in t else ""
                 lines.append(f"| {name} | {label}{extra} | {t['frames']} | {t['hit_pct']:.1f} | "

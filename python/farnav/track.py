@@ -242,9 +242,10 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         progress: show a progress bar on stderr.
         workers: frame decoding threads; default ``min(4, cpu count)``.
         tdm_path: also write the lines of sight as a CCSDS TDM here (:func:`farnav.ccsds.write_tdm`).
-        cold_start: aid the core with lost-in-space identification and the sparse-star mount
-            filter (:mod:`farnav.lost_in_space`); False gives the core the telemetry as it is
-            (frames without attitude become ``no_attitude`` rows), for comparisons.
+        cold_start: in robust mode, aid the core with lost-in-space identification and the
+            sparse-star mount filter (:mod:`farnav.lost_in_space`); False, and paper mode, give
+            the core the telemetry as it is (frames without attitude become ``no_attitude``
+            rows).
 
     Returns:
         Counts and timings of the run.
@@ -275,7 +276,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         decoded.close()
         raise
 
-    cold = _cold_start(pipe, seq, config, enabled=cold_start)
+    # The paper's method as published has no cold start: paper mode runs without it.
+    cold = _cold_start(pipe, seq, config, enabled=cold_start and config.mode == "robust")
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
     q_cam_last = None
@@ -357,7 +359,15 @@ def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool 
     if not enabled:
         return PassThrough()
     epoch = julian_epoch_year(seq.frames[0].t_j2000_s)
-    db = StarDatabase.cached(seq.camera, epoch)
+    try:
+        db = StarDatabase.cached(seq.camera, epoch)
+    except ImportError:
+        import warnings
+
+        warnings.warn("tetra3rs is not installed: no lost-in-space identification (pip install "
+                      "tetra3rs); frames without attitude are propagated or no_attitude",
+                      RuntimeWarning, stacklevel=3)
+        db = None
     detect_cfg = config.to_core_dict()["detect"]
     caps = capacities_for(seq.camera)
     saturation = float(seq.camera.saturation)
