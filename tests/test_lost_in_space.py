@@ -109,6 +109,16 @@ def test_database_for_another_camera_or_catalog_is_refused(vbs_db, tmp_path):
         StarDatabase.load(path, Camera.vbs(), EPOCH)
 
 
+def test_sequence_with_a_database_of_another_camera_is_refused(tmp_path):
+    """A database shipped next to camera.toml but built for another camera stops the run at
+    configuration, naming the file and what differs."""
+    sc = _scenario("far-16km", 2, 1409)
+    seq = simulate(sc, tmp_path / "seq", progress=False)[0]
+    StarDatabase.cached(Camera(focal_length_mm=30.0), EPOCH).save(seq / "lost_in_space.bin")
+    with pytest.raises(ConfigError, match="lost_in_space.bin.*another camera.*fx_px"):
+        track_sequence(seq, progress=False)
+
+
 def test_fingerprint_names_what_differs():
     a = Fingerprint.of(Camera.vbs(), EPOCH, 7.5)
     b = Fingerprint.of(Camera(width=640), EPOCH, 7.5)

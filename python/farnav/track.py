@@ -46,6 +46,10 @@ CLUSTER_CLASSES = ("unknown", "star", "target", "hotspot")
 
 _UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
 
+LOST_IN_SPACE_DATABASE = "lost_in_space.bin"
+"""A lost-in-space database next to a sequence's camera.toml (with its ``.json`` fingerprint),
+used instead of the cache's (:class:`farnav.lost_in_space.StarDatabase`)."""
+
 NO_ATTITUDE_STATUS = "no_attitude"
 """Status of a frame whose camera attitude nothing gives: no telemetry attitude (empty fields,
 outside attitude.aem), lost-in-space finds no pattern and no earlier frame to propagate from. It
@@ -268,6 +272,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     decoded = _DecodeAhead(seq, workers)
     try:
         pipe = Pipeline.from_sequence(seq, config)
+        # The paper's method as published has no cold start: paper mode runs without it.
+        cold = _cold_start(pipe, seq, config, enabled=cold_start and config.mode == "robust")
     except ConfigError as exc:
         decoded.close()
         # The core names the key; say which file it came from.
@@ -276,8 +282,6 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         decoded.close()
         raise
 
-    # The paper's method as published has no cold start: paper mode runs without it.
-    cold = _cold_start(pipe, seq, config, enabled=cold_start and config.mode == "robust")
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = 0
     q_cam_last = None
@@ -359,8 +363,12 @@ def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool 
     if not enabled:
         return PassThrough()
     epoch = julian_epoch_year(seq.frames[0].t_j2000_s)
+    own = seq.root / LOST_IN_SPACE_DATABASE
     try:
-        db = StarDatabase.cached(seq.camera, epoch)
+        # A database shipped with the sequence is used as it is, and refused when it was built
+        # for another camera or catalog; else the cache's.
+        db = (StarDatabase.load(own, seq.camera, epoch) if own.is_file()
+              else StarDatabase.cached(seq.camera, epoch))
     except ImportError:
         import warnings
 
