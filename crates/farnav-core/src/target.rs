@@ -21,6 +21,10 @@
 //!   margin over the runner-up enters the confidence. After a target followed for 10 frames or
 //!   more was lost, a candidate must also agree with its extrapolated position and image speed,
 //!   or else persist `reacquire_frames` (an intruder crossing during an eclipse is not taken).
+//! - Recovery: such a lost target is taken back on its first frame back, before any link, when a
+//!   PSF-like, not faint candidate within a factor 2 of its weighted size lies within `gate_px`
+//!   of its extrapolated position: the evidence is then that of the track before the loss (its
+//!   age enters the confidence).
 //! - Following: the confirmed target keeps its track (continuity beats a new, brighter object);
 //!   when the track breaks, the nearest acceptable cluster within `gate_px` of the prediction
 //!   (constant velocity in image and in rotation-compensated coordinates) continues it. Without
@@ -235,6 +239,9 @@ struct Lost {
     v_img: [f64; 2],
     v_in: [f64; 2],
     dt_frame: f64,
+    /// Weighted size (eq. 2) and track age when it was lost.
+    s: f64,
+    age: u32,
 }
 
 /// Target selector with state carried over frames.
@@ -514,6 +521,8 @@ impl TargetSelector {
                         v_img: tgt.v_img,
                         v_in: tgt.v_in,
                         dt_frame: tgt.dt_frame,
+                        s: tgt.s,
+                        age: tgt.age,
                         });
                     }
                     self.target = None;
@@ -612,8 +621,16 @@ impl TargetSelector {
 
     /// Acquire a new target among confirmed candidates.
     fn acquire(&mut self, frame: &TargetFrame<'_>, n: usize, dt: f64) -> Option<TargetChoice> {
-        let cfg = &self.config;
         let dtf = if dt.is_finite() && dt > 0.0 { dt } else { 1.0 };
+        if let Some(l) = self.lost {
+            if let Some((j, d)) = self.first_sight(frame, n, &l) {
+                // The evidence is that of the track before the loss, checked by where and how
+                // bright the target is back.
+                let quality = conf_age(l.age, self.config.confirm_frames) * conf_fit(d, self.config.gate_px);
+                return Some(self.take(frame, j, l.age, quality, 1.0, dtf));
+            }
+        }
+        let cfg = &self.config;
         // Eligibility and the slowest eligible image speed.
         let eligible = |j: usize| -> Option<f64> {
             let a = *self.age.get(j)?;
@@ -669,6 +686,44 @@ impl TargetSelector {
         }
         let (j, rank, quality) = best?;
         let margin = if rank > 0.0 { (1.0 - second / rank).clamp(0.0, 1.0) } else { 0.0 };
+        let age = self.age[j];
+        Some(self.take(frame, j, age, quality, margin, dtf))
+    }
+
+    /// Recovery on the first frame back: a candidate not yet confirmed, PSF-like and not faint,
+    /// within a factor 2 of the lost target's weighted size and within `gate_px` of its
+    /// extrapolated position (image or rotation-compensated), the nearest; with its distance.
+    fn first_sight(&self, frame: &TargetFrame<'_>, n: usize, lost: &Lost) -> Option<(usize, f64)> {
+        let gap = frame.t_j2000_s - lost.t;
+        if !(gap.is_finite() && gap > 0.0) || !(lost.s > 0.0) {
+            return None;
+        }
+        let p_img = [lost.p[0] + lost.v_img[0] * gap, lost.p[1] + lost.v_img[1] * gap];
+        let pr = propagate(frame.camera, &lost.q, frame.q_cam_from_j2000, lost.p);
+        let p_in = [pr[0] + lost.v_in[0] * gap, pr[1] + lost.v_in[1] * gap];
+        let mut best: Option<(usize, f64)> = None;
+        for j in 0..n {
+            let a = self.age.get(j).copied().unwrap_or(0);
+            let tr = &frame.tracks[j];
+            let c = &frame.clusters[j];
+            if a == 0 || a >= self.config.confirm_frames || tr.shape != Shape::PsfLike || tr.faint {
+                continue;
+            }
+            let ratio = c.weighted_size / lost.s;
+            if !(0.5..=2.0).contains(&ratio) {
+                continue;
+            }
+            let d = dist([c.x, c.y], p_img).min(dist([c.x, c.y], p_in));
+            if d <= self.config.gate_px && best.is_none_or(|b| d < b.1) {
+                best = Some((j, d));
+            }
+        }
+        best
+    }
+
+    /// Make cluster `j` the confirmed target with track age `age`, acquisition `quality` and
+    /// `margin` over the runner-up; its report.
+    fn take(&mut self, frame: &TargetFrame<'_>, j: usize, age: u32, quality: f64, margin: f64, dtf: f64) -> TargetChoice {
         let c = &frame.clusters[j];
         let tr = &frame.tracks[j];
         let tgt = Tgt {
@@ -681,7 +736,7 @@ impl TargetSelector {
             res_img: tr.resid_px,
             res_in: tr.resid_px,
             s: c.weighted_size.max(0.0),
-            age: self.age[j],
+            age,
             since_acq: 0,
             margin_acq: margin,
             misses: 0,
@@ -697,7 +752,7 @@ impl TargetSelector {
         }
         self.target = Some(Tgt { conf, ..tgt });
         self.lost = None;
-        Some(TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: conf.clamp(0.0, 1.0), flags: fl })
+        TargetChoice { cluster: Some(j as u32), x_px: c.x, y_px: c.y, confidence: conf.clamp(0.0, 1.0), flags: fl }
     }
 
     /// Forget the target history.
@@ -958,9 +1013,30 @@ mod tests {
         let r_absent = (15..45).filter(|&k| r.choices[k].is_some()).count();
         assert_eq!(r_absent, 0);
         assert_eq!(score(&frames, &r, 1..15), (14, 0));
-        // Re-acquired on the second frame after the return.
+        // Re-acquired on the second frame after the return: over 30 frames the ellipse leaves
+        // the lost track's straight extrapolation by far more than the gate, so the first frame
+        // back is not a recovery.
         assert!(r.choices[45].is_none());
         assert_eq!(score(&frames, &r, 46..60), (14, 0));
+    }
+
+    #[test]
+    fn test_robust_recovers_target_on_first_frame_back() {
+        // The target drifts slowly along a line and is in eclipse for frames 15..30; it comes
+        // back where the lost track leads and as bright as before: reported on frame 30 itself.
+        let frames = render(&Scene {
+            n_frames: 45,
+            target: Some(Box::new(|k| if (15..30).contains(&k) { None } else { Some([300.0 + 0.4 * k as f64, 250.0 + 0.2 * k as f64]) })),
+            hot: three_hot(),
+            cosmic_per_frame: 3,
+            ..Scene::default()
+        });
+        let r = robust(&frames);
+        assert_eq!(score(&frames, &r, 1..15), (14, 0));
+        assert_eq!((15..30).filter(|&k| r.choices[k].is_some()).count(), 0);
+        assert_eq!(score(&frames, &r, 30..45), (15, 0));
+        let c = r.choices[30].unwrap();
+        assert!(c.confidence >= 0.5, "confidence {}", c.confidence);
     }
 
     #[test]
