@@ -251,3 +251,21 @@ def test_sparse_star_mount_calibration(tmp_path):
     assert bore[-1] < 20.0
     ok = _within_1px(seq, seq / "results.csv")
     assert np.mean(ok[n // 2:]) >= 0.98
+
+
+def test_target_recovered_on_the_first_frame_back(tmp_path):
+    """After an eclipse the target is reported from the first frame it is back, where the lost
+    track leads and as bright as before; nothing is reported while it is gone."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import robust_scenarios as rs
+
+    a, b = rs.ECLIPSE_FRAMES
+    seq = simulate(rs.eclipse_scenario(), tmp_path / "seq", progress=False)[0]
+    track_sequence(seq, progress=False)
+    fe = evaluate_sequences([(seq, seq / "results.csv")], write_json=False).frame_errors[0]
+    assert not fe.found[a:b + 1].any()
+    assert not fe.false_target.any()
+    assert fe.hit[b + 1], "first frame back not reported"
+    assert fe.hit[b + 1:].all()
