@@ -269,3 +269,45 @@ def test_target_recovered_on_the_first_frame_back(tmp_path):
     assert not fe.false_target.any()
     assert fe.hit[b + 1], "first frame back not reported"
     assert fe.hit[b + 1:].all()
+
+
+def _cold_start_with_stars(camera, q_mount_true, q_tel, n_stars, rng):
+    """A ColdStart with the a-priori mount and a cluster table of ``n_stars`` (1 or 2) stars
+    seen through the true mount (no noise, no aberration)."""
+    from farnav.lost_in_space import ColdStart
+
+    stars = load_hipparcos(6.5, EPOCH)
+    d = (q_mount_true * q_tel).apply(stars.los_j2000())
+    px = camera.project(d)
+    m = np.flatnonzero((d[:, 2] > 0) & camera.in_image(px, 20.0))
+    # Two stars: the two farthest apart in x, so that the roll about the boresight is seen.
+    m = (rng.choice(m, size=1) if n_stars == 1
+         else m[[int(np.argmin(px[m, 0])), int(np.argmax(px[m, 0]))]])
+    cl = {"x": px[m, 0], "y": px[m, 1], "hip": stars.hip[m],
+          "class": np.ones(n_stars, dtype=np.uint8)}
+    return ColdStart(camera, None, stars, [0.0, 0.0, 0.0, 1.0]), cl, stars.los_j2000()[m]
+
+
+def test_sparse_star_filter_takes_two_constraints_per_star():
+    """One star: the mount moves to explain it, except about the star's own direction, which it
+    cannot see (two constraints); two stars: the whole mount (scipy reference rotations)."""
+    cam = Camera.vbs()
+    rng = np.random.default_rng(141)
+    theta = np.array([150.0, -120.0, 300.0]) * ARCSEC
+    q_tel = Rotation.random(random_state=7)
+    q_true = Rotation.from_rotvec(theta)
+    ident = Rotation.identity()
+    cold, cl, _ = _cold_start_with_stars(cam, q_true, q_tel, 1, rng)
+    cold._filter(cl, np.array([0]), ident, q_tel)
+    err = (q_true * cold.mount.inv()).as_rotvec()
+    u = cam.unproject(np.array([[cl["x"][0], cl["y"][0]]]))[0]
+    # The error left lies along the star's camera direction, as much as theta had there.
+    assert np.linalg.norm(np.cross(err, u)) < 1.0 * ARCSEC
+    assert abs(np.dot(err, u) - np.dot(theta, u)) < 1.0 * ARCSEC
+    cold, cl, _ = _cold_start_with_stars(cam, q_true, q_tel, 2, rng)
+    cold._filter(cl, np.array([0, 1]), ident, q_tel)
+    assert (q_true * cold.mount.inv()).magnitude() < 5.0 * ARCSEC
+    # The sigma is reported along the worst axis and shrinks with each star.
+    s1 = cold.mount_sigma_arcsec()
+    cold._filter(cl, np.array([0, 1]), ident, q_tel)
+    assert cold.mount_sigma_arcsec() < s1
