@@ -419,14 +419,6 @@ def _rot(q) -> Rotation:
     return Rotation.from_quat(np.asarray(q, dtype=float))
 
 
-def _cross_matrix(p: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) matrices [p]x with [p]x v = p x v."""
-    z = np.zeros(len(p))
-    return np.stack([np.stack([z, -p[:, 2], p[:, 1]], -1),
-                     np.stack([p[:, 2], z, -p[:, 0]], -1),
-                     np.stack([-p[:, 1], p[:, 0], z], -1)], 1)
-
-
 @dataclass
 class FrameAid:
     """What the cold start did for one frame.
@@ -485,7 +477,8 @@ class ColdStart:
         self.config = config or ColdStartConfig()
         self._detect = detect
         self.mount = _rot(q_cam_from_body_prior)
-        self._hip_row = {int(h): i for i, h in enumerate(stars.hip)}
+        self._hip_order = np.argsort(np.asarray(stars.hip), kind="stable")
+        self._hip_sorted = np.asarray(stars.hip)[self._hip_order]
         self._los = stars.los_j2000()
         self._mag = np.asarray(stars.mag, dtype=float)
         self._sigma_rad = self.config.centroid_sigma_px / camera.fx
@@ -659,8 +652,9 @@ class ColdStart:
         """Measured camera directions and J2000 star directions of identified clusters."""
         xy = np.column_stack([np.asarray(cl["x"])[rows], np.asarray(cl["y"])[rows]])
         hip = np.asarray(cl["hip"])[rows]
-        keep = np.array([int(h) in self._hip_row for h in hip], dtype=bool)
-        r = np.array([self._los[self._hip_row[int(h)]] for h in hip[keep]]).reshape(-1, 3)
+        at = np.clip(np.searchsorted(self._hip_sorted, hip), 0, len(self._hip_sorted) - 1)
+        keep = self._hip_sorted[at] == hip
+        r = self._los[self._hip_order[at[keep]]].reshape(-1, 3)
         return self.camera.unproject(xy[keep]), r
 
     def _fit(self, cl: dict, rows: np.ndarray) -> Rotation:
@@ -685,10 +679,11 @@ class ColdStart:
         if not ok.any():
             return
         u, p = u[ok], p[ok]
-        a = -_cross_matrix(p)  # u - p = theta x p = -[p]x theta
+        # u - p = theta x p = A theta with A = -[p]x; for unit p, A^T A = 1 - p p^T and
+        # A^T (u - p) = p x u.
         w = 1.0 / self._sigma_rad ** 2
-        h = w * np.einsum("nji,njk->ik", a, a)
-        g = w * np.einsum("nji,nj->i", a, u - p)
+        h = w * (len(p) * np.eye(3) - p.T @ p)
+        g = w * np.cross(p, u).sum(axis=0)
         theta = np.linalg.solve(self._info + h, g)
         self._info = self._info + h
         self.mount = Rotation.from_rotvec(theta) * self.mount
