@@ -370,7 +370,7 @@ def run_real_sky(root: Path) -> dict:
 
     here = Path(__file__).resolve().parents[1]
     ref = json.loads((here / "tests" / "data" / "real_sky_reference.json").read_text())["frames"]
-    src = here.parents[1] / "shared" / "data" / "real-sky"
+    src = here.parent / "shared" / "data" / "real-sky"
     if not src.is_dir():
         src = Path("/work/shared/data/real-sky")
     out = {}
