@@ -327,11 +327,15 @@ class StarDatabase:
         h = int(height or self.camera.height)
         fov = math.degrees(2.0 * math.atan(w / (2.0 * self.camera.fx)))
         t0 = time.perf_counter()
-        res = self._db.solve_from_centroids(
-            np.ascontiguousarray(cents), fov_estimate_deg=fov, image_width=w, image_height=h,
-            match_radius=MATCH_RADIUS * self.fingerprint.fov_deg / fov,
-            match_threshold=match_threshold, solve_timeout_ms=SOLVE_TIMEOUT_MS,
-            max_patterns_checked=MAX_PATTERNS_CHECKED)
+        try:
+            res = self._db.solve_from_centroids(
+                np.ascontiguousarray(cents), fov_estimate_deg=fov, image_width=w, image_height=h,
+                match_radius=MATCH_RADIUS * self.fingerprint.fov_deg / fov,
+                match_threshold=match_threshold, solve_timeout_ms=SOLVE_TIMEOUT_MS,
+                max_patterns_checked=MAX_PATTERNS_CHECKED)
+        except (ValueError, RuntimeError):
+            # A frame the solver rejects is a frame it cannot solve, not an error of the run.
+            return None
         dt_ms = 1e3 * (time.perf_counter() - t0)
         if not res:
             return None
