@@ -49,6 +49,10 @@ FRAME = "EME2000"
 DEFAULT_HERMITE_DEGREE = 7
 """Orbit interpolation degree when a message gives no ``INTERPOLATION_DEGREE``."""
 
+EPOCH_TOLERANCE_S = 1e-6
+"""A time this close to a coverage edge is inside: epochs written to the microsecond, read back
+as TT seconds since J2000.0 (resolution 6e-8 s), must cover the times they were written for."""
+
 QUATERNION_NORM_TOLERANCE = 0.01
 """Largest accepted | |q| - 1 | of a message quaternion (as for telemetry.csv)."""
 
@@ -301,6 +305,8 @@ class _DataLines:
         idx = np.asarray(idx, dtype=np.int64)
         todo = np.unique(idx[~self.parsed[idx]])
         width = self.values.shape[1]
+        if len(todo) > max(1000, len(self.starts) // 8) and self._parse_all():
+            return self.values[idx]
         for i in todo.tolist():
             raw = self.text[self.starts[i]:self.ends[i]].split()
             if len(raw) - 1 not in self.n_values:
@@ -322,8 +328,26 @@ class _DataLines:
             self.parsed[i] = True
         return self.values[idx]
 
-    def all_rows(self) -> np.ndarray:
-        return self.rows(np.arange(len(self.starts)))
+
+    def _parse_all(self) -> bool:
+        """Every line at once (numpy's text reader); False if some line is irregular."""
+        import io
+        import warnings
+
+        width = min(self.n_values)
+        region = self.text[self.starts[0]:self.ends[-1]]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                vals = np.loadtxt(io.BytesIO(region), usecols=range(1, width + 1),
+                                  dtype=np.float64, ndmin=2)
+        except ValueError:
+            return False
+        if vals.shape != (len(self.starts), width) or not np.all(np.isfinite(vals)):
+            return False
+        self.values[:, :width] = vals
+        self.parsed[:] = True
+        return True
 
 
 def _is_float(v: bytes) -> bool:
@@ -335,7 +359,8 @@ def _is_float(v: bytes) -> bool:
 
 
 def _data_lines(path: Path, text: bytes, start: int, stop: int, time_system: str,
-                n_values: tuple[int, ...], columns: tuple[str, ...]) -> tuple[_DataLines, list[str]]:
+                n_values: tuple[int, ...], columns: tuple[str, ...]
+                ) -> tuple[_DataLines, list[str]]:
     """The data lines of ``text[start:stop]`` (leading COMMENT lines returned separately).
 
     The epochs are read from a byte matrix when every line starts with an epoch of one length
@@ -392,37 +417,37 @@ def _epochs_fast(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, path: Pa
     if (width < 19 or not first.startswith(tok) or np.any(ends - starts <= width)
             or np.any(starts + width >= len(buf))):
         return None
-    m = buf[starts[:, None] + np.arange(width + 1)]
+    # One byte column at a time (a full index matrix would be 8 bytes per character).
+    col = [buf[starts + k] for k in range(width + 1)]
     # Punctuation at fixed places, a blank after the epoch, digits elsewhere (uint8 arithmetic:
     # a byte below '0' wraps above 9).
-    ok = (m[:, 4] == 45) & (m[:, 7] == 45) & (m[:, 10] == 84) & (m[:, 13] == 58)
-    ok &= (m[:, 16] == 58) & ((m[:, width] == 32) | (m[:, width] == 9))
+    ok = (col[4] == 45) & (col[7] == 45) & (col[10] == 84) & (col[13] == 58) & (col[16] == 58)
+    ok &= (col[width] == 32) | (col[width] == 9)
     digit_cols = [0, 1, 2, 3, 5, 6, 8, 9, 11, 12, 14, 15, 17, 18]
-    d = m[:, digit_cols] - np.uint8(48)
-    ok &= np.all(d <= 9, axis=1)
-    frac_w = 0
     if width > 19:
-        ok &= m[:, 19] == 46
-        frac = m[:, 20:width] - np.uint8(48)
-        frac_w = frac.shape[1]
-        ok &= np.all(frac <= 9, axis=1)
+        ok &= col[19] == 46
+        digit_cols += list(range(20, width))
+    d = {}
+    for k in digit_cols:
+        d[k] = col[k] - np.uint8(48)
+        ok &= d[k] <= 9
     if not np.all(ok):
         return None
 
     def num(*cols: int) -> np.ndarray:
         out = np.zeros(n, np.int32)
         for c in cols:
-            out = out * 10 + d[:, c]
+            out = out * 10 + d[c]
         return out
 
-    year, month, day = num(0, 1, 2, 3), num(4, 5), num(6, 7)
-    hh, mi, ss = num(8, 9), num(10, 11), num(12, 13)
+    year, month, day = num(0, 1, 2, 3), num(5, 6), num(8, 9)
+    hh, mi, ss = num(11, 12), num(14, 15), num(17, 18)
     if np.any((month < 1) | (month > 12) | (day < 1) | (day > 31) | (hh > 23) | (mi > 59)
               | (ss > 60)):
         return None
     sod = (hh * 3600 + mi * 60 + ss).astype(np.float64)
-    if frac_w:
-        sod += frac @ (10.0 ** -np.arange(1, frac_w + 1))
+    for j, k in enumerate(range(20, width)):
+        sod += d[k] * 10.0 ** -(j + 1)
     return _tt_from_fields(path, year, month, day, sod, time_system)
 
 
@@ -458,6 +483,7 @@ class Segment:
         interpolation: the interpolation method used (upper case).
         degree: the interpolation degree.
         line: the file line of the segment's META_START.
+        keyword_lines: the file line of each metadata keyword.
     """
 
     metadata: dict[str, str]
@@ -468,10 +494,12 @@ class Segment:
     interpolation: str
     degree: int
     line: int
+    keyword_lines: dict[str, int]
     _data: _DataLines = field(repr=False)
 
     def covers(self, t: np.ndarray) -> np.ndarray:
-        return (t >= self.start_s) & (t <= self.stop_s)
+        """Which of the TT times ``t`` (s) lie in the coverage (to within a microsecond)."""
+        return (t >= self.start_s - EPOCH_TOLERANCE_S) & (t <= self.stop_s + EPOCH_TOLERANCE_S)
 
     def _window(self, t: np.ndarray, m: int) -> np.ndarray:
         """Indices (len(t), m) of the ``m`` data lines around each time, inside the segment."""
@@ -499,8 +527,7 @@ def _segment_times(path: Path, meta: _Kvn, t: np.ndarray, time_system: str,
     return start, stop
 
 
-def _check_epochs(path: Path, data: _DataLines, start: float, stop: float,
-                  meta: _Kvn) -> None:
+def _check_epochs(path: Path, data: _DataLines, start: float, stop: float) -> None:
     t = data.t_j2000_s
     step = np.diff(t)
     bad = np.flatnonzero(step <= 0)
@@ -508,7 +535,7 @@ def _check_epochs(path: Path, data: _DataLines, start: float, stop: float,
         i = int(bad[0]) + 1
         raise CcsdsError("epoch is not after the previous data line's; epochs must increase",
                          path=path, line=int(data.lines[i]), keyword="EPOCH")
-    tol = 1e-6
+    tol = EPOCH_TOLERANCE_S
     if t[0] < start - tol:
         raise CcsdsError("first data epoch lies before START_TIME", path=path,
                          line=int(data.lines[0]), keyword="START_TIME")
@@ -549,7 +576,8 @@ def _time_system(path: Path, meta: _Kvn, meta_line: int) -> str:
     return ts.upper()
 
 
-def _segments(path: Path, text: bytes, meta_pos: int, kind: str) -> list[tuple[_Kvn, int, int, int]]:
+def _segments(path: Path, text: bytes, meta_pos: int,
+              kind: str) -> list[tuple[_Kvn, int, int, int]]:
     """(metadata, META_START line, data start, data stop) of every segment of an AEM or OEM."""
     out = []
     pos = meta_pos
@@ -584,9 +612,10 @@ def _check_overlaps(path: Path, segs: Sequence[Segment]) -> None:
     order = sorted(segs, key=lambda s: s.start_s)
     for a, b in zip(order, order[1:]):
         if b.start_s < a.stop_s:
+            key = "USEABLE_START_TIME" if "USEABLE_START_TIME" in b.keyword_lines else "START_TIME"
             raise CcsdsError(f"segment overlaps the segment of line {a.line} "
                              f"({format_utc(b.start_s)} < {format_utc(a.stop_s)})",
-                             path=path, line=b.line, keyword="START_TIME")
+                             path=path, line=b.keyword_lines.get(key, b.line), keyword=key)
 
 
 def _coverage(path: Path, meta: _Kvn, data: _DataLines, start: float, stop: float,
@@ -746,14 +775,16 @@ def read_aem(path: str | Path) -> AttitudeEphemeris:
         data, dcom = _data_lines(path, text, ds, de, ts, (4,), cols)
         start, stop = _segment_times(path, meta, data.t_j2000_s, ts, meta_line,
                                      _line_of(text, ds))
-        _check_epochs(path, data, start, stop, meta)
+        _check_epochs(path, data, start, stop)
         method, degree = _interp_keywords(path, meta, "INTERPOLATION_METHOD",
                                           _ATTITUDE_INTERPOLATIONS, "LINEAR", 1)
         a, b = _coverage(path, meta, data, start, stop, ts)
         segs.append(Segment(metadata={k: v for k, (v, _) in meta.values.items()},
                             comments=meta.comments + dcom, t_j2000_s=data.t_j2000_s,
                             start_s=a, stop_s=b, interpolation=method, degree=degree,
-                            line=meta_line, _data=data))
+                            line=meta_line,
+                            keyword_lines={k: n for k, (_, n) in meta.values.items()},
+                            _data=data))
         invert.append(inv)
         scalar_first.append(qtype == "FIRST")
     _check_overlaps(path, segs)
@@ -864,14 +895,16 @@ def read_oem(path: str | Path) -> OrbitEphemeris:
                                   "Z_DDOT"))
         start, stop = _segment_times(path, meta, data.t_j2000_s, ts, meta_line,
                                      _line_of(text, ds))
-        _check_epochs(path, data, start, stop, meta)
+        _check_epochs(path, data, start, stop)
         method, degree = _interp_keywords(path, meta, "INTERPOLATION", _ORBIT_INTERPOLATIONS,
                                           "HERMITE", DEFAULT_HERMITE_DEGREE)
         a, b = _coverage(path, meta, data, start, stop, ts)
         segs.append(Segment(metadata={k: v for k, (v, _) in meta.values.items()},
                             comments=meta.comments + dcom, t_j2000_s=data.t_j2000_s,
                             start_s=a, stop_s=b, interpolation=method, degree=degree,
-                            line=meta_line, _data=data))
+                            line=meta_line,
+                            keyword_lines={k: n for k, (_, n) in meta.values.items()},
+                            _data=data))
     _check_overlaps(path, segs)
     return OrbitEphemeris(path=path, header={k: v for k, (v, _) in header.values.items()},
                           segments=segs)
@@ -962,7 +995,8 @@ def radec_deg(los_j2000: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray, *,
               participant_1: str = "CHASER", participant_2: str = "TARGET",
-              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+              originator: str = "FARNAV", comments: Sequence[str] = (),
+              creation_date: str | None = None) -> Path:
     """Write lines of sight as a Tracking Data Message (CCSDS 503.0-B-2, KVN), atomically.
 
     ``TIME_SYSTEM = UTC``, ``MODE = SEQUENTIAL``, ``PATH = 2,1`` (target to chaser),
@@ -977,12 +1011,15 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
         participant_2: the target's name.
         originator: the ORIGINATOR of the header.
         comments: header comment lines.
+        creation_date: CREATION_DATE (CCSDS epoch); default now (UTC).
     """
     import ccsds_ndm as ndm
 
     los = np.asarray(los_j2000, dtype=float).reshape(-1, 3)
     if len(los) != len(times_utc):
         raise ValueError(f"{len(times_utc)} times for {len(los)} lines of sight")
+    if len(los) == 0:
+        raise ValueError("a TDM needs at least one line of sight")
     ra, dec = radec_deg(los)
     epochs = [ccsds_epoch(t) for t in times_utc]
     obs = []
@@ -994,7 +1031,8 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
                          reference_frame=FRAME,
                          start_time=epochs[0] if epochs else None,
                          stop_time=epochs[-1] if epochs else None)
-    head = ndm.TdmHeader(originator=originator, creation_date=_creation_date(),
+    head = ndm.TdmHeader(originator=originator,
+                         creation_date=creation_date or _creation_date(),
                          comment=list(comments) or None)
     msg = ndm.Tdm(header=head, body=ndm.TdmBody(segments=[ndm.TdmSegment(
         metadata=md, data=ndm.TdmData(observations=obs))]))
@@ -1006,8 +1044,12 @@ def write_tdm(path: str | Path, times_utc: Sequence[str], los_j2000: np.ndarray,
 def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: np.ndarray,
               object_name: str, center: str = "EARTH", *, object_id: str = "UNKNOWN",
               interpolation: str | None = "HERMITE", interpolation_degree: int | None = 7,
-              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+              originator: str = "FARNAV", comments: Sequence[str] = (),
+              creation_date: str | None = None) -> Path:
     """Write states as an Orbit Ephemeris Message (CCSDS 502.0-B-3, KVN, EME2000, UTC).
+
+    States with a non-finite component (e.g. a filter's rows before its first estimate) are left
+    out.
 
     Args:
         path: the file (written atomically).
@@ -1021,14 +1063,19 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
         interpolation_degree: INTERPOLATION_DEGREE (with ``interpolation``).
         originator: ORIGINATOR.
         comments: metadata comment lines.
+        creation_date: CREATION_DATE (CCSDS epoch); default now (UTC).
     """
     import ccsds_ndm as ndm
 
     t = np.asarray(t_j2000_s, dtype=float).ravel()
     r = np.asarray(r_m, dtype=float).reshape(-1, 3)
     v = np.asarray(v_mps, dtype=float).reshape(-1, 3)
-    if not (len(t) == len(r) == len(v)) or len(t) == 0:
-        raise ValueError("write_oem needs as many epochs as positions and velocities (>= 1)")
+    if not (len(t) == len(r) == len(v)):
+        raise ValueError("write_oem needs as many epochs as positions and velocities")
+    keep = np.isfinite(r).all(axis=1) & np.isfinite(v).all(axis=1)
+    t, r, v = t[keep], r[keep], v[keep]
+    if len(t) == 0:
+        raise ValueError("write_oem needs at least one finite state")
     if np.any(np.diff(t) <= 0):
         raise ValueError("write_oem needs strictly increasing epochs")
     epochs = [ccsds_epoch_from_tt(x) for x in t.tolist()]
@@ -1038,7 +1085,8 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
                          interpolation_degree=interpolation_degree if interpolation else None,
                          comment=list(comments) or None)
     data = ndm.OemData.from_numpy(epochs, np.hstack([r, v]) / 1000.0)
-    msg = ndm.Oem(ndm.OdmHeader(creation_date=_creation_date(), originator=originator),
+    msg = ndm.Oem(ndm.OdmHeader(creation_date=creation_date or _creation_date(),
+                                originator=originator),
                   [ndm.OemSegment(md, data)])
     path = Path(path)
     _write_kvn(path, msg.to_str("kvn"))
@@ -1048,7 +1096,8 @@ def write_oem(path: str | Path, t_j2000_s: np.ndarray, r_m: np.ndarray, v_mps: n
 def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.ndarray,
               object_name: str, *, object_id: str = "UNKNOWN", body_frame: str = "SC_BODY_1",
               interpolation: str | None = None, interpolation_degree: int | None = None,
-              originator: str = "FARNAV", comments: Sequence[str] = ()) -> Path:
+              originator: str = "FARNAV", comments: Sequence[str] = (),
+              creation_date: str | None = None) -> Path:
     """Write attitudes as an Attitude Ephemeris Message (CCSDS 504.0-B-2, KVN), atomically.
 
     ``REF_FRAME_A = EME2000``, ``REF_FRAME_B = body_frame``, ``ATTITUDE_TYPE = QUATERNION``,
@@ -1065,6 +1114,7 @@ def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.nda
         interpolation_degree: INTERPOLATION_DEGREE (with ``interpolation``).
         originator: ORIGINATOR.
         comments: metadata comment lines.
+        creation_date: CREATION_DATE (CCSDS epoch); default now (UTC).
     """
     import ccsds_ndm as ndm
 
@@ -1084,7 +1134,8 @@ def write_aem(path: str | Path, t_j2000_s: np.ndarray, q_body_from_j2000: np.nda
                                                else None),
                          comment=list(comments) or None)
     data = ndm.AemData.from_numpy(epochs, q, attitude_type="QUATERNION")
-    msg = ndm.Aem(ndm.AdmHeader(creation_date=_creation_date(), originator=originator),
+    msg = ndm.Aem(ndm.AdmHeader(creation_date=creation_date or _creation_date(),
+                                originator=originator),
                   [ndm.AemSegment(md, data)])
     path = Path(path)
     _write_kvn(path, msg.to_str("kvn"))

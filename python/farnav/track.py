@@ -12,6 +12,7 @@ import contextlib
 import csv
 import os
 import statistics
+import sys
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -245,7 +246,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         mode: ``"paper"`` or ``"robust"``; overrides the config file's mode.
         progress: show a progress bar on stderr.
         workers: frame decoding threads; default ``min(4, cpu count)``.
-        tdm_path: also write the lines of sight as a CCSDS TDM here (:func:`farnav.ccsds.write_tdm`).
+        tdm_path: also write the lines of sight as a CCSDS TDM here
+            (:func:`farnav.ccsds.write_tdm`).
         cold_start: in robust mode, aid the core with lost-in-space identification and the
             sparse-star mount filter (:mod:`farnav.lost_in_space`); False, and paper mode, give
             the core the telemetry as it is (frames without attitude become ``no_attitude``
@@ -325,7 +327,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                               else extra["q_cam_from_j2000"])
                 if tdm_path is not None and r.target_found:
                     tdm_times.append(fr.time_utc)
-                    tdm_los.append(np.asarray(r.los_j2000, dtype=float))
+                    los = extra.get("los_j2000")
+                    tdm_los.append(np.asarray(r.los_j2000 if los is None else los, dtype=float))
                 if cw is not None:
                     _write_clusters(cw, fr.frame, r.clusters)
                 n_found += bool(r.target_found)
@@ -336,10 +339,12 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                 bar.update(1)
         finally:
             bar.close()
-    if tdm_path is not None:
+    if tdm_path is not None and tdm_times:
         from .ccsds import write_tdm
 
         write_tdm(tdm_path, tdm_times, np.reshape(tdm_los, (-1, 3)))
+    elif tdm_path is not None:  # a TDM holds at least one observation
+        print(f"farnav: no target in any frame, {tdm_path} not written", file=sys.stderr)
     t_end = time.perf_counter()
     return TrackSummary(
         sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
