@@ -577,7 +577,11 @@ def test_frames_outside_coverage_have_no_attitude(sim_seq, tmp_path):
     has_v = np.array([f.v_j2000_mps is not None for f in s.frames])
     np.testing.assert_array_equal(np.flatnonzero(has_q), np.arange(5, 20))
     np.testing.assert_array_equal(np.flatnonzero(has_v), np.arange(10))
+    # By default lost-in-space solves the frames the message does not cover.
     track_sequence(b, progress=False)
+    assert not any(r["status"] == NO_ATTITUDE_STATUS for r in _results(b / "results.csv"))
+    # Without the cold start they are no_attitude rows.
+    track_sequence(b, progress=False, cold_start=False)
     rows = _results(b / "results.csv")
     status = [r["status"] for r in rows]
     assert all(st == NO_ATTITUDE_STATUS for k, st in enumerate(status) if not has_q[k])
