@@ -250,6 +250,8 @@ GOAL_SEED = 90_014
 def _blank_attitude(seq_dir: Path, frames) -> None:
     import csv
 
+    # The attitude comes from attitude.aem when the simulator wrote one: drop it.
+    (seq_dir / "attitude.aem").unlink(missing_ok=True)
     tel = seq_dir / "telemetry.csv"
     with open(tel, newline="") as fh:
         rows = list(csv.DictReader(fh))

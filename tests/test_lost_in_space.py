@@ -158,6 +158,8 @@ def _scenario(preset: str, n_frames: int, seed: int, **tables):
 
 
 def _blank_attitude(seq_dir: Path, frames) -> None:
+    # The attitude comes from attitude.aem when the simulator wrote one: drop it.
+    (seq_dir / "attitude.aem").unlink(missing_ok=True)
     tel = seq_dir / "telemetry.csv"
     with open(tel, newline="") as fh:
         rows = list(csv.DictReader(fh))
