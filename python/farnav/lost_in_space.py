@@ -377,8 +377,9 @@ class ColdStartConfig:
     Attributes:
         enabled: run lost-in-space on frames without attitude and to check the mount.
         min_matches: fewest matched stars for a lost-in-space solution to be trusted.
-        mount_check_deg: a lost-in-space mount farther than this from the current estimate
-            replaces it (the core's consensus absorbs errors below about 1 deg), degrees.
+        mount_check_px: a lost-in-space mount that moves the image by more than this from the
+            current estimate replaces it (about 0.12 deg on the VBS camera; the core refines
+            what is left, and its consensus absorbs up to about 1 deg there), pixels.
         check_frames: frames in a row without any star identified (while clusters are seen)
             before the mount is checked again by lost-in-space.
         stack_frames: frames of the telemetry-joined stack tried when one frame alone does
@@ -402,7 +403,7 @@ class ColdStartConfig:
 
     enabled: bool = True
     min_matches: int = 5
-    mount_check_deg: float = 0.3
+    mount_check_px: float = 5.0
     check_frames: int = 3
     stack_frames: int = 6
     stack_merge_px: float = 3.0
@@ -509,8 +510,8 @@ class ColdStart:
             if sol is not None:
                 n = sol.n_matches
                 m_lis = _rot(sol.q_cam_from_j2000) * q_tel.inv()
-                if (m_lis * self.mount.inv()).magnitude() > math.radians(
-                        self.config.mount_check_deg):
+                if (m_lis * self.mount.inv()).magnitude() * self.camera.fx > (
+                        self.config.mount_check_px):
                     self.mount = m_lis
                     self._info = np.eye(3) / (self.config.lis_sigma_arcsec * ARCSEC_RAD) ** 2
                     self._votes.clear()
