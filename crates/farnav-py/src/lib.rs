@@ -15,6 +15,7 @@ mod convert;
 mod errors;
 mod nav;
 mod pipeline;
+mod render;
 mod stages;
 
 #[pymodule]
@@ -33,5 +34,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stages::aberration_correction, m)?)?;
     m.add_function(wrap_pyfunction!(stages::detect, m)?)?;
     nav::register(m)?;
+    render::register(m)?;
     Ok(())
 }
