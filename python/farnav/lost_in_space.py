@@ -441,6 +441,23 @@ class FrameAid:
     n_matches: int = 0
 
 
+class AidedResult:
+    """The core's ``FrameResult`` with the cold start's values (:meth:`ColdStart.after`) in place
+    of the core's where they are given: ``q_cam_from_j2000``, ``los_j2000``,
+    ``q_cam_from_body``; every other attribute is the core's."""
+
+    _AIDED = ("q_cam_from_j2000", "los_j2000", "q_cam_from_body")
+
+    def __init__(self, result, aid: dict):
+        self._result = result
+        self._aid = aid
+
+    def __getattr__(self, name: str):
+        if name in AidedResult._AIDED and self._aid.get(name) is not None:
+            return self._aid[name]
+        return getattr(self._result, name)
+
+
 class PassThrough:
     """The stand-in of :class:`ColdStart` that aids nothing: the telemetry attitude goes to the
     core as it is and the core's results are reported unchanged."""

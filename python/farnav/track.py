@@ -358,22 +358,34 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
 
 
 def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool = True) -> Any:
-    """The lost-in-space and sparse-star aid of a run, its database loaded (built and cached on
-    first use) for the sequence's camera at the epoch of its first frame; when not ``enabled``,
-    a stand-in that passes the telemetry through."""
+    """The lost-in-space and sparse-star aid of a run over ``seq`` (see :func:`make_cold_start`);
+    a database shipped next to camera.toml is used instead of the cache's."""
+    own = seq.root / LOST_IN_SPACE_DATABASE
+    return make_cold_start(seq.camera, seq.q_cam_from_body, seq.frames[0].t_j2000_s, config,
+                           enabled=enabled, database_path=own if own.is_file() else None)
+
+
+def make_cold_start(camera: Any, q_cam_from_body_prior: Any, t0_j2000_s: float,
+                    config: PipelineConfig, *, enabled: bool = True,
+                    database_path: Path | None = None) -> Any:
+    """The cold-start aid of a run (:class:`farnav.lost_in_space.ColdStart`), its database
+    loaded from ``database_path`` (refused when built for another camera or catalog) or from the
+    cache (built on first use) for ``camera`` at the epoch of ``t0_j2000_s``; when not
+    ``enabled``, a stand-in that passes the telemetry through.
+
+    Raises:
+        ConfigError: ``database_path`` holds a database of another camera or catalog.
+    """
     from . import _core
     from .lost_in_space import ColdStart, PassThrough, StarDatabase
     from .pipeline import capacities_for, load_star_catalog
 
     if not enabled:
         return PassThrough()
-    epoch = julian_epoch_year(seq.frames[0].t_j2000_s)
-    own = seq.root / LOST_IN_SPACE_DATABASE
+    epoch = julian_epoch_year(t0_j2000_s)
     try:
-        # A database shipped with the sequence is used as it is, and refused when it was built
-        # for another camera or catalog; else the cache's.
-        db = (StarDatabase.load(own, seq.camera, epoch) if own.is_file()
-              else StarDatabase.cached(seq.camera, epoch))
+        db = (StarDatabase.load(database_path, camera, epoch) if database_path is not None
+              else StarDatabase.cached(camera, epoch))
     except ImportError:
         import warnings
 
@@ -382,8 +394,8 @@ def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool 
                       RuntimeWarning, stacklevel=3)
         db = None
     detect_cfg = config.to_core_dict()["detect"]
-    caps = capacities_for(seq.camera)
-    saturation = float(seq.camera.saturation)
+    caps = capacities_for(camera)
+    saturation = float(camera.saturation)
 
     def detect(image: np.ndarray) -> dict:
         clusters, _ = _core.detect(image, saturation, detect_cfg,
@@ -391,8 +403,8 @@ def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool 
                                     "max_runs": caps["max_runs"]})
         return clusters
 
-    return ColdStart(seq.camera, db, load_star_catalog(config, seq.frames[0].t_j2000_s),
-                     seq.q_cam_from_body, detect=detect)
+    return ColdStart(camera, db, load_star_catalog(config, t0_j2000_s), q_cam_from_body_prior,
+                     detect=detect)
 
 
 _CAMERA_KEYS = ("width", "height", "principal_point", "focal_length_mm", "pixel_size_um",

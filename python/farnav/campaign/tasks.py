@@ -130,7 +130,8 @@ class _ResultColumns:
 
 
 def track_frames(frames: Iterable[SimulatedFrame], pipelines: dict[str, Any],
-                 n_frames: int) -> dict[str, tuple[Results, np.ndarray]]:
+                 n_frames: int, aids: dict[str, Any] | None = None
+                 ) -> dict[str, tuple[Results, np.ndarray]]:
     """Run each pipeline over in-memory frames, in order; per mode the results as
     :class:`farnav.evaluate.Results` (what ``farnav track`` would write, without the CSV) and
     the ``attitude_updated`` flags (n,).
@@ -139,12 +140,27 @@ def track_frames(frames: Iterable[SimulatedFrame], pipelines: dict[str, Any],
         frames: the frames (image + telemetry), in time order.
         pipelines: mode -> :class:`~farnav.pipeline.Pipeline`, each fed every frame.
         n_frames: number of frames.
+        aids: mode -> cold-start aid (:func:`farnav.track.make_cold_start`); a mode without one
+            gets the telemetry as it is.
     """
+    from ..lost_in_space import AidedResult, PassThrough
+
+    aids = aids or {}
     cols = {mode: _ResultColumns(n_frames) for mode in pipelines}
     for fr in frames:
         for mode, pipe in pipelines.items():
-            cols[mode].add(fr.index, pipe.process(fr.image, fr.t_j2000_s, fr.q_body_from_j2000,
-                                                  fr.v_j2000_mps))
+            # The cold start farnav track runs (farnav.lost_in_space), so that both score alike.
+            aid = aids.get(mode) or PassThrough()
+            before = aid.before(fr.image, fr.t_j2000_s, fr.q_body_from_j2000,
+                                pipe.q_cam_from_body)
+            if before.q_body_for_core is None:
+                cols[mode].status[fr.index] = "no_attitude"  # no attitude by any means
+                continue
+            q_mount = pipe.q_cam_from_body
+            r = pipe.process(fr.image, fr.t_j2000_s, before.q_body_for_core, fr.v_j2000_mps)
+            extra = aid.after(fr.t_j2000_s, fr.q_body_from_j2000, before, r, q_mount,
+                              pipe.q_cam_from_body)
+            cols[mode].add(fr.index, AidedResult(r, extra))
     return {mode: (c.results(), c.updated) for mode, c in cols.items()}
 
 
@@ -235,7 +251,12 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
                 report(PROGRESS_EVERY)
             yield fr
 
-    tracked = track_frames(frames(), pipelines, n)
+    from ..track import make_cold_start
+
+    aids = {m: make_cold_start(sim.w.camera, sim.w.rot_mount_apriori.as_quat(),
+                               float(sim.t_j2000_s[0]), PipelineConfig.for_mode(m),
+                               enabled=(m == "robust")) for m in modes}
+    tracked = track_frames(frames(), pipelines, n, aids)
     truth = _truth(sim)
     truth = Truth(**{**truth.__dict__, "n_stars_visible": n_stars_visible})
     frame_names = tuple(f"frames/{k:06d}.png" for k in range(n))
