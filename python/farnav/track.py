@@ -27,12 +27,12 @@ from tqdm import tqdm
 from .config import PipelineConfig, load_config
 from .errors import ConfigError, FrameError, InputError, SequenceError
 from .sequence import Sequence
-from .spec import RESULTS_COLUMNS, atomic_write, format_float
+from .spec import RESULTS_COLUMNS, atomic_write, format_float, julian_epoch_year
 
 RESULTS_EXTRA_COLUMNS = (
     "q_cam_from_body_x", "q_cam_from_body_y", "q_cam_from_body_z", "q_cam_from_body_w",
     "q_aberration_x", "q_aberration_y", "q_aberration_z", "q_aberration_w",
-    "attitude_updated", "target_confidence", "target_flags", "status",
+    "attitude_updated", "target_confidence", "target_flags", "status", "mount_sigma_arcsec",
 )
 """Columns farnav writes after the spec's required ones (docs/design.md)."""
 
@@ -47,10 +47,14 @@ CLUSTER_CLASSES = ("unknown", "star", "target", "hotspot")
 
 _UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
 
+LOST_IN_SPACE_DATABASE = "lost_in_space.bin"
+"""A lost-in-space database next to a sequence's camera.toml (with its ``.json`` fingerprint),
+used instead of the cache's (:class:`farnav.lost_in_space.StarDatabase`)."""
+
 NO_ATTITUDE_STATUS = "no_attitude"
-"""Status of a frame without spacecraft attitude (empty telemetry, outside attitude.aem): it is
-not given to the core (lost-in-space identification does not exist yet) and the tracker state is
-kept."""
+"""Status of a frame whose camera attitude nothing gives: no telemetry attitude (empty fields,
+outside attitude.aem), lost-in-space finds no pattern and no earlier frame to propagate from. It
+is not given to the core, no line of sight is reported and the tracker state is kept."""
 
 
 @dataclass(frozen=True)
@@ -169,17 +173,23 @@ def _fmt_vec(v: Any, n: int) -> list[str]:
     return [format_float(float(x), _UNIT_DIGITS) for x in np.asarray(v, dtype=float)]
 
 
-def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
+def _results_row(frame: str, time_utc: str, r: Any, aid: dict | None = None) -> list[str]:
+    """A results row of the core's result ``r``; ``aid``: the cold start's values
+    (:meth:`farnav.lost_in_space.ColdStart.after`), which replace the core's where not None."""
+    aid = aid or {}
     found = bool(r.target_found)
     row = [frame, time_utc, "1" if found else "0"]
     if found:
         row += [format_float(float(r.target_x)), format_float(float(r.target_y))]
-        row += _fmt_vec(r.los_j2000, 3)
+        los = aid.get("los_j2000")
+        row += _fmt_vec(r.los_j2000 if los is None else los, 3)
     else:
         row += [""] * 5
-    row += _fmt_vec(r.q_cam_from_j2000, 4)
+    q_cam = aid.get("q_cam_from_j2000")
+    row += _fmt_vec(r.q_cam_from_j2000 if q_cam is None else q_cam, 4)
     row += [str(int(r.n_clusters)), str(int(r.n_stars)), str(int(r.n_hotspots))]
-    row += _fmt_vec(r.q_cam_from_body, 4)
+    q_mount = aid.get("q_cam_from_body")
+    row += _fmt_vec(r.q_cam_from_body if q_mount is None else q_mount, 4)
     row += _fmt_vec(r.q_aberration, 4)
     row.append("1" if r.attitude_updated else "0")
     if found:
@@ -187,6 +197,8 @@ def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
     else:
         row += ["", ""]
     row.append(str(r.status))
+    sigma = aid.get("mount_sigma_arcsec")
+    row.append("" if sigma is None else format_float(float(sigma), 6))
     return row
 
 
@@ -221,7 +233,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    config_path: str | Path | None = None,
                    clusters_path: str | Path | None = None, mode: str | None = None,
                    progress: bool = True, *, workers: int | None = None,
-                   tdm_path: str | Path | None = None) -> TrackSummary:
+                   tdm_path: str | Path | None = None,
+                   cold_start: bool = True) -> TrackSummary:
     """Run the pipeline over every frame of a sequence, in telemetry order.
 
     Args:
@@ -235,6 +248,10 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         workers: frame decoding threads; default ``min(4, cpu count)``.
         tdm_path: also write the lines of sight as a CCSDS TDM here
             (:func:`farnav.ccsds.write_tdm`).
+        cold_start: in robust mode, aid the core with lost-in-space identification and the
+            sparse-star mount filter (:mod:`farnav.lost_in_space`); False, and paper mode, give
+            the core the telemetry as it is (frames without attitude become ``no_attitude``
+            rows).
 
     Returns:
         Counts and timings of the run.
@@ -257,6 +274,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     decoded = _DecodeAhead(seq, workers)
     try:
         pipe = Pipeline.from_sequence(seq, config)
+        # The paper's method as published has no cold start: paper mode runs without it.
+        cold = _cold_start(pipe, seq, config, enabled=cold_start and config.mode == "robust")
     except ConfigError as exc:
         decoded.close()
         # The core names the key; say which file it came from.
@@ -284,25 +303,32 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         bar = tqdm(total=len(seq), desc="track", unit="frame", disable=not progress)
         try:
             for fr, image in zip(seq.frames, decoded):
-                if fr.q_body_from_j2000 is None:
+                t0 = time.perf_counter()
+                aid = cold.before(image, fr.t_j2000_s, fr.q_body_from_j2000,
+                                  pipe.q_cam_from_body)
+                if aid.q_body_for_core is None:
                     rw.writerow(_no_attitude_row(fr.frame, fr.time_utc, q_cam_last))
                     n_stars.append(0)
                     bar.update(1)
                     continue
-                t0 = time.perf_counter()
+                q_mount_before = pipe.q_cam_from_body
                 try:
-                    r = pipe.process(image, fr.t_j2000_s, fr.q_body_from_j2000, fr.v_j2000_mps)
+                    r = pipe.process(image, fr.t_j2000_s, aid.q_body_for_core, fr.v_j2000_mps)
                 except FrameError as exc:
                     raise FrameError(f"rejected by the pipeline: {exc}", path=fr.path) from exc
                 except InputError as exc:
                     raise SequenceError(f"rejected by the pipeline: {exc}",
                                         path=seq.telemetry_path, row=fr.row) from exc
                 core_s += time.perf_counter() - t0
-                rw.writerow(_results_row(fr.frame, fr.time_utc, r))
-                q_cam_last = r.q_cam_from_j2000
+                extra = cold.after(fr.t_j2000_s, fr.q_body_from_j2000, aid, r, q_mount_before,
+                                   pipe.q_cam_from_body)
+                rw.writerow(_results_row(fr.frame, fr.time_utc, r, extra))
+                q_cam_last = (r.q_cam_from_j2000 if extra.get("q_cam_from_j2000") is None
+                              else extra["q_cam_from_j2000"])
                 if tdm_path is not None and r.target_found:
                     tdm_times.append(fr.time_utc)
-                    tdm_los.append(np.asarray(r.los_j2000, dtype=float))
+                    los = extra.get("los_j2000")
+                    tdm_los.append(np.asarray(r.los_j2000 if los is None else los, dtype=float))
                 if cw is not None:
                     _write_clusters(cw, fr.frame, r.clusters)
                 n_found += bool(r.target_found)
@@ -329,6 +355,56 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=decoded.wait_s,
         workers=workers)
 
+
+
+def _cold_start(pipe: Any, seq: Sequence, config: PipelineConfig, enabled: bool = True) -> Any:
+    """The lost-in-space and sparse-star aid of a run over ``seq`` (see :func:`make_cold_start`);
+    a database shipped next to camera.toml is used instead of the cache's."""
+    own = seq.root / LOST_IN_SPACE_DATABASE
+    return make_cold_start(seq.camera, seq.q_cam_from_body, seq.frames[0].t_j2000_s, config,
+                           enabled=enabled, database_path=own if own.is_file() else None)
+
+
+def make_cold_start(camera: Any, q_cam_from_body_prior: Any, t0_j2000_s: float,
+                    config: PipelineConfig, *, enabled: bool = True,
+                    database_path: Path | None = None) -> Any:
+    """The cold-start aid of a run (:class:`farnav.lost_in_space.ColdStart`), its database
+    loaded from ``database_path`` (refused when built for another camera or catalog) or from the
+    cache (built on first use) for ``camera`` at the epoch of ``t0_j2000_s``; when not
+    ``enabled``, a stand-in that passes the telemetry through.
+
+    Raises:
+        ConfigError: ``database_path`` holds a database of another camera or catalog.
+    """
+    from . import _core
+    from .lost_in_space import ColdStart, PassThrough, StarDatabase
+    from .pipeline import capacities_for, load_star_catalog
+
+    if not enabled:
+        return PassThrough()
+    epoch = julian_epoch_year(t0_j2000_s)
+    try:
+        db = (StarDatabase.load(database_path, camera, epoch) if database_path is not None
+              else StarDatabase.cached(camera, epoch))
+    except ImportError:
+        import warnings
+
+        warnings.warn("tetra3rs is not installed: no lost-in-space identification (pip install "
+                      "tetra3rs); frames without attitude are propagated or no_attitude",
+                      RuntimeWarning, stacklevel=3)
+        db = None
+    detect_cfg = config.to_core_dict()["detect"]
+    caps = capacities_for(camera)
+    saturation = float(camera.saturation)
+
+    def detect(image: np.ndarray) -> dict:
+        clusters, _ = _core.detect(image, saturation, detect_cfg,
+                                   {"max_clusters": caps["max_clusters"],
+                                    "max_runs": caps["max_runs"]})
+        return clusters
+
+    return ColdStart(camera, db, load_star_catalog(config, t0_j2000_s), q_cam_from_body_prior,
+                     detect=detect)
 
 
 _CAMERA_KEYS = ("width", "height", "principal_point", "focal_length_mm", "pixel_size_um",
