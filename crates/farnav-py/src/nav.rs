@@ -1,48 +1,29 @@
 //! `NavFilter`: a thin newtype over farnav-nav's filter, with its configuration as a dict of the
 //! Rust field names and a `run` over whole arrays (the GIL released while it works).
 //!
-//! Errors map onto `farnav.errors` here, by the same rule as the core's: configuration values to
-//! `ConfigError`, per-call input to `InputError`, capacities to `CapacityError`.
+//! Errors map onto `farnav.errors` through `errors.rs`, by the same rule as the core's:
+//! configuration values to `ConfigError`, per-call input to `InputError`, capacities to
+//! `CapacityError`.
 
+use crate::errors::{err, Kind};
 use farnav_nav::{roe, ChaserGeometry, Error, Estimate, NavConfig, NavFilter, Vec3};
 use numpy::ndarray::{Array1, Array2};
 use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2};
-use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-
-fn py_error(class_name: &str, message: String, field: Option<&str>) -> PyErr {
-    Python::attach(|py| {
-        let built = (|| -> PyResult<PyErr> {
-            let class = py.import("farnav.errors")?.getattr(class_name)?;
-            let obj = class.call1((message.as_str(),))?;
-            if let Some(f) = field {
-                if class_name != "CapacityError" {
-                    obj.setattr("field", f)?;
-                }
-            }
-            Ok(PyErr::from_value(obj))
-        })();
-        built.unwrap_or_else(|e| {
-            let err = PyRuntimeError::new_err(format!("{class_name}: {message}"));
-            err.set_cause(py, Some(e));
-            err
-        })
-    })
-}
 
 /// The single mapping of a navigation error to Python.
 fn to_py(e: Error) -> PyErr {
     let msg = e.to_string();
     match e {
-        Error::Config { field, .. } => py_error("ConfigError", msg, Some(field)),
-        Error::Input { field, .. } => py_error("InputError", msg, Some(field)),
-        Error::Capacity { .. } => py_error("CapacityError", msg, None),
+        Error::Config { field, .. } => err(Kind::Config, msg, Some(field)),
+        Error::Input { field, .. } => err(Kind::Input, msg, Some(field)),
+        Error::Capacity { .. } => err(Kind::Capacity, msg, None),
     }
 }
 
 fn config_field_error(key: &str, reason: &str) -> PyErr {
-    py_error("ConfigError", format!("config field '{key}': {reason}"), Some(key))
+    err(Kind::Config, format!("config field '{key}': {reason}"), Some(key))
 }
 
 fn config_to_dict<'py>(py: Python<'py>, c: &NavConfig) -> PyResult<Bound<'py, PyDict>> {
@@ -126,7 +107,7 @@ pub fn default_nav_config(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
 
 fn v3(a: &[f64], what: &'static str) -> PyResult<Vec3> {
     if a.len() != 3 {
-        return Err(py_error("InputError", format!("{what} must have 3 elements"), Some(what)));
+        return Err(err(Kind::Input, format!("{what} must have 3 elements"), Some(what)));
     }
     Ok(Vec3::new(a[0], a[1], a[2]))
 }
@@ -185,7 +166,7 @@ impl PyNavFilter {
         for (arr, rows, name) in [(&r, n, "r_j2000"), (&v, n, "v_j2000"), (&los, n, "los_j2000"),
                                   (&mr, m, "man_r_j2000"), (&mv, m, "man_v_j2000"), (&mdv, m, "man_dv_rtn")] {
             if arr.shape() != [rows, 3] {
-                return Err(py_error("InputError", format!("{name} must have shape ({rows}, 3), got {:?}",
+                return Err(err(Kind::Input, format!("{name} must have shape ({rows}, 3), got {:?}",
                                                           arr.shape()), Some(name)));
             }
         }
@@ -237,7 +218,7 @@ impl PyNavFilter {
 pub fn roe_to_rtn(roe_m: Vec<f64>, r_j2000: Vec<f64>, v_j2000: Vec<f64>, a_m: f64)
     -> PyResult<(Vec<f64>, Vec<f64>)> {
     if roe_m.len() != 6 {
-        return Err(py_error("InputError", "roe_m must have 6 elements".into(), Some("roe_m")));
+        return Err(err(Kind::Input, "roe_m must have 6 elements", Some("roe_m")));
     }
     let g = geometry(&v3(&r_j2000, "r_j2000")?, &v3(&v_j2000, "v_j2000")?, a_m)?;
     let (p, q) = roe::roe_to_rtn(&farnav_nav::Vec6::from_column_slice(&roe_m), &g);
@@ -251,7 +232,7 @@ pub fn rtn_to_roe(r_rtn: Vec<f64>, v_rtn: Vec<f64>, r_j2000: Vec<f64>, v_j2000: 
     let g = geometry(&v3(&r_j2000, "r_j2000")?, &v3(&v_j2000, "v_j2000")?, a_m)?;
     roe::rtn_to_roe(&v3(&r_rtn, "r_rtn")?, &v3(&v_rtn, "v_rtn")?, &g)
         .map(|x| x.iter().copied().collect())
-        .ok_or_else(|| py_error("InputError", "singular map".into(), Some("r_rtn")))
+        .ok_or_else(|| err(Kind::Input, "singular map", Some("r_rtn")))
 }
 
 /// The J2 secular state transition matrix of the ROE (6 x 6, row-major lists).

@@ -1,16 +1,17 @@
 //! Bindings of farnav-sim, the simulator's fast renderer: `sim_draw_stamps` and `sim_read_out`.
 //!
-//! Used by `farnav.simulate.fast`; argument errors are `ValueError`s (the simulator builds the
-//! arguments itself, so they mean a bug, not bad user input).
+//! Used by the simulator's fast path; argument errors are `farnav.errors.InputError`s through
+//! `errors.rs`, like every other binding's.
 
 use farnav_sim::{CosmicRays, Readout, Source};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyReadwriteArray2};
-use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use crate::errors::{err, Kind};
+
 fn value_err(e: impl std::fmt::Display) -> PyErr {
-    PyValueError::new_err(e.to_string())
+    err(Kind::Input, e.to_string(), None)
 }
 
 fn slice1<'a>(a: &'a PyReadonlyArray1<'_, f64>, what: &str) -> PyResult<&'a [f64]> {
