@@ -387,3 +387,53 @@ def roe_stm_j2(a_m: float, inclination_rad: float, dt_s: float) -> list[list[flo
 
 def roe_impulse_matrix(u_rad: float, n_rad_s: float) -> list[list[float]]:
     """Gauss matrix (6 x 3): ROE change (m) per chaser impulse (m/s, RTN) at latitude ``u_rad``."""
+
+def sim_draw_stamps(image: npt.NDArray[np.float64], x_start: _ArrayLike, y_start: _ArrayLike,
+                    x_end: _ArrayLike, y_end: _ArrayLike, total_dn: _ArrayLike, sigma_px: float,
+                    offsets: _ArrayLike, defocus_radius_px: float = 0.0,
+                    max_blur_steps: int = 64) -> _FloatArray:
+    """The simulator's fast renderer: add pixel-integrated Gaussian stamps of point sources moving
+    from (x_start, y_start) to (x_end, y_end) pixels during the exposure into ``image``.
+
+    Args:
+        image: (rows, cols) float64 C-contiguous expected signal, DN, changed in place.
+        x_start, y_start, x_end, y_end: (n,) source positions at exposure start and end, pixels.
+        total_dn: (n,) total signal of each source, DN.
+        sigma_px: Gaussian PSF sigma, pixels.
+        offsets: (m, 2) defocus sample offsets, pixels.
+        defocus_radius_px: defocus disc radius, pixels (0: none).
+        max_blur_steps: most sub-steps along a moving source's track.
+
+    Returns:
+        (n,) the peak pixel value of each stamp, DN.
+
+    Raises:
+        InputError: arrays of different lengths, wrong shapes or layouts.
+    """
+
+def sim_read_out(signal_dn: npt.NDArray[np.float64], gain_dn_per_e: float, read_noise_dn: float,
+                 bias_dn: float, sky_dn: float, dark_dn: float, saturation: float,
+                 cosmic_rays_per_frame: float, cosmic_ray_dn: float,
+                 cosmic_ray_max_len_px: float, hot_x: _ArrayLike, hot_y: _ArrayLike,
+                 hot_dn: _ArrayLike, seed: int, vignetting: _ArrayLike | None = None,
+                 static_bg: _ArrayLike | None = None) -> npt.NDArray[np.uint16]:
+    """The simulator's fast detector read-out: shot noise, read noise, bias, sky and dark, hot
+    pixels and cosmic rays on an expected signal image, clipped at ``saturation``.
+
+    Args:
+        signal_dn: (rows, cols) float64 C-contiguous expected signal, DN.
+        gain_dn_per_e: DN per electron.
+        read_noise_dn, bias_dn, sky_dn, dark_dn: read noise sigma and levels, DN.
+        saturation: full-scale pixel value.
+        cosmic_rays_per_frame, cosmic_ray_dn, cosmic_ray_max_len_px: cosmic ray rate, signal
+            and longest track.
+        hot_x, hot_y, hot_dn: hot pixels (column, row) and their added signal, DN.
+        seed: random seed of this frame.
+        vignetting, static_bg: optional (rows, cols) gain map and static background, DN.
+
+    Returns:
+        (rows, cols) uint16 frame.
+
+    Raises:
+        InputError: arrays of different lengths, wrong shapes or layouts.
+    """
