@@ -736,7 +736,7 @@ impl TargetSelector {
     /// extrapolated position (image or rotation-compensated), the nearest; with its distance.
     fn first_sight(&self, frame: &TargetFrame<'_>, n: usize, lost: &Lost) -> Option<(usize, f64)> {
         let gap = frame.t_j2000_s - lost.t;
-        if !(gap.is_finite() && gap > 0.0) || !(lost.s > 0.0) {
+        if !(gap.is_finite() && gap > 0.0 && lost.s > 0.0) {
             return None;
         }
         let p_img = [lost.p[0] + lost.v_img[0] * gap, lost.p[1] + lost.v_img[1] * gap];
