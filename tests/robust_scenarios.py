@@ -111,10 +111,14 @@ def roi_scenario() -> Scenario:
     The true mount equals the a-priori one and the centre of brightness is not offset toward
     the Sun (``cob_offset_frac = 0``). The line-of-sight y error is then the centroid's
     truncation bias alone, since with 0-3 stars in these short exposures the attitude cannot be
-    refined.
+    refined. The relative motion is the preset's linear model (``propagation = "linear"``),
+    whose sub-pixel placement of the target in its window this case was laid out for: with
+    both spacecraft propagated the target sits lower in its window in some frames and is cut
+    less.
     """
     return _base("roi-truncation", 30, 700, sensor=NO_COSMIC_RAYS,
-                 camera={"mount_error_deg": 0.0}, target={"cob_offset_frac": 0.0})
+                 camera={"mount_error_deg": 0.0}, target={"cob_offset_frac": 0.0},
+                 navigation={"propagation": "linear"})
 
 
 def uneven_background_scenario() -> Scenario:
