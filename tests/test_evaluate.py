@@ -327,3 +327,33 @@ def test_metrics_ignore_unknown_columns_and_missing_extras(tmp_path):
             continue
         assert m[key] == pytest.approx(v, nan_ok=True), key
     assert math.isnan(m["mount_err_median_arcsec"])
+
+
+def test_frames_without_attitude_are_evaluated_not_refused(tmp_path):
+    """Spec v2: telemetry rows with all quaternion fields empty are frames without attitude;
+    evaluation scores the other frames and gives no attitude error where none was reported."""
+    import csv
+
+    from farnav.evaluate import compute_frame_errors, load_run
+    from farnav.simulate import override, preset_scenario, simulate
+    from farnav.track import track_sequence
+
+    (seq,) = simulate(override(preset_scenario("far-16km"), n_frames=6), tmp_path / "s",
+                      progress=False)
+    (seq / "attitude.aem").unlink()
+    tel = seq / "telemetry.csv"
+    rows = list(csv.reader(tel.open()))
+    cols = [i for i, c in enumerate(rows[0]) if c.startswith("q_body_from_j2000_")]
+    for r in rows[1:3]:
+        for i in cols:
+            r[i] = ""
+    with tel.open("w", newline="") as fh:
+        csv.writer(fh, lineterminator="\n").writerows(rows)
+    track_sequence(seq, progress=False, cold_start=False)
+    run = load_run(seq)
+    assert np.isnan(run.q_body_from_j2000[:2]).all()
+    assert np.isfinite(run.q_body_from_j2000[2:]).all()
+    est = run.q_cam_from_body_est()
+    assert np.isnan(est[:2]).all() and np.isfinite(est[2:]).all()
+    errs = compute_frame_errors(run)
+    assert np.isfinite(errs.attitude_err_arcsec[2:]).all()

@@ -174,9 +174,13 @@ class Run:
         Computed from the attitude the results report and the telemetry, so it is defined for
         results of any tool; farnav's own filtered estimate is ``results.q_cam_from_body``.
         """
-        r = (Rotation.from_quat(self.results.q_cam_from_j2000)
-             * Rotation.from_quat(self.q_body_from_j2000).inv())
-        return r.as_quat()
+        q_cam, q_body = self.results.q_cam_from_j2000, self.q_body_from_j2000
+        out = np.full((self.n_frames, 4), math.nan)
+        # Frames without attitude (no telemetry, none reported) have no estimate: NaN rows.
+        ok = np.isfinite(q_cam).all(axis=-1) & np.isfinite(q_body).all(axis=-1)
+        if ok.any():
+            out[ok] = (Rotation.from_quat(q_cam[ok]) * Rotation.from_quat(q_body[ok]).inv()).as_quat()
+        return out
 
 
 def normalise_frame_path(text: str) -> str:
@@ -307,7 +311,7 @@ def _read_results(path: Path, frames: Sequence[str], telemetry_path: Path) -> Re
     target_px = np.stack([_floats(rows, "target_x", path, found),
                           _floats(rows, "target_y", path, found)], axis=-1)
     los = _vectors(rows, "los_j2000", path, found, unit=True)
-    q = _quaternions(rows, "q_cam_from_j2000", path, True)
+    q = _quaternions(rows, "q_cam_from_j2000", path, False)
     counts = [_floats(rows, c, path) for c in ("n_clusters", "n_stars", "n_hotspots")]
     for c, v in zip(("n_clusters", "n_stars", "n_hotspots"), counts):
         bad = v < 0
@@ -339,7 +343,7 @@ def _read_truth(path: Path, frames: Sequence[str], telemetry_path: Path) -> Trut
     target_px = np.stack([_floats(rows, "target_x", path, visible),
                           _floats(rows, "target_y", path, visible)], axis=-1)
     los = _vectors(rows, "los", path, visible, unit=True)
-    q = _quaternions(rows, "q_cam_from_j2000", path, True)
+    q = _quaternions(rows, "q_cam_from_j2000", path, False)
     range_m = _floats(rows, "range_m", path, False)
     mount = _quaternions(rows, "q_cam_from_body", path, False) \
         if _has(header, "q_cam_from_body") else None
@@ -398,7 +402,15 @@ def load_run(seq_dir: str | Path, results_path: str | Path | None = None, *,
                 raise SequenceError(str(exc), path=tel_path, row=i + 1,
                                     field="time_utc") from None
         raise
-    q_body = _quaternions(tel_rows, "q_body_from_j2000", tel_path, True)
+    # Spec v2: a row's attitude may be empty (no attitude), or come from attitude.aem.
+    q_body = _quaternions(tel_rows, "q_body_from_j2000", tel_path, False)
+    aem_path = seq_dir / "attitude.aem"
+    if aem_path.is_file() and not np.isfinite(q_body).all():
+        from .ccsds import read_aem
+
+        q_aem, ok = read_aem(aem_path).attitude_at(t)
+        fill = ok & ~np.isfinite(q_body).all(axis=-1)
+        q_body[fill] = q_aem[fill]
     results = _read_results(results_path, frames, tel_path)
     truth_path = seq_dir / "truth.csv"
     truth = None
