@@ -100,7 +100,8 @@ def test_impossible_date_names_the_row_and_field(seq):
     edit_csv(seq / "telemetry.csv", 3, "time_utc", "2012-02-30T00:00:00.000Z")
     with pytest.raises(SequenceError) as ei:
         Sequence.open(seq)
-    assert (ei.value.row, ei.value.field) == (3, "time_utc") and "bad day" in str(ei.value)
+    assert (ei.value.row, ei.value.field) == (3, "time_utc")
+    assert "is not a calendar date" in str(ei.value) and "bad day" not in str(ei.value)
 
 
 def test_an_earlier_bad_row_is_named_before_a_later_bad_time(seq):

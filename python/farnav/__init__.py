@@ -7,11 +7,11 @@ processing method for autonomous tracking of an uncooperative target" (DLR, PRIS
 
 from .camera import Camera
 from .errors import (CapacityError, ConfigError, CoreError, FarnavError, FrameError, InputError,
-                     SequenceError)
+                     OutputError, SequenceError)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Camera", "CapacityError", "ConfigError", "CoreError", "FarnavError", "FrameError",
-    "InputError", "SequenceError", "__version__",
+    "InputError", "OutputError", "SequenceError", "__version__",
 ]

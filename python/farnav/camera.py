@@ -15,6 +15,50 @@ from dataclasses import dataclass
 import numpy as np
 
 
+class CameraFieldError(ValueError):
+    """A ``[camera]`` value of the wrong type, length or kind; ``field`` names the key."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+_MISSING = object()
+
+
+def _value(d: Mapping, key: str, default: object) -> object:
+    if key in d:
+        return d[key]
+    if default is _MISSING:
+        raise KeyError(key)
+    return default
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _number(d: Mapping, key: str, default: object = _MISSING) -> float:
+    v = _value(d, key, default)
+    if not _is_number(v):
+        raise CameraFieldError(key, f"{v!r} is not a number")
+    return float(v)
+
+
+def _integer(d: Mapping, key: str) -> int:
+    v = _value(d, key, _MISSING)
+    if not _is_number(v) or not float(v).is_integer():
+        raise CameraFieldError(key, f"{v!r} is not a whole number of pixels")
+    return int(v)
+
+
+def _numbers(d: Mapping, key: str, n: int, default: object = _MISSING) -> tuple[float, ...]:
+    v = _value(d, key, default)
+    if not isinstance(v, (list, tuple)) or len(v) != n or not all(map(_is_number, v)):
+        raise CameraFieldError(key, f"{v!r} is not a list of {n} numbers")
+    return tuple(float(x) for x in v)
+
+
 @dataclass(frozen=True, kw_only=True)
 class Camera:
     """Pinhole camera with pixel-unit radial and tangential distortion (spec camera model).
@@ -54,16 +98,21 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> Camera:
-        """Build from the ``[camera]`` table of ``camera.toml``."""
+        """Build from the ``[camera]`` table of ``camera.toml``.
+
+        Raises:
+            KeyError: a required key is missing (the key).
+            CameraFieldError: a value of the wrong type or length (names the key).
+        """
         return cls(
-            width=int(d["width"]),
-            height=int(d["height"]),
-            principal_point=tuple(float(v) for v in d["principal_point"]),
-            focal_length_mm=float(d["focal_length_mm"]),
-            pixel_size_um=tuple(float(v) for v in d["pixel_size_um"]),
-            radial=tuple(float(v) for v in d.get("radial", (0.0, 0.0, 0.0))),
-            tangential=tuple(float(v) for v in d.get("tangential", (0.0, 0.0))),
-            saturation=float(d.get("saturation", 4095)),
+            width=_integer(d, "width"),
+            height=_integer(d, "height"),
+            principal_point=_numbers(d, "principal_point", 2),
+            focal_length_mm=_number(d, "focal_length_mm"),
+            pixel_size_um=_numbers(d, "pixel_size_um", 2),
+            radial=_numbers(d, "radial", 3, (0.0, 0.0, 0.0)),
+            tangential=_numbers(d, "tangential", 2, (0.0, 0.0)),
+            saturation=_number(d, "saturation", 4095.0),
         )
 
     @property

@@ -51,6 +51,10 @@ class FrameError(InputError):
     """A frame image that cannot be read or has the wrong size or type."""
 
 
+class OutputError(InputError):
+    """An output that cannot be written, or that would overwrite an input of the same run."""
+
+
 class CoreError(FarnavError):
     """An error reported by the Rust core (farnav._core)."""
 

@@ -96,6 +96,8 @@ class Pipeline:
         self.n_catalog_stars = len(stars.hip)
         if capacities is None:
             capacities = capacities_for(camera)
+        self.capacities = {**_core.default_capacities(), **capacities}
+        """The core's buffer capacities in use (``max_clusters``, ``max_runs``, ...)."""
         self._fp = _core.FrameProcessor(
             config.to_core_dict(), core_camera(camera), core_catalog(stars),
             np.asarray(q_cam_from_body_prior, dtype=np.float64), capacities)
@@ -108,6 +110,13 @@ class Pipeline:
         if stars is None:
             stars = load_star_catalog(config, seq.frames[0].t_j2000_s)
         p = cls(config, seq.camera, stars, seq.q_cam_from_body, capacities)
+        max_hot = int(p.capacities["max_hot"])
+        if len(seq.hotspots) > max_hot:
+            from .errors import SequenceError
+
+            raise SequenceError(f"{len(seq.hotspots)} hot pixels, more than the hot-pixel map "
+                                f"holds (capacity max_hot = {max_hot}); list at most {max_hot}",
+                                path=seq.root / "hotspots.csv")
         if len(seq.hotspots):
             p.set_hotspots(seq.hotspots)
         return p

@@ -85,7 +85,7 @@ def read_clusters(path: str | Path, run: Run) -> Clusters:
     counts = np.zeros(run.n_frames, dtype=np.int64)
     rows_of: dict[int, list[tuple[int, str, str, str]]] = {}
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.reader(fh)
             header = [h.strip() for h in next(reader, [])]
             missing = [c for c in ("frame", "x", "y", "class") if c not in header]

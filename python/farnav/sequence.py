@@ -8,6 +8,7 @@ which also checks the image size against ``camera.toml``.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,12 +18,8 @@ import numpy as np
 from .camera import Camera
 from .errors import FrameError, SequenceError
 from .frames import read_frame
-from .spec import (HOTSPOT_COLUMNS, TELEMETRY_COLUMNS, TRUTH_COLUMNS, parse_utc, parse_utc_many,
-                   read_camera_toml, read_csv_rows)
-
-QUATERNION_NORM_TOLERANCE = 0.01
-"""Largest accepted | |q| - 1 | of a telemetry quaternion; rounding in a CSV stays far below it,
-a wrong column or a zero quaternion far above."""
+from .spec import (HOTSPOT_COLUMNS, QUATERNION_NORM_RANGE, TELEMETRY_COLUMNS, TRUTH_COLUMNS,
+                   parse_utc, parse_utc_many, quaternion_norm_ok, read_camera_toml, read_csv_rows)
 
 _Q_FIELDS = ("q_body_from_j2000_x", "q_body_from_j2000_y", "q_body_from_j2000_z",
              "q_body_from_j2000_w")
@@ -55,6 +52,9 @@ class FrameRecord:
 
 
 def _number(text: str | None, *, path: Path, row: int, field: str) -> float:
+    if text is None:  # csv.DictReader's value of a cell the row does not have
+        raise SequenceError("the row ends before this column (fewer cells than the header)",
+                            path=path, row=row, field=field)
     try:
         value = float((text or "").strip())
     except ValueError:
@@ -74,8 +74,9 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
         raise SequenceError("empty frame path", path=tel, row=row, field="frame")
     fpath = root / frame
     if not fpath.is_file():
-        raise SequenceError(f"frame file {fpath} does not exist", path=tel, row=row,
-                            field="frame")
+        raise SequenceError(f"frame file {fpath} " + ("is a directory" if fpath.is_dir()
+                                                      else "does not exist"),
+                            path=tel, row=row, field="frame")
     time_utc = (rec.get("time_utc") or "").strip()
     if t is None:
         try:
@@ -88,8 +89,9 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
                             field="time_utc")
     q = np.array([_number(rec.get(f), path=tel, row=row, field=f) for f in _Q_FIELDS])
     norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise SequenceError(f"quaternion {q.tolist()} (x, y, z, w) has norm {norm:.6g}, not 1",
+    if not quaternion_norm_ok(norm):
+        raise SequenceError(f"quaternion {q.tolist()} (x, y, z, w) has norm {norm:.6g}; norms in "
+                            f"{QUATERNION_NORM_RANGE} are normalised, this is not a rotation",
                             path=tel, row=row, field="q_body_from_j2000_*")
     texts = [(rec.get(f) or "").strip() for f in _V_FIELDS]
     if not any(texts):
@@ -103,6 +105,18 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
                       for f, text in zip(_V_FIELDS, texts)])
     return FrameRecord(index=index, row=row, frame=frame, path=fpath, time_utc=time_utc,
                        t_j2000_s=t, q_body_from_j2000=q / norm, v_j2000_mps=v)
+
+
+def _read_optional_truth(path: Path) -> tuple[dict[str, str], ...] | None:
+    """The rows of an optional truth.csv, or None (with a warning) when it cannot be read:
+    tracking never needs the truth, and the evaluator reports the problem in full."""
+    if not path.is_file():
+        return None
+    try:
+        return tuple(read_csv_rows(path, TRUTH_COLUMNS))
+    except SequenceError as exc:
+        warnings.warn(f"ignoring the optional truth: {exc}", stacklevel=3)
+        return None
 
 
 def _read_hotspots(path: Path) -> np.ndarray:
@@ -153,7 +167,8 @@ class Sequence:
         """
         root = Path(root)
         if not root.is_dir():
-            raise SequenceError("sequence directory does not exist", path=root)
+            raise SequenceError("is a file, not a sequence directory" if root.exists()
+                                else "sequence directory does not exist", path=root)
         camera, q_cam_from_body = read_camera_toml(root / "camera.toml")
         tel = root / "telemetry.csv"
         rows = read_csv_rows(tel, TELEMETRY_COLUMNS)
@@ -173,9 +188,7 @@ class Sequence:
             prev = (fr.t_j2000_s, fr.time_utc)
         hot = root / "hotspots.csv"
         hotspots = _read_hotspots(hot) if hot.is_file() else np.empty((0, 2))
-        truth_path = root / "truth.csv"
-        truth = (tuple(read_csv_rows(truth_path, TRUTH_COLUMNS))
-                 if truth_path.is_file() else None)
+        truth = _read_optional_truth(root / "truth.csv")
         return cls(root=root, camera=camera, q_cam_from_body=q_cam_from_body,
                    frames=tuple(frames), hotspots=hotspots, truth=truth)
 

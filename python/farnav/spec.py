@@ -13,7 +13,9 @@ import io
 import math
 import os
 import tempfile
+import datetime
 import tomllib
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -21,7 +23,7 @@ import erfa
 import numpy as np
 
 from .camera import Camera
-from .errors import ConfigError, SequenceError
+from .errors import ConfigError, OutputError, SequenceError
 
 FORMAT_VERSION = 1
 
@@ -49,6 +51,34 @@ HOTSPOT_COLUMNS = ("x", "y")
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
+QUATERNION_NORM_RANGE = (0.5, 1.5)
+"""Open interval of accepted norms of an input quaternion (telemetry, camera.toml, truth, the
+core): inside it a quaternion is normalised, as the sequence format requires of readers; outside
+it (a zero, a wrong column, a scale factor) it is an error. The core's ``quat_from_xyzw`` applies
+the same interval."""
+
+
+def quaternion_norm_ok(norm: float) -> bool:
+    """Whether a quaternion of this norm is accepted (and normalised); see
+    :data:`QUATERNION_NORM_RANGE`."""
+    lo, hi = QUATERNION_NORM_RANGE
+    return bool(lo < norm < hi)
+
+
+def os_reason(exc: OSError) -> str:
+    """The cause of an OS error in words, without the path (the message names it once)."""
+    if isinstance(exc, IsADirectoryError):
+        return "is a directory, not a file"
+    if isinstance(exc, NotADirectoryError):
+        return "a parent of the path is a file, not a directory"
+    return (exc.strerror or exc.__class__.__name__).lower()
+
+
+def os_error(exc: OSError, path: str | Path, what: str) -> SequenceError:
+    """An OS error on ``path`` as a farnav error naming the path (``what``: "cannot read")."""
+    return SequenceError(f"{what}: {os_reason(exc)}", path=path)
+
+
 # J2000.0 = 2000-01-01T12:00:00 TT, as a two-part Julian date.
 _J2000_JD = 2451545.0
 _DAY_S = 86400.0
@@ -68,7 +98,33 @@ def _utc_fields(text: str) -> tuple[int, int, int, int, int, float]:
         raise ValueError(f"'{text}' is not ISO 8601 UTC with a trailing Z") from exc
     if not (0 <= hour < 24 and 0 <= minute < 60 and 0.0 <= sec < 61.0):
         raise ValueError(f"'{text}' has an out-of-range clock")
+    try:
+        datetime.date(year, month, day)
+    except ValueError as exc:
+        raise ValueError(f"'{text}' is not a calendar date ({exc})") from None
     return year, month, day, hour, minute, sec
+
+
+ERFA_RANGE_WARNING = (
+    "a time lies outside ERFA's table of UTC leap seconds (before 1960 or years after its last "
+    "entry): UTC is converted with the nearest known offset, which may be off by seconds")
+"""The one warning that replaces ERFA's "dubious year" warnings of every conversion."""
+
+
+@contextlib.contextmanager
+def _erfa_dubious_years() -> Iterator[None]:
+    """ERFA's "dubious year" warnings (several per conversion) as one :data:`ERFA_RANGE_WARNING`."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", erfa.ErfaWarning)
+        yield
+    dubious = False
+    for w in caught:
+        if issubclass(w.category, erfa.ErfaWarning):
+            dubious = True
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if dubious:
+        warnings.warn(ERFA_RANGE_WARNING, stacklevel=3)
 
 
 def parse_utc(text: str) -> float:
@@ -77,9 +133,11 @@ def parse_utc(text: str) -> float:
     Raises:
         ValueError: the text is not an ISO 8601 UTC time with a trailing ``Z``.
     """
-    utc1, utc2 = erfa.dtf2d("UTC", *_utc_fields(text))
-    tai1, tai2 = erfa.utctai(utc1, utc2)
-    tt1, tt2 = erfa.taitt(tai1, tai2)
+    fields = _utc_fields(text)
+    with _erfa_dubious_years():
+        utc1, utc2 = erfa.dtf2d("UTC", *fields)
+        tai1, tai2 = erfa.utctai(utc1, utc2)
+        tt1, tt2 = erfa.taitt(tai1, tai2)
     return float(((tt1 - _J2000_JD) + tt2) * _DAY_S)
 
 
@@ -91,21 +149,23 @@ def parse_utc_many(texts: Sequence[str]) -> np.ndarray:
     """
     fields = np.array([_utc_fields(t) for t in texts], dtype=np.float64).reshape(-1, 6)
     iy, im, iday, ihr, imn = (fields[:, k].astype(np.int64) for k in range(5))
-    try:
-        utc1, utc2 = erfa.dtf2d("UTC", iy, im, iday, ihr, imn, fields[:, 5])
-    except erfa.ErfaError as exc:
-        raise ValueError(str(exc)) from None
-    tai1, tai2 = erfa.utctai(utc1, utc2)
-    tt1, tt2 = erfa.taitt(tai1, tai2)
+    with _erfa_dubious_years():
+        try:
+            utc1, utc2 = erfa.dtf2d("UTC", iy, im, iday, ihr, imn, fields[:, 5])
+        except erfa.ErfaError as exc:
+            raise ValueError(str(exc)) from None
+        tai1, tai2 = erfa.utctai(utc1, utc2)
+        tt1, tt2 = erfa.taitt(tai1, tai2)
     return ((np.asarray(tt1) - _J2000_JD) + np.asarray(tt2)) * _DAY_S
 
 
 def format_utc(t_j2000_s: float) -> str:
     """Format TT seconds since J2000.0 as ISO 8601 UTC with millisecond precision and a ``Z``."""
     days = t_j2000_s / _DAY_S
-    tai1, tai2 = erfa.tttai(_J2000_JD, days)
-    utc1, utc2 = erfa.taiutc(tai1, tai2)
-    year, month, day, hmsf = erfa.d2dtf("UTC", 3, utc1, utc2)
+    with _erfa_dubious_years():
+        tai1, tai2 = erfa.tttai(_J2000_JD, days)
+        utc1, utc2 = erfa.taiutc(tai1, tai2)
+        year, month, day, hmsf = erfa.d2dtf("UTC", 3, utc1, utc2)
     h, m, s, f = (int(v) for v in hmsf)
     return f"{int(year):04d}-{int(month):02d}-{int(day):02d}T{h:02d}:{m:02d}:{s:02d}.{f:03d}Z"
 
@@ -119,8 +179,10 @@ def normalise_quaternion(q: Sequence[float], *, path: Path, row: int, field: str
     """Return ``q`` (x, y, z, w) as a unit float64 array, or raise naming the row and field."""
     arr = np.asarray(q, dtype=float)
     norm = float(np.linalg.norm(arr))
-    if arr.shape != (4,) or not np.all(np.isfinite(arr)) or not (0.5 < norm < 1.5):
-        raise SequenceError(f"quaternion {list(q)} is not a unit quaternion (x, y, z, w)",
+    if arr.shape != (4,) or not np.all(np.isfinite(arr)) or not quaternion_norm_ok(norm):
+        lo, hi = QUATERNION_NORM_RANGE
+        raise SequenceError(f"quaternion {list(q)} (x, y, z, w) has norm {norm:.6g}: readers "
+                            f"normalise norms in ({lo}, {hi}), this is not a rotation",
                             path=path, row=row, field=field)
     return arr / norm
 
@@ -135,20 +197,26 @@ def read_camera_toml(path: str | Path) -> tuple[Camera, np.ndarray]:
         raise SequenceError("camera.toml is missing", path=path) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", path=path) from None
+    except UnicodeDecodeError:
+        raise ConfigError("not a UTF-8 text file (TOML)", path=path) from None
+    except OSError as exc:
+        raise os_error(exc, path, "cannot read camera.toml") from None
     cam = doc.get("camera")
     if not isinstance(cam, dict):
         raise ConfigError("missing [camera] table", path=path, field="camera")
     try:
         camera = Camera.from_dict(cam)
     except (KeyError, TypeError, ValueError) as exc:
-        field = exc.args[0] if isinstance(exc, KeyError) else None
-        raise ConfigError(f"invalid [camera]: {exc}", path=path,
+        field = exc.args[0] if isinstance(exc, KeyError) else getattr(exc, "field", None)
+        reason = "missing key" if isinstance(exc, KeyError) else str(exc)
+        raise ConfigError(f"invalid [camera]: {reason}", path=path,
                           field=f"camera.{field}" if field else None) from None
     mounting = doc.get("mounting", {})
     q = mounting.get("q_cam_from_body", [0.0, 0.0, 0.0, 1.0])
     try:
         q_arr = np.asarray(q, dtype=float)
-        ok = q_arr.shape == (4,) and np.all(np.isfinite(q_arr)) and 0.5 < np.linalg.norm(q_arr) < 1.5
+        ok = (q_arr.shape == (4,) and bool(np.all(np.isfinite(q_arr)))
+              and quaternion_norm_ok(float(np.linalg.norm(q_arr))))
     except (TypeError, ValueError):
         ok = False
     if not ok:
@@ -192,8 +260,14 @@ def atomic_write(path: str | Path, mode: str = "w", **kwargs) -> Iterator[io.IOB
     owner-only ones of a temporary file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise OutputError("is a directory; give a file path", path=path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"cannot write in {path.parent}: {os_reason(exc)}",
+                          path=path) from None
     with contextlib.suppress(OSError):
         os.fchmod(fd, 0o666 & ~_UMASK)
     if "b" not in mode:
@@ -204,7 +278,11 @@ def atomic_write(path: str | Path, mode: str = "w", **kwargs) -> Iterator[io.IOB
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise OutputError(f"cannot replace the file: {os_reason(exc)}",
+                              path=path) from None
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -226,7 +304,9 @@ def read_csv_rows(path: str | Path, required: Sequence[str], *,
     """
     path = Path(path)
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        # utf-8-sig: spreadsheet exports start with a byte-order mark, which is not part of the
+        # first column's name.
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.DictReader(fh)
             header = reader.fieldnames or []
             missing = [c for c in required if c not in header]
@@ -238,3 +318,5 @@ def read_csv_rows(path: str | Path, required: Sequence[str], *,
         raise error("file is missing", path=path) from None
     except UnicodeDecodeError:
         raise error("not a UTF-8 text CSV file", path=path) from None
+    except OSError as exc:
+        raise error(f"cannot read: {os_reason(exc)}", path=path) from None
