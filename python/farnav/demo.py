@@ -21,7 +21,10 @@ def run_demo(out_dir: str | Path | None = None, progress: bool = True) -> Path:
     from .report import write_report
     from .track import track_sequence
 
+    from .outputs import check_writable_dir
+
     out = Path(out_dir) if out_dir is not None else Path.cwd() / "farnav-demo"
+    check_writable_dir(out, option="--out")
     seq = out / "sequence"
     if seq.exists():
         shutil.rmtree(seq)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import posixpath
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -372,7 +373,8 @@ def load_run(seq_dir: str | Path, results_path: str | Path | None = None, *,
     seq_dir = Path(seq_dir)
     results_path = seq_dir / "results.csv" if results_path is None else Path(results_path)
     if not seq_dir.is_dir():
-        raise SequenceError("sequence directory is missing", path=seq_dir)
+        raise SequenceError("is a file, not a sequence directory" if seq_dir.exists()
+                            else "sequence directory is missing", path=seq_dir)
     camera, q_apriori = read_camera_toml(seq_dir / "camera.toml")
     tel_path = seq_dir / "telemetry.csv"
     tel_rows, _ = _read_csv(tel_path, TELEMETRY_COLUMNS)
@@ -722,6 +724,28 @@ def _write_json(path: Path, doc: dict) -> None:
         fh.write("\n")
 
 
+def _check_json_outputs(resolved: Sequence[tuple[Path, Path]]) -> None:
+    """Fail before reading anything when a metrics file could not be written."""
+    from .outputs import check_writable
+
+    for _, results in resolved:
+        check_writable(results.resolve().parent / METRICS_JSON)
+
+
+def _warn_stale_results(resolved: Sequence[tuple[Path, Path]]) -> None:
+    """Warn when a results file is older than its sequence's truth.csv: the truth was written
+    again (a new simulation) after the results were, and they score another sequence."""
+    for seq, results in resolved:
+        truth = seq / "truth.csv"
+        try:
+            stale = results.stat().st_mtime < truth.stat().st_mtime
+        except OSError:
+            continue  # a missing file is reported by load_run
+        if stale:
+            warnings.warn(f"{results} is older than {truth}: the results may be of an earlier "
+                          "sequence (track it again)", stacklevel=3)
+
+
 def evaluate_sequences(pairs: Sequence[tuple[str | Path, str | Path | None]],
                        write_json: bool = True) -> Evaluation:
     """Score results against truth for one or several sequences (the paper's Tab. 2).
@@ -742,6 +766,9 @@ def evaluate_sequences(pairs: Sequence[tuple[str | Path, str | Path | None]],
         raise SequenceError("no sequence given")
     resolved = [(Path(s), Path(s) / "results.csv" if r is None else Path(r)) for s, r in pairs]
     names = _unique_names(resolved)
+    if write_json:
+        _check_json_outputs(resolved)
+    _warn_stale_results(resolved)
     runs = [load_run(s, r, name=n, require_truth=True) for (s, r), n in zip(resolved, names)]
     ev = evaluate_runs(runs)
     if write_json:

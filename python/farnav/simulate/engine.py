@@ -548,8 +548,11 @@ def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True)
     """Render every frame of ``sim`` into the sequence directory ``out_dir``."""
     from tqdm import tqdm
 
+    from ..outputs import remove_stale_outputs
+
     sc = sim.sc
     out_dir = Path(out_dir)
+    remove_stale_outputs(out_dir)
     (out_dir / "frames").mkdir(parents=True, exist_ok=True)
     spec.write_camera_toml(out_dir / "camera.toml", sim.w.camera,
                            sim.w.rot_mount_apriori.as_quat())
@@ -584,7 +587,10 @@ def simulate(scenario: Scenario, out_dir: str | Path, progress: bool = True) -> 
     Returns:
         The sequence directories written, in order.
     """
+    from ..outputs import check_writable_dir
+
     out = Path(out_dir)
+    check_writable_dir(out, option="output directory")
     world = World(scenario)
     written = []
     for day, (name, _, _, _) in enumerate(world.days):
