@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -27,7 +28,8 @@ def _cmd_track(a: argparse.Namespace) -> int:
     from .track import track_sequence
 
     summary = track_sequence(a.sequence, results_path=a.output, config_path=a.config,
-                             clusters_path=a.clusters, mode=a.mode, progress=not a.quiet)
+                             clusters_path=a.clusters, mode=a.mode, progress=not a.quiet,
+                             skip_bad_frames=a.skip_bad_frames)
     print(summary.format())
     return 0
 
@@ -66,6 +68,8 @@ def _cmd_evaluate(a: argparse.Namespace) -> int:
 
     evaluation = evaluate_sequences(_split_sequences(a.paths), write_json=not a.no_json)
     print(evaluation.format_table())
+    for path in evaluation.json_paths:
+        print(f"wrote {path}")
     return 0
 
 
@@ -110,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Far-range optical navigation: find an uncooperative target among stars and hot pixels "
         "and deliver its line of sight in J2000 and the camera attitude."))
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--version", action="version", version=f"farnav {_version()}")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("track", help="run the pipeline over a sequence directory")
@@ -121,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write a per-cluster CSV (what the pipeline saw)")
     t.add_argument("--mode", choices=("paper", "robust"), default=None,
                    help="override the config's mode")
+    t.add_argument("--skip-bad-frames", action="store_true",
+                   help="an unreadable, wrong-sized or rejected frame becomes a results row with "
+                        "status bad_frame and tracking goes on (default: stop, write nothing)")
     t.set_defaults(func=_cmd_track)
 
     s = sub.add_parser("simulate", help="render a scenario into a sequence directory")
@@ -161,7 +169,28 @@ def build_parser() -> argparse.ArgumentParser:
                        help="performance harness against peers, in one run "
                             "(farnav bench --help for its options)")
     b.set_defaults(func=_cmd_bench, args=[])
+    _quiet_after_the_command(sub)
     return p
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _quiet_after_the_command(sub: argparse._SubParsersAction) -> None:
+    """``-q`` also after the subcommand (``farnav track -q SEQ``); SUPPRESS keeps a ``-q`` given
+    before it."""
+    for name, sp in sub.choices.items():
+        if name != "bench":
+            sp.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                            help="no progress bars")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line each on stderr, without the source location."""
+    print(f"farnav: warning: {message}", file=sys.stderr if file is None else file)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -173,9 +202,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return int(args.func(args) or 0)
     except FarnavError as exc:
         print(f"farnav: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        # The library turns the OS errors it expects into FarnavErrors; any other is still the
+        # user's file, not a bug worth a traceback.
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"farnav: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("farnav: interrupted", file=sys.stderr)

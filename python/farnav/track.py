@@ -13,10 +13,11 @@ import csv
 import os
 import statistics
 import time
+import warnings
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,13 +26,14 @@ from tqdm import tqdm
 
 from .config import PipelineConfig, load_config
 from .errors import ConfigError, FrameError, InputError, SequenceError
+from .outputs import check_outputs
 from .sequence import Sequence
 from .spec import RESULTS_COLUMNS, atomic_write, format_float
 
 RESULTS_EXTRA_COLUMNS = (
     "q_cam_from_body_x", "q_cam_from_body_y", "q_cam_from_body_z", "q_cam_from_body_w",
     "q_aberration_x", "q_aberration_y", "q_aberration_z", "q_aberration_w",
-    "attitude_updated", "target_confidence", "target_flags", "status",
+    "attitude_updated", "target_confidence", "target_flags", "status", "overflow",
 )
 """Columns farnav writes after the spec's required ones (docs/design.md)."""
 
@@ -42,6 +44,24 @@ CLUSTER_COLUMNS = ("frame", "x", "y", "weighted_size", "n_pixels", "peak", "clas
 """Columns of the optional clusters.csv (docs/design.md)."""
 
 CLUSTER_CLASSES = ("unknown", "star", "target", "hotspot")
+
+BAD_FRAME_STATUS = "bad_frame"
+"""``status`` of a frame that could not be read or was rejected, with ``--skip-bad-frames``."""
+
+OVERFLOWS = {
+    "clusters": ("detect", "cluster_overflow",
+                 "more clusters than max_clusters: the faintest were dropped"),
+    "runs": ("detect", "run_overflow",
+             "more pixel runs than max_runs: labelling stopped, later clusters are missing"),
+    "stars": ("starid", "overflow",
+              "more predicted stars than max_stars: the faintest were not matched"),
+    "assignment": ("track", "overflow",
+                   "more links than the assignment capacity: tracking was cut"),
+    "hot_map": ("track", "hot_overflow",
+                "the hot-pixel map (max_hot) is full: new hot pixels are not stored"),
+}
+"""Capacity overflows of the core: name in the ``overflow`` column -> (stats group, key,
+meaning). A frame's ``overflow`` cell lists the names that happened, joined by ``|``."""
 """Names of the core's cluster class codes 0..3."""
 
 _UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
@@ -56,9 +76,9 @@ class TrackSummary:
         results_path: the results CSV written.
         clusters_path: the clusters CSV written, or None.
         mode: the pipeline mode that ran.
-        n_frames: frames processed.
+        n_frames: frames processed (rows of the results, bad frames included).
         n_target_found: frames with a target reported.
-        mean_stars: mean clusters identified as stars per frame.
+        mean_stars: mean clusters identified as stars per frame (bad frames excluded).
         median_stars: median of the same.
         n_attitude_updates: frames on which the q-method updated the mount estimate.
         n_hotspots_last: clusters marked as hot spots in the last frame.
@@ -69,6 +89,11 @@ class TrackSummary:
         core_time_s: time spent in the core's process_frame, seconds.
         decode_wait_s: time the tracker waited for a decoded frame, seconds.
         workers: decoding threads.
+        n_bad_frames: frames skipped as unreadable or rejected (``--skip-bad-frames``).
+        overflows: frames with each capacity overflow (:data:`OVERFLOWS` names), only those
+            that happened.
+        telemetry_events: what the telemetry did that a tracker must survive, by kind
+            (:func:`telemetry_events`), only those that happened.
     """
 
     sequence: Path
@@ -88,6 +113,9 @@ class TrackSummary:
     core_time_s: float
     decode_wait_s: float
     workers: int
+    n_bad_frames: int = 0
+    overflows: Mapping[str, int] = field(default_factory=dict)
+    telemetry_events: Mapping[str, int] = field(default_factory=dict)
 
     @property
     def frames_per_second(self) -> float:
@@ -110,6 +138,16 @@ class TrackSummary:
             f"{self.workers} decoder threads)",
             f"  results          {self.results_path}",
         ]
+        if self.n_bad_frames:
+            lines.append(f"  bad frames       {self.n_bad_frames} skipped (status "
+                         f"'{BAD_FRAME_STATUS}' in the results)")
+        if self.overflows:
+            lines.append("  overflows        " + ", ".join(
+                f"{k} in {n} frames" for k, n in self.overflows.items())
+                + " (column 'overflow' of the results)")
+        if self.telemetry_events:
+            lines.append("  telemetry        " + ", ".join(
+                f"{n} {k.replace('_', ' ')}" for k, n in self.telemetry_events.items()))
         if self.clusters_path is not None:
             lines.append(f"  clusters         {self.clusters_path}")
         return "\n".join(lines)
@@ -123,8 +161,9 @@ class _DecodeAhead:
     ``close`` drops the frames not yet started and waits for the running ones.
     """
 
-    def __init__(self, seq: Sequence, workers: int):
+    def __init__(self, seq: Sequence, workers: int, keep_errors: bool = False):
         self._seq = seq
+        self._keep_errors = keep_errors
         self._n = len(seq)
         self._depth = 2 * workers
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="farnav-decode")
@@ -135,13 +174,21 @@ class _DecodeAhead:
 
     def _submit(self) -> None:
         while self._next < self._n and len(self._pending) < self._depth:
-            self._pending.append(self._pool.submit(self._seq.read_frame, self._next))
+            self._pending.append(self._pool.submit(self._read, self._next))
             self._next += 1
 
-    def __iter__(self) -> Iterator[np.ndarray]:
+    def _read(self, index: int) -> np.ndarray | FrameError:
+        try:
+            return self._seq.read_frame(index)
+        except FrameError as exc:
+            if self._keep_errors:
+                return exc
+            raise
+
+    def __iter__(self) -> Iterator[np.ndarray | FrameError]:
         return self
 
-    def __next__(self) -> np.ndarray:
+    def __next__(self) -> np.ndarray | FrameError:
         if not self._pending:
             raise StopIteration
         t0 = time.perf_counter()
@@ -163,7 +210,7 @@ def _fmt_vec(v: Any, n: int) -> list[str]:
     return [format_float(float(x), _UNIT_DIGITS) for x in np.asarray(v, dtype=float)]
 
 
-def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
+def _results_row(frame: str, time_utc: str, r: Any, overflow: list[str] = ()) -> list[str]:
     found = bool(r.target_found)
     row = [frame, time_utc, "1" if found else "0"]
     if found:
@@ -181,7 +228,46 @@ def _results_row(frame: str, time_utc: str, r: Any) -> list[str]:
     else:
         row += ["", ""]
     row.append(str(r.status))
+    row.append("|".join(overflow))
     return row
+
+
+def frame_overflows(stats: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Names (:data:`OVERFLOWS`) of the capacity overflows in a frame's ``stats``."""
+    return [name for name, (group, key, _) in OVERFLOWS.items()
+            if stats.get(group, {}).get(key, False)]
+
+
+def _bad_frame_row(frame: str, time_utc: str, q_body_from_j2000: np.ndarray,
+                   q_cam_from_body: np.ndarray) -> list[str]:
+    """The results row of a frame that was not processed: no target, no clusters, the camera
+    attitude of the telemetry and the current mount estimate (the spec requires it filled)."""
+    from scipy.spatial.transform import Rotation
+
+    q_cam = (Rotation.from_quat(q_cam_from_body) * Rotation.from_quat(q_body_from_j2000)).as_quat()
+    row = [frame, time_utc, "0"] + [""] * 5 + _fmt_vec(q_cam, 4) + ["0", "0", "0"]
+    row += _fmt_vec(q_cam_from_body, 4) + [""] * 4 + ["0", "", "", BAD_FRAME_STATUS, ""]
+    return row
+
+
+def telemetry_events(seq: Sequence, *, gap_factor: float = 3.0, short_factor: float = 0.1,
+                     jump_deg: float = 1.0) -> dict[str, int]:
+    """Counts of telemetry events a tracker must ride through: ``time_gaps`` (a step more than
+    ``gap_factor`` times the median step: dropped frames, a time jump), ``short_steps`` (less
+    than ``short_factor`` times the median: near-repeated times) and ``attitude_jumps`` (the
+    attitude moving more than ``jump_deg`` degrees in one step). Only non-zero counts."""
+    if len(seq) < 3:
+        return {}
+    t = np.array([fr.t_j2000_s for fr in seq.frames])
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    q = np.array([fr.q_body_from_j2000 for fr in seq.frames])
+    cos_half = np.clip(np.abs(np.sum(q[1:] * q[:-1], axis=1)), 0.0, 1.0)
+    angle_deg = np.degrees(2.0 * np.arccos(cos_half))
+    out = {"time_gaps": int(np.sum(dt > gap_factor * med)),
+           "short_steps": int(np.sum(dt < short_factor * med)),
+           "attitude_jumps": int(np.sum(angle_deg > jump_deg))}
+    return {k: v for k, v in out.items() if v}
 
 
 def _write_clusters(writer: Any, frame: str, clusters: dict[str, np.ndarray]) -> None:
@@ -205,7 +291,8 @@ def _resolve_config(config_path: str | Path | None, mode: str | None) -> Pipelin
 def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    config_path: str | Path | None = None,
                    clusters_path: str | Path | None = None, mode: str | None = None,
-                   progress: bool = True, *, workers: int | None = None) -> TrackSummary:
+                   progress: bool = True, *, workers: int | None = None,
+                   skip_bad_frames: bool = False) -> TrackSummary:
     """Run the pipeline over every frame of a sequence, in telemetry order.
 
     Args:
@@ -217,6 +304,9 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         mode: ``"paper"`` or ``"robust"``; overrides the config file's mode.
         progress: show a progress bar on stderr.
         workers: frame decoding threads; default ``min(4, cpu count)``.
+        skip_bad_frames: a frame that cannot be decoded, has the wrong size or is rejected by
+            the core becomes a results row with status ``bad_frame`` and tracking goes on;
+            without it such a frame stops the run and nothing is written.
 
     Returns:
         Counts and timings of the run.
@@ -225,6 +315,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         SequenceError: a bad sequence directory (names file, row, field).
         ConfigError: a bad config file or camera.toml (names file and key).
         FrameError: a frame that cannot be decoded or has the wrong size (names the frame).
+        OutputError: an output that is an input of the run, two outputs on one path, or an
+            output that cannot be written (checked before any frame is read).
     """
     t_start = time.perf_counter()
     config = _resolve_config(config_path, mode)
@@ -232,11 +324,13 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     results_path = Path(results_path) if results_path is not None else seq.root / "results.csv"
     clusters_path = Path(clusters_path) if clusters_path is not None else None
     workers = max(1, workers if workers is not None else min(4, os.cpu_count() or 1))
+    check_outputs({"-o/--output": results_path, "--clusters": clusters_path}, sequence=seq.root,
+                  inputs=[config_path, *(fr.path for fr in seq.frames)])
 
     from .pipeline import Pipeline
 
     # Decoding starts before the pipeline is built, which takes a few tenths of a second.
-    decoded = _DecodeAhead(seq, workers)
+    decoded = _DecodeAhead(seq, workers, keep_errors=skip_bad_frames)
     try:
         pipe = Pipeline.from_sequence(seq, config)
     except ConfigError as exc:
@@ -248,7 +342,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         raise
 
     n_stars: list[int] = []
-    n_found = n_att = hot_last = hot_max = 0
+    n_found = n_att = hot_last = hot_max = n_bad = 0
+    overflows: dict[str, int] = {}
     core_s = 0.0
     t_loop = time.perf_counter()
     clusters_cm = (atomic_write(clusters_path) if clusters_path is not None
@@ -265,14 +360,31 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
             for fr, image in zip(seq.frames, decoded):
                 t0 = time.perf_counter()
                 try:
+                    if isinstance(image, FrameError):
+                        raise image
                     r = pipe.process(image, fr.t_j2000_s, fr.q_body_from_j2000, fr.v_j2000_mps)
                 except FrameError as exc:
-                    raise FrameError(f"rejected by the pipeline: {exc}", path=fr.path) from exc
+                    if not skip_bad_frames:
+                        raise FrameError(f"rejected by the pipeline: {exc} (nothing was written; "
+                                         "--skip-bad-frames tracks on without it)",
+                                         path=fr.path) from exc
+                    rw.writerow(_bad_frame_row(fr.frame, fr.time_utc, fr.q_body_from_j2000,
+                                               pipe.q_cam_from_body))
+                    n_bad += 1
+                    bar.update(1)
+                    continue
                 except InputError as exc:
                     raise SequenceError(f"rejected by the pipeline: {exc}",
                                         path=seq.telemetry_path, row=fr.row) from exc
                 core_s += time.perf_counter() - t0
-                rw.writerow(_results_row(fr.frame, fr.time_utc, r))
+                over = frame_overflows(r.stats)
+                for name in over:
+                    if name not in overflows:
+                        warnings.warn(f"{fr.frame}: {OVERFLOWS[name][2]} (flagged '{name}' in "
+                                      "the results' overflow column; later frames are counted "
+                                      "in the summary, not warned about)", stacklevel=2)
+                    overflows[name] = overflows.get(name, 0) + 1
+                rw.writerow(_results_row(fr.frame, fr.time_utc, r, over))
                 if cw is not None:
                     _write_clusters(cw, fr.frame, r.clusters)
                 n_found += bool(r.target_found)
@@ -286,12 +398,14 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     t_end = time.perf_counter()
     return TrackSummary(
         sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
-        mode=config.mode, n_frames=len(n_stars), n_target_found=n_found,
-        mean_stars=statistics.fmean(n_stars), median_stars=statistics.median(n_stars),
+        mode=config.mode, n_frames=len(n_stars) + n_bad, n_target_found=n_found,
+        mean_stars=statistics.fmean(n_stars) if n_stars else float("nan"),
+        median_stars=statistics.median(n_stars) if n_stars else float("nan"),
         n_attitude_updates=n_att, n_hotspots_last=hot_last, n_hotspots_max=hot_max,
         n_catalog_stars=pipe.n_catalog_stars, wall_time_s=t_end - t_start,
         loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=decoded.wait_s,
-        workers=workers)
+        workers=workers, n_bad_frames=n_bad, overflows=overflows,
+        telemetry_events=telemetry_events(seq))
 
 
 
