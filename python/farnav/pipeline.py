@@ -25,6 +25,25 @@ CATALOG_MAG_MARGIN = 0.5
 that its own magnitude cut, not the loader's, decides."""
 
 
+def _floats(value: Any, name: str) -> np.ndarray:
+    """``value`` as a C-contiguous float64 array, or an InputError naming the argument."""
+    from .errors import InputError
+
+    try:
+        return np.ascontiguousarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"not an array of numbers ({exc})", field=name) from None
+
+
+def _float(value: Any, name: str) -> float:
+    from .errors import InputError
+
+    try:
+        return float(value)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"not a number ({exc})", field=name) from None
+
+
 def core_camera(camera: Camera) -> Any:
     """The core's ``CameraModel`` of a :class:`~farnav.camera.Camera`."""
     from . import _core
@@ -100,7 +119,7 @@ class Pipeline:
         """The core's buffer capacities in use (``max_clusters``, ``max_runs``, ...)."""
         self._fp = _core.FrameProcessor(
             config.to_core_dict(), core_camera(camera), core_catalog(stars),
-            np.asarray(q_cam_from_body_prior, dtype=np.float64), capacities)
+            _floats(q_cam_from_body_prior, "q_cam_from_body_prior"), capacities)
 
     @classmethod
     def from_sequence(cls, seq: Sequence, config: PipelineConfig, *, stars: Any = None,
@@ -123,7 +142,12 @@ class Pipeline:
 
     def set_hotspots(self, xy_px: np.ndarray) -> None:
         """Seed the hot-pixel map with known hot pixels, (n, 2) as (x, y) pixels."""
-        self._fp.set_hotspots(np.ascontiguousarray(xy_px, dtype=np.float64).reshape(-1, 2))
+        xy = _floats(xy_px, "xy_px")
+        if xy.size % 2:
+            from .errors import InputError
+
+            raise InputError(f"shape {xy.shape} is not (n, 2) pixels", field="xy_px")
+        self._fp.set_hotspots(xy.reshape(-1, 2))
 
     def process(self, image: np.ndarray, t_j2000_s: float, q_body_from_j2000: np.ndarray,
                 v_j2000_mps: np.ndarray | None = None) -> Any:
@@ -135,9 +159,9 @@ class Pipeline:
             q_body_from_j2000: spacecraft attitude (x, y, z, w).
             v_j2000_mps: spacecraft orbital velocity in J2000, m/s, or None.
         """
-        v = None if v_j2000_mps is None else np.asarray(v_j2000_mps, dtype=np.float64)
-        return self._fp.process_frame(image, float(t_j2000_s),
-                                      np.asarray(q_body_from_j2000, dtype=np.float64), v)
+        v = None if v_j2000_mps is None else _floats(v_j2000_mps, "v_j2000_mps")
+        return self._fp.process_frame(image, _float(t_j2000_s, "t_j2000_s"),
+                                      _floats(q_body_from_j2000, "q_body_from_j2000"), v)
 
     def reset(self) -> None:
         """Forget tracks, target and mount estimate; keep the hot-pixel map."""
