@@ -93,3 +93,10 @@ def test_paper_mode_runs_end_to_end(scene, tmp_path, capsys):
     assert "paper mode" in out
     s = _score(results, truth)
     print(_describe("paper", s))
+    # The paper's composition on a clean scene: the target in (nearly) every settled frame, at
+    # the true position, and its line of sight within a pixel once the mount is estimated
+    # (nearest-neighbour marking reaches the 1 px prior error of this scene).
+    assert s["found_rate"] >= 0.9, _describe("paper", s)
+    assert np.all(s["pos_err_px"] < 1.0), _describe("paper", s)
+    assert np.all(s["los_err_px"] < 1.0), _describe("paper", s)
+    assert s["n_attitude_updates"] >= SPEC.n_frames // 2, _describe("paper", s)

@@ -249,18 +249,38 @@ def test_parallel_decoding_does_not_change_results(rendered, tmp_path):
 
 
 @requires_core
-def test_mode_and_config_select_the_composition(rendered, tmp_path):
+def test_mode_and_config_select_the_composition(rendered, tmp_path, monkeypatch):
+    import farnav.pipeline as pipeline
+    from farnav import _core
+
+    built = []
+    real_init = pipeline.Pipeline.__init__
+
+    def init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        built.append(self._fp.config)  # what the core itself runs with
+
+    monkeypatch.setattr(pipeline.Pipeline, "__init__", init)
+    paper, robust = _core.default_config("paper"), _core.default_config("robust")
+    composition = [("starid", "method"), ("target", "method"), ("track", "hotspot_method"),
+                   ("detect", "background")]
+    assert all(paper[t][k] != robust[t][k] for t, k in composition)
     cfg = tmp_path / "p.toml"
     cfg.write_text('mode = "paper"\n[track]\nn_min = 4\n')
-    s = track_sequence(rendered["png16"], results_path=tmp_path / "r1.csv", config_path=cfg,
-                       progress=False)
-    assert s.mode == "paper"
-    s = track_sequence(rendered["png16"], results_path=tmp_path / "r2.csv", config_path=cfg,
-                       mode="robust", progress=False)
-    assert s.mode == "robust"
-    s = track_sequence(rendered["png16"], results_path=tmp_path / "r3.csv", mode="paper",
-                       progress=False)
-    assert s.mode == "paper"
+    assert paper["track"]["n_min"] != 4 and robust["track"]["n_min"] != 4
+    runs = [("r1", dict(config_path=cfg), "paper", 4),
+            ("r2", dict(config_path=cfg, mode="robust"), "robust", 4),
+            ("r3", dict(mode="paper"), "paper", paper["track"]["n_min"])]
+    for name, kw, mode, n_min in runs:
+        s = track_sequence(rendered["png16"], results_path=tmp_path / f"{name}.csv",
+                           progress=False, **kw)
+        core = built[-1]
+        assert s.mode == mode and core["mode"] == mode
+        want = paper if mode == "paper" else robust
+        assert all(core[t][k] == want[t][k] for t, k in composition), (name, core)
+        assert core["track"]["n_min"] == n_min, name
+    # The compositions differ in what they report, not only in their names.
+    assert (tmp_path / "r1.csv").read_text() != (tmp_path / "r2.csv").read_text()
 
 
 @requires_core
