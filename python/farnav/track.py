@@ -250,6 +250,21 @@ def _bad_frame_row(frame: str, time_utc: str, q_body_from_j2000: np.ndarray,
     return row
 
 
+RESET_STEP_FACTOR = 10.0
+"""A time step more than this many times the median step, or less than its inverse, is a time
+discontinuity (a clock jump, a long outage, a repeated time): the tracker's motion models do not
+extend across it, so the pipeline is reset before that frame and acquires afresh."""
+
+
+def time_discontinuities(seq: Sequence, factor: float = RESET_STEP_FACTOR) -> set[int]:
+    """Indices of the frames after a time discontinuity (see :data:`RESET_STEP_FACTOR`)."""
+    if len(seq) < 3:
+        return set()
+    dt = np.diff([fr.t_j2000_s for fr in seq.frames])
+    med = float(np.median(dt))
+    return {i + 1 for i in np.flatnonzero((dt > factor * med) | (dt < med / factor)).tolist()}
+
+
 def telemetry_events(seq: Sequence, *, gap_factor: float = 3.0, short_factor: float = 0.1,
                      jump_deg: float = 1.0) -> dict[str, int]:
     """Counts of telemetry events a tracker must ride through: ``time_gaps`` (a step more than
@@ -344,6 +359,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = n_bad = 0
     overflows: dict[str, int] = {}
+    resets = time_discontinuities(seq)
     core_s = 0.0
     t_loop = time.perf_counter()
     clusters_cm = (atomic_write(clusters_path) if clusters_path is not None
@@ -359,6 +375,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         try:
             for fr, image in zip(seq.frames, decoded):
                 t0 = time.perf_counter()
+                if fr.index in resets:
+                    pipe.reset()
                 try:
                     if isinstance(image, FrameError):
                         raise image
@@ -405,7 +423,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         n_catalog_stars=pipe.n_catalog_stars, wall_time_s=t_end - t_start,
         loop_time_s=t_end - t_loop, core_time_s=core_s, decode_wait_s=decoded.wait_s,
         workers=workers, n_bad_frames=n_bad, overflows=overflows,
-        telemetry_events=telemetry_events(seq))
+        telemetry_events={**telemetry_events(seq),
+                          **({"tracker_resets": len(resets)} if resets else {})})
 
 
 
