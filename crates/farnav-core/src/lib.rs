@@ -95,14 +95,21 @@ impl std::error::Error for Error {}
 /// Result alias of the crate.
 pub type Result<T> = core::result::Result<T, Error>;
 
-/// Quaternion from `[x, y, z, w]` (scalar last), normalised; `None` if not finite or ~zero.
+/// Smallest norm (exclusive) of an input quaternion that is normalised rather than refused: the
+/// one rule of the sequence format's readers (telemetry, camera.toml) and the core.
+pub const QUAT_NORM_MIN: f64 = 0.5;
+/// Largest norm (exclusive) of an input quaternion that is normalised rather than refused.
+pub const QUAT_NORM_MAX: f64 = 1.5;
+
+/// Quaternion from `[x, y, z, w]` (scalar last), normalised; `None` if not finite or its norm is
+/// outside ([`QUAT_NORM_MIN`], [`QUAT_NORM_MAX`]) (a zero, a scale factor, a wrong column).
 pub fn quat_from_xyzw(q: [f64; 4]) -> Option<Quat> {
     if !q.iter().all(|v| v.is_finite()) {
         return None;
     }
     let raw = nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]);
     let n = raw.norm();
-    if !(n > 1e-6) {
+    if !(n > QUAT_NORM_MIN && n < QUAT_NORM_MAX) {
         return None;
     }
     Some(Quat::from_quaternion(raw))
