@@ -1026,16 +1026,18 @@ mod tests {
         let frames = render(&Scene { n_frames: 20, target: Some(Box::new(|k| if k == 10 || k == 11 { None } else { ellipse(k) })), ..Scene::default() });
         let gc = TargetConfig { report_coasted: true, min_confidence: 0.3, ..TargetConfig::default() };
         let r = run(&frames, TrackConfig::default(), gc);
+        // Both frames of the gap are coasted reports, not measurements, and the prediction stays
+        // near where the target would be.
         for k in [10, 11] {
             let c = r.choices[k].filter(|c| c.flags & flags::COASTED != 0);
-            if k == 10 {
-                let c = c.expect("coasted report");
-                assert_eq!(c.cluster, None);
-                // The prediction stays near where the target would be.
-                let truth = ellipse(k).unwrap();
-                assert!((c.x_px - truth[0]).hypot(c.y_px - truth[1]) < 3.0);
-            }
+            let c = c.unwrap_or_else(|| panic!("frame {k}: a coasted report, got {:?}", r.choices[k]));
+            assert_eq!(c.cluster, None, "frame {k}");
+            let truth = ellipse(k).unwrap();
+            let d = (c.x_px - truth[0]).hypot(c.y_px - truth[1]);
+            assert!(d < 3.0, "frame {k}: coasted {d:.2} px from the truth");
         }
+        // Confidence decays while coasting.
+        assert!(r.choices[11].unwrap().confidence <= r.choices[10].unwrap().confidence);
         // The same track continues right after the gap (no new confirmation needed).
         assert!(r.choices[12].is_some() && is_hit(&frames[12], &r.choices[12]));
         // Default: coasted positions are not reported.
