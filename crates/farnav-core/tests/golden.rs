@@ -190,9 +190,26 @@ fn test_paper_mode_runs_and_reports() {
         report(name, &o);
         assert!(o.iter().all(|f| f.status != FrameStatus::Empty && f.n_clusters > 20));
         assert!(o.iter().all(|f| !f.hot_pixels_as_target), "user-listed hot pixels are never the target");
+        // Paper mode's target (eq. 11-13, displacements between two frames): reported on every
+        // frame after the first, at the true target within half a pixel, never on the first.
+        assert_eq!(o[0].status, FrameStatus::NoTarget, "{name}: eq. 11-13 need a previous frame");
+        for (k, f) in o.iter().enumerate().skip(1) {
+            assert_eq!(f.status, FrameStatus::Target, "{name}, frame {k}");
+            let e = f.target_err_px.expect("a target report");
+            assert!(e < 0.5, "{name}, frame {k}: target {e:.3} px from the truth");
+        }
+        let los = |f: &FrameOutcome| f.los_err_arcsec.unwrap();
         if name.contains("0.02") {
             assert!(o.iter().filter(|f| f.attitude_updated).count() > o.len() / 2);
             assert!(o.last().unwrap().mount_err_arcsec < 72.0, "the mount improves on its 72 arcsec prior");
+            // The line of sight follows the mount estimate down to a few arcsec.
+            assert!(o[o.len() - 5..].iter().all(|f| los(f) < 10.0), "{name}: final LOS errors");
+            assert!(o.iter().skip(1).all(|f| (los(f) - f.mount_err_arcsec).abs() < 5.0));
+        } else {
+            // Nearest-neighbour marking cannot absorb 0.3 deg: no star, no attitude update, and the
+            // line of sight carries the prior's 1080 arcsec error.
+            assert!(o.iter().all(|f| f.n_stars == 0 && !f.attitude_updated), "{name}");
+            assert!(o.iter().skip(1).all(|f| (los(f) - 1080.0).abs() < 5.0), "{name}");
         }
     }
 }
