@@ -29,7 +29,7 @@ def _cmd_track(a: argparse.Namespace) -> int:
 
     summary = track_sequence(a.sequence, results_path=a.output, config_path=a.config,
                              clusters_path=a.clusters, mode=a.mode, progress=not a.quiet,
-                             skip_bad_frames=a.skip_bad_frames)
+                             tdm_path=a.tdm, skip_bad_frames=a.skip_bad_frames)
     print(summary.format())
     return 0
 
@@ -126,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write a per-cluster CSV (what the pipeline saw)")
     t.add_argument("--mode", choices=("paper", "robust"), default=None,
                    help="override the config's mode")
+    t.add_argument("--tdm", type=Path, default=None,
+                   help="also write the lines of sight as a CCSDS TDM (KVN, RADEC, EME2000)")
     t.add_argument("--skip-bad-frames", action="store_true",
                    help="an unreadable, wrong-sized or rejected frame becomes a results row with "
                         "status bad_frame and tracking goes on (default: stop, write nothing)")

@@ -12,6 +12,7 @@ import contextlib
 import csv
 import os
 import statistics
+import sys
 import time
 import warnings
 from collections import deque
@@ -65,6 +66,11 @@ meaning). A frame's ``overflow`` cell lists the names that happened, joined by `
 """Names of the core's cluster class codes 0..3."""
 
 _UNIT_DIGITS = 12  # unit vectors and quaternions: 1e-12 is far below an arcsec
+
+NO_ATTITUDE_STATUS = "no_attitude"
+"""Status of a frame without spacecraft attitude (empty telemetry, outside attitude.aem): it is
+not given to the core (lost-in-space identification does not exist yet) and the tracker state is
+kept."""
 
 
 @dataclass(frozen=True)
@@ -276,13 +282,24 @@ def telemetry_events(seq: Sequence, *, gap_factor: float = 3.0, short_factor: fl
     t = np.array([fr.t_j2000_s for fr in seq.frames])
     dt = np.diff(t)
     med = float(np.median(dt))
-    q = np.array([fr.q_body_from_j2000 for fr in seq.frames])
+    # Frames without attitude (NaN) are no jump.
+    q = np.array([np.full(4, np.nan) if fr.q_body_from_j2000 is None else fr.q_body_from_j2000
+                  for fr in seq.frames])
     cos_half = np.clip(np.abs(np.sum(q[1:] * q[:-1], axis=1)), 0.0, 1.0)
-    angle_deg = np.degrees(2.0 * np.arccos(cos_half))
+    angle_deg = np.nan_to_num(np.degrees(2.0 * np.arccos(cos_half)), nan=0.0)
     out = {"time_gaps": int(np.sum(dt > gap_factor * med)),
            "short_steps": int(np.sum(dt < short_factor * med)),
            "attitude_jumps": int(np.sum(angle_deg > jump_deg))}
     return {k: v for k, v in out.items() if v}
+
+
+def _no_attitude_row(frame: str, time_utc: str, q_cam_last: Any) -> list[str]:
+    """The row of a frame without attitude: no target, the last camera attitude (or none)."""
+    row = [frame, time_utc, "0"] + [""] * 5 + _fmt_vec(q_cam_last, 4) + ["0", "0", "0"]
+    row += [""] * (len(RESULTS_ALL_COLUMNS) - len(row))
+    row[RESULTS_ALL_COLUMNS.index("attitude_updated")] = "0"
+    row[RESULTS_ALL_COLUMNS.index("status")] = NO_ATTITUDE_STATUS
+    return row
 
 
 def _write_clusters(writer: Any, frame: str, clusters: dict[str, np.ndarray]) -> None:
@@ -307,7 +324,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    config_path: str | Path | None = None,
                    clusters_path: str | Path | None = None, mode: str | None = None,
                    progress: bool = True, *, workers: int | None = None,
-                   skip_bad_frames: bool = False) -> TrackSummary:
+                   skip_bad_frames: bool = False,
+                   tdm_path: str | Path | None = None) -> TrackSummary:
     """Run the pipeline over every frame of a sequence, in telemetry order.
 
     Args:
@@ -322,6 +340,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         skip_bad_frames: a frame that cannot be decoded, has the wrong size or is rejected by
             the core becomes a results row with status ``bad_frame`` and tracking goes on;
             without it such a frame stops the run and nothing is written.
+        tdm_path: also write the lines of sight as a CCSDS TDM here
+            (:func:`farnav.ccsds.write_tdm`).
 
     Returns:
         Counts and timings of the run.
@@ -339,7 +359,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     results_path = Path(results_path) if results_path is not None else seq.root / "results.csv"
     clusters_path = Path(clusters_path) if clusters_path is not None else None
     workers = max(1, workers if workers is not None else min(4, os.cpu_count() or 1))
-    check_outputs({"-o/--output": results_path, "--clusters": clusters_path}, sequence=seq.root,
+    check_outputs({"-o/--output": results_path, "--clusters": clusters_path,
+                   "--tdm": tdm_path}, sequence=seq.root,
                   inputs=[config_path, *(fr.path for fr in seq.frames)])
 
     from .pipeline import Pipeline
@@ -360,6 +381,9 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
     n_found = n_att = hot_last = hot_max = n_bad = 0
     overflows: dict[str, int] = {}
     resets = time_discontinuities(seq)
+    q_cam_last = None
+    tdm_times: list[str] = []
+    tdm_los: list[np.ndarray] = []
     core_s = 0.0
     t_loop = time.perf_counter()
     clusters_cm = (atomic_write(clusters_path) if clusters_path is not None
@@ -374,6 +398,11 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
         bar = tqdm(total=len(seq), desc="track", unit="frame", disable=not progress)
         try:
             for fr, image in zip(seq.frames, decoded):
+                if fr.q_body_from_j2000 is None:
+                    rw.writerow(_no_attitude_row(fr.frame, fr.time_utc, q_cam_last))
+                    n_stars.append(0)
+                    bar.update(1)
+                    continue
                 t0 = time.perf_counter()
                 if fr.index in resets:
                     pipe.reset()
@@ -403,6 +432,10 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                                       "in the summary, not warned about)", stacklevel=2)
                     overflows[name] = overflows.get(name, 0) + 1
                 rw.writerow(_results_row(fr.frame, fr.time_utc, r, over))
+                q_cam_last = r.q_cam_from_j2000
+                if tdm_path is not None and r.target_found:
+                    tdm_times.append(fr.time_utc)
+                    tdm_los.append(np.asarray(r.los_j2000, dtype=float))
                 if cw is not None:
                     _write_clusters(cw, fr.frame, r.clusters)
                 n_found += bool(r.target_found)
@@ -413,6 +446,12 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                 bar.update(1)
         finally:
             bar.close()
+    if tdm_path is not None and tdm_times:
+        from .ccsds import write_tdm
+
+        write_tdm(tdm_path, tdm_times, np.reshape(tdm_los, (-1, 3)))
+    elif tdm_path is not None:  # a TDM holds at least one observation
+        print(f"farnav: no target in any frame, {tdm_path} not written", file=sys.stderr)
     t_end = time.perf_counter()
     return TrackSummary(
         sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
