@@ -2870,11 +2870,17 @@ impl Detector {
             m = moments(0.0);
         }
         let (wsum, sx, sy, sxx, sxy, syy) = m;
-        let (cx, cy, mxx, myy, mxy, size) = if wsum > 0.0 {
+        let finite = [wsum, sx, sy, sxx, sxy, syy].iter().all(|v| v.is_finite());
+        let (cx, cy, mxx, myy, mxy, size) = if wsum > 0.0 && finite {
             let cx = sx / wsum; // eq. 1
             let cy = sy / wsum;
             (cx, cy, sxx / wsum - cx * cx, syy / wsum - cy * cy, sxy / wsum - cx * cy, wsum / sat)
         // eq. 2
+        } else if !finite {
+            // A float frame with infinite (or f32::MAX-sized) pixels: their intensity clips to
+            // full scale, so the cluster is the geometric centre of n full-scale pixels (the raw
+            // moments would give inf / inf).
+            (gcx, gcy, acc.gxx / n - gcx * gcx, acc.gyy / n - gcy * gcy, acc.gxy / n - gcx * gcy, n)
         } else {
             // All-zero weights: the geometric centre.
             (gcx, gcy, acc.gxx / n - gcx * gcx, acc.gyy / n - gcy * gcy, acc.gxy / n - gcx * gcy, 0.0)
@@ -3524,6 +3530,28 @@ mod tests {
                     let (lo, hi) = (key(b + c.k_low * s), key(b + c.k_high * s));
                     let k = det.tile_keys[ty * det.n_tx + tx];
                     assert_eq!((k.lo, k.hi, k.lo_on), (lo.unwrap_or(0), hi.unwrap_or(0), lo.is_some()), "{w}x{h} tile {tx} {ty}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn test_infinite_float_pixels_give_a_finite_saturated_cluster() {
+        // Found by the fuzz target: inf / inf moments gave a NaN centre.
+        for (hot, next) in [(f32::INFINITY, f32::MAX), (f32::MAX, f32::MAX), (f32::INFINITY, 500.0)] {
+            let mut img = vec![100.0f32; 16 * 16];
+            img[5 * 16 + 6] = hot;
+            img[5 * 16 + 7] = next;
+            img[6 * 16 + 6] = next;
+            img[6 * 16 + 7] = 3000.0;
+            // Pixels clip to the saturation: with a saturation near f64::MAX the clipped sums
+            // overflow too.
+            let cfgs = [DetectConfig::default(), DetectConfig { threshold: ThresholdMode::Fixed, i1: 0.0, i2: 0.0, ..DetectConfig::default() }];
+            for (cfg, sat) in cfgs.into_iter().flat_map(|c| [(c.clone(), 4095.0), (c.clone(), 1e300), (c, f64::MAX)]) {
+                let (out, _) = run(cfg, &img, 16, 16, sat);
+                for c in &out {
+                    assert!(c.x.is_finite() && c.y.is_finite() && c.weighted_size.is_finite(), "{hot} {next} {sat}: {c:?}");
+                    assert!(c.mxx.is_finite() && c.myy.is_finite() && c.mxy.is_finite(), "{c:?}");
                 }
             }
         }

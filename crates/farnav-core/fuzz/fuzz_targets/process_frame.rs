@@ -102,7 +102,7 @@ fn check_result(r: &FrameResult) {
         assert!(q.quaternion().coords.iter().all(|v| v.is_finite()), "quaternion not finite: {q:?}");
     }
     assert!(r.clusters.len() <= r.n_clusters as usize);
-    assert!(r.clusters.x.iter().chain(&r.clusters.y).all(|v| v.is_finite()), "cluster centre not finite");
+    assert!(r.clusters.x.iter().chain(&r.clusters.y).all(|v| v.is_finite()), "cluster centre not finite: {:?} {:?}", r.clusters, r.detect);
 }
 
 fn pixels<T: Pixel>(u: &mut Unstructured<'_>, n: usize, gen: impl Fn(&mut Unstructured<'_>) -> Result<T>) -> Result<Vec<T>> {
