@@ -435,3 +435,13 @@ def test_evaluate_says_where_it_wrote_the_metrics(seq, capsys):
     assert main(["-q", "track", str(seq)]) == 0
     rc, out, _ = _run(capsys, "-q", "evaluate", seq)
     assert rc == 0 and f"wrote {seq.resolve() / 'metrics.json'}" in out
+
+
+def test_bench_writes_into_the_tree_only_when_run_from_it(tmp_path, monkeypatch):
+    from farnav.bench.cli import default_results_path
+
+    root = Path(__file__).parents[1].resolve()
+    monkeypatch.chdir(root / "python")
+    assert default_results_path() == root / "benchmarks" / "results.md"
+    monkeypatch.chdir(tmp_path)
+    assert default_results_path() == tmp_path.resolve() / "results.md"

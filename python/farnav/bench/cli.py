@@ -140,11 +140,14 @@ def run_bench(opts: Options, verbose: bool = True) -> BenchReport:
 
 
 def default_results_path() -> Path:
-    """``benchmarks/results.md`` of the source tree when run from it, else ./results.md."""
+    """``benchmarks/results.md`` of the source tree when run from inside it (an editable
+    install run elsewhere does not write into the tree), else ./results.md."""
     root = Path(__file__).resolve().parents[3]
-    if (root / "benchmarks").is_dir() and (root / "Cargo.toml").is_file():
+    cwd = Path.cwd().resolve()
+    inside = cwd == root or root in cwd.parents
+    if inside and (root / "benchmarks").is_dir() and (root / "Cargo.toml").is_file():
         return root / "benchmarks" / "results.md"
-    return Path.cwd() / "results.md"
+    return cwd / "results.md"
 
 
 def build_parser() -> argparse.ArgumentParser:
