@@ -445,3 +445,18 @@ def test_bench_writes_into_the_tree_only_when_run_from_it(tmp_path, monkeypatch)
     assert default_results_path() == root / "benchmarks" / "results.md"
     monkeypatch.chdir(tmp_path)
     assert default_results_path() == tmp_path.resolve() / "results.md"
+
+
+@requires_core
+def test_hot_map_overflow_is_flagged(seq, monkeypatch, capsys):
+    import farnav.pipeline as pipeline
+
+    real = pipeline.capacities_for
+    monkeypatch.setattr(pipeline, "capacities_for", lambda camera: {**real(camera), "max_hot": 1})
+    rc, out, err = _run(capsys, "-q", "track", seq)
+    assert rc == 0
+    with open(seq / "results.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    flagged = [r for r in rows if "hot_map" in r["overflow"].split("|")]
+    assert flagged and f"hot_map in {len(flagged)} frames" in out
+    assert err.count("hot-pixel map (max_hot) is full") == 1

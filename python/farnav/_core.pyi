@@ -186,7 +186,7 @@ class FrameResult:
     def stats(self) -> dict[str, dict]:
         """Stage statistics: ``detect`` (as returned by :func:`detect`), ``starid``
         (n_predicted, n_matched, consensus_used, offset_px, overflow), ``track`` (n_linked,
-        n_hot, overflow)."""
+        n_hot, overflow, hot_overflow)."""
 
 class FrameProcessor:
     """The far range pipeline of the paper's Fig. 1, one frame at a time, with its state.
@@ -207,7 +207,7 @@ class FrameProcessor:
     Raises:
         ConfigError: an unknown key, a value of the wrong type or out of range (named by its
             full key path, e.g. ``track.dp_max_px``).
-        InputError: the prior quaternion is not finite or zero.
+        InputError: the prior quaternion is not finite or its norm is outside (0.5, 1.5).
     """
 
     def __init__(self, config: dict | None, camera: CameraModel, catalog: StarCatalog,

@@ -16,7 +16,10 @@ use crate::errors::{err, Kind};
 pub fn quat_arg(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<Quat> {
     let q = vector_fast::<4>(obj, name)?;
     quat_from_xyzw(q).ok_or_else(|| {
-        err(Kind::Input, format!("{name} must be a finite, non-zero quaternion (x, y, z, w), got {q:?}"), Some(name))
+        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+        let (lo, hi) = (farnav_core::QUAT_NORM_MIN, farnav_core::QUAT_NORM_MAX);
+        let msg = format!("{name} must be a finite quaternion (x, y, z, w) of norm in ({lo}, {hi}), got {q:?} (norm {n})");
+        err(Kind::Input, msg, Some(name))
     })
 }
 
@@ -57,5 +60,6 @@ pub fn track_stats_dict<'py>(py: Python<'py>, t: &TrackStats) -> PyResult<Bound<
     d.set_item("n_linked", t.n_linked)?;
     d.set_item("n_hot", t.n_hot)?;
     d.set_item("overflow", t.overflow)?;
+    d.set_item("hot_overflow", t.hot_overflow)?;
     Ok(d)
 }

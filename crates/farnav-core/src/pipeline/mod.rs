@@ -436,7 +436,8 @@ fn checked_quat(q: &Quat) -> Option<Quat> {
         return None;
     }
     let norm = c.norm();
-    if !(norm > 0.5 && norm < 2.0) {
+    // The rule of `quat_from_xyzw` and of the sequence readers.
+    if !(norm > crate::QUAT_NORM_MIN && norm < crate::QUAT_NORM_MAX) {
         return None;
     }
     Some(Quat::from_quaternion(*q.quaternion()))
