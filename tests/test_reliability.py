@@ -460,3 +460,16 @@ def test_hot_map_overflow_is_flagged(seq, monkeypatch, capsys):
     flagged = [r for r in rows if "hot_map" in r["overflow"].split("|")]
     assert flagged and f"hot_map in {len(flagged)} frames" in out
     assert err.count("hot-pixel map (max_hot) is full") == 1
+
+
+@pytest.mark.parametrize("kind", ["binary", "directory"])
+def test_unreadable_scenario_and_config_files(seq, tmp_path, capsys, kind):
+    bad = tmp_path / "bad.toml"
+    if kind == "binary":
+        bad.write_bytes(b"\xff\xfe\x00\x89")
+    else:
+        bad.mkdir()
+    err = _fails(capsys, "-q", "simulate", bad, tmp_path / "out")
+    assert str(bad) in err
+    err = _fails(capsys, "-q", "track", seq, "--config", bad)
+    assert str(bad) in err

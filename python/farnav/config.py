@@ -439,6 +439,10 @@ def load_config(path: str | Path, *, mode: str | None = None) -> PipelineConfig:
         raise ConfigError(f"not valid TOML: {exc}", path=path) from None
     except UnicodeDecodeError:
         raise ConfigError("not a UTF-8 text file", path=path) from None
+    except OSError as exc:
+        from .spec import os_reason
+
+        raise ConfigError(f"cannot read the config: {os_reason(exc)}", path=path) from None
     return PipelineConfig.from_dict(doc, mode=mode, path=path)
 
 

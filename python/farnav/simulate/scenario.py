@@ -544,6 +544,12 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ConfigError("scenario file is missing", path=path) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML: {exc}", path=path) from None
+    except UnicodeDecodeError:
+        raise ConfigError("not a UTF-8 text file (TOML)", path=path) from None
+    except OSError as exc:
+        from ..spec import os_reason
+
+        raise ConfigError(f"cannot read the scenario: {os_reason(exc)}", path=path) from None
     return scenario_from_dict(doc, path)
 
 
