@@ -473,3 +473,13 @@ def test_unreadable_scenario_and_config_files(seq, tmp_path, capsys, kind):
     assert str(bad) in err
     err = _fails(capsys, "-q", "track", seq, "--config", bad)
     assert str(bad) in err
+
+
+@requires_core
+def test_report_onto_an_input_is_refused(seq, capsys):
+    assert main(["-q", "track", str(seq)]) == 0
+    before = _snapshot(seq)
+    for target in (seq / "telemetry.csv", seq / "results.csv"):
+        err = _fails(capsys, "-q", "report", seq, "-o", target)
+        assert "would overwrite" in err
+    assert _snapshot(seq) == before

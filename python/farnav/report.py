@@ -309,9 +309,14 @@ def write_report(seq_dir: str | Path, results_path: str | Path | None = None,
     Raises:
         SequenceError: bad or inconsistent input files (naming file, row and field).
     """
+    from .outputs import check_outputs
+
     seq_dir = Path(seq_dir)
-    run = load_run(seq_dir, results_path)
     out_path = seq_dir / REPORT_HTML if out_path is None else Path(out_path)
+    check_outputs({"-o/--output": out_path}, sequence=seq_dir,
+                  inputs=[seq_dir / "results.csv" if results_path is None else results_path,
+                          clusters_path])
+    run = load_run(seq_dir, results_path)
     ev = evaluate_runs([run]) if run.truth is not None else None
     fe = ev.frame_errors[0] if ev is not None else None
     cpath = run.results_path.parent / CLUSTERS_CSV if clusters_path is None else Path(clusters_path)
