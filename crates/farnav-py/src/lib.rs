@@ -13,6 +13,7 @@ mod camera;
 mod config;
 mod convert;
 mod errors;
+mod nav;
 mod pipeline;
 mod stages;
 
@@ -31,5 +32,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stages::annual_velocity_j2000, m)?)?;
     m.add_function(wrap_pyfunction!(stages::aberration_correction, m)?)?;
     m.add_function(wrap_pyfunction!(stages::detect, m)?)?;
+    nav::register(m)?;
     Ok(())
 }
