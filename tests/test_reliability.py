@@ -483,3 +483,12 @@ def test_report_onto_an_input_is_refused(seq, capsys):
         err = _fails(capsys, "-q", "report", seq, "-o", target)
         assert "would overwrite" in err
     assert _snapshot(seq) == before
+
+
+def test_navigate_onto_an_input_is_refused(seq, capsys):
+    (seq / "results.csv").write_text("earlier\n")
+    before = _snapshot(seq)
+    for target in (seq / "orbit.csv", seq / "results.csv", seq / "telemetry.csv"):
+        err = _fails(capsys, "-q", "navigate", seq, "-o", target)
+        assert "would overwrite" in err
+    assert _snapshot(seq) == before

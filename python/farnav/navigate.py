@@ -607,6 +607,10 @@ def navigate(seq_dir: str | Path, results: str | Path | None = None, out: str | 
     seq_dir = Path(seq_dir)
     results = Path(results) if results is not None else seq_dir / "results.csv"
     out = Path(out) if out is not None else seq_dir / "nav.csv"
+    from .outputs import check_outputs
+
+    check_outputs({"-o/--output": out}, sequence=seq_dir,
+                  inputs=[results, None if isinstance(config, NavConfig) else config])
     cfg = config if isinstance(config, NavConfig) else (
         NavConfig.load(config) if config is not None else NavConfig())
     texts, t, los = read_los(results)
