@@ -397,15 +397,18 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
             cw.writerow(CLUSTER_COLUMNS)
         bar = tqdm(total=len(seq), desc="track", unit="frame", disable=not progress)
         try:
+            reset_due = False
             for fr, image in zip(seq.frames, decoded):
+                reset_due |= fr.index in resets  # kept across frames without attitude
                 if fr.q_body_from_j2000 is None:
                     rw.writerow(_no_attitude_row(fr.frame, fr.time_utc, q_cam_last))
                     n_stars.append(0)
                     bar.update(1)
                     continue
                 t0 = time.perf_counter()
-                if fr.index in resets:
+                if reset_due:
                     pipe.reset()
+                    reset_due = False
                 try:
                     if isinstance(image, FrameError):
                         raise image
