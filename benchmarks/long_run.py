@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     rss = [(0, rss_mib())]
     t_start = time.perf_counter()
     for k in tqdm(range(a.frames), unit="frame", file=sys.stderr, mininterval=2.0):
-        fault = FAULTS[(k // a.fault_every - 1) % len(FAULTS)] if k and k % a.fault_every == 0 else None
+        due = k and k % a.fault_every == 0
+        fault = FAULTS[(k // a.fault_every - 1) % len(FAULTS)] if due else None
         image = scene.render(k)
         t += DT_S
         q_body = scene.attitude(k).as_quat()
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(rendering included)")
     print(f"target within 2 px in {n_found} frames ({100 * n_found / a.frames:.1f} %), "
           f"{n_bad} bad frames refused")
-    print(f"RSS MiB at frame: " + ", ".join(f"{n}: {m:.1f}" for n, m in rss))
+    print("RSS MiB at frame: " + ", ".join(f"{n}: {m:.1f}" for n, m in rss))
     if len(warm) >= 2:
         print(f"RSS growth after warm-up: {warm[-1] - warm[0]:+.1f} MiB over "
               f"{rss[-1][0] - rss[-len(warm)][0]} frames")

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from synth import edit_csv, read_rows, render_sequence, small_spec  # noqa: E402
 
 from farnav.cli import main  # noqa: E402
-from farnav.errors import ConfigError, OutputError, SequenceError  # noqa: E402
+from farnav.errors import ConfigError, FarnavError, OutputError, SequenceError  # noqa: E402
 from farnav.frames import write_frame  # noqa: E402
 from farnav.outputs import SEQUENCE_INPUT_NAMES  # noqa: E402
 from farnav.sequence import Sequence  # noqa: E402
@@ -113,6 +113,10 @@ def test_output_through_another_spelling_of_the_path_is_refused(seq, capsys, tmp
     _fails(capsys, "-q", "track", seq, "-o", seq / "frames" / "000002.png")
     _fails(capsys, "-q", "track", seq, "--clusters", seq / "frames" / "new.csv")
     assert _snapshot(seq) == before
+
+
+def test_output_errors_are_farnav_input_errors():
+    assert issubclass(OutputError, FarnavError)
 
 
 def test_every_named_input_is_protected():
