@@ -496,3 +496,20 @@ def test_navigate_onto_an_input_is_refused(seq, capsys):
         err = _fails(capsys, "-q", "navigate", seq, "-o", target)
         assert "would overwrite" in err
     assert _snapshot(seq) == before
+
+
+@pytest.mark.parametrize("name", ["camera.toml", "telemetry.csv"])
+def test_input_that_cannot_be_opened(seq, capsys, monkeypatch, name):
+    # Root ignores file modes: the OS error is raised the way an unreadable file raises it.
+    import builtins
+
+    import farnav.spec as spec
+
+    def fake_open(path, *a, **kw):
+        if Path(path).name == name:
+            raise PermissionError(13, "Permission denied", str(path))
+        return builtins.open(path, *a, **kw)
+
+    monkeypatch.setattr(spec, "open", fake_open, raising=False)
+    err = _fails(capsys, "-q", "track", seq)
+    assert str(seq / name) in err and "permission denied" in err
