@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,12 +19,8 @@ import numpy as np
 from .camera import Camera
 from .errors import FrameError, SequenceError
 from .frames import read_frame
-from .spec import (HOTSPOT_COLUMNS, TELEMETRY_COLUMNS, TRUTH_COLUMNS, parse_utc, parse_utc_many,
-                   read_camera_toml, read_csv_rows)
-
-QUATERNION_NORM_TOLERANCE = 0.01
-"""Largest accepted | |q| - 1 | of a telemetry quaternion; rounding in a CSV stays far below it,
-a wrong column or a zero quaternion far above."""
+from .spec import (HOTSPOT_COLUMNS, QUATERNION_NORM_RANGE, TELEMETRY_COLUMNS, TRUTH_COLUMNS,
+                   parse_utc, parse_utc_many, quaternion_norm_ok, read_camera_toml, read_csv_rows)
 
 _Q_FIELDS = ("q_body_from_j2000_x", "q_body_from_j2000_y", "q_body_from_j2000_z",
              "q_body_from_j2000_w")
@@ -58,6 +55,9 @@ class FrameRecord:
 
 
 def _number(text: str | None, *, path: Path, row: int, field: str) -> float:
+    if text is None:  # csv.DictReader's value of a cell the row does not have
+        raise SequenceError("the row ends before this column (fewer cells than the header)",
+                            path=path, row=row, field=field)
     try:
         value = float((text or "").strip())
     except ValueError:
@@ -77,8 +77,9 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
         raise SequenceError("empty frame path", path=tel, row=row, field="frame")
     fpath = root / frame
     if not fpath.is_file():
-        raise SequenceError(f"frame file {fpath} does not exist", path=tel, row=row,
-                            field="frame")
+        raise SequenceError(f"frame file {fpath} " + ("is a directory" if fpath.is_dir()
+                                                      else "does not exist"),
+                            path=tel, row=row, field="frame")
     time_utc = (rec.get("time_utc") or "").strip()
     if t is None:
         try:
@@ -95,9 +96,10 @@ def _parse_row(root: Path, tel: Path, index: int, rec: Mapping[str, str],
     else:
         q = np.array([_number(rec.get(f), path=tel, row=row, field=f) for f in _Q_FIELDS])
         norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise SequenceError(f"quaternion {q.tolist()} (x, y, z, w) has norm {norm:.6g}, "
-                                "not 1", path=tel, row=row, field="q_body_from_j2000_*")
+        if not quaternion_norm_ok(norm):
+            raise SequenceError(f"quaternion {q.tolist()} (x, y, z, w) has norm {norm:.6g}; "
+                                f"norms in {QUATERNION_NORM_RANGE} are normalised, this is not "
+                                "a rotation", path=tel, row=row, field="q_body_from_j2000_*")
         q = q / norm
     texts = [(rec.get(f) or "").strip() for f in _V_FIELDS]
     if not any(texts):
@@ -138,6 +140,18 @@ def _from_messages(root: Path, frames: list[FrameRecord]) -> list[FrameRecord]:
             change["v_j2000_mps"] = v[k].copy() if ok_v[k] else None
         out.append(dataclasses.replace(fr, **change))
     return out
+
+
+def _read_optional_truth(path: Path) -> tuple[dict[str, str], ...] | None:
+    """The rows of an optional truth.csv, or None (with a warning) when it cannot be read:
+    tracking never needs the truth, and the evaluator reports the problem in full."""
+    if not path.is_file():
+        return None
+    try:
+        return tuple(read_csv_rows(path, TRUTH_COLUMNS))
+    except SequenceError as exc:
+        warnings.warn(f"ignoring the optional truth: {exc}", stacklevel=3)
+        return None
 
 
 def _read_hotspots(path: Path) -> np.ndarray:
@@ -189,7 +203,8 @@ class Sequence:
         """
         root = Path(root)
         if not root.is_dir():
-            raise SequenceError("sequence directory does not exist", path=root)
+            raise SequenceError("is a file, not a sequence directory" if root.exists()
+                                else "sequence directory does not exist", path=root)
         camera, q_cam_from_body = read_camera_toml(root / "camera.toml")
         tel = root / "telemetry.csv"
         rows = read_csv_rows(tel, TELEMETRY_COLUMNS)
@@ -210,9 +225,7 @@ class Sequence:
         frames = _from_messages(root, frames)
         hot = root / "hotspots.csv"
         hotspots = _read_hotspots(hot) if hot.is_file() else np.empty((0, 2))
-        truth_path = root / "truth.csv"
-        truth = (tuple(read_csv_rows(truth_path, TRUTH_COLUMNS))
-                 if truth_path.is_file() else None)
+        truth = _read_optional_truth(root / "truth.csv")
         return cls(root=root, camera=camera, q_cam_from_body=q_cam_from_body,
                    frames=tuple(frames), hotspots=hotspots, truth=truth)
 
