@@ -297,3 +297,40 @@ def test_filter_consistency_over_seeds(tmp_path):
         errs.append(m["nav_range_err_median_2nd_half_pct"])
     assert np.median(within) >= 90.0, within
     assert np.median(errs) < 3.0, errs
+
+
+def test_oem_out_holds_the_estimate_and_orbit_oem_stands_in_for_orbit_csv(seq, tmp_path):
+    """``--oem`` writes the target's J2000 states; read back by brahe (an independent reader)
+    and expressed in the chaser's RTN frame they are nav.csv's estimates. Without orbit.csv, an
+    orbit.oem of the same states gives the same navigation."""
+    brahe = pytest.importorskip("brahe")
+    import brahe.ccsds as bccsds
+
+    from farnav.ccsds import write_oem
+    from farnav.navigate import OrbitSmoother
+
+    d = _copy(seq, tmp_path)
+    assert cli_main(["navigate", str(d), "--oem", str(d / "target.oem")]) == 0
+    nav = read_nav_csv(d / "nav.csv")
+    has = np.isfinite(nav["range_m"])
+    r_rtn_nav = np.stack([nav[f"r_rtn_{a}"] for a in "xyz"], axis=1)[has]
+    states = bccsds.OEM.from_file(str(d / "target.oem")).segments[0].states
+    assert len(states) == int(has.sum())
+    r_t = np.array([s.position for s in states])
+    v_t = np.array([s.velocity for s in states])
+    tt = np.array([s.epoch.seconds_past_j2000_as_time_system(brahe.TimeSystem.TT)
+                   for s in states])
+    t, r_c, v_c = orbit_states_from(d)
+    rc, vc = OrbitSmoother(t, r_c, v_c, NavConfig()).states(tt)
+    r_rtn, _ = rtn_relative(rc, vc, r_t, v_t)
+    np.testing.assert_allclose(r_rtn, r_rtn_nav, rtol=0, atol=1e-3)
+    # orbit.oem in place of orbit.csv
+    e = tmp_path / "e"
+    shutil.copytree(d, e)
+    write_oem(e / "orbit.oem", t, r_c, v_c, "CHASER")
+    (e / "orbit.csv").unlink()
+    (e / "nav.csv").unlink()
+    navigate(e)
+    nav_e = read_nav_csv(e / "nav.csv")
+    # The OEM holds the states to its own digits: the same navigation within 0.1 % of range.
+    np.testing.assert_allclose(nav_e["range_m"], nav["range_m"], rtol=1e-3, equal_nan=True)

@@ -88,7 +88,8 @@ def _cmd_report(a: argparse.Namespace) -> int:
 def _cmd_navigate(a: argparse.Namespace) -> int:
     from .navigate import navigate
 
-    print(navigate(a.sequence, results=a.results, out=a.output, config=a.config).format())
+    print(navigate(a.sequence, results=a.results, out=a.output, config=a.config,
+                   oem=a.oem).format())
     return 0
 
 
@@ -204,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     nv.add_argument("-o", "--output", type=Path, default=None,
                     help="nav CSV (default SEQUENCE/nav.csv)")
     nv.add_argument("--config", type=Path, default=None, help="navigation TOML ([navigation])")
+    nv.add_argument("--oem", type=Path, default=None,
+                    help="also write the target's estimated states as a CCSDS OEM")
     nv.set_defaults(func=_cmd_navigate)
 
     d = sub.add_parser("demo", help="simulate, track, evaluate and report an ARGON-like sequence")

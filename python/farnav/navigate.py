@@ -1,7 +1,7 @@
 """``farnav navigate``: the target's relative orbit from the lines of sight, causally.
 
 Inputs (spec section "Navigation (version 2)"): a results file (any, with the required columns),
-the chaser's orbit (``orbit.csv``, or ``orbit.oem`` once ``farnav.ccsds.read_oem`` exists),
+the chaser's orbit (``orbit.csv``, or ``orbit.oem`` in its place),
 ``maneuvers.csv`` (optional, commanded impulses) and ``target_prior.toml`` (optional). Output:
 ``nav.csv``, one row per results row, the estimate from the rows up to and including it.
 
@@ -238,25 +238,16 @@ def read_orbit_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def orbit_states_from(seq_dir: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The chaser's orbit of a sequence: ``orbit.oem`` if present (and ``farnav.ccsds`` can
-    read it), else ``orbit.csv``. Returns (t_j2000_s (n,), r_m (n, 3), v_mps (n, 3))."""
+    """The chaser's orbit of a sequence: ``orbit.csv``, or ``orbit.oem`` standing in for it when
+    there is no ``orbit.csv`` (the spec). Returns (t_j2000_s (n,), r_m (n, 3), v_mps (n, 3))."""
     seq_dir = Path(seq_dir)
     oem = seq_dir / "orbit.oem"
-    if oem.exists():
-        try:
-            from .ccsds import read_oem  # provided by the CCSDS module when present
-        except ImportError:
-            read_oem = None
-        if read_oem is not None:
-            out = read_oem(oem)
-            if isinstance(out, tuple) and len(out) >= 3:
-                return (np.asarray(out[0], float), np.asarray(out[1], float),
-                        np.asarray(out[2], float))
-            return (np.asarray(out.t_j2000_s, float), np.asarray(out.r_m, float),
-                    np.asarray(out.v_mps, float))
-        if not (seq_dir / "orbit.csv").exists():
-            raise SequenceError("orbit.oem needs farnav.ccsds, which is not available; "
-                                "give orbit.csv", path=oem)
+    if oem.exists() and not (seq_dir / "orbit.csv").exists():
+        from .ccsds import read_oem
+
+        e = read_oem(oem)
+        return (np.asarray(e.t_j2000_s, float), np.asarray(e.r_m, float),
+                np.asarray(e.v_mps, float))
     return read_orbit_csv(seq_dir / "orbit.csv")
 
 
@@ -588,8 +579,29 @@ def read_nav_csv(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
+def target_states_j2000(res: NavResult, orbit: tuple[np.ndarray, ...], cfg: NavConfig
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The target's J2000 state at the rows with an estimate: the chaser's smoothed state plus
+    the relative state, ``r = r_c + [R T N] r_rtn``, ``v = v_c + [R T N] (v_rtn + w x r_rtn)``
+    (the spec's RTN convention, inverted). Returns (t_j2000_s (k,), r_m (k, 3), v_mps (k, 3))."""
+    from .simulate.orbit import rtn_axes
+
+    has = np.isfinite(res.r_rtn).all(axis=1) & np.isfinite(res.v_rtn).all(axis=1)
+    t = res.t_j2000_s[has]
+    if t.size == 0:
+        return t, np.zeros((0, 3)), np.zeros((0, 3))
+    r_c, v_c = OrbitSmoother(*orbit, cfg).states(t)
+    dcm = rtn_axes(r_c, v_c)                      # rows R, T, N in J2000
+    h = np.linalg.norm(np.cross(r_c, v_c), axis=1)
+    w = np.zeros((t.size, 3))
+    w[:, 2] = h / np.einsum("ij,ij->i", r_c, r_c)
+    rel, vel = res.r_rtn[has], res.v_rtn[has] + np.cross(w, res.r_rtn[has])
+    return (t, r_c + np.einsum("nji,nj->ni", dcm, rel), v_c + np.einsum("nji,nj->ni", dcm, vel))
+
+
 def navigate(seq_dir: str | Path, results: str | Path | None = None, out: str | Path | None = None,
-             config: str | Path | NavConfig | None = None) -> NavSummary:
+             config: str | Path | NavConfig | None = None, *,
+             oem: str | Path | None = None) -> NavSummary:
     """Navigate a sequence: read its inputs, run the filter causally, write ``nav.csv``.
 
     Args:
@@ -598,6 +610,8 @@ def navigate(seq_dir: str | Path, results: str | Path | None = None, out: str | 
         results: results file (default ``SEQ/results.csv``).
         out: output (default ``SEQ/nav.csv``).
         config: a ``NAV.toml`` path or a :class:`NavConfig` (default: the defaults).
+        oem: also write the estimate as a CCSDS OEM of the target (J2000 states of the rows
+            with an estimate), for orbit determination tools.
 
     Raises:
         SequenceError / ConfigError: bad input, naming the file, row and field; nothing is
@@ -609,7 +623,10 @@ def navigate(seq_dir: str | Path, results: str | Path | None = None, out: str | 
     out = Path(out) if out is not None else seq_dir / "nav.csv"
     from .outputs import check_outputs
 
-    check_outputs({"-o/--output": out}, sequence=seq_dir,
+    outputs = {"-o/--output": out}
+    if oem is not None:
+        outputs["--oem"] = Path(oem)
+    check_outputs(outputs, sequence=seq_dir,
                   inputs=[results, None if isinstance(config, NavConfig) else config])
     cfg = config if isinstance(config, NavConfig) else (
         NavConfig.load(config) if config is not None else NavConfig())
@@ -624,6 +641,13 @@ def navigate(seq_dir: str | Path, results: str | Path | None = None, out: str | 
     else:
         res = run_navigation(t, los, (np.zeros(0),) * 3, man, None, cfg)
     write_nav_csv(out, texts, res)
+    if oem is not None and has_los:
+        from .ccsds import write_oem
+
+        t_oem, r_oem, v_oem = target_states_j2000(res, orbit, cfg)
+        if t_oem.size:
+            write_oem(oem, t_oem, r_oem, v_oem, "TARGET",
+                      comments=("farnav navigate: the target's estimated state",))
     has = np.isfinite(res.range_m)
     first = texts[int(np.argmax(has))] if has.any() else None
     return NavSummary(out, len(texts), int(has.sum()), int(np.isfinite(los).all(axis=1).sum()),
