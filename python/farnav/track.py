@@ -338,6 +338,48 @@ def _resolve_config(config_path: str | Path | None, mode: str | None) -> Pipelin
     return PipelineConfig.for_mode(mode or "robust")
 
 
+def _build_pipeline(seq: Sequence, config: PipelineConfig, config_path: str | Path | None,
+                    cold_start: bool, decoded: Any) -> tuple[Any, Any]:
+    """The pipeline of ``seq`` and its cold-start aid; closes ``decoded`` when they fail."""
+    from .pipeline import Pipeline
+
+    try:
+        pipe = Pipeline.from_sequence(seq, config)
+        # The paper's method as published has no cold start: paper mode runs without it.
+        cold = _cold_start(pipe, seq, config, enabled=cold_start and config.mode == "robust")
+    except ConfigError as exc:
+        decoded.close()
+        # The core names the key; say which file it came from.
+        raise _with_source(exc, config_path, seq.root / "camera.toml") from exc
+    except BaseException:
+        decoded.close()
+        raise
+    return pipe, cold
+
+
+def _note_overflows(overflows: dict[str, int], frame: str,
+                    stats: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The frame's capacity overflows, counted in ``overflows`` and warned about once each."""
+    over = frame_overflows(stats)
+    for name in over:
+        if name not in overflows:
+            warnings.warn(f"{frame}: {OVERFLOWS[name][2]} (flagged '{name}' in the results' "
+                          "overflow column; later frames are counted in the summary, not warned "
+                          "about)", stacklevel=3)
+        overflows[name] = overflows.get(name, 0) + 1
+    return over
+
+
+def _finish_tdm(tdm_path: str | Path, times_utc: list[str], los: list[np.ndarray]) -> None:
+    """Write the TDM of the frames with a target; a TDM holds at least one observation."""
+    if not times_utc:
+        print(f"farnav: no target in any frame, {tdm_path} not written", file=sys.stderr)
+        return
+    from .ccsds import write_tdm
+
+    write_tdm(tdm_path, times_utc, np.reshape(los, (-1, 3)))
+
+
 def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    config_path: str | Path | None = None,
                    clusters_path: str | Path | None = None, mode: str | None = None,
@@ -386,21 +428,9 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                    "--tdm": tdm_path}, sequence=seq.root,
                   inputs=[config_path, *(fr.path for fr in seq.frames)])
 
-    from .pipeline import Pipeline
-
     # Decoding starts before the pipeline is built, which takes a few tenths of a second.
     decoded = _DecodeAhead(seq, workers, keep_errors=skip_bad_frames)
-    try:
-        pipe = Pipeline.from_sequence(seq, config)
-        # The paper's method as published has no cold start: paper mode runs without it.
-        cold = _cold_start(pipe, seq, config, enabled=cold_start and config.mode == "robust")
-    except ConfigError as exc:
-        decoded.close()
-        # The core names the key; say which file it came from.
-        raise _with_source(exc, config_path, seq.root / "camera.toml") from exc
-    except BaseException:
-        decoded.close()
-        raise
+    pipe, cold = _build_pipeline(seq, config, config_path, cold_start, decoded)
 
     n_stars: list[int] = []
     n_found = n_att = hot_last = hot_max = n_bad = 0
@@ -459,13 +489,7 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                 core_s += time.perf_counter() - t0
                 extra = cold.after(fr.t_j2000_s, fr.q_body_from_j2000, aid, r, q_mount_before,
                                    pipe.q_cam_from_body)
-                over = frame_overflows(r.stats)
-                for name in over:
-                    if name not in overflows:
-                        warnings.warn(f"{fr.frame}: {OVERFLOWS[name][2]} (flagged '{name}' in "
-                                      "the results' overflow column; later frames are counted "
-                                      "in the summary, not warned about)", stacklevel=2)
-                    overflows[name] = overflows.get(name, 0) + 1
+                over = _note_overflows(overflows, fr.frame, r.stats)
                 rw.writerow(_results_row(fr.frame, fr.time_utc, r, extra, over))
                 q_cam_last = (r.q_cam_from_j2000 if extra.get("q_cam_from_j2000") is None
                               else extra["q_cam_from_j2000"])
@@ -483,12 +507,8 @@ def track_sequence(seq_dir: str | Path, results_path: str | Path | None = None,
                 bar.update(1)
         finally:
             bar.close()
-    if tdm_path is not None and tdm_times:
-        from .ccsds import write_tdm
-
-        write_tdm(tdm_path, tdm_times, np.reshape(tdm_los, (-1, 3)))
-    elif tdm_path is not None:  # a TDM holds at least one observation
-        print(f"farnav: no target in any frame, {tdm_path} not written", file=sys.stderr)
+    if tdm_path is not None:
+        _finish_tdm(tdm_path, tdm_times, tdm_los)
     t_end = time.perf_counter()
     return TrackSummary(
         sequence=seq.root, results_path=results_path, clusters_path=clusters_path,
