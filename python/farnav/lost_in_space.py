@@ -494,7 +494,10 @@ class ColdStart:
 
     def __init__(self, camera: Camera, database: StarDatabase | None, stars,
                  q_cam_from_body_prior, config: ColdStartConfig | None = None, detect=None):
+        from .pipeline import core_camera
+
         self.camera = camera
+        self._core_camera = core_camera(camera)
         self.db = database
         self.config = config or ColdStartConfig()
         self._detect = detect
@@ -677,7 +680,9 @@ class ColdStart:
         at = np.clip(np.searchsorted(self._hip_sorted, hip), 0, len(self._hip_sorted) - 1)
         keep = self._hip_sorted[at] == hip
         r = self._los[self._hip_order[at[keep]]].reshape(-1, 3)
-        return self.camera.unproject(xy[keep]), r
+        # The core's inverse camera model: the same iteration as Camera.unproject, in Rust
+        # (the Python one took most of this step's time on every frame).
+        return np.asarray(self._core_camera.unproject(xy[keep])).reshape(-1, 3), r
 
     def _fit(self, cl: dict, rows: np.ndarray) -> Rotation:
         u, r = self._dirs(cl, rows)
