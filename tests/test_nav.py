@@ -334,3 +334,16 @@ def test_oem_out_holds_the_estimate_and_orbit_oem_stands_in_for_orbit_csv(seq, t
     nav_e = read_nav_csv(e / "nav.csv")
     # The OEM holds the states to its own digits: the same navigation within 0.1 % of range.
     np.testing.assert_allclose(nav_e["range_m"], nav["range_m"], rtol=1e-3, equal_nan=True)
+
+
+def test_binary_nav_config_and_prior_are_exit_2_naming_the_file(seq, tmp_path, capsys):
+    """Every TOML input goes through one reader: a binary file is a message, not a traceback."""
+    d = _copy(seq, tmp_path)
+    bad = tmp_path / "nav.toml"
+    bad.write_bytes(b"\xff\xfe\x00binary")
+    assert cli_main(["navigate", str(d), "--config", str(bad)]) == 2
+    assert "nav.toml" in capsys.readouterr().err
+    (d / "target_prior.toml").write_bytes(b"\xff\xfe\x00binary")
+    assert cli_main(["navigate", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "target_prior.toml" in err and "UTF-8" in err

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ from typing import Any, ClassVar
 import tomli_w
 
 from .errors import ConfigError
-from .spec import atomic_write
+from .spec import atomic_write, read_toml
 
 MODES = ("paper", "robust")
 _U32_MAX = 2**32 - 1
@@ -428,21 +427,7 @@ def load_config(path: str | Path, *, mode: str | None = None) -> PipelineConfig:
             or a key is unknown, of the wrong type or out of range (named as ``table.key``).
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError("config file is missing", path=path) from None
-    except IsADirectoryError:
-        raise ConfigError("is a directory, not a config file", path=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"not valid TOML: {exc}", path=path) from None
-    except UnicodeDecodeError:
-        raise ConfigError("not a UTF-8 text file", path=path) from None
-    except OSError as exc:
-        from .spec import os_reason
-
-        raise ConfigError(f"cannot read the config: {os_reason(exc)}", path=path) from None
+    doc = read_toml(path, "config file")
     return PipelineConfig.from_dict(doc, mode=mode, path=path)
 
 

@@ -22,7 +22,6 @@ import csv
 import dataclasses
 import math
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,13 +119,7 @@ class NavConfig:
     def load(cls, path: str | Path) -> NavConfig:
         """Read ``[navigation]`` of a TOML file; unknown keys and bad values name the key."""
         path = Path(path)
-        try:
-            with open(path, "rb") as fh:
-                doc = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError("file is missing", path=path) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"not valid TOML: {exc}", path=path) from None
+        doc = spec.read_toml(path, "navigation config")
         table = doc.get("navigation", {})
         if not isinstance(table, dict):
             raise ConfigError("[navigation] must be a table", path=path, field="navigation")
@@ -289,11 +282,7 @@ def read_prior(path: str | Path) -> TargetPrior | None:
     path = Path(path)
     if not path.exists():
         return None
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise SequenceError(f"not valid TOML: {exc}", path=path) from None
+    doc = spec.read_toml(path, "target prior", SequenceError)
     tab = doc.get("target_prior")
     if not isinstance(tab, dict):
         raise SequenceError("missing [target_prior] table", path=path, field="target_prior")

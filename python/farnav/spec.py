@@ -202,6 +202,23 @@ def normalise_quaternion(q: Sequence[float], *, path: Path, row: int, field: str
     return arr / norm
 
 
+def read_toml(path: Path, what: str, error: type[ConfigError] = ConfigError) -> dict:
+    """A TOML file's document; every failure is an ``error`` naming the file: missing (``what
+    is missing``), a directory or unreadable, not UTF-8, or not TOML (the parser's line and
+    column)."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise error(f"{what} is missing", path=path) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"not valid TOML: {exc}", path=path) from None
+    except UnicodeDecodeError:
+        raise error("not a UTF-8 text file (TOML)", path=path) from None
+    except OSError as exc:
+        raise error(f"cannot read the {what}: {os_reason(exc)}", path=path) from None
+
+
 def read_camera_toml(path: str | Path) -> tuple[Camera, np.ndarray]:
     """Read ``camera.toml``: the camera model and the a-priori ``q_cam_from_body`` (x, y, z, w)."""
     path = Path(path)

@@ -49,6 +49,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..simulate import scenario as scn
+from ..spec import read_toml
 
 MODES = ("paper", "robust")
 RENDERERS = ("fast", "reference")
@@ -438,15 +439,7 @@ def load_campaign(path: str | Path, frames: int | None = None) -> CampaignSpec:
         CampaignError: missing file, bad TOML, unknown key, preset, parameter or distribution.
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise CampaignError("campaign file is missing", path=path) from None
-    except IsADirectoryError:
-        raise CampaignError("is a directory, not a campaign file", path=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"not valid TOML: {exc}", path=path) from None
+    doc = read_toml(path, "campaign file", CampaignError)
     return campaign_from_dict(doc, path, name=path.stem, frames=frames)
 
 

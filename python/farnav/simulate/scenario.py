@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
+from ..spec import read_toml
 
 # --------------------------------------------------------------------------------------------
 # The tree
@@ -568,19 +569,7 @@ def load_scenario(path: str | Path) -> Scenario:
             type, or an invalid value; the message names the file and the key.
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError("scenario file is missing", path=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"not valid TOML: {exc}", path=path) from None
-    except UnicodeDecodeError:
-        raise ConfigError("not a UTF-8 text file (TOML)", path=path) from None
-    except OSError as exc:
-        from ..spec import os_reason
-
-        raise ConfigError(f"cannot read the scenario: {os_reason(exc)}", path=path) from None
+    doc = read_toml(path, "scenario file")
     return scenario_from_dict(doc, path)
 
 
