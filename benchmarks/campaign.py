@@ -26,6 +26,12 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
+# One thread per BLAS/OpenMP pool, as dask's nanny sets for every campaign worker it spawns
+# (``distributed.nanny.pre-spawn-environ``): the one-worker task below runs in this process and
+# would otherwise count idle BLAS threads spinning as its CPU time. Set before numpy is imported.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 
 def _spec(frames: int, seeds: list[int], modes: list[str], renderer: str = "fast"):
     from farnav.campaign import campaign_from_dict

@@ -55,12 +55,14 @@ def test_the_readout_has_the_reference_mean_and_variance_per_pixel(cfg):
     b = np.stack([fast.read_out(signal, 0.7, np.random.default_rng([2, k])) for k in range(n)])
     a, b = a.astype(float), b.astype(float)
     var = a.var(axis=0) + 1e-9
-    # Mean: within 5.5 standard errors per pixel; the ratio of two variance estimates of 600
-    # samples each scatters by sqrt(2 * 2 / 600) = 8.2 % rms: within 5.5 of those per pixel, and
-    # the ratio of the mean variances over the 1200 pixels within 2 %.
+    # Mean: within 5.5 standard errors per pixel. The log of the ratio of two variance
+    # estimates of 600 samples each scatters by sqrt(2 * 2 / 600) = 8.2 % rms and is
+    # symmetric (the ratio itself is skewed): within 6 of those per pixel, the largest of 1200
+    # pixels being beyond that once in about 10^6 trials; and the ratio of the mean variances
+    # over the 1200 pixels within 2 %.
     z = (a.mean(0) - b.mean(0)) / np.sqrt((a.var(0) + b.var(0)) / n + 1e-12)
     assert np.abs(z).max() < 5.5
-    assert np.abs(b.var(axis=0) / var - 1).max() < 5.5 * np.sqrt(4 / n)
+    assert np.abs(np.log((b.var(axis=0) + 1e-9) / var)).max() < 6.0 * np.sqrt(4 / n)
     assert abs(b.var(axis=0).mean() / var.mean() - 1) < 0.02
     # The same hot pixels at the same level (plus noise).
     hot = (ref.hot_y, ref.hot_x)

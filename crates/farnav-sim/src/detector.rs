@@ -90,6 +90,108 @@ pub fn read_out(
         }
         bg
     };
+    let flat_bg = p.sky_dn + p.dark_dn;
+    let table = RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + g * flat_bg).sqrt(), sat);
+    let mut out = vec![0u16; n];
+    let px = Pixels { signal_dn, extras: &extras, table: &table, p, read2, sat };
+    if flat {
+        px.fill::<true>(&mut out, &mut rng, |_| flat_bg);
+    } else {
+        px.fill::<false>(&mut out, &mut rng, bg_at);
+    }
+    Ok(out)
+}
+
+/// What the readout's pixel pass reads.
+struct Pixels<'a> {
+    signal_dn: &'a [f64],
+    /// Hot pixels and cosmic-ray deposits `(pixel, DN)`, sorted by pixel.
+    extras: &'a [(usize, f64)],
+    /// The flat background's quantised law.
+    table: &'a RoundedGaussian,
+    p: &'a Readout,
+    read2: f64,
+    sat: f64,
+}
+
+impl Pixels<'_> {
+    /// One pass over the frame. On a flat background (`FLAT`) a pixel without source signal or
+    /// extra takes its quantised value straight from the table (the same law as rounding
+    /// level + sd * z); zero and source pixels come in long runs, so that branch is well
+    /// predicted. Every other pixel: Poisson source photons, Gaussian background, extras, then
+    /// rounding.
+    #[inline(always)]
+    fn fill<const FLAT: bool>(&self, out: &mut [u16], rng: &mut SmallRng, bg_at: impl Fn(usize) -> f64) {
+        let (extras, g) = (self.extras, self.p.gain_dn_per_e);
+        let mut e = 0;
+        let mut next_extra = extras.first().map_or(usize::MAX, |x| x.0);
+        for (i, (o, &s)) in out.iter_mut().zip(self.signal_dn).enumerate() {
+            if FLAT && !(s > 0.0) && i != next_extra {
+                *o = self.table.sample(rng);
+                continue;
+            }
+            let mut extra = 0.0;
+            while e < extras.len() && extras[e].0 == i {
+                extra += extras[e].1;
+                e += 1;
+            }
+            next_extra = extras.get(e).map_or(usize::MAX, |x| x.0);
+            let photons = if s > 0.0 { poisson(s / g, rng) * g } else { 0.0 };
+            if FLAT && photons == 0.0 && extra == 0.0 {
+                // A faint stamp wing that caught no photon: a background pixel after all.
+                *o = self.table.sample(rng);
+                continue;
+            }
+            *o = quantise(source_pixel(photons, bg_at(i), extra, self.p, self.read2, rng), self.sat);
+        }
+    }
+}
+
+/// The plain reference of [`read_out`]: every pixel drawn from the same law in two passes
+/// (the flat background first, then every pixel again), for its tests.
+#[cfg(test)]
+#[allow(clippy::too_many_arguments)]
+fn read_out_plain(
+    signal_dn: &[f64],
+    width: usize,
+    height: usize,
+    p: &Readout,
+    vignetting: Option<&[f64]>,
+    static_bg: Option<&[f64]>,
+    hot: &[(usize, usize, f64)],
+    seed: u64,
+) -> Result<Vec<u16>, SimError> {
+    let n = width * height;
+    if signal_dn.len() != n {
+        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
+    }
+    for (what, map) in [("vignetting", vignetting), ("static_bg", static_bg)] {
+        if let Some(m) = map {
+            if m.len() != n {
+                return Err(SimError::Length { what, expected: n, got: m.len() });
+            }
+        }
+    }
+    if !(p.gain_dn_per_e > 0.0) {
+        return Err(SimError::Parameter { what: "gain_dn_per_e", value: p.gain_dn_per_e });
+    }
+    let g = p.gain_dn_per_e;
+    let mut rng = SmallRng::seed_from_u64(seed);
+    let sat = p.saturation.clamp(0.0, 65535.0);
+    let read2 = p.read_noise_dn * p.read_noise_dn;
+    // Hot pixels and cosmic-ray deposits, sorted by pixel, added before quantisation.
+    let mut extras: Vec<(usize, f64)> =
+        hot.iter().filter(|&&(x, y, _)| x < width && y < height).map(|&(x, y, v)| (y * width + x, v)).collect();
+    add_cosmic_rays(&mut extras, width, height, &p.cosmic, &mut rng);
+    extras.sort_by_key(|e| e.0);
+    let flat = vignetting.is_none() && static_bg.is_none();
+    let bg_at = |i: usize| -> f64 {
+        let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
+        if let Some(s) = static_bg {
+            bg += s[i];
+        }
+        bg
+    };
     let mut out = vec![0u16; n];
     // Pixels with nothing but the flat background: their quantised value drawn directly from
     // its discrete distribution (the same law as rounding level + sd * z).
@@ -128,6 +230,13 @@ pub fn read_out(
     Ok(out)
 }
 
+/// A pixel with source photons or extras: its background's Gaussian shot and read noise added.
+#[inline]
+fn source_pixel(photons: f64, bg: f64, extra: f64, p: &Readout, read2: f64, rng: &mut SmallRng) -> f64 {
+    let z: f64 = rng.sample(StandardNormal);
+    photons + bg + p.bias_dn + z * (read2 + p.gain_dn_per_e * bg).max(0.0).sqrt() + extra
+}
+
 fn quantise(v: f64, sat: f64) -> u16 {
     let r = v.round_ties_even();
     if r.is_nan() {
@@ -141,8 +250,9 @@ fn quantise(v: f64, sat: f64) -> u16 {
 /// table over `level +- 10 sd` (the mass beyond is below 1e-23): one 64-bit draw per sample.
 struct RoundedGaussian {
     lo: i64,
-    threshold: Vec<u32>,
-    alias: Vec<u32>,
+    /// Per cell: the threshold in the high 32 bits, the alias in the low 32, so that a sample
+    /// loads both and selects without a branch (the choice is random: a branch mispredicts).
+    cells: Vec<u64>,
 }
 
 impl RoundedGaussian {
@@ -187,15 +297,17 @@ impl RoundedGaussian {
             threshold[j] = u32::MAX;
             alias[j] = j as u32;
         }
-        RoundedGaussian { lo, threshold, alias }
+        let cells = threshold.iter().zip(&alias).map(|(&t, &a)| (u64::from(t) << 32) | u64::from(a)).collect();
+        RoundedGaussian { lo, cells }
     }
 
     #[inline]
     fn sample(&self, rng: &mut SmallRng) -> u16 {
         let r: u64 = rng.random();
-        let m = self.threshold.len() as u64;
+        let m = self.cells.len() as u64;
         let j = (((r >> 32) * m) >> 32) as usize;
-        let k = if (r as u32) < self.threshold[j] { j } else { self.alias[j] as usize };
+        let c = self.cells[j];
+        let k = if (r as u32) < (c >> 32) as u32 { j as u64 } else { c & 0xffff_ffff };
         (self.lo + k as i64) as u16
     }
 }
@@ -209,6 +321,11 @@ const POISSON_INVERSION_MAX: f64 = 10.0;
 fn poisson(lam: f64, rng: &mut SmallRng) -> f64 {
     if lam < POISSON_INVERSION_MAX {
         let u: f64 = rng.random();
+        // P(0) = exp(-lam) >= 1 - lam: below that bound the draw is 0 without an exponential
+        // (most source pixels are stamp wings far below one photon).
+        if u <= 1.0 - lam {
+            return 0.0;
+        }
         let mut p = (-lam).exp();
         let mut cum = p;
         let mut k = 0.0;
@@ -388,5 +505,57 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert!(read_out(&[0.0; 3], w, h, &p, None, None, &[], 5).is_err());
+    }
+
+    #[test]
+    fn the_one_pass_readout_draws_what_the_plain_one_does() {
+        // Background, faint stamp wings (well below a photon), bright cores and hot pixels, on
+        // a flat and on a vignetted background: per pixel class the mean and variance over many
+        // frames of the one-pass readout and of the plain two-pass reference agree.
+        let (w, h) = (40, 30);
+        let mut sig = vec![0.0; w * h];
+        for (i, v) in sig.iter_mut().enumerate() {
+            let (x, y) = ((i % w) as f64, (i / w) as f64);
+            let r2 = (x - 12.3).powi(2) + (y - 9.6).powi(2);
+            if r2 < 36.0 {
+                *v = 900.0 * (-r2 / 1.62).exp();
+            }
+        }
+        let hot = [(3, 4, 250.0), (30, 20, 40.0)];
+        let vig: Vec<f64> = (0..w * h).map(|i| 1.0 - 0.3 * ((i % w) as f64 / w as f64)).collect();
+        for vignetting in [None, Some(vig.as_slice())] {
+            let classes: [&dyn Fn(usize) -> bool; 4] = [
+                &|i| sig[i] == 0.0 && i != 4 * w + 3 && i != 20 * w + 30,
+                &|i| sig[i] > 0.0 && sig[i] < 0.5,
+                &|i| sig[i] >= 20.0,
+                &|i| i == 4 * w + 3 || i == 20 * w + 30,
+            ];
+            let stats = |plain: bool| -> Vec<(f64, f64, f64)> {
+                let mut acc = vec![(0.0, 0.0, 0.0); 4];
+                for seed in 0..300 {
+                    let f = if plain { read_out_plain } else { read_out };
+                    let img = f(&sig, w, h, &params(), vignetting, None, &hot, 1000 * plain as u64 + seed).unwrap();
+                    for (i, &v) in img.iter().enumerate() {
+                        for (c, inside) in classes.iter().enumerate() {
+                            if inside(i) {
+                                let v = v as f64 - sig[i];
+                                acc[c].0 += 1.0;
+                                acc[c].1 += v;
+                                acc[c].2 += v * v;
+                            }
+                        }
+                    }
+                }
+                acc.iter().map(|&(n, s, s2)| (n, s / n, s2 / n - (s / n).powi(2))).collect()
+            };
+            let (fast, plain) = (stats(false), stats(true));
+            for (c, (a, b)) in fast.iter().zip(&plain).enumerate() {
+                // Six standard errors: of the difference of two means of n samples, and of the
+                // ratio of two variance estimates (sqrt(2 / n) each, for near-Gaussian counts).
+                let n = a.0;
+                assert!((a.1 - b.1).abs() < 6.0 * ((a.2 + b.2) / n).sqrt(), "class {c}: mean {a:?} vs {b:?}");
+                assert!((a.2 / b.2 - 1.0).abs() < 6.0 * (4.0 / n).sqrt(), "class {c}: variance {a:?} vs {b:?}");
+            }
+        }
     }
 }

@@ -125,11 +125,16 @@ pub fn draw_stamps(
     let mut stamp = vec![0.0; size * size];
     let (w, h) = (width as i64, height as i64);
     let table = erf_table();
-    for s in sources {
-        if !finite(s) {
-            peaks.push(0.0);
-            continue;
-        }
+    // Stamps drawn in row order: the frame (3.5 MB at 752 x 580) does not fit in cache, and
+    // neighbours in y share the rows a stamp adds into, which sources in catalog order do not.
+    peaks.resize(sources.len(), 0.0);
+    let mut order: Vec<usize> = (0..sources.len()).filter(|&i| finite(&sources[i])).collect();
+    order.sort_by(|&a, &b| {
+        let (sa, sb) = (&sources[a], &sources[b]);
+        (sa.y_start + sa.y_end).total_cmp(&(sb.y_start + sb.y_end))
+    });
+    for &at in &order {
+        let s = &sources[at];
         // numpy's rint rounds half to even.
         let cx = (0.5 * (s.x_start + s.x_end)).round_ties_even() as i64;
         let cy = (0.5 * (s.y_start + s.y_end)).round_ties_even() as i64;
@@ -179,7 +184,7 @@ pub fn draw_stamps(
                 }
             }
         }
-        peaks.push(peak);
+        peaks[at] = peak;
     }
     Ok(peaks)
 }
