@@ -531,7 +531,7 @@ mod tests {
                 &|i| i == 4 * w + 3 || i == 20 * w + 30,
             ];
             let stats = |plain: bool| -> Vec<(f64, f64, f64)> {
-                let mut acc = vec![(0.0, 0.0, 0.0); 4];
+                let mut acc = [(0.0, 0.0, 0.0); 4];
                 for seed in 0..300 {
                     let f = if plain { read_out_plain } else { read_out };
                     let img = f(&sig, w, h, &params(), vignetting, None, &hot, 1000 * plain as u64 + seed).unwrap();
