@@ -142,3 +142,26 @@ def test_simulated_frames_have_the_same_truth_stars_fluxes_and_centroids():
         tol = 5 * noise / ft * 3.0 + 0.02
         assert abs(xf - xt) < tol and abs(yf - yt) < tol
         assert abs(xr - xt) < tol and abs(yr - yt) < tol
+
+
+def test_the_batched_aberration_fit_is_align_vectors_per_frame():
+    """The simulator fits every frame's aberration rotation with one batched SVD; against
+    ``Rotation.align_vectors`` of the apparent (``erfa.ab``) on the geometric directions."""
+    import erfa
+    from scipy.spatial.transform import Rotation
+
+    from farnav.simulate.engine import SequenceSimulator, World
+    from farnav.simulate.orbit import aberration_velocity
+    from farnav.simulate.scenario import preset_scenario
+
+    sim = SequenceSimulator(World(preset_scenario("far-16km"), fast_render=True), 0)
+    g = sim.geom
+    d_cam = sim.w.aberration_grid_cam()
+    for k in (0, 77, sim.n_frames - 1):
+        rc = Rotation.from_quat(sim.cam_quat[k])
+        v = aberration_velocity(g.v_earth[k], g.v_c[k])
+        app = erfa.ab(rc.inv().apply(d_cam), v, g.sun_dist_au[k], np.sqrt(1 - v @ v))
+        ref, _ = Rotation.align_vectors(rc.apply(app), d_cam)
+        got = Rotation.from_quat(sim._aberration_rotation(k))
+        assert (got * ref.inv()).magnitude() < 1e-13
+        assert ref.magnitude() > 1e-5  # about 20 arcsec: a real rotation, not the identity

@@ -402,6 +402,12 @@ class SequenceSimulator:
         self.cam_quat = self.rot_cam.as_quat()
         self.cam_quat0 = self.rot_cam0.as_quat()
         self.cam_quat1 = self.rot_cam1.as_quat()
+        # dcm_cam_from_j2000 per frame (mid, start and end of the exposure): a frame's geometry
+        # is then matrix products, not a Rotation built and applied per frame.
+        self._dcm = self.rot_cam.as_matrix()
+        self._dcm0 = self.rot_cam0.as_matrix()
+        self._dcm1 = self.rot_cam1.as_matrix()
+        self._q_aberration: np.ndarray | None = None
 
     def _nominal(self, g: Geometry) -> Rotation:
         rot = self.w.nominal_attitude(g, self.sign, self.t_ref)
@@ -434,20 +440,18 @@ class SequenceSimulator:
         sig = sc.sensor.psf_sigma_px
         info: dict = {"n_stars_visible": 0, "star_near_target_hip": 0,
                       "intruder_x": float("nan"), "intruder_y": float("nan")}
-        r0 = Rotation.from_quat(self.cam_quat0[k])
-        r1 = Rotation.from_quat(self.cam_quat1[k])
-        rc = Rotation.from_quat(self.cam_quat[k])
+        m0, m1, mc = self._dcm0[k], self._dcm1[k], self._dcm[k]
         noise = sensor.noise_sigma(e)
         # Stars.
         star_px = np.zeros((0, 2))
         star_rows = np.zeros(0, int)
         if w.stars is not None and len(w.stars):
-            bore = rc.inv().apply([0.0, 0.0, 1.0])
+            bore = mc[2]  # the camera's z axis in J2000
             near = np.flatnonzero(w.star_los @ bore > w.cos_fov)
             p_app = w.apparent(w.star_los[near], g, k)
-            pa = cam.project(r0.apply(p_app))
-            pb = cam.project(r1.apply(p_app))
-            pm = cam.project(rc.apply(p_app))
+            pa = cam.project(p_app @ m0.T)
+            pb = cam.project(p_app @ m1.T)
+            pm = cam.project(p_app @ mc.T)
             ok = np.isfinite(pa).all(1) & np.isfinite(pb).all(1)
             ok &= cam.in_image(pm, -8.0)
             near, pa, pb, pm = near[ok], pa[ok], pb[ok], pm[ok]
@@ -461,7 +465,7 @@ class SequenceSimulator:
         if self.target_lit[k] and not np.isnan(self.target_px[k]).any():
             off = np.zeros(2)
             sp = self.sun_cam[k]
-            lc = rc.apply(g.los[k])
+            lc = mc @ g.los[k]
             perp = sp - (sp @ lc) * lc
             if np.hypot(perp[0], perp[1]) > 1e-12 and sc.target.cob_offset_frac > 0:
                 d = perp[:2] / np.hypot(perp[0], perp[1])
@@ -514,15 +518,31 @@ class SequenceSimulator:
         return buf
 
     def _aberration_rotation(self, k: int) -> np.ndarray:
-        """Best rotation (camera frame) from geometric to apparent directions over the field."""
+        """Best rotation (camera frame) from geometric to apparent directions over the field,
+        (x, y, z, w); fitted for every frame at once on the first call."""
         if not self.sc.stars.aberration:
             return np.array([0.0, 0.0, 0.0, 1.0])
-        d_cam = self.w.aberration_grid_cam()
-        rc = Rotation.from_quat(self.cam_quat[k])
-        p = rc.inv().apply(d_cam)
-        app = rc.apply(self.w.apparent(p, self.geom, k))
-        rot, _ = Rotation.align_vectors(app, d_cam)
-        return rot.as_quat()
+        if self._q_aberration is None:
+            self._q_aberration = self._aberration_rotations()
+        return self._q_aberration[k]
+
+    def _aberration_rotations(self) -> np.ndarray:
+        """``_aberration_rotation`` of every frame (n, 4): the same least-squares rotation as
+        ``Rotation.align_vectors(apparent, geometric)`` per frame, solved for all frames with
+        one batched SVD (Kabsch)."""
+        g, st = self.geom, self.sc.stars
+        d_cam = self.w.aberration_grid_cam()  # (m, 3)
+        p = np.einsum("mi,nij->nmj", d_cam, self._dcm)  # J2000 directions of the grid
+        v = aberration_velocity(g.v_earth, g.v_c if st.orbital_aberration else None)  # (n, 3)
+        bm1 = np.sqrt(1.0 - np.sum(v * v, axis=1))
+        app_j = erfa.ab(p, v[:, None, :], g.sun_dist_au[:, None], bm1[:, None])
+        app = np.einsum("nij,nmj->nmi", self._dcm, app_j)
+        # R minimising sum |app - R d|^2: B = sum app d^T = U S V^T, R = U diag(1, 1, det) V^T.
+        b = np.einsum("nmi,mj->nij", app, d_cam)
+        u, _, vt = np.linalg.svd(b)
+        det = np.sign(np.linalg.det(u @ vt))
+        u[:, :, 2] *= det[:, None]
+        return Rotation.from_matrix(u @ vt).as_quat()
 
     # ---------------------------------------------------------------------------------------
     def telemetry_row(self, k: int, frame_rel: str) -> list[str]:
