@@ -100,7 +100,8 @@ def _frame_signals(fast: bool, k: int = 3):
     real = world.sensor.read_out
 
     def spy(signal, e, rng):
-        captured["signal"] = signal.copy()
+        # A numpy image (reference) or the fast renderer's canvas.
+        captured["signal"] = signal.copy() if isinstance(signal, np.ndarray) else signal.signal()
         captured["e"] = e
         return real(signal, e, rng)
 
@@ -165,3 +166,23 @@ def test_the_batched_aberration_fit_is_align_vectors_per_frame():
         got = Rotation.from_quat(sim._aberration_rotation(k))
         assert (got * ref.inv()).magnitude() < 1e-13
         assert ref.magnitude() > 1e-5  # about 20 arcsec: a real rotation, not the identity
+
+
+def test_the_canvas_gives_the_frames_of_a_fresh_image_and_is_cleared():
+    """The fast renderer's SimCanvas (kept between frames, only drawn blocks read and zeroed)
+    against drawing into a zeroed array and reading that out, with the same seeds."""
+    s = _sensor(True, cosmic_rays_per_frame=2.0)
+    canvas = s.canvas()
+    for k in range(4):
+        xs = np.array([3.0 + 7 * k, 30.5, -1.0, 38.7])
+        ys = np.array([4.0, 12.2 + k, 28.9, 1.0])
+        flux = np.array([800.0, 60.0, 300.0, 20.0 * (k + 1)])
+        arr = np.zeros((30, 40))
+        pa = s.draw(arr, xs, ys, xs + 1.5, ys + 0.3, flux, 0.9)
+        pc = s.draw(canvas, xs, ys, xs + 1.5, ys + 0.3, flux, 0.9)
+        np.testing.assert_array_equal(pa, pc)
+        np.testing.assert_array_equal(canvas.signal(), arr)
+        a = s.read_out(arr, 0.5, np.random.default_rng([9, k]))
+        b = s.read_out(canvas, 0.5, np.random.default_rng([9, k]))
+        np.testing.assert_array_equal(a, b)
+        assert not canvas.signal().any()

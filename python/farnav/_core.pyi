@@ -437,3 +437,37 @@ def sim_read_out(signal_dn: npt.NDArray[np.float64], gain_dn_per_e: float, read_
     Raises:
         InputError: arrays of different lengths, wrong shapes or layouts.
     """
+
+class SimCanvas:
+    """A frame's expected signal kept from frame to frame: stamps are drawn onto it and
+    :meth:`read_out` turns it into the 16-bit frame and clears it. Gives the frames of
+    :func:`sim_draw_stamps` into a zeroed image followed by :func:`sim_read_out`, with the same
+    seeds, while zeroing and reading only the blocks of pixels a stamp reached.
+
+    Args:
+        width, height: frame size, pixels.
+
+    Raises:
+        InputError: a size of zero or beyond 2**28 pixels.
+    """
+
+    def __init__(self, width: int, height: int) -> None: ...
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols)."""
+    def signal(self) -> npt.NDArray[np.float64]:
+        """A copy of the expected signal drawn so far, (rows, cols), DN."""
+    def clear(self) -> None:
+        """Zero what was drawn."""
+    def draw_stamps(self, x_start: _ArrayLike, y_start: _ArrayLike, x_end: _ArrayLike,
+                    y_end: _ArrayLike, total_dn: _ArrayLike, sigma_px: float,
+                    offsets: _ArrayLike, defocus_radius_px: float = 0.0,
+                    max_blur_steps: int = 64) -> _FloatArray:
+        """:func:`sim_draw_stamps` onto the canvas; (n,) each stamp's peak, DN."""
+    def read_out(self, gain_dn_per_e: float, read_noise_dn: float, bias_dn: float,
+                 sky_dn: float, dark_dn: float, saturation: float,
+                 cosmic_rays_per_frame: float, cosmic_ray_dn: float,
+                 cosmic_ray_max_len_px: float, hot_x: _ArrayLike, hot_y: _ArrayLike,
+                 hot_dn: _ArrayLike, seed: int, vignetting: _ArrayLike | None = None,
+                 static_bg: _ArrayLike | None = None) -> npt.NDArray[np.uint16]:
+        """:func:`sim_read_out` of the canvas, which is then clear."""

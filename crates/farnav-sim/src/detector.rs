@@ -59,6 +59,54 @@ pub fn read_out(
     hot: &[(usize, usize, f64)],
     seed: u64,
 ) -> Result<Vec<u16>, SimError> {
+    read_out_blocks(signal_dn, width, height, p, vignetting, static_bg, hot, seed, None)
+}
+
+/// Pixels a block of [`Blocks`] spans along a row.
+pub(crate) const BLOCK_PX: usize = 16;
+
+/// Which blocks of `BLOCK_PX` pixels of each row may hold source signal or extras: the
+/// readout takes every other block of a flat background straight from the table, without
+/// reading the signal there.
+#[derive(Debug, Clone)]
+pub(crate) struct Blocks {
+    pub per_row: usize,
+    pub touched: Vec<bool>,
+}
+
+impl Blocks {
+    pub fn new(width: usize, height: usize) -> Self {
+        let per_row = width.div_ceil(BLOCK_PX);
+        Blocks { per_row, touched: vec![false; per_row * height] }
+    }
+
+    /// Mark columns `x0..x1` of rows `y0..y1`.
+    pub fn mark(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) {
+        if x0 >= x1 {
+            return;
+        }
+        let (b0, b1) = (x0 / BLOCK_PX, (x1 - 1) / BLOCK_PX);
+        for y in y0..y1 {
+            self.touched[y * self.per_row + b0..=y * self.per_row + b1].fill(true);
+        }
+    }
+}
+
+/// [`read_out`], taking the blocks `blocks` does not mark as pure background (they must hold
+/// no signal); the extras' blocks are marked here. Without `blocks`, every pixel is read.
+/// The same draws in the same order as without, so the same frame for the same seed.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn read_out_blocks(
+    signal_dn: &[f64],
+    width: usize,
+    height: usize,
+    p: &Readout,
+    vignetting: Option<&[f64]>,
+    static_bg: Option<&[f64]>,
+    hot: &[(usize, usize, f64)],
+    seed: u64,
+    blocks: Option<&mut Blocks>,
+) -> Result<Vec<u16>, SimError> {
     let n = width * height;
     if signal_dn.len() != n {
         return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
@@ -94,12 +142,40 @@ pub fn read_out(
     let table = RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + g * flat_bg).sqrt(), sat);
     let mut out = vec![0u16; n];
     let px = Pixels { signal_dn, extras: &extras, table: &table, p, read2, sat };
-    if flat {
-        px.fill::<true>(&mut out, &mut rng, |_| flat_bg);
-    } else {
-        px.fill::<false>(&mut out, &mut rng, bg_at);
+    let mut cur = Cursor::new(&extras);
+    match blocks {
+        Some(b) if flat && b.touched.len() == b.per_row * height => {
+            for &(i, _) in &extras {
+                b.mark(i % width, i % width + 1, i / width, i / width + 1);
+            }
+            for y in 0..height {
+                for k in 0..b.per_row {
+                    let lo = y * width + k * BLOCK_PX;
+                    let hi = (lo + BLOCK_PX).min((y + 1) * width);
+                    if b.touched[y * b.per_row + k] {
+                        px.fill::<true>(lo, hi, &mut out, &mut rng, |_| flat_bg, &mut cur);
+                    } else {
+                        out[lo..hi].iter_mut().for_each(|o| *o = table.sample(&mut rng));
+                    }
+                }
+            }
+        }
+        _ if flat => px.fill::<true>(0, n, &mut out, &mut rng, |_| flat_bg, &mut cur),
+        _ => px.fill::<false>(0, n, &mut out, &mut rng, bg_at, &mut cur),
     }
     Ok(out)
+}
+
+/// The next extra of a pass in pixel order.
+struct Cursor {
+    e: usize,
+    next_extra: usize,
+}
+
+impl Cursor {
+    fn new(extras: &[(usize, f64)]) -> Self {
+        Cursor { e: 0, next_extra: extras.first().map_or(usize::MAX, |x| x.0) }
+    }
 }
 
 /// What the readout's pixel pass reads.
@@ -115,27 +191,33 @@ struct Pixels<'a> {
 }
 
 impl Pixels<'_> {
-    /// One pass over the frame. On a flat background (`FLAT`) a pixel without source signal or
-    /// extra takes its quantised value straight from the table (the same law as rounding
-    /// level + sd * z); zero and source pixels come in long runs, so that branch is well
-    /// predicted. Every other pixel: Poisson source photons, Gaussian background, extras, then
-    /// rounding.
+    /// One pass over pixels `lo..hi`, in order (`cur` carries the extras from pass to pass).
+    /// On a flat background (`FLAT`) a pixel without source signal or extra takes its quantised
+    /// value straight from the table (the same law as rounding level + sd * z); zero and
+    /// source pixels come in long runs, so that branch is well predicted. Every other pixel:
+    /// Poisson source photons, Gaussian background, extras, then rounding.
     #[inline(always)]
-    fn fill<const FLAT: bool>(&self, out: &mut [u16], rng: &mut SmallRng, bg_at: impl Fn(usize) -> f64) {
+    fn fill<const FLAT: bool>(
+        &self,
+        lo: usize,
+        hi: usize,
+        out: &mut [u16],
+        rng: &mut SmallRng,
+        bg_at: impl Fn(usize) -> f64,
+        cur: &mut Cursor,
+    ) {
         let (extras, g) = (self.extras, self.p.gain_dn_per_e);
-        let mut e = 0;
-        let mut next_extra = extras.first().map_or(usize::MAX, |x| x.0);
-        for (i, (o, &s)) in out.iter_mut().zip(self.signal_dn).enumerate() {
-            if FLAT && !(s > 0.0) && i != next_extra {
+        for (i, (o, &s)) in (lo..hi).zip(out[lo..hi].iter_mut().zip(&self.signal_dn[lo..hi])) {
+            if FLAT && !(s > 0.0) && i != cur.next_extra {
                 *o = self.table.sample(rng);
                 continue;
             }
             let mut extra = 0.0;
-            while e < extras.len() && extras[e].0 == i {
-                extra += extras[e].1;
-                e += 1;
+            while cur.e < extras.len() && extras[cur.e].0 == i {
+                extra += extras[cur.e].1;
+                cur.e += 1;
             }
-            next_extra = extras.get(e).map_or(usize::MAX, |x| x.0);
+            cur.next_extra = extras.get(cur.e).map_or(usize::MAX, |x| x.0);
             let photons = if s > 0.0 { poisson(s / g, rng) * g } else { 0.0 };
             if FLAT && photons == 0.0 && extra == 0.0 {
                 // A faint stamp wing that caught no photon: a background pixel after all.

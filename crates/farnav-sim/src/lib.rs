@@ -14,9 +14,11 @@
 // `!(x > 0.0)` is meant: it also refuses NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod canvas;
 pub mod detector;
 pub mod stamps;
 
+pub use canvas::Canvas;
 pub use detector::{read_out, CosmicRays, Readout};
 pub use stamps::{draw_stamps, Source};
 

@@ -85,6 +85,31 @@ pub fn draw_stamps(
     defocus_radius_px: f64,
     max_blur_steps: usize,
 ) -> Result<Vec<f64>, SimError> {
+    draw_stamps_marking(image, width, height, sources, sigma_px, offsets, defocus_radius_px, max_blur_steps, |_| {})
+}
+
+/// The part of the frame a stamp was added to: columns `x0..x1`, rows `y0..y1` (clipped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StampBox {
+    pub x0: usize,
+    pub x1: usize,
+    pub y0: usize,
+    pub y1: usize,
+}
+
+/// [`draw_stamps`], telling `mark` the box of every stamp that reached the frame.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn draw_stamps_marking(
+    image: &mut [f64],
+    width: usize,
+    height: usize,
+    sources: &[Source],
+    sigma_px: f64,
+    offsets: &[(f64, f64)],
+    defocus_radius_px: f64,
+    max_blur_steps: usize,
+    mut mark: impl FnMut(StampBox),
+) -> Result<Vec<f64>, SimError> {
     if image.len() != width * height {
         return Err(SimError::ImageSize { expected: width * height, got: image.len() });
     }
@@ -171,6 +196,11 @@ pub fn draw_stamps(
                     *v += yv * xv;
                 }
             }
+        }
+        let (xa, xb) = (x0.clamp(0, w), (x0 + size as i64).clamp(0, w));
+        let (ya, yb) = (y0.clamp(0, h), (y0 + size as i64).clamp(0, h));
+        if xa < xb && ya < yb {
+            mark(StampBox { x0: xa as usize, x1: xb as usize, y0: ya as usize, y1: yb as usize });
         }
         let mut peak = f64::NEG_INFINITY;
         for r in 0..size {

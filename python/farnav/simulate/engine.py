@@ -435,8 +435,8 @@ class SequenceSimulator:
         """Frame ``k``: the 16-bit image and the per-frame truth values."""
         w, sc, cam, g = self.w, self.sc, self.w.camera, self.geom
         e = float(self.exposure_s[k])
-        signal = self._signal_buffer(cam.height, cam.width)
         sensor = w.sensor
+        signal = sensor.canvas()
         sig = sc.sensor.psf_sigma_px
         info: dict = {"n_stars_visible": 0, "star_near_target_hip": 0,
                       "intruder_x": float("nan"), "intruder_y": float("nan")}
@@ -506,16 +506,6 @@ class SequenceSimulator:
             img, _ = roi_extract(img, sc.roi, floor, noise)
         info["q_aberration_true"] = self._aberration_rotation(k)
         return img, info
-
-    def _signal_buffer(self, height: int, width: int) -> np.ndarray:
-        """The expected-signal image, zeroed: one buffer per simulator, since a new 3.5 MB array
-        a frame costs its page faults every frame (the readout copies what it keeps)."""
-        buf = getattr(self, "_signal", None)
-        if buf is None or buf.shape != (height, width):
-            buf = self._signal = np.zeros((height, width))
-        else:
-            buf.fill(0.0)
-        return buf
 
     def _aberration_rotation(self, k: int) -> np.ndarray:
         """Best rotation (camera frame) from geometric to apparent directions over the field,

@@ -30,6 +30,20 @@ def draw_sources(signal_dn: np.ndarray, x_start: np.ndarray, y_start: np.ndarray
                                  float(defocus_radius_px), int(max_blur_steps))
 
 
+def _readout_args(sensor, exposure_s: float, rng: np.random.Generator) -> tuple[tuple, dict]:
+    """The readout's arguments after the image: the sensor's parameters for ``exposure_s`` and
+    a seed drawn from ``rng``."""
+    c = sensor.cfg
+    seed = int(rng.integers(0, 2**63 - 1))
+    args = (float(c.gain_dn_per_e), float(c.read_noise_dn), float(c.bias_dn),
+            float(c.sky_dn_per_s * exposure_s), float(c.dark_dn_per_s * exposure_s),
+            float(sensor.saturation), float(c.cosmic_rays_per_frame), float(c.cosmic_ray_dn),
+            float(c.cosmic_ray_max_len_px), np.ascontiguousarray(sensor.hot_x, dtype=np.int64),
+            np.ascontiguousarray(sensor.hot_y, dtype=np.int64),
+            np.ascontiguousarray(sensor.hot_pixel_values(exposure_s), dtype=np.float64), seed)
+    return args, {"vignetting": sensor.vignetting_map, "static_bg": sensor.static_bg}
+
+
 def read_out(sensor, signal_dn: np.ndarray, exposure_s: float,
              rng: np.random.Generator) -> np.ndarray:
     """``sensor.read_out`` in Rust: the 16-bit frame of an expected signal image.
@@ -38,14 +52,34 @@ def read_out(sensor, signal_dn: np.ndarray, exposure_s: float,
     """
     from .. import _core
 
-    c = sensor.cfg
-    seed = int(rng.integers(0, 2**63 - 1))
-    return _core.sim_read_out(
-        np.ascontiguousarray(signal_dn, dtype=np.float64), float(c.gain_dn_per_e),
-        float(c.read_noise_dn), float(c.bias_dn), float(c.sky_dn_per_s * exposure_s),
-        float(c.dark_dn_per_s * exposure_s), float(sensor.saturation),
-        float(c.cosmic_rays_per_frame), float(c.cosmic_ray_dn), float(c.cosmic_ray_max_len_px),
-        np.ascontiguousarray(sensor.hot_x, dtype=np.int64),
-        np.ascontiguousarray(sensor.hot_y, dtype=np.int64),
-        np.ascontiguousarray(sensor.hot_pixel_values(exposure_s), dtype=np.float64), seed,
-        vignetting=sensor.vignetting_map, static_bg=sensor.static_bg)
+    args, kw = _readout_args(sensor, exposure_s, rng)
+    return _core.sim_read_out(np.ascontiguousarray(signal_dn, dtype=np.float64), *args, **kw)
+
+
+def new_canvas(width: int, height: int):
+    """An empty ``farnav._core.SimCanvas``: a frame's expected signal kept from frame to frame,
+    drawn by :func:`draw_on_canvas` and read out (and cleared) by :func:`read_out_canvas`;
+    the same frames as :func:`draw_sources` into a zeroed image and :func:`read_out` of it."""
+    from .. import _core
+
+    return _core.SimCanvas(int(width), int(height))
+
+
+def draw_on_canvas(canvas, x_start: np.ndarray, y_start: np.ndarray, x_end: np.ndarray,
+                   y_end: np.ndarray, total_dn: np.ndarray, sigma_px: float,
+                   defocus_radius_px: float = 0.0, max_blur_steps: int = 64) -> np.ndarray:
+    """:func:`draw_sources` onto a canvas; each stamp's peak (n,), DN."""
+
+    def f(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
+
+    return canvas.draw_stamps(f(x_start), f(y_start), f(x_end), f(y_end), f(total_dn),
+                              float(sigma_px),
+                              np.ascontiguousarray(defocus_offsets(defocus_radius_px)),
+                              float(defocus_radius_px), int(max_blur_steps))
+
+
+def read_out_canvas(sensor, canvas, exposure_s: float, rng: np.random.Generator) -> np.ndarray:
+    """:func:`read_out` of what was drawn on ``canvas``, which is then clear."""
+    args, kw = _readout_args(sensor, exposure_s, rng)
+    return canvas.read_out(*args, **kw)

@@ -169,11 +169,30 @@ class Sensor:
             lv.append(0.6 * level[i])
         return np.asarray(xs, int), np.asarray(ys, int), np.asarray(lv, float)
 
-    def draw(self, signal_dn: np.ndarray, x_start: np.ndarray, y_start: np.ndarray,
+    def canvas(self):
+        """A zeroed expected-signal image for one frame, to :meth:`draw` on and
+        :meth:`read_out`: with the fast renderer its ``SimCanvas`` (kept from frame to frame,
+        cleared by the readout), otherwise a numpy array (height, width), DN."""
+        if self.fast:
+            from .fast import new_canvas
+
+            if getattr(self, "_canvas", None) is None:
+                self._canvas = new_canvas(self.width, self.height)
+            self._canvas.clear()
+            return self._canvas
+        return np.zeros((self.height, self.width))
+
+    def draw(self, signal_dn, x_start: np.ndarray, y_start: np.ndarray,
              x_end: np.ndarray, y_end: np.ndarray, total_dn: np.ndarray,
              sigma_px: float) -> np.ndarray:
-        """Add the pixel-integrated stamps of a batch of sources to ``signal_dn`` in place
-        (:func:`render_stamps`, :func:`add_stamps`); returns each stamp's peak (n,), DN."""
+        """Add the pixel-integrated stamps of a batch of sources to ``signal_dn`` (an array or
+        :meth:`canvas`) in place (:func:`render_stamps`, :func:`add_stamps`); returns each
+        stamp's peak (n,), DN."""
+        if not isinstance(signal_dn, np.ndarray):
+            from .fast import draw_on_canvas
+
+            return draw_on_canvas(signal_dn, x_start, y_start, x_end, y_end, total_dn, sigma_px,
+                                  self.cfg.defocus_radius_px)
         if self.fast:
             from .fast import draw_sources
 
@@ -205,15 +224,19 @@ class Sensor:
         r2 = ((np.asarray(x) - cxm) ** 2 + (np.asarray(y) - cym) ** 2) / (cxm * cxm + cym * cym)
         return np.clip(1.0 - self.cfg.vignetting * r2, 0.0, 1.0)
 
-    def read_out(self, signal_dn: np.ndarray, exposure_s: float,
-                 rng: np.random.Generator) -> np.ndarray:
-        """Turn an expected source signal (DN, vignetting applied) into a 16-bit frame.
+    def read_out(self, signal_dn, exposure_s: float, rng: np.random.Generator) -> np.ndarray:
+        """Turn an expected source signal (DN, vignetting applied; an array or a
+        :meth:`canvas`) into a 16-bit frame.
 
         Source photons get exact Poisson noise; the smooth background gets the Gaussian limit of
         its shot noise plus read noise (identical in distribution to far below the read noise).
         Then bias, hot pixels and cosmic rays are added, and the result quantised and clipped at
         full scale.
         """
+        if not isinstance(signal_dn, np.ndarray):
+            from .fast import read_out_canvas
+
+            return read_out_canvas(self, signal_dn, exposure_s, rng)
         if self.fast:
             from .fast import read_out
 

@@ -1,0 +1,157 @@
+//! A frame drawn and read out in place: the expected-signal image kept from frame to frame with
+//! a note of which blocks of pixels a stamp reached.
+//!
+//! [`draw_stamps`](crate::draw_stamps) into a fresh image and [`read_out`](crate::read_out) of
+//! it touch every pixel three times (zeroing, the readout's read of the signal, the stamps'
+//! scattered adds into a frame larger than the cache). Stars cover a tenth of a far-range
+//! frame: the canvas zeroes only what was drawn and reads out every other block straight from
+//! the background's table. The draws and their order are those of `read_out`, so a canvas
+//! gives the same frame as `draw_stamps` + `read_out` for the same seed.
+
+use crate::detector::{read_out_blocks, Blocks, Readout};
+use crate::stamps::{draw_stamps_marking, Source, StampBox};
+use crate::SimError;
+
+/// The expected signal of one frame, DN, row-major `width` x `height`, with the blocks it may
+/// be non-zero in.
+#[derive(Debug, Clone)]
+pub struct Canvas {
+    width: usize,
+    height: usize,
+    signal: Vec<f64>,
+    blocks: Blocks,
+}
+
+impl Canvas {
+    /// An empty canvas.
+    pub fn new(width: usize, height: usize) -> Self {
+        Canvas { width, height, signal: vec![0.0; width * height], blocks: Blocks::new(width, height) }
+    }
+
+    /// Width and height, px.
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// The expected signal drawn so far, DN.
+    pub fn signal(&self) -> &[f64] {
+        &self.signal
+    }
+
+    /// Add a batch of stamps ([`draw_stamps`](crate::draw_stamps)); each stamp's peak, DN.
+    pub fn draw_stamps(
+        &mut self,
+        sources: &[Source],
+        sigma_px: f64,
+        offsets: &[(f64, f64)],
+        defocus_radius_px: f64,
+        max_blur_steps: usize,
+    ) -> Result<Vec<f64>, SimError> {
+        let blocks = &mut self.blocks;
+        draw_stamps_marking(
+            &mut self.signal,
+            self.width,
+            self.height,
+            sources,
+            sigma_px,
+            offsets,
+            defocus_radius_px,
+            max_blur_steps,
+            |b: StampBox| blocks.mark(b.x0, b.x1, b.y0, b.y1),
+        )
+    }
+
+    /// Read the frame out ([`read_out`](crate::read_out)) and clear the canvas for the next.
+    pub fn read_out(
+        &mut self,
+        p: &Readout,
+        vignetting: Option<&[f64]>,
+        static_bg: Option<&[f64]>,
+        hot: &[(usize, usize, f64)],
+        seed: u64,
+    ) -> Result<Vec<u16>, SimError> {
+        let (w, h) = (self.width, self.height);
+        let frame = read_out_blocks(&self.signal, w, h, p, vignetting, static_bg, hot, seed, Some(&mut self.blocks));
+        self.clear();
+        frame
+    }
+
+    /// Zero what was drawn.
+    pub fn clear(&mut self) {
+        let per_row = self.blocks.per_row;
+        for (k, t) in self.blocks.touched.iter_mut().enumerate() {
+            if std::mem::take(t) {
+                let (y, b) = (k / per_row, k % per_row);
+                let lo = y * self.width + b * crate::detector::BLOCK_PX;
+                let hi = (lo + crate::detector::BLOCK_PX).min((y + 1) * self.width);
+                self.signal[lo..hi].fill(0.0);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{draw_stamps, read_out, CosmicRays};
+
+    fn params() -> Readout {
+        Readout {
+            gain_dn_per_e: 1.5,
+            read_noise_dn: 2.0,
+            bias_dn: 10.0,
+            sky_dn: 20.0,
+            dark_dn: 5.0,
+            saturation: 4095.0,
+            cosmic: CosmicRays { per_frame: 4.0, dn: 1500.0, max_len_px: 6.0 },
+        }
+    }
+
+    fn sources(k: usize) -> Vec<Source> {
+        // Streaks all over the frame, some across its borders, one not finite.
+        let mut v: Vec<Source> = (0..60)
+            .map(|i| {
+                let x = -3.0 + ((i * 37 + k * 11) % 110) as f64 * 0.93;
+                let y = -2.0 + ((i * 53 + k * 7) % 75) as f64 * 0.97;
+                Source { x_start: x, y_start: y, x_end: x + 2.6, y_end: y + 0.4, total_dn: 20.0 + 30.0 * i as f64 }
+            })
+            .collect();
+        v.push(Source { x_start: f64::NAN, y_start: 1.0, x_end: 2.0, y_end: 1.0, total_dn: 5.0 });
+        v
+    }
+
+    #[test]
+    fn a_canvas_gives_the_frame_of_draw_stamps_and_read_out() {
+        let (w, h) = (101, 70); // not a multiple of the block
+        let hot = [(0, 0, 300.0), (100, 69, 40.0), (17, 33, 90.0), (17, 33, 10.0)];
+        let vig: Vec<f64> = (0..w * h).map(|i| 1.0 - 0.2 * ((i % w) as f64 / w as f64)).collect();
+        let mut canvas = Canvas::new(w, h);
+        for frame in 0..6 {
+            let vignetting = if frame == 3 { Some(vig.as_slice()) } else { None };
+            let src = sources(frame);
+            let mut img = vec![0.0; w * h];
+            let a = draw_stamps(&mut img, w, h, &src, 0.9, &[(0.0, 0.0)], 0.0, 64).unwrap();
+            let b = canvas.draw_stamps(&src, 0.9, &[(0.0, 0.0)], 0.0, 64).unwrap();
+            assert_eq!(a, b);
+            assert_eq!(canvas.signal(), img.as_slice());
+            let seed = 40 + frame as u64;
+            let want = read_out(&img, w, h, &params(), vignetting, None, &hot, seed).unwrap();
+            let got = canvas.read_out(&params(), vignetting, None, &hot, seed).unwrap();
+            assert_eq!(got, want, "frame {frame}");
+            // Cleared for the next frame.
+            assert!(canvas.signal().iter().all(|&v| v == 0.0));
+        }
+    }
+
+    #[test]
+    fn bad_arguments_are_errors_and_leave_the_canvas_clear() {
+        let mut canvas = Canvas::new(20, 10);
+        assert!(canvas.draw_stamps(&sources(0), 0.0, &[(0.0, 0.0)], 0.0, 64).is_err());
+        canvas.draw_stamps(&sources(0), 0.9, &[(0.0, 0.0)], 0.0, 64).unwrap();
+        let mut p = params();
+        p.gain_dn_per_e = 0.0;
+        assert!(canvas.read_out(&p, None, None, &[], 1).is_err());
+        assert!(canvas.signal().iter().all(|&v| v == 0.0));
+        assert!(canvas.read_out(&params(), Some(&[1.0; 3]), None, &[], 1).is_err());
+    }
+}
