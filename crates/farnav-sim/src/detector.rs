@@ -62,6 +62,33 @@ pub fn read_out(
     read_out_blocks(signal_dn, width, height, p, vignetting, static_bg, hot, seed, None)
 }
 
+fn check(signal_dn: &[f64], n: usize, p: &Readout, vignetting: Option<&[f64]>, static_bg: Option<&[f64]>) -> Result<(), SimError> {
+    if signal_dn.len() != n {
+        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
+    }
+    for (what, map) in [("vignetting", vignetting), ("static_bg", static_bg)] {
+        if let Some(m) = map {
+            if m.len() != n {
+                return Err(SimError::Length { what, expected: n, got: m.len() });
+            }
+        }
+    }
+    if !(p.gain_dn_per_e > 0.0) {
+        return Err(SimError::Parameter { what: "gain_dn_per_e", value: p.gain_dn_per_e });
+    }
+    Ok(())
+}
+
+/// Hot pixels and this frame's cosmic-ray deposits `(pixel, DN)`, sorted by pixel: added
+/// before quantisation.
+fn extras(width: usize, height: usize, p: &Readout, hot: &[(usize, usize, f64)], rng: &mut SmallRng) -> Vec<(usize, f64)> {
+    let mut extras: Vec<(usize, f64)> =
+        hot.iter().filter(|&&(x, y, _)| x < width && y < height).map(|&(x, y, v)| (y * width + x, v)).collect();
+    add_cosmic_rays(&mut extras, width, height, &p.cosmic, rng);
+    extras.sort_by_key(|e| e.0);
+    extras
+}
+
 /// Pixels a block of [`Blocks`] spans along a row.
 pub(crate) const BLOCK_PX: usize = 16;
 
@@ -108,28 +135,12 @@ pub(crate) fn read_out_blocks(
     blocks: Option<&mut Blocks>,
 ) -> Result<Vec<u16>, SimError> {
     let n = width * height;
-    if signal_dn.len() != n {
-        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
-    }
-    for (what, map) in [("vignetting", vignetting), ("static_bg", static_bg)] {
-        if let Some(m) = map {
-            if m.len() != n {
-                return Err(SimError::Length { what, expected: n, got: m.len() });
-            }
-        }
-    }
-    if !(p.gain_dn_per_e > 0.0) {
-        return Err(SimError::Parameter { what: "gain_dn_per_e", value: p.gain_dn_per_e });
-    }
+    check(signal_dn, n, p, vignetting, static_bg)?;
     let g = p.gain_dn_per_e;
     let mut rng = SmallRng::seed_from_u64(seed);
     let sat = p.saturation.clamp(0.0, 65535.0);
     let read2 = p.read_noise_dn * p.read_noise_dn;
-    // Hot pixels and cosmic-ray deposits, sorted by pixel, added before quantisation.
-    let mut extras: Vec<(usize, f64)> =
-        hot.iter().filter(|&&(x, y, _)| x < width && y < height).map(|&(x, y, v)| (y * width + x, v)).collect();
-    add_cosmic_rays(&mut extras, width, height, &p.cosmic, &mut rng);
-    extras.sort_by_key(|e| e.0);
+    let extras = extras(width, height, p, hot, &mut rng);
     let flat = vignetting.is_none() && static_bg.is_none();
     let bg_at = |i: usize| -> f64 {
         let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
@@ -244,28 +255,12 @@ fn read_out_plain(
     seed: u64,
 ) -> Result<Vec<u16>, SimError> {
     let n = width * height;
-    if signal_dn.len() != n {
-        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
-    }
-    for (what, map) in [("vignetting", vignetting), ("static_bg", static_bg)] {
-        if let Some(m) = map {
-            if m.len() != n {
-                return Err(SimError::Length { what, expected: n, got: m.len() });
-            }
-        }
-    }
-    if !(p.gain_dn_per_e > 0.0) {
-        return Err(SimError::Parameter { what: "gain_dn_per_e", value: p.gain_dn_per_e });
-    }
+    check(signal_dn, n, p, vignetting, static_bg)?;
     let g = p.gain_dn_per_e;
     let mut rng = SmallRng::seed_from_u64(seed);
     let sat = p.saturation.clamp(0.0, 65535.0);
     let read2 = p.read_noise_dn * p.read_noise_dn;
-    // Hot pixels and cosmic-ray deposits, sorted by pixel, added before quantisation.
-    let mut extras: Vec<(usize, f64)> =
-        hot.iter().filter(|&&(x, y, _)| x < width && y < height).map(|&(x, y, v)| (y * width + x, v)).collect();
-    add_cosmic_rays(&mut extras, width, height, &p.cosmic, &mut rng);
-    extras.sort_by_key(|e| e.0);
+    let extras = extras(width, height, p, hot, &mut rng);
     let flat = vignetting.is_none() && static_bg.is_none();
     let bg_at = |i: usize| -> f64 {
         let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
