@@ -449,9 +449,8 @@ class SequenceSimulator:
             bore = mc[2]  # the camera's z axis in J2000
             near = np.flatnonzero(w.star_los @ bore > w.cos_fov)
             p_app = w.apparent(w.star_los[near], g, k)
-            pa = cam.project(p_app @ m0.T)
-            pb = cam.project(p_app @ m1.T)
-            pm = cam.project(p_app @ mc.T)
+            # Start, end and middle of the exposure in one projection (one call, not three).
+            pa, pb, pm = cam.project(np.einsum("kij,nj->kni", np.stack([m0, m1, mc]), p_app))
             ok = np.isfinite(pa).all(1) & np.isfinite(pb).all(1)
             ok &= cam.in_image(pm, -8.0)
             near, pa, pb, pm = near[ok], pa[ok], pb[ok], pm[ok]
