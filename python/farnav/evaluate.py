@@ -771,8 +771,16 @@ def navigation_metrics(nav_path: str | Path, truth_path: str | Path) -> dict:
             tru[k] = [float(r[c]) if r[c] else np.nan for c in NAV_TRUTH_COLUMNS[:3]]
     est = np.stack([nav["r_rtn_x"], nav["r_rtn_y"], nav["r_rtn_z"]], axis=1)
     sig = np.stack([nav["sigma_r_rtn_x"], nav["sigma_r_rtn_y"], nav["sigma_r_rtn_z"]], axis=1)
-    ok = np.isfinite(est).all(axis=1) & np.isfinite(tru).all(axis=1)
     t = np.array([_parse_time_or_nan(x) for x in nav["time_utc"]])
+    return navigation_metrics_of(est, sig, tru, t)
+
+
+def navigation_metrics_of(est: np.ndarray, sig: np.ndarray, tru: np.ndarray,
+                          t: np.ndarray) -> dict:
+    """:func:`navigation_metrics` of arrays: estimated ``r_rtn`` (n, 3) m, its 1-sigma (n, 3) m,
+    the true ``r_rtn`` (n, 3) m (NaN rows where none) and the rows' times (n,) s."""
+    n = len(t)
+    ok = np.isfinite(est).all(axis=1) & np.isfinite(tru).all(axis=1)
     half = t >= (np.nanmin(t) + 0.5 * (np.nanmax(t) - np.nanmin(t))) if n else np.zeros(0, bool)
     rt = np.linalg.norm(tru, axis=1)
     rerr = np.abs(np.linalg.norm(est, axis=1) - rt) / np.where(rt > 0, rt, np.nan) * 100.0

@@ -31,7 +31,8 @@ SUMMARY_METRICS = (
     ("attitude_err_settled_median_arcsec", "attitude err settled median, arcsec", "value"),
 )
 SENSITIVITY_METRICS = ("hit_rate_pct", "false_target_of_reported_pct", "x_err_lt_1px_pct",
-                       "y_err_lt_1px_pct", "attitude_err_settled_median_arcsec")
+                       "y_err_lt_1px_pct", "attitude_err_settled_median_arcsec",
+                       "nav_range_err_median_2nd_half_pct")
 
 ARGON_FLIGHT = {
     # Tab. 2 of the paper (ARGON flight, %), days 1..5 and 1-5
@@ -50,6 +51,17 @@ ARGON_ROWS = (
     ("Dec err < 1 px (0.024 deg)", "y_err_lt_1px_pct", "pct"),
     ("Dec err < 2 px (0.048 deg)", "y_err_lt_2px_pct", "pct"),
 )
+
+
+NAV_METRICS = (
+    ("nav_range_err_median_pct", "range err median %"),
+    ("nav_range_err_median_2nd_half_pct", "2nd half median %"),
+    ("nav_range_err_p95_2nd_half_pct", "2nd half p95 %"),
+    ("nav_within_3sigma_pct", "within 3 sigma %"),
+)
+"""runs.parquet navigation metrics shown in the summary, with their headers."""
+
+NAV_HEAD = ["run", "mode", "estimates", *(h for _, h in NAV_METRICS)]
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -139,6 +151,27 @@ class Summary:
             rows.append((label, cells))
         return head, rows
 
+    def navigation_rows(self) -> list[list[str]]:
+        """One row per successful run and mode that navigated (:data:`NAV_HEAD`), then the
+        median over runs per mode when there are several."""
+        if "nav_n_rows" not in self.rc:
+            return []
+        rows, per_mode = [], {}
+        for i, st in enumerate(self.rc["status"]):
+            if st != "ok" or not self.rc["nav_n_rows"][i] == self.rc["nav_n_rows"][i]:
+                continue
+            vals = [self.rc[k][i] for k, _ in NAV_METRICS]
+            mode = self.rc["mode"][i]
+            per_mode.setdefault(mode, []).append(vals)
+            name = self.rc["run_id"][i]
+            rows.append([name, mode, str(int(self.rc["nav_n_estimates"][i])),
+                         *(_fmt(v) for v in vals)])
+        for mode, vals in per_mode.items():
+            if len(vals) > 1:
+                med = np.nanmedian(np.array(vals, float), axis=0)
+                rows.append([f"median of {len(vals)} runs", mode, "", *(_fmt(v) for v in med)])
+        return rows
+
     def sensitivities(self) -> list[tuple[str, str, str, float, float, int]]:
         """(mode, parameter, metric, Spearman rho, p-value, runs) over successful runs."""
         from scipy import stats
@@ -198,6 +231,13 @@ class Summary:
         if fails:
             lines += _md_table(["run_id", "error"], [[r, e.replace("|", "\\|")]
                                                      for r, e in fails])
+        nav = self.navigation_rows()
+        if nav:
+            lines += ["", "## Navigation (farnav navigate on each mode's lines of sight)", ""]
+            lines += _md_table(NAV_HEAD, nav)
+            lines += ["", "Range error | |r| - |r_true| | / |r_true| over the rows with an "
+                      "estimate; 2nd half: the rows in the second half of the run in time; "
+                      "within 3 sigma: every RTN axis (the spec's metrics)."]
         if s.reference == "argon" and self.fc is not None:
             for mode in s.modes:
                 head, rows = self.day_table(mode)
@@ -288,7 +328,36 @@ class Summary:
             fig.tight_layout()
             figs.append(("Sensitivities", _png(fig)))
             plt.close(fig)
+        nav = self._navigation_figure(plt)
+        if nav is not None:
+            figs.append(("Navigation range error", nav))
         return figs
+
+    def _navigation_figure(self, plt: Any) -> str | None:
+        """Range error (%) over time, one line per run, a panel per mode (Fig. 10's bottom)."""
+        if "nav_range_err_pct" not in self.frames.column_names:
+            return None
+        c = columns(self.frames, ("run_id", "mode", "t_j2000_s", "nav_range_err_pct"))
+        fig, axes = plt.subplots(1, len(self.spec.modes), figsize=(5.5 * len(self.spec.modes), 3.4),
+                                 squeeze=False, sharey=True)
+        for j, mode in enumerate(self.spec.modes):
+            ax = axes[0][j]
+            for rid in dict.fromkeys(c["run_id"].tolist()):
+                m = (c["run_id"] == rid) & (c["mode"] == mode)
+                t = np.asarray(c["t_j2000_s"][m], float)
+                v = np.asarray(c["nav_range_err_pct"][m], float)
+                if np.isfinite(v).any():
+                    ax.plot((t - t[0]) / 3600.0, v, lw=0.8, label=rid)
+            ax.axhline(0.0, color="k", lw=0.5)
+            ax.set_ylim(-25, 25)
+            ax.set_xlabel("hours into the run")
+            ax.set_title(f"{mode} mode")
+        axes[0][0].set_ylabel("range error, % (clipped at 25)")
+        axes[0][0].legend(fontsize=6)
+        fig.tight_layout()
+        png = _png(fig)
+        plt.close(fig)
+        return png
 
 
 def _binned(x: np.ndarray, y: np.ndarray, n_bins: int = 5) -> tuple[np.ndarray, np.ndarray]:

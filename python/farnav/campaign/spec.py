@@ -7,6 +7,8 @@ A campaign file (TOML)::
     frames = 60                   # frames per run, overriding the scenarios' lengths (optional)
     modes = ["paper", "robust"]   # each run is tracked in each mode (default both)
     renderer = "fast"             # "fast" (Rust) or "reference" (the Python renderer)
+    navigation = false            # also navigate each mode's lines of sight (farnav navigate)
+                                  # and score the relative orbit (nav_* columns and metrics)
 
     [[run]]
     preset = "far-16km"           # a simulator preset, or scenario = "file.toml" (relative to
@@ -105,6 +107,8 @@ class CampaignSpec:
         source: the file it came from (None for a preset built in code).
         reference: name of a table of published figures to print beside the results ("argon"),
             or "".
+        navigation: navigate each mode's lines of sight in every run (``farnav navigate``'s
+            filter) and score the relative orbit against the truth.
     """
 
     name: str
@@ -114,6 +118,7 @@ class CampaignSpec:
     parameters: tuple[str, ...]
     source: Path | None = None
     reference: str = ""
+    navigation: bool = False
 
     @property
     def n_frames(self) -> int:
@@ -260,7 +265,7 @@ def draw(spec: Any, seed: int, name: str) -> Any:
 # --------------------------------------------------------------------------------------------
 # Files and presets
 
-_CAMPAIGN_KEYS = {"name", "frames", "modes", "renderer", "reference", "description"}
+_CAMPAIGN_KEYS = {"name", "frames", "modes", "renderer", "reference", "description", "navigation"}
 _RUN_KEYS = {"preset", "scenario", "seeds", "n_seeds", "first_seed", "frames", "days",
              "dispersions", "name"}
 
@@ -428,8 +433,13 @@ def campaign_from_dict(doc: dict, source: Path | None = None, name: str = "campa
     if reference not in ("", "argon"):
         raise CampaignError(f"unknown reference table {reference!r} (known: argon)",
                             path=source, field="campaign.reference")
+    navigation = head.get("navigation", False)
+    if not isinstance(navigation, bool):
+        raise CampaignError(f"expected true or false, got {navigation!r}", path=source,
+                            field="campaign.navigation")
     return CampaignSpec(name=str(cname), modes=tuple(modes), renderer=renderer, runs=tuple(runs),
-                        parameters=tuple(params), source=source, reference=reference)
+                        parameters=tuple(params), source=source, reference=reference,
+                        navigation=navigation)
 
 
 def load_campaign(path: str | Path, frames: int | None = None) -> CampaignSpec:

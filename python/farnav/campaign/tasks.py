@@ -22,7 +22,8 @@ import numpy as np
 
 from .. import spec as fmt
 from ..config import PipelineConfig
-from ..evaluate import FrameErrors, Results, Run, Truth, compute_frame_errors, metrics_for
+from ..evaluate import Results, Run, Truth, compute_frame_errors, metrics_for
+from .navigation import navigate_run, navigation_inputs
 
 FRAME_COLUMNS = (
     "run_id", "preset", "day", "seed", "mode", "frame", "time_utc", "t_j2000_s",
@@ -177,17 +178,6 @@ def _truth(sim: Any) -> Truth:
                  n_stars_visible=np.zeros(n), q_aberration_true=None, columns=("in-memory",))
 
 
-def navigation_columns(run: Run, errors: FrameErrors, sim: Any) -> dict[str, np.ndarray]:
-    """Navigation errors per frame (``nav_*`` columns of frames.parquet).
-
-    The hook for relative navigation: when ``farnav.navigate`` exists, run its filter over the
-    run's line-of-sight measurements here and return its per-frame errors against the truth's
-    relative state (``sim.geom.rel_j2000``), e.g. ``nav_pos_err_m`` and ``nav_vel_err_mps``.
-    Until then there are no navigation columns.
-    """
-    return {}
-
-
 PROGRESS_EVERY = 100
 """A task reports its progress to the client every this many frames."""
 
@@ -214,8 +204,9 @@ def _progress_reporter(topic: str | None, run_id: str) -> Any:
 
 
 def run_task(run: Any, modes: tuple[str, ...], renderer: str,
-             fault: dict | None = None, progress_topic: str | None = None) -> dict:
-    """Simulate one run in memory, track it in each mode, score it.
+             fault: dict | None = None, progress_topic: str | None = None,
+             navigation: bool = False) -> dict:
+    """Simulate one run in memory, track it in each mode, score it (and navigate it).
 
     Args:
         run: a :class:`~farnav.campaign.spec.RunSpec`.
@@ -225,6 +216,8 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
             ``path`` does not exist yet, creating it), ``{"raise": run_id}`` raises in that run.
         progress_topic: dask event topic to report frames done on (every
             :data:`PROGRESS_EVERY`), or None.
+        navigation: also navigate each mode's lines of sight
+            (:mod:`farnav.campaign.navigation`): ``nav_*`` frame columns and metrics.
 
     Returns:
         ``{"run_id", "frames": {column: array}, "metrics": {mode: evaluate metrics},
@@ -265,6 +258,7 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
     cols: dict[str, list] = {c: [] for c in FRAME_COLUMNS}
     extra: dict[str, list] = {}
     metrics = {}
+    nav_inputs = None
     for mode in modes:
         r = Run(name=run.run_id, seq_dir=Path(run.run_id), results_path=Path(f"{mode}.csv"),
                 camera=sim.w.camera, q_cam_from_body_apriori=sim.w.rot_mount_apriori.as_quat(),
@@ -297,8 +291,13 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
         }
         for c in FRAME_COLUMNS:
             cols[c].append(block[c])
-        for c, v in navigation_columns(r, fe, sim).items():
-            extra.setdefault(c, []).append(v)
+        if navigation:
+            if nav_inputs is None:
+                nav_inputs = navigation_inputs(sim)
+            nav_cols, nav_metrics = navigate_run(r.t_j2000_s, res.los_j2000, sim, nav_inputs)
+            metrics[mode].update(nav_metrics)
+            for c, v in nav_cols.items():
+                extra.setdefault(c, []).append(v)
     out = {c: _concat(v) for c, v in cols.items()}
     out.update({c: _concat(v) for c, v in extra.items()})
     return {"run_id": run.run_id, "frames": out, "metrics": metrics, "n_frames": n,
