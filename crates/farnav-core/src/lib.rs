@@ -14,6 +14,7 @@
 //! | [`attitude`] | 2.4, eq. 14-17: q-method, mount filter, line of sight |
 //! | [`aberration`] | 2.5, eq. 18-24: aberration correction quaternion |
 //! | [`pipeline`] | Fig. 1: [`pipeline::FrameProcessor`] |
+//! | [`sparse_mount`] | beside Fig. 1: the cold start's mount filter from one to three stars a frame |
 //!
 //! No file I/O, no allocation in steady state inside [`pipeline::FrameProcessor::process_frame`],
 //! no panics on input: bad input is an [`Error`], and a frame where nothing is found is a result
@@ -37,6 +38,7 @@ pub mod catalog;
 pub mod detect;
 pub mod lap;
 pub mod pipeline;
+pub mod sparse_mount;
 pub mod starid;
 pub mod target;
 pub mod track;
