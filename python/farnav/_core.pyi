@@ -237,6 +237,68 @@ class FrameProcessor:
     def config(self) -> dict:
         """The complete configuration in use, as a nested dict."""
 
+class SparseMountFilter:
+    """The cold start's sparse-star mount filter (``farnav_core::sparse_mount``): the mount from
+    one to three identified stars a frame (information form, drift, gate), the core's own mount
+    step when its fit had ``core_trust_stars`` stars, dark-frame votes for a mount shift, and the
+    reported camera attitude ``M * q_tel``, line of sight and mount sigma. Allocation-free per
+    frame; :class:`farnav.lost_in_space.ReferenceMountFilter` is its plain reference.
+
+    Args:
+        config: dict of any of the ``[cold_start]`` keys the filter uses
+            (``farnav.config.ColdStartConfig.filter_dict``), or None for the defaults.
+        camera: the camera model.
+        hip: (n,) Hipparcos numbers of the catalog stars.
+        los_j2000: (n, 3) their unit J2000 directions.
+        mag: (n,) their magnitudes.
+        q_cam_from_body_prior: (4,) the a-priori mount.
+        max_clusters: clusters a frame the filter sees (the core's capacity).
+
+    Raises:
+        ConfigError: an unknown key or a value out of range (``cold_start.KEY``), or catalog
+            arrays of different lengths or not finite.
+        InputError: the prior quaternion is not finite or its norm is outside (0.5, 1.5).
+    """
+
+    def __init__(self, config: dict | None, camera: CameraModel, hip: _ArrayLike,
+                 los_j2000: _ArrayLike, mag: _ArrayLike, q_cam_from_body_prior: _ArrayLike,
+                 max_clusters: int = 1024) -> None: ...
+    @property
+    def q_cam_from_body(self) -> _FloatArray:
+        """(4,) the mount M."""
+    @property
+    def information(self) -> _FloatArray:
+        """(3, 3) information matrix of the mount rotation, 1/rad^2."""
+    @property
+    def verified(self) -> bool:
+        """The mount is confirmed since the last check became due (settable: lost-in-space
+        confirmed it, or a check is wanted)."""
+    @property
+    def dark_frames(self) -> int:
+        """Frames in a row with clusters but no identified star."""
+    @property
+    def config(self) -> dict:
+        """The filter's parameters."""
+    def set_mount(self, q_cam_from_body: _ArrayLike, sigma_rad: float) -> None:
+        """Replace the mount (a lost-in-space solution) with 1-sigma ``sigma_rad`` per axis;
+        forgets the votes. Raises InputError for a bad quaternion or sigma."""
+    def core_attitude(self, q_core_mount: _ArrayLike, q_body_from_j2000: _ArrayLike) -> _FloatArray:
+        """(4,) ``q_core_mount^-1 * M * q_body_from_j2000``, the attitude to give the core."""
+    def mount_sigma_arcsec(self) -> float:
+        """1-sigma uncertainty of the mount along its worst axis, arcsec."""
+    def step(self, q_body_from_j2000: _ArrayLike, result: FrameResult,
+             q_core_mount_before: _ArrayLike, q_core_mount_after: _ArrayLike) -> dict:
+        """Learn from the core's ``result`` on a frame with telemetry attitude; returns
+        ``q_cam_from_j2000``, ``los_j2000`` (None without a target), ``q_cam_from_body``,
+        ``mount_sigma_arcsec`` and ``cluster_overflow``."""
+    def step_clusters(self, q_body_from_j2000: _ArrayLike, q_aberration: _ArrayLike,
+                      q_core_mount_before: _ArrayLike, q_core_mount_after: _ArrayLike,
+                      attitude_updated: bool, n_stars: int, x: _ArrayLike, y: _ArrayLike,
+                      hip: _ArrayLike, cls: _ArrayLike,
+                      target_xy: tuple[float, float] | None = None) -> dict:
+        """:meth:`step` from cluster arrays: centres ``x``, ``y`` (pixels), ``hip`` (0: not a
+        star), ``cls`` (0 unexplained, 1 star, 2 target, 3 hot spot), the target centre."""
+
 def default_config(mode: Literal["robust", "paper"] = "robust") -> dict:
     """The defaults of a mode as a nested dict with the Rust field names.
 

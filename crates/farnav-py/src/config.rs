@@ -180,7 +180,7 @@ fn aberration_to_dict<'py>(py: Python<'py>, c: &AberrationConfig) -> PyResult<Bo
 
 // ---- from dict ----
 
-fn join(prefix: &str, key: &str) -> String {
+pub(crate) fn join(prefix: &str, key: &str) -> String {
     if prefix.is_empty() {
         key.to_string()
     } else {
@@ -201,11 +201,11 @@ fn bad(path: &str, what: &str, v: &Bound<'_, PyAny>) -> PyErr {
     )
 }
 
-fn as_table<'a, 'py>(v: &'a Bound<'py, PyAny>, path: &str) -> PyResult<&'a Bound<'py, PyDict>> {
+pub(crate) fn as_table<'a, 'py>(v: &'a Bound<'py, PyAny>, path: &str) -> PyResult<&'a Bound<'py, PyDict>> {
     v.cast::<PyDict>().map_err(|_| bad(path, "a table (dict)", v))
 }
 
-fn key_of(k: &Bound<'_, PyAny>, prefix: &str) -> PyResult<String> {
+pub(crate) fn key_of(k: &Bound<'_, PyAny>, prefix: &str) -> PyResult<String> {
     match k.cast::<PyString>() {
         Ok(s) => Ok(s.to_str()?.to_string()),
         Err(_) => {
@@ -219,7 +219,7 @@ fn key_of(k: &Bound<'_, PyAny>, prefix: &str) -> PyResult<String> {
     }
 }
 
-fn unknown(path: &str, prefix: &str, known: &Bound<'_, PyDict>) -> PyErr {
+pub(crate) fn unknown(path: &str, prefix: &str, known: &Bound<'_, PyDict>) -> PyErr {
     let names: Vec<String> = known.keys().iter().map(|k| k.to_string()).collect();
     let table = if prefix.is_empty() { "the config".to_string() } else { format!("'{prefix}'") };
     err(
@@ -229,7 +229,7 @@ fn unknown(path: &str, prefix: &str, known: &Bound<'_, PyDict>) -> PyErr {
     )
 }
 
-fn num(v: &Bound<'_, PyAny>, path: &str) -> PyResult<f64> {
+pub(crate) fn num(v: &Bound<'_, PyAny>, path: &str) -> PyResult<f64> {
     // bool is an int subclass in Python; a flag given for a number is a mistake, not 0 or 1.
     if v.is_instance_of::<PyBool>() || v.is_instance_of::<PyString>() {
         return Err(bad(path, "a number", v));
@@ -237,7 +237,7 @@ fn num(v: &Bound<'_, PyAny>, path: &str) -> PyResult<f64> {
     v.extract::<f64>().map_err(|_| bad(path, "a number", v))
 }
 
-fn uint(v: &Bound<'_, PyAny>, path: &str) -> PyResult<u32> {
+pub(crate) fn uint(v: &Bound<'_, PyAny>, path: &str) -> PyResult<u32> {
     if v.is_instance_of::<PyBool>() || v.is_instance_of::<PyFloat>() {
         return Err(bad(path, "a non-negative integer", v));
     }

@@ -16,6 +16,7 @@ mod errors;
 mod nav;
 mod pipeline;
 mod render;
+mod sparse_mount;
 mod stages;
 
 #[pymodule]
@@ -25,6 +26,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<camera::PyStarCatalog>()?;
     m.add_class::<pipeline::PyFrameProcessor>()?;
     m.add_class::<pipeline::PyFrameResult>()?;
+    m.add_class::<sparse_mount::PySparseMountFilter>()?;
     m.add_function(wrap_pyfunction!(stages::default_config, m)?)?;
     m.add_function(wrap_pyfunction!(stages::resolve_config, m)?)?;
     m.add_function(wrap_pyfunction!(pipeline::default_capacities, m)?)?;
