@@ -10,9 +10,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from farnav.config import (AberrationConfig, AttitudeConfig, DetectConfig, PipelineConfig,
-                           StarIdConfig, TargetConfig, TrackConfig, example_toml, load_config,
-                           save_config)
+from farnav.config import (AberrationConfig, AttitudeConfig, ColdStartConfig, DetectConfig,
+                           PipelineConfig, StarIdConfig, TargetConfig, TrackConfig, example_toml,
+                           load_config, save_config)
 from farnav.errors import ConfigError
 
 SECTIONS = (DetectConfig, StarIdConfig, TrackConfig, TargetConfig, AttitudeConfig,
@@ -259,3 +259,44 @@ def test_example_toml_is_complete_commented_and_loads_back(tmp_path):
     for i, line in enumerate(lines):
         if "=" in line and not line.startswith("#") and not line.startswith("mode"):
             assert lines[i - 1].startswith("#"), line
+
+
+# ---- the [cold_start] table (the ground segment's, beside the core's tables) ----
+
+def test_cold_start_table_loads_and_round_trips(tmp_path):
+    p = _write(tmp_path, "[cold_start]\ngate_px = 4.5\nvote_frames = 9\nenabled = false\n")
+    cfg = load_config(p)
+    assert cfg.cold_start == ColdStartConfig(gate_px=4.5, vote_frames=9, enabled=False)
+    assert "cold_start" not in cfg.to_core_dict()  # the core's own tables only
+    assert cfg.cold_start.filter_dict()["gate_px"] == 4.5
+    out = tmp_path / "saved.toml"
+    save_config(cfg, out)
+    assert load_config(out) == cfg
+    assert "[cold_start]" in example_toml()
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[cold_start]\ngate_px = -1.0\n", "cold_start.gate_px"),
+    ("[cold_start]\nvote_frame = 3\n", "cold_start.vote_frame"),
+    ("[cold_start]\ncore_trust_stars = 2.5\n", "cold_start.core_trust_stars"),
+    ("[cold_start]\nenabled = 1\n", "cold_start.enabled"),
+    ("cold_start = 3\n", "cold_start"),
+])
+def test_bad_cold_start_field_names_the_file_and_the_key(tmp_path, text, key):
+    p = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert e.value.path == p and e.value.field == key
+    assert str(p) in str(e.value) and f"'{key}'" in str(e.value)
+
+
+def test_bad_cold_start_field_exits_2_naming_file_and_field(tmp_path, capsys):
+    from farnav.cli import main
+
+    p = _write(tmp_path, "[cold_start]\nmount_sigma0_deg = 0.0\n")
+    # The config is read before the sequence, which need not exist.
+    rc = main(["-q", "track", str(tmp_path / "seq"), "--config", str(p)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.startswith("farnav: error: ")
+    assert str(p) in err and "cold_start.mount_sigma0_deg" in err

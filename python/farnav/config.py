@@ -320,6 +320,67 @@ _SECTIONS: dict[str, type[_Section]] = {
     "detect": DetectConfig, "starid": StarIdConfig, "track": TrackConfig,
     "target": TargetConfig, "attitude": AttitudeConfig, "aberration": AberrationConfig,
 }
+"""The tables of the core's ``PipelineConfig`` (:meth:`PipelineConfig.to_core_dict`)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ColdStartConfig(_Section):
+    """Cold start (robust mode only): lost-in-space identification and the sparse-star mount
+    filter that aid the core (farnav.lost_in_space; the filter is farnav-core's sparse_mount)."""
+
+    SECTION: ClassVar[str] = "cold_start"
+
+    enabled: bool = _param(True, "Run lost-in-space on frames without attitude and to check the "
+                                 "mount.")
+    min_matches: int = _param(5, "Fewest matched stars for a lost-in-space solution to be "
+                                 "trusted.", lo=1)
+    mount_check_px: float = _param(
+        5.0, "A lost-in-space mount that moves the image by more than this from the current "
+        "estimate replaces it, pixels.", lo=0.0)
+    check_frames: int = _param(3, "Frames in a row with clusters but no star identified before "
+                                  "the mount is checked again by lost-in-space.", lo=1)
+    stack_frames: int = _param(6, "Frames of the telemetry-joined stack tried when one frame "
+                                  "alone does not solve.", lo=1)
+    stack_merge_px: float = _param(3.0, "Sightings of one star in the stack closer than this "
+                                        "merge, pixels.", lo=0.0)
+    centroid_sigma_px: float = _param(0.3, "Centroid noise of an identified star in the mount "
+                                           "filter, pixels.", lo=0.0, lo_open=True)
+    mount_sigma0_deg: float = _param(0.5, "A-priori 1-sigma uncertainty of the camera.toml "
+                                          "mount, degrees.", lo=0.0, lo_open=True)
+    lis_sigma_arcsec: float = _param(60.0, "Uncertainty of a mount from one lost-in-space "
+                                           "solution, arcsec.", lo=0.0, lo_open=True)
+    mount_drift_arcsec: float = _param(0.2, "Random walk of the mount per frame with stars "
+                                            "(thermal drift), arcsec.", lo=0.0)
+    vote_frames: int = _param(12, "Frames whose candidate star offsets vote for a mount shift "
+                                  "when no star is identified.", lo=1, hi=1024)
+    vote_radius_px: float = _param(60.0, "Largest offset between a predicted star and a "
+                                         "cluster that votes, pixels.", lo=0.0, lo_open=True,
+                                   hi=1000.0)
+    vote_stars: int = _param(6, "Predicted stars per frame that vote, the brightest in the "
+                                "field.", lo=1, hi=1024)
+    vote_min: int = _param(8, "Fewest votes for a mount shift to be taken.")
+    vote_min_frames: int = _param(4, "Fewest frames those votes come from.")
+    gate_px: float = _param(3.0, "An identified star farther than this from its prediction (and "
+                                 "than three sigma of the mount) does not update the mount "
+                                 "filter, pixels.", lo=0.0)
+    core_trust_stars: int = _param(8, "Fewest identified stars for the core's own mount update "
+                                      "to be taken (below, the sparse-star filter alone updates "
+                                      "the mount).")
+
+    _FILTER_KEYS: ClassVar[tuple[str, ...]] = (
+        "centroid_sigma_px", "mount_sigma0_deg", "mount_drift_arcsec", "gate_px",
+        "core_trust_stars", "check_frames", "vote_frames", "vote_radius_px", "vote_stars",
+        "vote_min", "vote_min_frames")
+
+    def filter_dict(self) -> dict[str, Any]:
+        """The keys of the core's sparse-star mount filter (``farnav._core.SparseMountFilter``)."""
+        return {k: getattr(self, k) for k in self._FILTER_KEYS}
+
+
+_GROUND_SECTIONS: dict[str, type[_Section]] = {"cold_start": ColdStartConfig}
+"""Tables of the ground segment's stages, beside the core's."""
+
+_ALL_SECTIONS: dict[str, type[_Section]] = {**_SECTIONS, **_GROUND_SECTIONS}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -334,6 +395,7 @@ class PipelineConfig:
         target: target selection.
         attitude: attitude estimation (n_min, lambda).
         aberration: aberration correction on/off.
+        cold_start: the cold start's lost-in-space and sparse-star mount filter (robust mode).
     """
 
     mode: str = "robust"
@@ -343,11 +405,12 @@ class PipelineConfig:
     target: TargetConfig = field(default_factory=TargetConfig)
     attitude: AttitudeConfig = field(default_factory=AttitudeConfig)
     aberration: AberrationConfig = field(default_factory=AberrationConfig)
+    cold_start: ColdStartConfig = field(default_factory=ColdStartConfig)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ConfigError(f"{self.mode!r} is not one of 'paper', 'robust'", field="mode")
-        for name, cls in _SECTIONS.items():
+        for name, cls in _ALL_SECTIONS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"expected a {cls.__name__}", field=name)
 
@@ -385,6 +448,13 @@ class PipelineConfig:
             d[name] = getattr(self, name).to_dict()
         return d
 
+    def to_dict(self) -> dict[str, Any]:
+        """Every table (the core's and the ground segment's), as :func:`save_config` writes."""
+        d = self.to_core_dict()
+        for name in _GROUND_SECTIONS:
+            d[name] = getattr(self, name).to_dict()
+        return d
+
     @classmethod
     def from_dict(cls, doc: Mapping[str, Any], *, mode: str | None = None,
                   path: str | Path | None = None) -> PipelineConfig:
@@ -406,10 +476,10 @@ class PipelineConfig:
             for k, v in doc.items():
                 if k == "mode":
                     continue
-                if k not in _SECTIONS:
+                if k not in _ALL_SECTIONS:
                     raise _Invalid(k, "unknown key or table (known: mode, "
-                                   f"{', '.join(_SECTIONS)})")
-                tables[k] = _SECTIONS[k]._override(getattr(base, k), v)
+                                   f"{', '.join(_ALL_SECTIONS)})")
+                tables[k] = _ALL_SECTIONS[k]._override(getattr(base, k), v)
         except _Invalid as exc:
             raise ConfigError(exc.reason, path=path, field=exc.key) from None
         return dataclasses.replace(base, **tables)
@@ -433,7 +503,7 @@ def load_config(path: str | Path, *, mode: str | None = None) -> PipelineConfig:
 
 def save_config(config: PipelineConfig, path: str | Path) -> None:
     """Write ``config`` as TOML, atomically; :func:`load_config` reads it back unchanged."""
-    text = tomli_w.dumps(config.to_core_dict())
+    text = tomli_w.dumps(config.to_dict())
     with atomic_write(path) as fh:
         fh.write(text)
 
@@ -468,7 +538,7 @@ def example_toml() -> str:
         "",
         f"mode = \"{robust.mode}\"",
     ]
-    for name, cls in _SECTIONS.items():
+    for name, cls in _ALL_SECTIONS.items():
         section_r, section_p = getattr(robust, name), getattr(paper, name)
         out += ["", *_wrap(cls.__doc__.strip()), f"[{name}]"]
         for f in dataclasses.fields(cls):

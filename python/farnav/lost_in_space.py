@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .camera import Camera
+from .config import ColdStartConfig
 from .errors import ConfigError
 
 DATABASE_FORMAT = 1
@@ -368,56 +369,6 @@ def _meta_path(path: Path) -> Path:
 
 
 # --- Cold start: the attitude prior the core is given when the telemetry has none or is wrong ---
-
-
-@dataclass(frozen=True, kw_only=True)
-class ColdStartConfig:
-    """How lost-in-space identification and the sparse-star mount filter aid the core.
-
-    Attributes:
-        enabled: run lost-in-space on frames without attitude and to check the mount.
-        min_matches: fewest matched stars for a lost-in-space solution to be trusted.
-        mount_check_px: a lost-in-space mount that moves the image by more than this from the
-            current estimate replaces it (about 0.12 deg on the VBS camera; the core refines
-            what is left, and its consensus absorbs up to about 1 deg there), pixels.
-        check_frames: frames in a row without any star identified (while clusters are seen)
-            before the mount is checked again by lost-in-space.
-        stack_frames: frames of the telemetry-joined stack tried when one frame alone does
-            not solve.
-        stack_merge_px: sightings of one star in the stack closer than this merge, pixels.
-        centroid_sigma_px: centroid noise of an identified star in the mount filter, pixels.
-        mount_sigma0_deg: a-priori uncertainty of the camera.toml mount, degrees.
-        lis_sigma_arcsec: uncertainty of a mount from one lost-in-space solution, arcsec.
-        mount_drift_arcsec: random walk of the mount per frame (thermal drift), arcsec.
-        vote_frames: frames whose candidate star offsets vote for a mount shift when no star
-            is identified and lost-in-space cannot solve (one to three stars a frame).
-        vote_radius_px: largest offset between a predicted star and a cluster that votes.
-        vote_stars: predicted stars per frame that vote, the brightest in the field.
-        vote_min: fewest votes for a shift to be taken.
-        vote_min_frames: fewest frames those votes come from.
-        gate_px: an identified star farther than this from its prediction (and than three
-            sigma of the mount) does not update the mount filter, pixels.
-        core_trust_stars: fewest identified stars for the core's own mount update to be taken
-            (below, the sparse-star filter alone updates the mount).
-    """
-
-    enabled: bool = True
-    min_matches: int = 5
-    mount_check_px: float = 5.0
-    check_frames: int = 3
-    stack_frames: int = 6
-    stack_merge_px: float = 3.0
-    centroid_sigma_px: float = 0.3
-    mount_sigma0_deg: float = 0.5
-    lis_sigma_arcsec: float = 60.0
-    mount_drift_arcsec: float = 0.2
-    vote_frames: int = 12
-    vote_radius_px: float = 60.0
-    vote_stars: int = 6
-    vote_min: int = 8
-    vote_min_frames: int = 4
-    gate_px: float = 3.0
-    core_trust_stars: int = 8
 
 
 def _rot(q) -> Rotation:
