@@ -273,7 +273,7 @@ def test_target_recovered_on_the_first_frame_back(tmp_path):
     assert fe.hit[b + 1:].all()
 
 
-def _cold_start_with_stars(camera, q_mount_true, q_tel, n_stars, rng):
+def _cold_start_with_stars(camera, q_mount_true, q_tel, n_stars, rng, mount_filter):
     """A ColdStart with the a-priori mount and a cluster table of ``n_stars`` (1 or 2) stars
     seen through the true mount (no noise, no aberration)."""
     from farnav.lost_in_space import ColdStart
@@ -287,10 +287,23 @@ def _cold_start_with_stars(camera, q_mount_true, q_tel, n_stars, rng):
          else m[[int(np.argmin(px[m, 0])), int(np.argmax(px[m, 0]))]])
     cl = {"x": px[m, 0], "y": px[m, 1], "hip": stars.hip[m],
           "class": np.ones(n_stars, dtype=np.uint8)}
-    return ColdStart(camera, None, stars, [0.0, 0.0, 0.0, 1.0]), cl, stars.los_j2000()[m]
+    cold = ColdStart(camera, None, stars, [0.0, 0.0, 0.0, 1.0], mount_filter=mount_filter)
+    return cold, cl, stars.los_j2000()[m]
 
 
-def test_sparse_star_filter_takes_two_constraints_per_star():
+def _star_update(cold, cl, q_tel) -> None:
+    """One star update of the cold start's mount filter with every cluster of ``cl``."""
+    ident = np.array([0.0, 0.0, 0.0, 1.0])
+    if hasattr(cold._mf, "_filter"):  # the reference
+        cold._mf._filter(cl, np.arange(len(cl["x"])), Rotation.identity(), q_tel)
+        return
+    cold._mf.step_clusters(q_tel.as_quat(), ident, ident, ident, False, len(cl["x"]),
+                           cl["x"], cl["y"], cl["hip"].astype(float),
+                           cl["class"].astype(float))
+
+
+@pytest.mark.parametrize("mount_filter", ["reference", "core"])
+def test_sparse_star_filter_takes_two_constraints_per_star(mount_filter):
     """One star: the mount moves to explain it, except about the star's own direction, which it
     cannot see (two constraints); two stars: the whole mount (scipy reference rotations)."""
     cam = Camera.vbs()
@@ -298,18 +311,17 @@ def test_sparse_star_filter_takes_two_constraints_per_star():
     theta = np.array([150.0, -120.0, 300.0]) * ARCSEC
     q_tel = Rotation.random(random_state=7)
     q_true = Rotation.from_rotvec(theta)
-    ident = Rotation.identity()
-    cold, cl, _ = _cold_start_with_stars(cam, q_true, q_tel, 1, rng)
-    cold._filter(cl, np.array([0]), ident, q_tel)
+    cold, cl, _ = _cold_start_with_stars(cam, q_true, q_tel, 1, rng, mount_filter)
+    _star_update(cold, cl, q_tel)
     err = (q_true * cold.mount.inv()).as_rotvec()
     u = cam.unproject(np.array([[cl["x"][0], cl["y"][0]]]))[0]
     # The error left lies along the star's camera direction, as much as theta had there.
     assert np.linalg.norm(np.cross(err, u)) < 1.0 * ARCSEC
     assert abs(np.dot(err, u) - np.dot(theta, u)) < 1.0 * ARCSEC
-    cold, cl, _ = _cold_start_with_stars(cam, q_true, q_tel, 2, rng)
-    cold._filter(cl, np.array([0, 1]), ident, q_tel)
+    cold, cl, _ = _cold_start_with_stars(cam, q_true, q_tel, 2, rng, mount_filter)
+    _star_update(cold, cl, q_tel)
     assert (q_true * cold.mount.inv()).magnitude() < 5.0 * ARCSEC
     # The sigma is reported along the worst axis and shrinks with each star.
     s1 = cold.mount_sigma_arcsec()
-    cold._filter(cl, np.array([0, 1]), ident, q_tel)
+    _star_update(cold, cl, q_tel)
     assert cold.mount_sigma_arcsec() < s1

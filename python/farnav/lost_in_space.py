@@ -423,231 +423,103 @@ class PassThrough:
         return {}
 
 
-class ColdStart:
-    """The ground segment's aid to the core: attitude for frames without telemetry attitude,
-    the mount when the a-priori one is degrees off, and a mount filter that learns from one or
-    two identified stars a frame.
+class _StarLookup:
+    """The catalog's J2000 directions by Hipparcos number, and the core's inverse camera."""
 
-    The core is given ``q_body = M_core^-1 * q_cam_guess`` (``M_core`` its own mount estimate),
-    so that its prior camera attitude is the guess whatever its mount filter holds; the core's
-    own refinement on the frame (its mount moving from ``M_core`` to ``M_core'``) is applied to
-    the effective mount ``M`` on frames with telemetry attitude: the reported mount is ``M``.
+    def __init__(self, stars, core_camera):
+        self.hip = np.asarray(stars.hip)
+        self.order = np.argsort(self.hip, kind="stable")
+        self.sorted = self.hip[self.order]
+        self.los = stars.los_j2000()
+        self.mag = np.asarray(stars.mag, dtype=float)
+        self.core_camera = core_camera
 
-    Args:
-        camera: the camera model.
-        database: the lost-in-space database of this camera (None: no lost-in-space).
-        stars: the star table the core identifies against (for the mount filter and votes).
-        q_cam_from_body_prior: the a-priori mount of camera.toml (x, y, z, w).
-        config: the cold-start parameters.
-        detect: ``image -> clusters`` (dict with ``x``, ``y``, ``peak``, ``n_pixels``), the
-            core's detector, run before the core only on frames that need lost-in-space.
-    """
-
-    def __init__(self, camera: Camera, database: StarDatabase | None, stars,
-                 q_cam_from_body_prior, config: ColdStartConfig | None = None, detect=None):
-        from .pipeline import core_camera
-
-        self.camera = camera
-        self._core_camera = core_camera(camera)
-        self.db = database
-        self.config = config or ColdStartConfig()
-        self._detect = detect
-        self.mount = _rot(q_cam_from_body_prior)
-        self._hip_order = np.argsort(np.asarray(stars.hip), kind="stable")
-        self._hip_sorted = np.asarray(stars.hip)[self._hip_order]
-        self._los = stars.los_j2000()
-        self._mag = np.asarray(stars.mag, dtype=float)
-        self._sigma_rad = self.config.centroid_sigma_px / camera.fx
-        self._info = np.eye(3) / math.radians(self.config.mount_sigma0_deg) ** 2
-        self.verified = False
-        self._n_dark = 0
-        self._stack: list[tuple[np.ndarray, np.ndarray, Rotation]] = []
-        self._votes: list[np.ndarray] = []
-        self._last: list[tuple[float, Rotation]] = []
-
-    # -- before the core --
-
-    def before(self, image: np.ndarray, t_j2000_s: float, q_body_from_j2000,
-               q_core_mount) -> FrameAid:
-        """The attitude to give the core for this frame."""
-        m_core = _rot(q_core_mount)
-        if q_body_from_j2000 is None:
-            return self._without_attitude(image, t_j2000_s, m_core)
-        q_tel = _rot(q_body_from_j2000)
-        aid_source, n = "telemetry", 0
-        if self.config.enabled and self.db is not None and not self.verified:
-            cl = self._clusters(image)
-            sol, how = self._solve(cl, q_tel)
-            if sol is not None:
-                n = sol.n_matches
-                m_lis = _rot(sol.q_cam_from_j2000) * q_tel.inv()
-                if (m_lis * self.mount.inv()).magnitude() * self.camera.fx > (
-                        self.config.mount_check_px):
-                    self.mount = m_lis
-                    self._info = np.eye(3) / (self.config.lis_sigma_arcsec * ARCSEC_RAD) ** 2
-                    self._votes.clear()
-                    aid_source = how
-                self.verified = True
-        q_feed = m_core.inv() * self.mount * q_tel
-        return FrameAid(q_feed.as_quat(), aid_source, n)
-
-    def _clusters(self, image: np.ndarray) -> dict:
-        if self._detect is None:
-            return {"x": np.empty(0), "y": np.empty(0), "peak": np.empty(0),
-                    "n_pixels": np.empty(0)}
-        return self._detect(image)
-
-    def _solve(self, cl: dict, q_tel: Rotation | None) -> tuple[Solution | None, str]:
-        xy = np.column_stack([cl["x"], cl["y"]])
-        b = np.asarray(cl["peak"], dtype=float) * np.asarray(cl["n_pixels"], dtype=float)
-        sol = self.db.solve(xy, b) if len(xy) >= 4 else None
-        if sol is not None and sol.n_matches >= self.config.min_matches:
-            return sol, "lost_in_space"
-        if q_tel is None:
-            return None, "none"
-        # Stack this frame with the previous ones, joined by the telemetry's relative rotation.
-        self._stack.append((xy, b, q_tel))
-        del self._stack[:-self.config.stack_frames]
-        if len(self._stack) < 2:
-            return None, "none"
-        sol = self._solve_stack()
-        if sol is not None and sol.n_matches >= self.config.min_matches:
-            return sol, "stacked"
-        return None, "none"
-
-    def _solve_stack(self) -> Solution | None:
-        """Lost-in-space on the union of the stacked frames in the last frame's pinhole frame."""
-        q_ref = self._stack[-1][2]
-        cam = self.camera
-        pts, bright, count = [], [], []
-        for xy, b, q_tel in self._stack:
-            d = cam.unproject(xy)
-            # Camera k to the last camera through the body: M q_ref q_k^-1 M^-1.
-            rel = self.mount * q_ref * q_tel.inv() * self.mount.inv()
-            d0 = rel.apply(d)
-            ok = d0[:, 2] > 0
-            uv = np.column_stack([cam.fx * d0[ok, 0] / d0[ok, 2], cam.fx * d0[ok, 1] / d0[ok, 2]])
-            for p, bb in zip(uv, b[ok]):
-                if pts:
-                    dist = np.hypot(*(np.asarray(pts) - p).T)
-                    i = int(np.argmin(dist))
-                    if dist[i] < self.config.stack_merge_px:
-                        count[i] += 1
-                        bright[i] = max(bright[i], bb)
-                        continue
-                pts.append(p)
-                bright.append(bb)
-                count.append(1)
-        if len(pts) < 4:
-            return None
-        uv = np.asarray(pts)
-        rank = np.asarray(count) * 1e6 + np.asarray(bright) / max(max(bright), 1e-12)
-        order = np.argsort(-rank, kind="stable")
-        half_w = max(cam.width / 2.0, float(np.max(np.abs(uv[:, 0]))) + 2.0)
-        half_h = max(cam.height / 2.0, float(np.max(np.abs(uv[:, 1]))) + 2.0)
-        return self.db.solve_pinhole(np.column_stack([uv[order], rank[order]]),
-                                     width=int(2 * half_w) + 1, height=int(2 * half_h) + 1)
-
-    def _without_attitude(self, image, t: float, m_core: Rotation) -> FrameAid:
-        if self.config.enabled and self.db is not None:
-            sol, how = self._solve(self._clusters(image), None)
-            if sol is not None:
-                q = _rot(sol.q_cam_from_j2000)
-                return FrameAid((m_core.inv() * q).as_quat(), how, sol.n_matches)
-        q = self._propagate(t)
-        if q is None:
-            return FrameAid(None, "none")
-        return FrameAid((m_core.inv() * q).as_quat(), "propagated")
-
-    def _propagate(self, t: float) -> Rotation | None:
-        """The camera attitude at ``t`` at the rate of the last two frames (constant rate)."""
-        if not self._last:
-            return None
-        t1, q1 = self._last[-1]
-        if len(self._last) < 2:
-            return q1
-        t0, q0 = self._last[-2]
-        if not t1 > t0:
-            return q1
-        rate = (q1 * q0.inv()).as_rotvec() / (t1 - t0)
-        return Rotation.from_rotvec(rate * (t - t1)) * q1
-
-    # -- after the core --
-
-    def after(self, t_j2000_s: float, q_body_from_j2000, aid: FrameAid, result,
-              q_core_mount_before, q_core_mount_after) -> dict:
-        """Learn from the core's result; returns the values to report: ``q_cam_from_j2000``,
-        ``los_j2000`` (or None to keep the core's), ``q_cam_from_body`` and
-        ``mount_sigma_arcsec``."""
-        d_core = _rot(q_core_mount_after) * _rot(q_core_mount_before).inv()
-        cl = result.clusters
-        hip = np.asarray(cl["hip"])
-        stars = np.flatnonzero(hip > 0)
-        q_ab = _rot(result.q_aberration)
-        out = {"q_cam_from_j2000": None, "los_j2000": None}
-        if q_body_from_j2000 is not None:
-            q_tel = _rot(q_body_from_j2000)
-            # The core's own mount step is taken when its fit had stars enough; with fewer its
-            # start-up schedule would jump to a few-star measurement, which the filter below
-            # weighs against what earlier frames taught instead.
-            if result.attitude_updated and int(result.n_stars) >= self.config.core_trust_stars:
-                self.mount = d_core * self.mount
-            if stars.size:
-                self._n_dark = 0
-                self.verified = True
-                self._filter(cl, stars, q_ab, q_tel)
-            else:
-                self._dark_frame(cl, q_ab, q_tel)
-            q_cam = self.mount * q_tel
-            out["q_cam_from_j2000"] = q_cam.as_quat()
-            if result.target_found:
-                r_cam = self.camera.unproject(np.array([[result.target_x, result.target_y]]))
-                out["los_j2000"] = q_cam.inv().apply(r_cam[0])
-            out["q_cam_from_body"] = self.mount.as_quat()
-        else:
-            # No telemetry: the attitude is the fit to this frame's identified stars.
-            q_cam = _rot(result.q_cam_from_j2000)
-            if stars.size >= 2:
-                q_cam = q_ab * self._fit(cl, stars)
-                out["q_cam_from_j2000"] = q_cam.as_quat()
-                if result.target_found:
-                    r_cam = self.camera.unproject(np.array([[result.target_x, result.target_y]]))
-                    out["los_j2000"] = q_cam.inv().apply(r_cam[0])
-            out["q_cam_from_body"] = self.mount.as_quat()
-        self._last.append((t_j2000_s, q_cam))
-        del self._last[:-2]
-        out["mount_sigma_arcsec"] = self.mount_sigma_arcsec()
-        return out
-
-    def mount_sigma_arcsec(self) -> float:
-        """1-sigma uncertainty of the mount along its worst axis, arcsec."""
-        cov = np.linalg.inv(self._info)
-        return float(math.sqrt(max(np.linalg.eigvalsh(cov)))) / ARCSEC_RAD
-
-    def _dirs(self, cl: dict, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def dirs(self, cl: dict, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Measured camera directions and J2000 star directions of identified clusters."""
         xy = np.column_stack([np.asarray(cl["x"])[rows], np.asarray(cl["y"])[rows]])
         hip = np.asarray(cl["hip"])[rows]
-        at = np.clip(np.searchsorted(self._hip_sorted, hip), 0, len(self._hip_sorted) - 1)
-        keep = self._hip_sorted[at] == hip
-        r = self._los[self._hip_order[at[keep]]].reshape(-1, 3)
-        # The core's inverse camera model: the same iteration as Camera.unproject, in Rust
-        # (the Python one took most of this step's time on every frame).
-        return np.asarray(self._core_camera.unproject(xy[keep])).reshape(-1, 3), r
+        at = np.clip(np.searchsorted(self.sorted, hip), 0, len(self.sorted) - 1)
+        keep = self.sorted[at] == hip
+        r = self.los[self.order[at[keep]]].reshape(-1, 3)
+        # The core's inverse camera model: the same iteration as Camera.unproject, in Rust.
+        return np.asarray(self.core_camera.unproject(xy[keep])).reshape(-1, 3), r
 
-    def _fit(self, cl: dict, rows: np.ndarray) -> Rotation:
-        u, r = self._dirs(cl, rows)
-        rot, _ = Rotation.align_vectors(u, r)
-        return rot
+
+class ReferenceMountFilter:
+    """The plain reference of farnav-core's ``sparse_mount`` filter (``_core.SparseMountFilter``),
+    in numpy and scipy, with the same interface; ``tests/test_sparse_mount.py`` holds the two
+    equal. :class:`ColdStart` uses it with ``mount_filter="reference"``.
+
+    Args:
+        camera: the camera model.
+        lookup: the catalog's directions by Hipparcos number.
+        q_cam_from_body_prior: the a-priori mount (x, y, z, w).
+        config: the cold-start parameters.
+    """
+
+    def __init__(self, camera: Camera, lookup: _StarLookup, q_cam_from_body_prior,
+                 config: ColdStartConfig):
+        self.camera = camera
+        self.config = config
+        self._stars = lookup
+        self.mount = _rot(q_cam_from_body_prior)
+        self._sigma_rad = config.centroid_sigma_px / camera.fx
+        self.information = np.eye(3) / math.radians(config.mount_sigma0_deg) ** 2
+        self.verified = False
+        self.dark_frames = 0
+        self._votes: list[np.ndarray] = []
+
+    @property
+    def q_cam_from_body(self) -> np.ndarray:
+        return self.mount.as_quat()
+
+    def set_mount(self, q_cam_from_body, sigma_rad: float) -> None:
+        self.mount = _rot(q_cam_from_body)
+        self.information = np.eye(3) / sigma_rad ** 2
+        self._votes.clear()
+
+    def core_attitude(self, q_core_mount, q_body_from_j2000) -> np.ndarray:
+        return (_rot(q_core_mount).inv() * self.mount * _rot(q_body_from_j2000)).as_quat()
+
+    def mount_sigma_arcsec(self) -> float:
+        """1-sigma uncertainty of the mount along its worst axis, arcsec."""
+        cov = np.linalg.inv(self.information)
+        return float(math.sqrt(max(np.linalg.eigvalsh(cov)))) / ARCSEC_RAD
+
+    def step(self, q_body_from_j2000, result, q_core_mount_before, q_core_mount_after) -> dict:
+        d_core = _rot(q_core_mount_after) * _rot(q_core_mount_before).inv()
+        cl = result.clusters
+        stars = np.flatnonzero(np.asarray(cl["hip"]) > 0)
+        q_ab = _rot(result.q_aberration)
+        q_tel = _rot(q_body_from_j2000)
+        # The core's own mount step is taken when its fit had stars enough; with fewer its
+        # start-up schedule would jump to a few-star measurement, which the filter below
+        # weighs against what earlier frames taught instead.
+        if result.attitude_updated and int(result.n_stars) >= self.config.core_trust_stars:
+            self.mount = d_core * self.mount
+        if stars.size:
+            self.dark_frames = 0
+            self.verified = True
+            self._filter(cl, stars, q_ab, q_tel)
+        else:
+            self._dark_frame(cl, q_ab, q_tel)
+        q_cam = self.mount * q_tel
+        out = {"q_cam_from_j2000": q_cam.as_quat(), "los_j2000": None}
+        if result.target_found:
+            r_cam = self.camera.unproject(np.array([[result.target_x, result.target_y]]))
+            out["los_j2000"] = q_cam.inv().apply(r_cam[0])
+        out["q_cam_from_body"] = self.mount.as_quat()
+        out["mount_sigma_arcsec"] = self.mount_sigma_arcsec()
+        return out
 
     def _filter(self, cl: dict, rows: np.ndarray, q_ab: Rotation, q_tel: Rotation) -> None:
         """One step of the mount filter: each identified star gives two constraints on the
         small rotation ``theta`` (camera frame) of ``M <- exp(theta) M``."""
-        u, r = self._dirs(cl, rows)
+        u, r = self._stars.dirs(cl, rows)
         if not len(u):
             return
         drift = (self.config.mount_drift_arcsec * ARCSEC_RAD) ** 2
-        self._info = np.linalg.inv(np.linalg.inv(self._info) + drift * np.eye(3))
+        self.information = np.linalg.inv(np.linalg.inv(self.information) + drift * np.eye(3))
         p = (q_ab.inv() * self.mount * q_tel).apply(r)
         # Gate: a star the mount's uncertainty cannot explain is a wrong identification.
         res = np.linalg.norm(u - p, axis=1)
@@ -662,8 +534,8 @@ class ColdStart:
         w = 1.0 / self._sigma_rad ** 2
         h = w * (len(p) * np.eye(3) - p.T @ p)
         g = w * np.cross(p, u).sum(axis=0)
-        theta = np.linalg.solve(self._info + h, g)
-        self._info = self._info + h
+        theta = np.linalg.solve(self.information + h, g)
+        self.information = self.information + h
         self.mount = Rotation.from_rotvec(theta) * self.mount
 
     def _dark_frame(self, cl: dict, q_ab: Rotation, q_tel: Rotation) -> None:
@@ -675,19 +547,19 @@ class ColdStart:
         y = np.asarray(cl["y"], dtype=float)[free]
         if x.size == 0:
             return
-        self._n_dark += 1
-        if self._n_dark >= self.config.check_frames:
+        self.dark_frames += 1
+        if self.dark_frames >= self.config.check_frames:
             self.verified = False
         q_app = q_ab.inv() * self.mount * q_tel
         cam = self.camera
-        d = q_app.apply(self._los)
+        d = q_app.apply(self._stars.los)
         vis = np.flatnonzero(d[:, 2] > 0.5)
         px = cam.project(d[vis])
         on = np.flatnonzero(cam.in_image(px, -self.config.vote_radius_px))
         if not on.size:
             return
         # Only the brightest predicted stars: as many as a short exposure can show.
-        on = on[np.argsort(self._mag[vis[on]], kind="stable")][:self.config.vote_stars]
+        on = on[np.argsort(self._stars.mag[vis[on]], kind="stable")][:self.config.vote_stars]
         pred = px[on]
         off = (np.column_stack([x, y])[:, None, :] - pred[None, :, :]).reshape(-1, 2)
         off = off[np.hypot(off[:, 0], off[:, 1]) <= self.config.vote_radius_px]
@@ -737,6 +609,227 @@ class ColdStart:
         b = cam.unproject(c + np.array([[dx, dy]]))[0]
         rot, _ = Rotation.align_vectors(b[None, :], a[None, :])
         self.mount = rot * self.mount
-        self._info = np.eye(3) / (2.0 * bin_px / cam.fx) ** 2
+        self.information = np.eye(3) / (2.0 * bin_px / cam.fx) ** 2
         self._votes.clear()
-        self._n_dark = 0
+        self.dark_frames = 0
+
+
+MOUNT_FILTERS = ("core", "reference")
+"""The implementations of the sparse-star mount filter :class:`ColdStart` can run: farnav-core's
+``sparse_mount`` or :class:`ReferenceMountFilter`."""
+
+DEFAULT_MOUNT_FILTER = "core"
+"""The one :class:`ColdStart` runs when not told (the tests set ``"reference"`` to compare)."""
+
+
+class ColdStart:
+    """The ground segment's aid to the core: attitude for frames without telemetry attitude,
+    the mount when the a-priori one is degrees off, and a mount filter that learns from one or
+    two identified stars a frame.
+
+    The core is given ``q_body = M_core^-1 * q_cam_guess`` (``M_core`` its own mount estimate),
+    so that its prior camera attitude is the guess whatever its mount filter holds; the core's
+    own refinement on the frame (its mount moving from ``M_core`` to ``M_core'``) is applied to
+    the effective mount ``M`` on frames with telemetry attitude: the reported mount is ``M``.
+
+    A frame with telemetry attitude, once the mount is verified, runs in the core's
+    ``SparseMountFilter`` alone (the mount step, the star update or the dark-frame votes, the
+    reported attitude and line of sight); lost-in-space, the stack and the frames without
+    telemetry attitude stay here.
+
+    Args:
+        camera: the camera model.
+        database: the lost-in-space database of this camera (None: no lost-in-space).
+        stars: the star table the core identifies against (for the mount filter and votes).
+        q_cam_from_body_prior: the a-priori mount of camera.toml (x, y, z, w).
+        config: the cold-start parameters (the pipeline TOML's ``[cold_start]`` table).
+        detect: ``image -> clusters`` (dict with ``x``, ``y``, ``peak``, ``n_pixels``), the
+            core's detector, run before the core only on frames that need lost-in-space.
+        mount_filter: ``"core"`` (farnav-core's) or ``"reference"``
+            (:class:`ReferenceMountFilter`); default :data:`DEFAULT_MOUNT_FILTER`.
+        max_clusters: clusters a frame the core's filter holds (default: the core capacity of
+            this camera, :func:`farnav.pipeline.capacities_for`).
+    """
+
+    def __init__(self, camera: Camera, database: StarDatabase | None, stars,
+                 q_cam_from_body_prior, config: ColdStartConfig | None = None, detect=None,
+                 *, mount_filter: str | None = None, max_clusters: int | None = None):
+        from . import _core
+        from .pipeline import capacities_for, core_camera
+
+        mount_filter = mount_filter or DEFAULT_MOUNT_FILTER
+        if mount_filter not in MOUNT_FILTERS:
+            raise ConfigError(f"mount_filter {mount_filter!r} is not one of "
+                              f"{', '.join(MOUNT_FILTERS)}", field="mount_filter")
+        self.camera = camera
+        self._core_camera = core_camera(camera)
+        self.db = database
+        self.config = config or ColdStartConfig()
+        self._detect = detect
+        self._stars = _StarLookup(stars, self._core_camera)
+        if mount_filter == "core":
+            n = max_clusters if max_clusters is not None else capacities_for(camera)["max_clusters"]
+            self._mf = _core.SparseMountFilter(
+                self.config.filter_dict(), self._core_camera, self._stars.hip.astype(float),
+                self._stars.los, self._stars.mag, np.asarray(q_cam_from_body_prior, dtype=float),
+                int(n))
+        else:
+            self._mf = ReferenceMountFilter(camera, self._stars, q_cam_from_body_prior,
+                                            self.config)
+        self._stack: list[tuple[np.ndarray, np.ndarray, Rotation]] = []
+        self._last: list[tuple[float, np.ndarray]] = []
+
+    @property
+    def mount(self) -> Rotation:
+        """The mount ``M`` (q_cam_from_body)."""
+        return _rot(self._mf.q_cam_from_body)
+
+    @property
+    def verified(self) -> bool:
+        """The mount is confirmed since the last check became due."""
+        return bool(self._mf.verified)
+
+    def mount_sigma_arcsec(self) -> float:
+        """1-sigma uncertainty of the mount along its worst axis, arcsec."""
+        return float(self._mf.mount_sigma_arcsec())
+
+    # -- before the core --
+
+    def before(self, image: np.ndarray, t_j2000_s: float, q_body_from_j2000,
+               q_core_mount) -> FrameAid:
+        """The attitude to give the core for this frame."""
+        if q_body_from_j2000 is None:
+            return self._without_attitude(image, t_j2000_s, _rot(q_core_mount))
+        aid_source, n = "telemetry", 0
+        if self.config.enabled and self.db is not None and not self._mf.verified:
+            q_tel = _rot(q_body_from_j2000)
+            cl = self._clusters(image)
+            sol, how = self._solve(cl, q_tel)
+            if sol is not None:
+                n = sol.n_matches
+                m_lis = _rot(sol.q_cam_from_j2000) * q_tel.inv()
+                if (m_lis * self.mount.inv()).magnitude() * self.camera.fx > (
+                        self.config.mount_check_px):
+                    self._mf.set_mount(m_lis.as_quat(), self.config.lis_sigma_arcsec * ARCSEC_RAD)
+                    aid_source = how
+                self._mf.verified = True
+        q_feed = self._mf.core_attitude(q_core_mount, q_body_from_j2000)
+        return FrameAid(np.asarray(q_feed), aid_source, n)
+
+    def _clusters(self, image: np.ndarray) -> dict:
+        if self._detect is None:
+            return {"x": np.empty(0), "y": np.empty(0), "peak": np.empty(0),
+                    "n_pixels": np.empty(0)}
+        return self._detect(image)
+
+    def _solve(self, cl: dict, q_tel: Rotation | None) -> tuple[Solution | None, str]:
+        xy = np.column_stack([cl["x"], cl["y"]])
+        b = np.asarray(cl["peak"], dtype=float) * np.asarray(cl["n_pixels"], dtype=float)
+        sol = self.db.solve(xy, b) if len(xy) >= 4 else None
+        if sol is not None and sol.n_matches >= self.config.min_matches:
+            return sol, "lost_in_space"
+        if q_tel is None:
+            return None, "none"
+        # Stack this frame with the previous ones, joined by the telemetry's relative rotation.
+        self._stack.append((xy, b, q_tel))
+        del self._stack[:-self.config.stack_frames]
+        if len(self._stack) < 2:
+            return None, "none"
+        sol = self._solve_stack()
+        if sol is not None and sol.n_matches >= self.config.min_matches:
+            return sol, "stacked"
+        return None, "none"
+
+    def _solve_stack(self) -> Solution | None:
+        """Lost-in-space on the union of the stacked frames in the last frame's pinhole frame."""
+        q_ref = self._stack[-1][2]
+        cam = self.camera
+        mount = self.mount
+        pts, bright, count = [], [], []
+        for xy, b, q_tel in self._stack:
+            d = cam.unproject(xy)
+            # Camera k to the last camera through the body: M q_ref q_k^-1 M^-1.
+            rel = mount * q_ref * q_tel.inv() * mount.inv()
+            d0 = rel.apply(d)
+            ok = d0[:, 2] > 0
+            uv = np.column_stack([cam.fx * d0[ok, 0] / d0[ok, 2], cam.fx * d0[ok, 1] / d0[ok, 2]])
+            for p, bb in zip(uv, b[ok]):
+                if pts:
+                    dist = np.hypot(*(np.asarray(pts) - p).T)
+                    i = int(np.argmin(dist))
+                    if dist[i] < self.config.stack_merge_px:
+                        count[i] += 1
+                        bright[i] = max(bright[i], bb)
+                        continue
+                pts.append(p)
+                bright.append(bb)
+                count.append(1)
+        if len(pts) < 4:
+            return None
+        uv = np.asarray(pts)
+        rank = np.asarray(count) * 1e6 + np.asarray(bright) / max(max(bright), 1e-12)
+        order = np.argsort(-rank, kind="stable")
+        half_w = max(cam.width / 2.0, float(np.max(np.abs(uv[:, 0]))) + 2.0)
+        half_h = max(cam.height / 2.0, float(np.max(np.abs(uv[:, 1]))) + 2.0)
+        return self.db.solve_pinhole(np.column_stack([uv[order], rank[order]]),
+                                     width=int(2 * half_w) + 1, height=int(2 * half_h) + 1)
+
+    def _without_attitude(self, image, t: float, m_core: Rotation) -> FrameAid:
+        if self.config.enabled and self.db is not None:
+            sol, how = self._solve(self._clusters(image), None)
+            if sol is not None:
+                q = _rot(sol.q_cam_from_j2000)
+                return FrameAid((m_core.inv() * q).as_quat(), how, sol.n_matches)
+        q = self._propagate(t)
+        if q is None:
+            return FrameAid(None, "none")
+        return FrameAid((m_core.inv() * q).as_quat(), "propagated")
+
+    def _propagate(self, t: float) -> Rotation | None:
+        """The camera attitude at ``t`` at the rate of the last two frames (constant rate)."""
+        if not self._last:
+            return None
+        t1, q1 = self._last[-1][0], _rot(self._last[-1][1])
+        if len(self._last) < 2:
+            return q1
+        t0, q0 = self._last[-2][0], _rot(self._last[-2][1])
+        if not t1 > t0:
+            return q1
+        rate = (q1 * q0.inv()).as_rotvec() / (t1 - t0)
+        return Rotation.from_rotvec(rate * (t - t1)) * q1
+
+    # -- after the core --
+
+    def after(self, t_j2000_s: float, q_body_from_j2000, aid: FrameAid, result,
+              q_core_mount_before, q_core_mount_after) -> dict:
+        """Learn from the core's result; returns the values to report: ``q_cam_from_j2000``,
+        ``los_j2000`` (or None to keep the core's), ``q_cam_from_body`` and
+        ``mount_sigma_arcsec``."""
+        if q_body_from_j2000 is not None:
+            out = self._mf.step(q_body_from_j2000, result, q_core_mount_before,
+                                q_core_mount_after)
+            q_cam = out["q_cam_from_j2000"]
+        else:
+            out = self._after_without_attitude(result)
+            q_cam = (out["q_cam_from_j2000"] if out["q_cam_from_j2000"] is not None
+                     else np.asarray(result.q_cam_from_j2000))
+            out["mount_sigma_arcsec"] = self.mount_sigma_arcsec()
+        self._last.append((t_j2000_s, q_cam))
+        del self._last[:-2]
+        return out
+
+    def _after_without_attitude(self, result) -> dict:
+        """No telemetry: the attitude is the fit to this frame's identified stars."""
+        out = {"q_cam_from_j2000": None, "los_j2000": None}
+        cl = result.clusters
+        stars = np.flatnonzero(np.asarray(cl["hip"]) > 0)
+        if stars.size >= 2:
+            u, r = self._stars.dirs(cl, stars)
+            rot, _ = Rotation.align_vectors(u, r)
+            q_cam = _rot(result.q_aberration) * rot
+            out["q_cam_from_j2000"] = q_cam.as_quat()
+            if result.target_found:
+                r_cam = self.camera.unproject(np.array([[result.target_x, result.target_y]]))
+                out["los_j2000"] = q_cam.inv().apply(r_cam[0])
+        out["q_cam_from_body"] = self.mount.as_quat()
+        return out

@@ -571,7 +571,7 @@ def make_cold_start(camera: Any, q_cam_from_body_prior: Any, t0_j2000_s: float,
         return clusters
 
     return ColdStart(camera, db, load_star_catalog(config, t0_j2000_s), q_cam_from_body_prior,
-                     config=config.cold_start, detect=detect)
+                     config=config.cold_start, detect=detect, max_clusters=caps["max_clusters"])
 
 
 _CAMERA_KEYS = ("width", "height", "principal_point", "focal_length_mm", "pixel_size_um",
