@@ -101,6 +101,38 @@ def test_j2_state_transition_against_solve_ivp_of_both_spacecraft():
     assert worst_n_kepler > 1.5 * worst_n
 
 
+def test_numerical_state_transition_against_solve_ivp_of_both_spacecraft():
+    """The filter's propagation (linearised relative dynamics in the J2 field, chained over 30 s
+    steps between chaser states) follows both spacecraft integrated by solve_ivp: radial and
+    normal within 0.2 m over 4 orbits at 10 km, along-track a drift of 0.3 m per orbit (the
+    second-order terms of a transition linearised at zero separation), where the secular model
+    errs by tens of metres."""
+    rc, vc = _chaser0()
+    roe0 = np.array([20.0, 10000.0, 100.0, 250.0, -150.0, 300.0])
+    rt, vt = _target_from_roe(rc, vc, roe0)
+    period = 2 * math.pi / N
+    t = np.arange(0.0, 4 * period, 30.0)
+    r_c, v_c, r_t, v_t = _two(t[-1], np.r_[rc, vc], np.r_[rt, vt], t)
+    true_rtn, _ = rtn_relative(r_c, v_c, r_t, v_t)
+    x = roe0.copy()
+    worst, worst_sec = 0.0, 0.0
+    for k in range(1, len(t)):
+        phi = np.array(_core.roe_stm_numerical(list(r_c[k - 1]), list(v_c[k - 1]), list(r_c[k]),
+                                               list(v_c[k]), A, float(t[k] - t[k - 1])))
+        x = phi @ x
+        if k % 40 == 0:
+            pred, _ = _core.roe_to_rtn(list(x), list(r_c[k]), list(v_c[k]), A)
+            err = np.asarray(pred) - true_rtn[k]
+            assert abs(err[0]) < 0.2 and abs(err[2]) < 0.2, (k, err)
+            assert abs(err[1]) < 0.1 + 0.4 * t[k] / period, (k, err)
+            worst = max(worst, float(np.abs(err).max()))
+            h = np.cross(r_c[k], v_c[k])
+            sec = np.array(_core.roe_stm_j2(A, math.acos(h[2] / np.linalg.norm(h)), float(t[k])))
+            pred_s, _ = _core.roe_to_rtn(list(sec @ roe0), list(r_c[k]), list(v_c[k]), A)
+            worst_sec = max(worst_sec, float(np.abs(np.asarray(pred_s) - true_rtn[k]).max()))
+    assert worst_sec > 10.0 * worst, (worst_sec, worst)
+
+
 def test_gauss_impulse_against_propagated_truth():
     rc, vc = _chaser0()
     roe0 = np.array([0.0, 8000.0, 0.0, 200.0, 0.0, 200.0])
@@ -347,3 +379,26 @@ def test_binary_nav_config_and_prior_are_exit_2_naming_the_file(seq, tmp_path, c
     assert cli_main(["navigate", str(d)]) == 2
     err = capsys.readouterr().err
     assert "target_prior.toml" in err and "UTF-8" in err
+
+
+@pytest.mark.slow
+def test_no_range_bias_from_maneuvers_on_exact_lines_of_sight(tmp_path):
+    """An ARGON day (seed 24, day 3: 12 to 7 km, 6 cm/s normal and 1-2 cm/s tangential burns,
+    a 250-300 m e/i ellipse) with exact inputs: no GNSS noise, no execution errors, 0.01 arcsec
+    lines of sight. The secular J2 model left a +2.4 % range bias here (15 % of rows within
+    3 sigma); the numerical transition leaves 0.16 %."""
+    sc = preset_scenario("argon-campaign")
+    sc = dataclasses.replace(
+        sc, sequence=dataclasses.replace(sc.sequence, seed=24),
+        navigation=dataclasses.replace(sc.navigation, maneuver_error_frac=0.0,
+                                       maneuver_error_deg=0.0, gnss_sigma_r_m=0.0,
+                                       gnss_sigma_v_mps=0.0),
+        campaign=dataclasses.replace(sc.campaign, days=(sc.campaign.days[2],)))
+    d = write_synthetic_sequences(sc, tmp_path / "s", sigma_los_arcsec=0.01)[0]
+    for prior in (True, False):
+        if not prior:
+            (d / "target_prior.toml").unlink()
+        navigate(d, config=NavConfig(sigma_los_arcsec=1.0))
+        m = navigation_metrics(d / "nav.csv", d / "truth.csv")
+        assert m["nav_range_err_median_2nd_half_pct"] < 0.5, (prior, m)
+        assert m["nav_within_3sigma_pct"] >= 90.0, (prior, m)

@@ -450,6 +450,11 @@ def roe_stm_j2(a_m: float, inclination_rad: float, dt_s: float) -> list[list[flo
 def roe_impulse_matrix(u_rad: float, n_rad_s: float) -> list[list[float]]:
     """Gauss matrix (6 x 3): ROE change (m) per chaser impulse (m/s, RTN) at latitude ``u_rad``."""
 
+def roe_stm_numerical(r0_j2000: list[float], v0_j2000: list[float], r1_j2000: list[float],
+                      v1_j2000: list[float], a_m: float, dt_s: float) -> list[list[float]]:
+    """The filter's ROE state transition (6 x 6 rows) from the chaser state r0, v0 to r1, v1
+    ``dt_s`` later: the linearised relative dynamics in the J2 field."""
+
 def sim_draw_stamps(image: npt.NDArray[np.float64], x_start: _ArrayLike, y_start: _ArrayLike,
                     x_end: _ArrayLike, y_end: _ArrayLike, total_dn: _ArrayLike, sigma_px: float,
                     offsets: _ArrayLike, defocus_radius_px: float = 0.0,

@@ -7,7 +7,8 @@
 //! batch fixes the range), then [`NavFilter::maneuver`] and [`NavFilter::update`] in time order.
 
 use crate::iod::Iod;
-use crate::roe::{impulse_matrix, roe_to_position, roe_to_rtn, rtn_to_roe, stm_j2, ChaserGeometry};
+use crate::roe::{impulse_matrix, roe_to_position, roe_to_rtn, rtn_to_roe, stm_j2, stm_numerical,
+                 ChaserGeometry};
 use crate::{config_err, finite3, input_err, Mat3, Mat6, Result, Vec3, Vec6};
 use nalgebra::{Matrix2, Matrix2x6, Matrix6x2, Vector2};
 
@@ -237,6 +238,11 @@ pub struct NavFilter {
     started: bool,
     rejections: usize,
     iod: Iod,
+    /// The chaser geometry of the last call and its time: the start of the next step.
+    geo: Option<(f64, ChaserGeometry)>,
+    /// ROE state transition from the first call to the last (numerical, see
+    /// [`stm_numerical`]); the batch takes its transitions from it.
+    phi_run: Mat6,
 }
 
 impl NavFilter {
@@ -255,6 +261,8 @@ impl NavFilter {
             started: false,
             rejections: 0,
             iod,
+            geo: None,
+            phi_run: Mat6::identity(),
         })
     }
 
@@ -302,6 +310,7 @@ impl NavFilter {
             return Err(input_err("target_prior", "the prior puts the target on the chaser"));
         }
         self.check_time(t)?;
+        self.advance(t, g);
         let x = rtn_to_roe(r_rtn, v_rtn, g).ok_or_else(|| input_err("target_prior", "singular map"))?;
         // Covariance through the Jacobian of the inverse map, by central differences (once).
         let cart = Vec6::new(r_rtn[0], r_rtn[1], r_rtn[2], v_rtn[0], v_rtn[1], v_rtn[2]);
@@ -327,15 +336,30 @@ impl NavFilter {
         self.p_init = self.p;
         self.t = t;
         self.initialised = true;
-        self.batch_phase = self.iod.set_prior(t, &self.x, &self.p);
+        self.batch_phase = self.iod.set_prior(t, &self.x, &self.p, &self.phi_run);
         Ok(())
     }
 
-    fn propagate(&mut self, t: f64, inclination: f64) {
+    /// Move the running state transition to the geometry `g` at `t` and return the step's
+    /// transition (identity for the first call or no time step).
+    fn advance(&mut self, t: f64, g: &ChaserGeometry) -> Mat6 {
+        let step = match self.geo {
+            Some((t0, g0)) if t > t0 => stm_numerical(&g0, g, t - t0)
+                .unwrap_or_else(|| stm_j2(self.cfg.semi_major_axis_m, g.inclination_rad, t - t0)),
+            _ => Mat6::identity(),
+        };
+        if self.geo.is_none_or(|(t0, _)| t >= t0) {
+            self.phi_run = step * self.phi_run;
+            self.geo = Some((t, *g));
+        }
+        step
+    }
+
+    fn propagate(&mut self, t: f64, phi: &Mat6) {
         let dt = t - self.t;
         if dt > 0.0 {
             if self.initialised {
-                let phi = stm_j2(self.cfg.semi_major_axis_m, inclination, dt);
+                let phi = *phi;
                 self.x = phi * self.x;
                 let mut p = phi * self.p * phi.transpose() + self.cfg.process_noise(dt);
                 // Scale noise along the state itself: angles say nothing about the scale, so an
@@ -354,20 +378,21 @@ impl NavFilter {
             return Err(input_err("dv_rtn", "not finite"));
         }
         self.check_time(t)?;
+        let step = self.advance(t, g);
         let b = impulse_matrix(g.u_rad, g.n_rad_s);
         let var = self.cfg.maneuver_covariance(dv_rtn)[(0, 0)];
         let cov = b * self.cfg.maneuver_covariance(dv_rtn) * b.transpose();
         let d = b * dv_rtn;
         if self.initialised {
-            self.propagate(t, g.inclination_rad);
+            self.propagate(t, &step);
             self.x += d;
             self.p += cov;
             if self.batch_phase {
-                self.iod.push_maneuver(t, &b, dv_rtn, var);
+                self.iod.push_maneuver(t, &b, dv_rtn, var, &self.phi_run);
             }
         } else {
             self.t = self.t.max(t);
-            self.iod.push_maneuver(t, &b, dv_rtn, var);
+            self.iod.push_maneuver(t, &b, dv_rtn, var, &self.phi_run);
         }
         Ok(())
     }
@@ -386,13 +411,14 @@ impl NavFilter {
             None => None,
         };
         self.check_time(t)?;
+        let step = self.advance(t, g);
         if !self.initialised {
             self.t = self.t.max(t);
             let Some(m) = los_rtn else {
                 return Ok(Estimate::empty(Status::Initialising));
             };
-            self.iod.push_measurement(t, &m, g);
-            if let Some(sol) = self.iod.attempt(t, g, &self.cfg).filter(|s| s.accepted) {
+            self.iod.push_measurement(t, &m, g, &self.phi_run);
+            if let Some(sol) = self.iod.attempt(t, g, &self.phi_run, &self.cfg).filter(|s| s.accepted) {
                 self.x = sol.x;
                 self.p = sol.p;
                 self.p_init = sol.p;
@@ -404,7 +430,7 @@ impl NavFilter {
             }
             return Ok(Estimate::empty(Status::Initialising));
         }
-        self.propagate(t, g.inclination_rad);
+        self.propagate(t, &step);
         let mut status = Status::Ok;
         let mut used = false;
         let mut nis = f64::NAN;
@@ -421,6 +447,11 @@ impl NavFilter {
                         self.rejections += 1;
                         if self.rejections >= self.cfg.max_consecutive_rejections {
                             self.p *= self.cfg.rejection_inflation;
+                            // bounded: never beyond the inflated start covariance (repeated
+                            // inflations grew it to 1e30 m^2 where nothing could pass the gate)
+                            if self.p.trace() > self.p_init.trace() * self.cfg.rejection_inflation {
+                                self.p = self.p_init * self.cfg.rejection_inflation;
+                            }
                             self.rejections = 0;
                             status = Status::Reset;
                         }
@@ -439,9 +470,9 @@ impl NavFilter {
             }
         }
         if self.batch_phase {
-            if let Some(m) = los_rtn.filter(|_| used) {
-                self.iod.push_measurement(t, &m, g);
-                if let Some(sol) = self.iod.attempt(t, g, &self.cfg) {
+            if let Some(m) = los_rtn {
+                self.iod.push_measurement(t, &m, g, &self.phi_run);
+                if let Some(sol) = self.iod.attempt(t, g, &self.phi_run, &self.cfg) {
                     self.x = sol.x;
                     self.p = sol.p;
                     self.batch_phase = !(sol.accepted && self.cfg.batch_until_accepted);
@@ -597,7 +628,8 @@ mod tests {
         ChaserGeometry::new(&r, &vv, a).unwrap()
     }
 
-    /// Lines of sight of a target moving by the filter's own model, with maneuvers, 20 arcsec.
+    /// Lines of sight of a target moving by the filter's own model (the numerical J2 state
+    /// transition), with maneuvers, 20 arcsec.
     pub(crate) fn run(prior: bool, maneuvers: bool, seed: u64, hours: f64) -> (NavFilter, Vec<(f64, Estimate, Vec3)>) {
         run_with(NavConfig::default(), prior, maneuvers, seed, hours)
     }
@@ -624,7 +656,7 @@ mod tests {
             while maneuvers && next_man < man_times.len() && man_times[next_man] <= t {
                 let tm = man_times[next_man];
                 let g = geometry_at(tm);
-                truth = stm_j2(7128137.0, g.inclination_rad, tm - t_prev) * truth;
+                truth = stm_numerical(&geometry_at(t_prev), &g, tm - t_prev).unwrap() * truth;
                 t_prev = tm;
                 let dv = Vec3::new(0.0, man_dv[next_man], 0.0);
                 let dv_exec = dv * (1.0 + 0.03 * noise.normal());
@@ -633,7 +665,7 @@ mod tests {
                 next_man += 1;
             }
             let g = geometry_at(t);
-            truth = stm_j2(7128137.0, g.inclination_rad, t - t_prev) * truth;
+            truth = stm_numerical(&geometry_at(t_prev), &g, t - t_prev).unwrap() * truth;
             t_prev = t;
             let (p, _) = roe_to_position(&truth, &g);
             let u = p.normalize();

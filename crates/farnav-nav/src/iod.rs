@@ -2,7 +2,7 @@
 //! lines of sight and known maneuvers.
 //!
 //! The ROE at the first line of sight's time, `x0`, are fitted to all collected lines of sight by
-//! Gauss-Newton on the filter's own measurement model (gnomonic angles, J2 state transition,
+//! Gauss-Newton on the filter's own measurement model (gnomonic angles, its numerical J2 state transition,
 //! maneuvers by the Gauss equations). Starting points:
 //! - the linear solution: each line of sight `m` gives two equations `e . (L Phi x0 + c) = 0`
 //!   for the two directions `e` normal to `m` (`L` the linear ROE map, `Phi` the state
@@ -26,7 +26,7 @@
 //! update between attempts does not allocate.
 
 use crate::filter::{gnomonic, tangent_basis, NavConfig};
-use crate::roe::{curvilinear_matrix, roe_to_position, stm_j2, ChaserGeometry};
+use crate::roe::{curvilinear_matrix, roe_to_position, ChaserGeometry};
 use crate::{Mat3, Mat6, Vec3, Vec6};
 use nalgebra::Vector2;
 
@@ -35,6 +35,8 @@ struct Meas {
     t: f64,
     m: Vec3,
     g: ChaserGeometry,
+    /// The filter's running ROE state transition at `t` (from its first call).
+    phi: Mat6,
     /// Known maneuvers' contribution to the ROE at `t` (scratch of an attempt).
     c: Vec6,
 }
@@ -42,12 +44,13 @@ struct Meas {
 #[derive(Debug, Clone, Copy)]
 struct Man {
     t: f64,
-    /// Gauss matrix of the impulse (ROE change per m/s of chaser dv, RTN).
-    b: nalgebra::Matrix6x3<f64>,
     /// Commanded dv, m/s.
     dv: Vec3,
     /// Variance of its execution error per axis, (m/s)^2.
     var: f64,
+    /// The Gauss matrix of the impulse (ROE change per m/s of chaser dv, RTN) carried back to the filter's first call by the inverse of its running state
+    /// transition at `t`: `phi(t_k) bi` is the maneuver's effect at a later `t_k`.
+    bi: nalgebra::Matrix6x3<f64>,
 }
 
 /// The batch's buffers (allocated once) and state.
@@ -65,6 +68,8 @@ pub struct Iod {
     last_x0: Option<Vec6>,
     /// A solution was accepted: later attempts re-anchor the filter from the last one.
     anchored: bool,
+    /// Inverse of the running state transition at the batch epoch.
+    phi0_inv: Mat6,
 }
 
 /// A batch solution propagated to the time of the attempt.
@@ -102,14 +107,16 @@ impl Iod {
             prior: None,
             last_x0: None,
             anchored: false,
+            phi0_inv: Mat6::identity(),
         }
     }
 
     /// Make the batch start at the a-priori ROE `x` (m) with covariance `p` at time `t` (s).
     /// Returns false when the covariance is not positive definite.
-    pub(crate) fn set_prior(&mut self, t: f64, x: &Vec6, p: &Mat6) -> bool {
+    pub(crate) fn set_prior(&mut self, t: f64, x: &Vec6, p: &Mat6, phi: &Mat6) -> bool {
         match p.cholesky() {
             Some(c) => {
+                self.phi0_inv = phi.try_inverse().unwrap_or_else(Mat6::identity);
                 self.prior = Some((t, *x, c.inverse()));
                 self.last_x0 = Some(*x);
                 true
@@ -136,14 +143,18 @@ impl Iod {
         self.meas.is_empty()
     }
 
-    pub(crate) fn push_measurement(&mut self, t: f64, m_rtn: &Vec3, g: &ChaserGeometry) {
+    pub(crate) fn push_measurement(&mut self, t: f64, m_rtn: &Vec3, g: &ChaserGeometry, phi: &Mat6) {
         if self.closed || self.meas.len() >= self.cap_meas {
             return;
         }
-        self.meas.push(Meas { t, m: *m_rtn, g: *g, c: Vec6::zeros() });
+        if self.meas.is_empty() && self.prior.is_none() {
+            self.phi0_inv = phi.try_inverse().unwrap_or_else(Mat6::identity);
+        }
+        self.meas.push(Meas { t, m: *m_rtn, g: *g, phi: *phi, c: Vec6::zeros() });
     }
 
-    pub(crate) fn push_maneuver(&mut self, t: f64, b: &nalgebra::Matrix6x3<f64>, dv: &Vec3, var: f64) {
+    pub(crate) fn push_maneuver(&mut self, t: f64, b: &nalgebra::Matrix6x3<f64>, dv: &Vec3, var: f64,
+                                phi: &Mat6) {
         if (self.meas.is_empty() && self.prior.is_none()) || self.closed {
             return; // before the batch epoch: the batch estimates the elements after it
         }
@@ -151,12 +162,13 @@ impl Iod {
             self.closed = true; // later lines of sight would need this maneuver: stop collecting
             return;
         }
-        self.mans.push(Man { t, b: *b, dv: *dv, var });
+        let bi = phi.try_inverse().unwrap_or_else(Mat6::identity) * b;
+        self.mans.push(Man { t, dv: *dv, var, bi });
     }
 
     /// Try the batch at time `t_now` (the time of the last line of sight, geometry `g_now`).
     /// Returns the ROE and covariance at `t_now` when the batch is accepted.
-    pub(crate) fn attempt(&mut self, t_now: f64, g_now: &ChaserGeometry, cfg: &NavConfig)
+    pub(crate) fn attempt(&mut self, t_now: f64, g_now: &ChaserGeometry, phi_now: &Mat6, cfg: &NavConfig)
         -> Option<Solution> {
         let n = self.meas.len();
         let with_prior = self.prior.is_some() || self.anchored;
@@ -170,38 +182,42 @@ impl Iod {
             return None;
         }
         self.last_attempt = t_now;
-        let a = cfg.semi_major_axis_m;
         let m = self.mans.len();
         let mut any_c = false;
         for k in 0..n {
             let mk = self.meas[k];
             let mut c = Vec6::zeros();
             for man in self.mans.iter().filter(|mm| mm.t <= mk.t) {
-                c += stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * (man.b * man.dv);
+                c += mk.phi * (man.bi * man.dv);
             }
             any_c |= c.norm() > 0.0;
             self.meas[k].c = c;
         }
         let mut best: Option<Fit> = None;
-        let mut consider = |x: Vec6, me: &Self| {
-            if let Some(fit) = me.gauss_newton(x, cfg, t0) {
+        let mut consider = |x: Vec6, warm: bool, me: &Self| {
+            if let Some(fit) = me.gauss_newton(x, cfg, warm) {
                 if best.as_ref().is_none_or(|b| fit.cost < b.cost) {
                     best = Some(fit);
                 }
             }
         };
         if let Some(x) = self.last_x0.filter(|_| with_prior) {
-            consider(x, self);
+            consider(x, true, self);
+            // and from the prior itself: a warm start that fell into a wrong minimum (a false
+            // target taken early) would otherwise stay there
+            if let Some((_, xp, _)) = self.prior.filter(|(_, xp, _)| *xp != x) {
+                consider(xp, false, self);
+            }
         } else {
-            let (x_lin, x_null) = self.linear_solution(cfg, t0)?;
+            let (x_lin, x_null) = self.linear_solution()?;
             if any_c {
-                consider(x_lin, self);
+                consider(x_lin, false, self);
             }
             let l0 = curvilinear_matrix(&self.meas[0].g);
             let r0 = (l0.fixed_rows::<3>(0) * x_null).norm();
             if r0 > 0.0 {
                 for rg in RANGE_GRID_M {
-                    consider(x_null * (rg / r0), self);
+                    consider(x_null * (rg / r0), false, self);
                 }
             }
         }
@@ -217,13 +233,13 @@ impl Iod {
         // Elements at t_now are linear in the parameters (x0 and the maneuvers' execution
         // errors): x = G p + const, so their covariance is G N^-1 G^T.
         let np = 6 + 3 * m;
-        let phi = stm_j2(a, g_now.inclination_rad, t_now - t0);
+        let phi = phi_now * self.phi0_inv;
         let mut g = nalgebra::DMatrix::<f64>::zeros(6, np);
         g.view_mut((0, 0), (6, 6)).copy_from(&phi);
         let mut x = phi * x0;
         for (j, man) in self.mans.iter().enumerate() {
             if man.t <= t_now {
-                let pb = stm_j2(a, g_now.inclination_rad, t_now - man.t) * man.b;
+                let pb = phi_now * man.bi;
                 let dvj = Vec3::new(fit.params[6 + 3 * j], fit.params[7 + 3 * j], fit.params[8 + 3 * j]);
                 x += pb * (man.dv + dvj);
                 g.view_mut((0, 6 + 3 * j), (6, 3)).copy_from(&pb);
@@ -248,12 +264,11 @@ impl Iod {
 
     /// The least-squares solution of the linear system (meaningful with maneuvers) and the
     /// direction of its homogeneous part's smallest singular value.
-    fn linear_solution(&self, cfg: &NavConfig, t0: f64) -> Option<(Vec6, Vec6)> {
-        let a = cfg.semi_major_axis_m;
+    fn linear_solution(&self) -> Option<(Vec6, Vec6)> {
         let mut nrm = Mat6::zeros();
         let mut rhs = Vec6::zeros();
         for mk in &self.meas {
-            let phi = stm_j2(a, mk.g.inclination_rad, mk.t - t0);
+            let phi = mk.phi * self.phi0_inv;
             let l = curvilinear_matrix(&mk.g);
             let l3 = l.fixed_rows::<3>(0);
             let (e1, e2) = tangent_basis(&mk.m);
@@ -270,7 +285,7 @@ impl Iod {
         // The direction that puts the target along the lines of sight, not behind the chaser.
         let mut side = 0.0;
         for mk in &self.meas {
-            let phi = stm_j2(a, mk.g.inclination_rad, mk.t - t0);
+            let phi = mk.phi * self.phi0_inv;
             let l = curvilinear_matrix(&mk.g);
             side += (l.fixed_rows::<3>(0) * phi * null).dot(&mk.m);
         }
@@ -283,9 +298,9 @@ impl Iod {
 
     /// Gauss-Newton from `x` on the gnomonic residuals, with the maneuvers' execution errors as
     /// parameters beside the elements at the batch epoch (a batch that took the maneuvers as
-    /// exact would fix the range to better than their execution allows).
-    fn gauss_newton(&self, x: Vec6, cfg: &NavConfig, t0: f64) -> Option<Fit> {
-        let a = cfg.semi_major_axis_m;
+    /// exact would fix the range to better than their execution allows). A `warm` start (the
+    /// last solution) cuts outliers from the first iteration, a cold one from the fourth.
+    fn gauss_newton(&self, x: Vec6, cfg: &NavConfig, warm: bool) -> Option<Fit> {
         let sig = cfg.sigma_los_rad();
         let w = 1.0 / (sig * sig);
         let cut2 = cfg.iod_outlier_sigma * cfg.iod_outlier_sigma;
@@ -302,12 +317,12 @@ impl Iod {
             let mut cost = 0.0;
             let mut used = 0usize;
             for mk in &self.meas {
-                let phi = stm_j2(a, mk.g.inclination_rad, mk.t - t0);
+                let phi = mk.phi * self.phi0_inv;
                 let mut roe = phi * x0;
                 for (j, man) in self.mans.iter().enumerate() {
                     if man.t <= mk.t {
                         let dvj = Vec3::new(params[6 + 3 * j], params[7 + 3 * j], params[8 + 3 * j]);
-                        roe += stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * (man.b * (man.dv + dvj));
+                        roe += mk.phi * (man.bi * (man.dv + dvj));
                     }
                 }
                 let (p, _) = roe_to_position(&roe, &mk.g);
@@ -325,7 +340,7 @@ impl Iod {
                 };
                 let y = Vector2::new(e1.dot(&mk.m), e2.dot(&mk.m)) / dm;
                 let r2 = y.norm_squared() * w;
-                if it >= 3 && r2 > cut2 {
+                if (warm || it >= 3) && r2 > cut2 {
                     cost += cut2;
                     continue;
                 }
@@ -335,7 +350,7 @@ impl Iod {
                 jac.view_mut((0, 0), (2, 6)).copy_from(&(h * phi));
                 for (j, man) in self.mans.iter().enumerate() {
                     if man.t <= mk.t {
-                        let hb = h * stm_j2(a, mk.g.inclination_rad, mk.t - man.t) * man.b;
+                        let hb = (h * mk.phi) * man.bi;
                         jac.view_mut((0, 6 + 3 * j), (2, 3)).copy_from(&hb);
                     }
                 }

@@ -7,7 +7,7 @@
 //!
 //! | module | content |
 //! |---|---|
-//! | [`roe`] | chaser geometry, the ROE <-> RTN maps, the J2 secular state transition, Gauss impulses |
+//! | [`roe`] | chaser geometry, the ROE <-> RTN maps, the J2 state transitions (secular; numerical), Gauss impulses |
 //! | [`filter`] | [`filter::NavFilter`]: extended Kalman filter on the ROE, gated line-of-sight updates |
 //! | [`iod`] | initial relative orbit determination: a batch over the first orbits, scale from maneuvers |
 //!

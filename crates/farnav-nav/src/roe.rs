@@ -1,5 +1,6 @@
 //! Relative orbit elements: the chaser's geometry, the maps between ROE and the RTN relative
-//! state, the J2 secular state transition and the Gauss variational equations of an impulse.
+//! state, the J2 secular state transition (a reference), the numerical state transition in the
+//! full J2 field the filter propagates with, and the Gauss variational equations of an impulse.
 //!
 //! ROE (target minus chaser, metres, D'Amico 2010): `da = a_c (a_t - a_c)/a_c`, `dlambda`
 //! (relative mean longitude), `de = (dex, dey)` and `di = (dix, diy)` (relative eccentricity and
@@ -274,6 +275,89 @@ pub fn stm_j2(a_m: f64, inclination_rad: f64, dt_s: f64) -> Mat6 {
     m
 }
 
+/// Longest integration step of [`stm_numerical`], s (RK4; the phase error over a day at this step
+/// is below 1e-6 rad).
+pub const STM_MAX_STEP_S: f64 = 30.0;
+/// Most integration steps of one [`stm_numerical`] call (a longer interval takes longer steps).
+pub const STM_MAX_STEPS: usize = 20_000;
+
+/// Gravity gradient `d gravity_j2 / d r` (central differences over 10 m), 1/s^2.
+fn gravity_gradient(r: &Vec3) -> Mat3 {
+    let h = 10.0;
+    let mut g = Mat3::zeros();
+    for k in 0..3 {
+        let mut d = Vec3::zeros();
+        d[k] = h;
+        g.set_column(k, &((gravity_j2(&(r + d)) - gravity_j2(&(r - d))) / (2.0 * h)));
+    }
+    g
+}
+
+/// The chaser's J2000 position and velocity from its geometry.
+fn chaser_state(g: &ChaserGeometry) -> (Vec3, Vec3) {
+    let ct = g.dcm_rtn_from_j2000.transpose();
+    (ct * Vec3::new(g.radius_m, 0.0, 0.0), ct * Vec3::new(g.v_r_mps, g.v_t_mps, 0.0))
+}
+
+/// `d (relative J2000 state) / d ROE` at zero separation for the chaser geometry `g` (the ROE map
+/// of [`roe_to_rtn`] linearised there, then the spec's RTN-to-J2000 convention).
+fn roe_to_j2000_jacobian(g: &ChaserGeometry) -> Mat6 {
+    let c = g.dcm_rtn_from_j2000;
+    let ct = c.transpose();
+    let w = Vec3::new(0.0, 0.0, g.omega_rad_s).cross_matrix();
+    let mut t = Mat6::zeros();
+    t.fixed_view_mut::<3, 3>(0, 0).copy_from(&ct);
+    t.fixed_view_mut::<3, 3>(3, 3).copy_from(&ct);
+    t.fixed_view_mut::<3, 3>(3, 0).copy_from(&(ct * w));
+    t * curvilinear_matrix(g)
+}
+
+/// State transition of the ROE from the chaser geometry `g0` to `g1`, `dt_s` later, from the
+/// linearised relative dynamics in the full J2 field (`d2 dr/dt2 = G(r_c) dr`, `G` the gravity
+/// gradient along the chaser's J2 arc from `g0`), integrated by RK4: the J2 short-period
+/// effects of the relative elements, which [`stm_j2`] (secular only) leaves out, are in it (with
+/// an e/i separation of 300-400 m they are 0.3-1 m, several arcsec at 10 km, and biased the
+/// range of an angles-only fit by 2 %). `None` if `g1`'s map is singular.
+pub fn stm_numerical(g0: &ChaserGeometry, g1: &ChaserGeometry, dt_s: f64) -> Option<Mat6> {
+    let m_in = roe_to_j2000_jacobian(g0);
+    let m_out = roe_to_j2000_jacobian(g1).try_inverse()?;
+    if !(dt_s > 0.0 && dt_s.is_finite()) {
+        return Some(m_out * m_in);
+    }
+    let steps = ((dt_s / STM_MAX_STEP_S).ceil() as usize).clamp(1, STM_MAX_STEPS);
+    let h = dt_s / steps as f64;
+    let (mut r, mut v) = chaser_state(g0);
+    // phi = [[A], [B]] (position rows, velocity rows); d/dt A = B, d/dt B = G A.
+    let mut a = nalgebra::Matrix3x6::<f64>::zeros();
+    let mut b = nalgebra::Matrix3x6::<f64>::zeros();
+    a.fixed_view_mut::<3, 3>(0, 0).fill_with_identity();
+    b.fixed_view_mut::<3, 3>(0, 3).fill_with_identity();
+    for _ in 0..steps {
+        let g1s = gravity_gradient(&r);
+        let (k1r, k1v, k1a, k1b) = (v, gravity_j2(&r), b, g1s * a);
+        let r2 = r + 0.5 * h * k1r;
+        let g2s = gravity_gradient(&r2);
+        let (k2r, k2v) = (v + 0.5 * h * k1v, gravity_j2(&r2));
+        let (k2a, k2b) = (b + 0.5 * h * k1b, g2s * (a + 0.5 * h * k1a));
+        let r3 = r + 0.5 * h * k2r;
+        let g3s = gravity_gradient(&r3);
+        let (k3r, k3v) = (v + 0.5 * h * k2v, gravity_j2(&r3));
+        let (k3a, k3b) = (b + 0.5 * h * k2b, g3s * (a + 0.5 * h * k2a));
+        let r4 = r + h * k3r;
+        let g4s = gravity_gradient(&r4);
+        let (k4r, k4v) = (v + h * k3v, gravity_j2(&r4));
+        let (k4a, k4b) = (b + h * k3b, g4s * (a + h * k3a));
+        r += h / 6.0 * (k1r + 2.0 * k2r + 2.0 * k3r + k4r);
+        v += h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+        a += h / 6.0 * (k1a + 2.0 * k2a + 2.0 * k3a + k4a);
+        b += h / 6.0 * (k1b + 2.0 * k2b + 2.0 * k3b + k4b);
+    }
+    let mut phi = Mat6::zeros();
+    phi.fixed_view_mut::<3, 6>(0, 0).copy_from(&a);
+    phi.fixed_view_mut::<3, 6>(3, 0).copy_from(&b);
+    Some(m_out * phi * m_in)
+}
+
 /// Gauss variational equations (near circular): the change of the target-minus-chaser ROE (m) by
 /// a chaser impulse `dv_rtn` (m/s) at argument of latitude `u`, as the matrix `B` (6 x 3) with
 /// `d_roe = B dv_rtn`. The chaser's burn moves the relative elements the other way.
@@ -403,6 +487,80 @@ mod tests {
         let b = impulse_matrix(0.3, 1e-3);
         let d = b * Vec3::new(0.0, 0.01, 0.0);
         assert!((d[0] + 20.0).abs() < 1e-12); // the target's da falls when the chaser speeds up
+    }
+
+    /// Both orbits integrated nonlinearly in the J2 field (RK4, 1 s), for the tests.
+    fn integrate_pair(y: &mut [Vec3; 4], dt: f64) {
+        let steps = dt.round() as usize;
+        let h = dt / steps as f64;
+        for _ in 0..steps {
+            for (ri, vi) in [(0usize, 1usize), (2, 3)] {
+                let (r, v) = (y[ri], y[vi]);
+                let k1 = (v, gravity_j2(&r));
+                let k2 = (v + 0.5 * h * k1.1, gravity_j2(&(r + 0.5 * h * k1.0)));
+                let k3 = (v + 0.5 * h * k2.1, gravity_j2(&(r + 0.5 * h * k2.0)));
+                let k4 = (v + h * k3.1, gravity_j2(&(r + h * k3.0)));
+                y[ri] = r + h / 6.0 * (k1.0 + 2.0 * k2.0 + 2.0 * k3.0 + k4.0);
+                y[vi] = v + h / 6.0 * (k1.1 + 2.0 * k2.1 + 2.0 * k3.1 + k4.1);
+            }
+        }
+    }
+
+    #[test]
+    fn numerical_stm_follows_two_orbits_integrated_in_the_j2_field() {
+        // 12 km ahead with a 300/400 m e/i ellipse and 40 m of da, over two orbits in steps of
+        // 30 s: the chained transition against the nonlinear integration of both orbits.
+        let a = 7128137.0;
+        let (r, v) = circular_state(a, 98.0f64.to_radians(), 0.4);
+        let g0 = ChaserGeometry::new(&r, &v, a).unwrap();
+        let roe0 = Vec6::new(40.0, 12000.0, -150.0, 260.0, 100.0, 390.0);
+        let (pr, pv) = roe_to_rtn(&roe0, &g0);
+        let ct = g0.dcm_rtn_from_j2000.transpose();
+        let w = Vec3::new(0.0, 0.0, g0.omega_rad_s);
+        let mut y = [r, v, r + ct * pr, v + ct * (pv + w.cross(&pr))];
+        let mut x = roe0;
+        let mut x_sec = roe0;
+        let mut g = g0;
+        let n_steps = 2 * 200;
+        for _ in 0..n_steps {
+            integrate_pair(&mut y, 30.0);
+            let g1 = ChaserGeometry::new(&y[0], &y[1], a).unwrap();
+            x = stm_numerical(&g, &g1, 30.0).unwrap() * x;
+            x_sec = stm_j2(a, g1.inclination_rad, 30.0) * x_sec;
+            g = g1;
+        }
+        let c = g.dcm_rtn_from_j2000;
+        let rel = c * (y[2] - y[0]);
+        let (p_num, _) = roe_to_position(&x, &g);
+        let (p_sec, _) = roe_to_position(&x_sec, &g);
+        let err_num = (p_num - rel).norm();
+        let err_sec = (p_sec - rel).norm();
+        // 0.65 m, along-track: second-order terms of a transition linearised at zero
+        // separation (the equivalent of 0.03 m of da over the two orbits)
+        assert!(err_num < 1.0, "numerical transition off by {err_num} m");
+        // the secular model misses the short-period J2 terms of the e/i ellipse: 14 m
+        assert!(err_sec > 10.0 * err_num, "secular {err_sec} m vs numerical {err_num} m");
+    }
+
+    #[test]
+    fn numerical_stm_of_no_time_is_identity_and_of_the_secular_size() {
+        let a = 7128137.0;
+        let (r, v) = circular_state(a, 98.4f64.to_radians(), 1.1);
+        let g = ChaserGeometry::new(&r, &v, a).unwrap();
+        assert!((stm_numerical(&g, &g, 0.0).unwrap() - Mat6::identity()).norm() < 1e-9);
+        let n = (MU_EARTH / (a * a * a)).sqrt();
+        let m = stm_numerical(&g, &g, 1e-9).unwrap();
+        assert!((m - Mat6::identity()).norm() < 1e-6);
+        // over an orbit, the Keplerian drift of dlambda per da dominates as in the secular model
+        let (mut y, mut gg) = ([r, v, r, v], g);
+        let mut phi = Mat6::identity();
+        for _ in 0..200 {
+            integrate_pair(&mut y, 30.0);
+            let g1 = ChaserGeometry::new(&y[0], &y[1], a).unwrap();
+            phi = stm_numerical(&gg, &g1, 30.0).unwrap() * phi;
+            gg = g1;
+        }
+        assert!((phi[(1, 0)] / (-1.5 * n * 6000.0) - 1.0).abs() < 0.02, "{}", phi[(1, 0)]);
     }
 
     #[test]

@@ -242,6 +242,20 @@ pub fn roe_stm_j2(a_m: f64, inclination_rad: f64, dt_s: f64) -> Vec<Vec<f64>> {
     (0..6).map(|i| (0..6).map(|j| m[(i, j)]).collect()).collect()
 }
 
+/// The numerical ROE state transition (6 x 6, row-major lists) from the chaser state `r0`, `v0`
+/// to `r1`, `v1` (J2000, m, m/s) `dt_s` later, for the mean semi-major axis `a_m`: the
+/// filter's propagation (linearised relative dynamics in the J2 field).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+pub fn roe_stm_numerical(r0_j2000: Vec<f64>, v0_j2000: Vec<f64>, r1_j2000: Vec<f64>, v1_j2000: Vec<f64>,
+                         a_m: f64, dt_s: f64) -> PyResult<Vec<Vec<f64>>> {
+    let g0 = geometry(&v3(&r0_j2000, "r0_j2000")?, &v3(&v0_j2000, "v0_j2000")?, a_m)?;
+    let g1 = geometry(&v3(&r1_j2000, "r1_j2000")?, &v3(&v1_j2000, "v1_j2000")?, a_m)?;
+    let m = roe::stm_numerical(&g0, &g1, dt_s)
+        .ok_or_else(|| err(Kind::Input, "singular map", Some("r1_j2000")))?;
+    Ok((0..6).map(|i| (0..6).map(|j| m[(i, j)]).collect()).collect())
+}
+
 /// The Gauss impulse matrix `B` (6 x 3): ROE change (m) per chaser impulse (m/s, RTN).
 #[pyfunction]
 pub fn roe_impulse_matrix(u_rad: f64, n_rad_s: f64) -> Vec<Vec<f64>> {
@@ -257,5 +271,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(rtn_to_roe, m)?)?;
     m.add_function(wrap_pyfunction!(roe_stm_j2, m)?)?;
     m.add_function(wrap_pyfunction!(roe_impulse_matrix, m)?)?;
+    m.add_function(wrap_pyfunction!(roe_stm_numerical, m)?)?;
     Ok(())
 }
