@@ -194,30 +194,33 @@ impl Iod {
             self.meas[k].c = c;
         }
         let mut best: Option<Fit> = None;
-        let mut consider = |x: Vec6, warm: bool, me: &Self| {
-            if let Some(fit) = me.gauss_newton(x, cfg, warm) {
+        let consider = |best: &mut Option<Fit>, x: Vec6, warm: bool| {
+            if let Some(fit) = self.gauss_newton(x, cfg, warm) {
                 if best.as_ref().is_none_or(|b| fit.cost < b.cost) {
-                    best = Some(fit);
+                    *best = Some(fit);
                 }
             }
         };
         if let Some(x) = self.last_x0.filter(|_| with_prior) {
-            consider(x, true, self);
-            // and from the prior itself: a warm start that fell into a wrong minimum (a false
-            // target taken early) would otherwise stay there
-            if let Some((_, xp, _)) = self.prior.filter(|(_, xp, _)| *xp != x) {
-                consider(xp, false, self);
+            consider(&mut best, x, true);
+            // and from the prior itself when that fit is poor: a warm start that fell into a
+            // wrong minimum (a false target taken early) would otherwise stay there
+            let poor = best.as_ref().is_none_or(|b| {
+                b.cost / ((2 * b.used).saturating_sub(6).max(1) as f64) > cfg.iod_max_chi2_dof
+            });
+            if let Some((_, xp, _)) = self.prior.filter(|(_, xp, _)| poor && *xp != x) {
+                consider(&mut best, xp, false);
             }
         } else {
             let (x_lin, x_null) = self.linear_solution()?;
             if any_c {
-                consider(x_lin, false, self);
+                consider(&mut best, x_lin, false);
             }
             let l0 = curvilinear_matrix(&self.meas[0].g);
             let r0 = (l0.fixed_rows::<3>(0) * x_null).norm();
             if r0 > 0.0 {
                 for rg in RANGE_GRID_M {
-                    consider(x_null * (rg / r0), false, self);
+                    consider(&mut best, x_null * (rg / r0), false);
                 }
             }
         }
