@@ -7,7 +7,13 @@ pipeline is not run. The chaser's orbit carries GNSS noise (3 m, 3 cm/s) and the
 execution errors (3 %, 1 deg). Each case is navigated with the prior the simulator writes (20 %
 off in range) and without it.
 
-Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``.
+With ``--pipeline DAY [DAY ...]`` the lines of sight come instead from the image pipeline: the
+argon-campaign days named are rendered (``farnav simulate``), tracked (``farnav track``, robust
+mode), navigated (``farnav navigate``) and scored (``farnav evaluate``'s navigation metrics), each
+with and without the prior; the table goes to ``--out`` (default ``navigation-pipeline.md``).
+
+Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``,
+``python benchmarks/navigation.py --pipeline day1 day3 --seeds 23``.
 """
 
 from __future__ import annotations
@@ -51,11 +57,70 @@ def _cases(seed: int) -> dict:
     return {"argon-campaign": argon, "approach-day": day, "two-days-no-maneuvers": still}
 
 
+def _pipeline(days: list[str], seeds: list[int], out: Path) -> int:
+    """Navigation on lines of sight from the image pipeline (see the module doc)."""
+    from farnav.evaluate import evaluate_sequences
+    from farnav.simulate import simulate
+    from farnav.track import track_sequence
+
+    rows = []
+    work = Path(tempfile.mkdtemp(prefix="farnav-nav-pipe-"))
+    try:
+        for seed in seeds:
+            sc = _cases(seed)["argon-campaign"]
+            sel = tuple(d for d in sc.campaign.days if d.name in days)
+            sc = dataclasses.replace(sc, campaign=dataclasses.replace(sc.campaign, days=sel))
+            t0 = time.perf_counter()
+            dirs = simulate(sc, work / f"s{seed}", progress=False)
+            t_sim = time.perf_counter() - t0
+            for d in dirs:
+                t0 = time.perf_counter()
+                track_sequence(d, progress=False, mode="robust")
+                t_track = time.perf_counter() - t0
+                ev = evaluate_sequences([(d, d / "results.csv")], write_json=False).total
+                for prior in (True, False):
+                    if not prior:
+                        (d / "target_prior.toml").unlink(missing_ok=True)
+                    t0 = time.perf_counter()
+                    s = navigate(d, out=d / "nav.csv")
+                    dt = time.perf_counter() - t0
+                    m = navigation_metrics(d / "nav.csv", d / "truth.csv")
+                    rows.append(dict(seq=d.name, seed=seed, prior=prior, rows=s.rows,
+                                     used=s.used, found=s.measurements, secs=dt,
+                                     hit=ev["hit_rate_pct"], t_sim=t_sim, t_track=t_track, **m))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    lines = ["# Navigation on lines of sight from the image pipeline", "",
+             "Produced by `benchmarks/navigation.py --pipeline` (argon-campaign days rendered by "
+             "the simulator, tracked in robust mode, navigated with and without the prior 20 % "
+             "off in range; GNSS noise 3 m / 3 cm/s, maneuver execution errors 3 % / 1 deg).", "",
+             "| sequence | seed | prior | rows | lines of sight | used | hit rate % "
+             "| range err median % | 2nd half median % | 2nd half p95 % | within 3 sigma % "
+             "| navigate s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['seq']} | {r['seed']} | {'yes' if r['prior'] else 'no'} | {r['rows']} "
+            f"| {r['found']} | {r['used']} | {r['hit']:.1f} | {r['nav_range_err_median_pct']:.2f} "
+            f"| {r['nav_range_err_median_2nd_half_pct']:.2f} "
+            f"| {r['nav_range_err_p95_2nd_half_pct']:.2f} | {r['nav_within_3sigma_pct']:.1f} "
+            f"| {r['secs']:.1f} |")
+    out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[23, 24, 25])
-    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("navigation.md"))
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--pipeline", nargs="+", metavar="DAY", default=None,
+                    help="argon-campaign days to render and track instead of synthetic lines "
+                         "of sight")
     a = ap.parse_args()
+    if a.pipeline:
+        return _pipeline(a.pipeline, a.seeds,
+                         a.out or Path(__file__).with_name("navigation-pipeline.md"))
+    a.out = a.out or Path(__file__).with_name("navigation.md")
     rows = []
     work = Path(tempfile.mkdtemp(prefix="farnav-nav-bench-"))
     try:
