@@ -186,3 +186,15 @@ def test_the_canvas_gives_the_frames_of_a_fresh_image_and_is_cleared():
         b = s.read_out(canvas, 0.5, np.random.default_rng([9, k]))
         np.testing.assert_array_equal(a, b)
         assert not canvas.signal().any()
+
+
+def test_stars_near_the_boresight_are_those_of_a_full_catalog_scan():
+    world = World(preset_scenario("far-16km"))
+    rng = np.random.default_rng(5)
+    bore = rng.normal(size=3)
+    for _ in range(300):
+        # Small steps (the cached cone is reused) and occasional jumps (it is rebuilt).
+        step = rng.normal(size=3) * (0.3 if rng.uniform() < 0.1 else 0.01)
+        bore = (bore + step) / np.linalg.norm(bore + step)
+        full = np.flatnonzero(world.star_los @ bore > world.cos_fov)
+        np.testing.assert_array_equal(world.stars_near(bore), full)

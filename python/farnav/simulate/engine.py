@@ -185,8 +185,24 @@ class World:
                             [-0.5, self.camera.height - 0.5],
                             [self.camera.width - 0.5, self.camera.height - 0.5]])
         dirs = self.camera.unproject(corners)
-        self.cos_fov = math.cos(float(np.max(np.arccos(np.clip(dirs[:, 2], -1, 1))))
-                                + math.radians(0.5))
+        fov = float(np.max(np.arccos(np.clip(dirs[:, 2], -1, 1)))) + math.radians(0.5)
+        self.cos_fov = math.cos(fov)
+        # The catalog rows within a wider cone, kept until the boresight leaves its centre by
+        # _CONE_MARGIN (every star in the field is then still among them): a frame tests a few
+        # hundred rows instead of the whole catalog.
+        self._cos_cone_wide = math.cos(min(math.pi, fov + 2.0 * self._CONE_MARGIN))
+        self._cone: tuple[np.ndarray, np.ndarray] | None = None
+
+    _CONE_MARGIN = math.radians(5.0)
+
+    def stars_near(self, bore_j2000: np.ndarray) -> np.ndarray:
+        """Catalog rows within the field's half diagonal (+0.5 deg) of ``bore_j2000`` (unit,
+        J2000), in catalog order."""
+        c = self._cone
+        if c is None or float(c[0] @ bore_j2000) < math.cos(self._CONE_MARGIN):
+            wide = np.flatnonzero(self.star_los @ bore_j2000 > self._cos_cone_wide)
+            c = self._cone = (np.array(bore_j2000, float), wide)
+        return c[1][self.star_los[c[1]] @ bore_j2000 > self.cos_fov]
 
     def aberration_grid_cam(self) -> np.ndarray:
         """Directions (9, 3), camera frame, of a 3 x 3 grid of pixels spanning the image: where
@@ -447,7 +463,7 @@ class SequenceSimulator:
         star_rows = np.zeros(0, int)
         if w.stars is not None and len(w.stars):
             bore = mc[2]  # the camera's z axis in J2000
-            near = np.flatnonzero(w.star_los @ bore > w.cos_fov)
+            near = w.stars_near(bore)
             p_app = w.apparent(w.star_los[near], g, k)
             # Start, end and middle of the exposure in one projection (one call, not three).
             pa, pb, pm = cam.project(np.einsum("kij,nj->kni", np.stack([m0, m1, mc]), p_app))
