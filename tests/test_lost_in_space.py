@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import sys
 import shutil
 from pathlib import Path
 
@@ -18,13 +19,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from farnav.camera import Camera
-from farnav.catalog import load_hipparcos
-from farnav.errors import ConfigError
-from farnav.evaluate import evaluate_sequences
-from farnav.lost_in_space import Fingerprint, StarDatabase
-from farnav.simulate import override, preset_scenario, replace, simulate
-from farnav.track import NO_ATTITUDE_STATUS, track_sequence
+sys.path.insert(0, str(Path(__file__).parent))
+
+from cold_start_helpers import blank_attitude, tiff_scenario  # noqa: E402
+
+from farnav.camera import Camera  # noqa: E402
+from farnav.catalog import load_hipparcos  # noqa: E402
+from farnav.errors import ConfigError  # noqa: E402
+from farnav.evaluate import evaluate_sequences  # noqa: E402
+from farnav.lost_in_space import Fingerprint, StarDatabase  # noqa: E402
+from farnav.simulate import simulate  # noqa: E402
+from farnav.track import NO_ATTITUDE_STATUS, track_sequence  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 REAL_SKY = Path(__file__).resolve().parents[2] / "shared" / "data" / "real-sky"
@@ -32,7 +37,6 @@ if not REAL_SKY.is_dir():
     REAL_SKY = Path("/work/shared/data/real-sky")
 ARCSEC = math.pi / (180.0 * 3600.0)
 EPOCH = 2012.3
-_Q = ("q_body_from_j2000_x", "q_body_from_j2000_y", "q_body_from_j2000_z", "q_body_from_j2000_w")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -112,7 +116,7 @@ def test_database_for_another_camera_or_catalog_is_refused(vbs_db, tmp_path):
 def test_sequence_with_a_database_of_another_camera_is_refused(tmp_path):
     """A database shipped next to camera.toml but built for another camera stops the run at
     configuration, naming the file and what differs."""
-    sc = _scenario("far-16km", 2, 1409)
+    sc = tiff_scenario("far-16km", 2, 1409)
     seq = simulate(sc, tmp_path / "seq", progress=False)[0]
     StarDatabase.cached(Camera(focal_length_mm=30.0), EPOCH).save(seq / "lost_in_space.bin")
     with pytest.raises(ConfigError, match="lost_in_space.bin.*another camera.*fx_px"):
@@ -151,27 +155,6 @@ def test_real_sky_frames_without_prior_match_cedar_solve(name, tmp_path):
 # --- whole sequences ---
 
 
-def _scenario(preset: str, n_frames: int, seed: int, **tables):
-    sc = override(preset_scenario(preset), n_frames=n_frames, seed=seed)
-    tables["sequence"] = {"frame_format": "tiff", **tables.get("sequence", {})}
-    return replace(sc, **tables)
-
-
-def _blank_attitude(seq_dir: Path, frames) -> None:
-    # The attitude comes from attitude.aem when the simulator wrote one: drop it.
-    (seq_dir / "attitude.aem").unlink(missing_ok=True)
-    tel = seq_dir / "telemetry.csv"
-    with open(tel, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for i in frames:
-        for k in _Q:
-            rows[i][k] = ""
-    with open(tel, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-
-
 def _metrics(seq_dir: Path, results: Path) -> dict:
     return evaluate_sequences([(seq_dir, results)], write_json=False).total
 
@@ -185,7 +168,7 @@ def _within_1px(seq_dir: Path, results: Path) -> np.ndarray:
 
 def test_5_deg_mount_error_costs_no_frame(tmp_path):
     """A 5 deg mount error: lost-in-space on the first frame gives the mount, the core tracks."""
-    sc = _scenario("far-16km", 12, 1405, camera={"mount_error_deg": 5.0})
+    sc = tiff_scenario("far-16km", 12, 1405, camera={"mount_error_deg": 5.0})
     seq = simulate(sc, tmp_path / "seq", progress=False)[0]
     track_sequence(seq, progress=False)
     m = _metrics(seq, seq / "results.csv")
@@ -199,12 +182,12 @@ def test_attitude_outage_first_15_and_middle_5_percent(tmp_path):
     """Telemetry without attitude for the first 15 % and 5 % in the middle: those frames are
     solved from the image, none is a no_attitude row, every line of sight within 1 px."""
     n = 40
-    sc = _scenario("far-16km", n, 1406, camera={"mount_error_deg": 0.3})
+    sc = tiff_scenario("far-16km", n, 1406, camera={"mount_error_deg": 0.3})
     full = simulate(sc, tmp_path / "seq", progress=False)[0]
     blank = tmp_path / "blank"
     shutil.copytree(full, blank)
     gap = list(range(int(0.15 * n))) + list(range(n // 2, n // 2 + max(1, int(0.05 * n))))
-    _blank_attitude(blank, gap)
+    blank_attitude(blank, gap)
     results = full / "results_outage.csv"
     track_sequence(blank, results_path=results, progress=False)
     rows = list(csv.DictReader(open(results, newline="")))
@@ -218,9 +201,9 @@ def test_attitude_outage_first_15_and_middle_5_percent(tmp_path):
 def test_frame_that_nothing_solves_is_a_no_attitude_row(tmp_path):
     """No attitude in the telemetry and no stars in the image: a no_attitude row with no line of
     sight, no exception."""
-    sc = _scenario("far-16km", 3, 1408, stars={"enabled": False})
+    sc = tiff_scenario("far-16km", 3, 1408, stars={"enabled": False})
     seq = simulate(sc, tmp_path / "seq", progress=False)[0]
-    _blank_attitude(seq, range(3))
+    blank_attitude(seq, range(3))
     track_sequence(seq, progress=False)
     rows = list(csv.DictReader(open(seq / "results.csv", newline="")))
     assert [r["status"] for r in rows] == [NO_ATTITUDE_STATUS] * 3
@@ -232,7 +215,7 @@ def test_sparse_star_mount_calibration(tmp_path):
     for the mount shift, the sparse-star filter refines it from single stars; the reported
     sigma shrinks and the lines of sight of the calibrated frames are within 1 px."""
     n = 60
-    sc = _scenario("far-3km", n, 1407, camera={"mount_error_deg": 0.25},
+    sc = tiff_scenario("far-3km", n, 1407, camera={"mount_error_deg": 0.25},
                    exposure={"auto": False, "fixed_s": 0.005})
     seq = simulate(sc, tmp_path / "seq", progress=False)[0]
     truth = list(csv.DictReader(open(seq / "truth.csv", newline="")))

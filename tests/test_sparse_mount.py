@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -20,19 +21,22 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from farnav import _core
-from farnav.camera import Camera
-from farnav.catalog import load_hipparcos
-from farnav.config import ColdStartConfig, PipelineConfig, load_config
-from farnav.errors import ConfigError, InputError
-from farnav.lost_in_space import ColdStart, ReferenceMountFilter, _StarLookup
-from farnav.pipeline import core_camera
-from farnav.simulate import override, preset_scenario, replace, simulate
+sys.path.insert(0, str(Path(__file__).parent))
+
+from cold_start_helpers import blank_attitude, tiff_scenario  # noqa: E402
+
+from farnav import _core  # noqa: E402
+from farnav.camera import Camera  # noqa: E402
+from farnav.catalog import load_hipparcos  # noqa: E402
+from farnav.config import ColdStartConfig, PipelineConfig, load_config  # noqa: E402
+from farnav.errors import ConfigError, InputError  # noqa: E402
+from farnav.lost_in_space import ColdStart, ReferenceMountFilter, _StarLookup  # noqa: E402
+from farnav.pipeline import core_camera  # noqa: E402
+from farnav.simulate import simulate  # noqa: E402
 
 ARCSEC = math.pi / (180.0 * 3600.0)
 EPOCH = 2012.3
 TOL_RAD = 1e-9
-_Q = ("q_body_from_j2000_x", "q_body_from_j2000_y", "q_body_from_j2000_z", "q_body_from_j2000_w")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -232,38 +236,18 @@ def test_filter_config_and_inputs_are_checked():
 # --- through the core: lockstep and farnav track ---
 
 
-def _scenario(preset: str, n_frames: int, seed: int, **tables):
-    sc = override(preset_scenario(preset), n_frames=n_frames, seed=seed)
-    tables["sequence"] = {"frame_format": "tiff", **tables.get("sequence", {})}
-    return replace(sc, **tables)
-
-
-def _blank_attitude(seq_dir: Path, frames) -> None:
-    (seq_dir / "attitude.aem").unlink(missing_ok=True)
-    tel = seq_dir / "telemetry.csv"
-    with open(tel, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for i in frames:
-        for k in _Q:
-            rows[i][k] = ""
-    with open(tel, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-
-
 @pytest.fixture(scope="module")
 def goal_sequences(tmp_path_factory) -> dict[str, Path]:
     """The cold start's goal cases (tests/test_lost_in_space.py): a 5 deg mount error, an
     attitude outage of the first 15 % and 5 % in the middle, 0 to 3 stars a frame."""
     root = tmp_path_factory.mktemp("goal")
-    out = {"mount5": simulate(_scenario("far-16km", 12, 1405, camera={"mount_error_deg": 5.0}),
+    out = {"mount5": simulate(tiff_scenario("far-16km", 12, 1405, camera={"mount_error_deg": 5.0}),
                               root / "mount5", progress=False)[0]}
     n = 40
-    out["outage"] = simulate(_scenario("far-16km", n, 1406, camera={"mount_error_deg": 0.3}),
+    out["outage"] = simulate(tiff_scenario("far-16km", n, 1406, camera={"mount_error_deg": 0.3}),
                              root / "outage", progress=False)[0]
-    _blank_attitude(out["outage"], list(range(int(0.15 * n))) + list(range(n // 2, n // 2 + 2)))
-    out["sparse"] = simulate(_scenario("far-3km", 60, 1407, camera={"mount_error_deg": 0.25},
+    blank_attitude(out["outage"], list(range(int(0.15 * n))) + list(range(n // 2, n // 2 + 2)))
+    out["sparse"] = simulate(tiff_scenario("far-3km", 60, 1407, camera={"mount_error_deg": 0.25},
                                        exposure={"auto": False, "fixed_s": 0.005}),
                              root / "sparse", progress=False)[0]
     return out
