@@ -56,6 +56,33 @@ def test_a_navigating_task_matches_navigate_and_evaluate_on_files(tmp_path):
                                                         rel=1e-6)
 
 
+def test_paper_mode_lines_of_sight_off_at_the_start_do_not_lock_the_filter_out():
+    """Paper mode's first lines of sight on day 2 are about 7 deg off (the a-priori mount before
+    star identification converges); the prior's wide covariance lets the first in, and the
+    filter then rejected every good one after it (1 of 295 used, 112 % range error) until the
+    lockout reran the batch at once."""
+    from farnav.navigate import NavConfig
+
+    spec = campaign_from_dict({"campaign": {"frames": 300, "modes": ["paper"], "navigation": True},
+                               "run": [{"preset": "argon-campaign", "seeds": [23],
+                                        "days": ["day2"]}]})
+    fr = run_task(spec.runs[0], spec.modes, spec.renderer, navigation=True)["frames"]
+    hit = np.asarray(fr["hit"], bool)
+    found = np.asarray(fr["target_found"], bool)
+    used = np.asarray(fr["nav_measurement_used"], bool)
+    assert (found[:16] & ~hit[:16]).sum() >= 10  # the case: wrong lines of sight come first
+    first_good = int(np.argmax(hit))
+    longest = run = 0
+    for h, u in zip(hit[first_good:], used[first_good:]):
+        run = run + 1 if h and not u else 0 if h else run
+        longest = max(longest, run)
+    assert longest <= NavConfig().lockout_rejections, longest
+    assert used[hit].mean() >= 0.95
+    assert "reset" in list(fr["nav_status"])
+    err = np.abs(np.asarray(fr["nav_range_err_pct"], float))
+    assert np.median(err[len(err) // 2:]) < 5.0
+
+
 def test_the_tables_carry_the_navigation_columns_and_metrics(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text(f"[campaign]\nframes = {FRAMES}\nmodes = [\"robust\"]\nnavigation = true\n"

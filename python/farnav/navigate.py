@@ -56,6 +56,10 @@ class NavConfig:
         update_iterations: iterations of the iterated EKF update. Default 3.
         max_consecutive_rejections: rejections in a row before the covariance is inflated.
         rejection_inflation: that inflation factor (covariance). Default 25.
+        lockout_rejections: rejections in a row after which the re-anchoring batch is rerun at
+            once (a filter that took wrong lines of sight, e.g. paper mode's before its mount
+            is calibrated, rejects the good ones after them; row status ``reset``); 0 waits
+            for the batch's interval. Default 5.
         iod_capacity: lines of sight the start-up batch can hold. Default 8000.
         iod_max_maneuvers: maneuvers the start-up batch can hold. Default 64.
         iod_min_span_s: shortest span of the start-up batch, s. Default 5900.
@@ -87,6 +91,7 @@ class NavConfig:
     update_iterations: int = 3
     max_consecutive_rejections: int = 40
     rejection_inflation: float = 25.0
+    lockout_rejections: int = 5
     iod_capacity: int = 8000
     iod_max_maneuvers: int = 64
     iod_min_span_s: float = 5900.0

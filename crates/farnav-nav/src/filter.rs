@@ -48,6 +48,11 @@ pub struct NavConfig {
     pub max_consecutive_rejections: usize,
     /// Factor on the covariance after `max_consecutive_rejections`. Default 25.
     pub rejection_inflation: f64,
+    /// Rejected lines of sight in a row after which the batch is rerun at once instead of at
+    /// its next interval, while it re-anchors the filter: a filter that took wrong lines of
+    /// sight its wide start covariance let in (those of a camera mount not yet calibrated, 7
+    /// deg off) then rejects every good one. 0 waits for the interval. Default 5.
+    pub lockout_rejections: usize,
     /// Capacity of the initial orbit determination's buffer of lines of sight. Default 8000.
     pub iod_capacity: usize,
     /// Capacity of its buffer of maneuvers. Default 64.
@@ -88,6 +93,7 @@ impl Default for NavConfig {
             update_iterations: 3,
             max_consecutive_rejections: 40,
             rejection_inflation: 25.0,
+            lockout_rejections: 5,
             iod_capacity: 8000,
             iod_max_maneuvers: 64,
             iod_min_span_s: 5900.0,
@@ -107,7 +113,7 @@ impl NavConfig {
     /// Check every field; the first bad one is named.
     pub fn validate(&self) -> Result<()> {
         let pos = |v: f64| v > 0.0 && v.is_finite();
-        let checks: [(bool, &'static str); 14] = [
+        let checks: [(bool, &'static str); 15] = [
             (self.semi_major_axis_m > 0.5 * crate::roe::R_EARTH && self.semi_major_axis_m < 1e9,
              "semi_major_axis_m"),
             (pos(self.sigma_los_arcsec), "sigma_los_arcsec"),
@@ -129,6 +135,7 @@ impl NavConfig {
              "iod_covariance_inflation"),
             ((1..=100).contains(&self.iod_max_iterations) && pos(self.iod_outlier_sigma)
              && self.iod_min_measurements >= 4, "iod_max_iterations"),
+            (self.lockout_rejections <= 1_000_000, "lockout_rejections"),
         ];
         for (ok, field) in checks {
             if !ok {
@@ -160,8 +167,9 @@ pub enum Status {
     Ok,
     /// No estimate yet: the batch has not fixed the range.
     Initialising,
-    /// The covariance would have become non-finite or the target was lost: it was reset (an
-    /// estimate exists, with the reset covariance).
+    /// The covariance would have become non-finite, or the target was lost (lines of sight
+    /// rejected in a row): the covariance was reset or inflated, or the state re-anchored on the
+    /// batch at once. An estimate exists.
     Reset,
 }
 
@@ -418,7 +426,7 @@ impl NavFilter {
                 return Ok(Estimate::empty(Status::Initialising));
             };
             self.iod.push_measurement(t, &m, g, &self.phi_run);
-            if let Some(sol) = self.iod.attempt(t, g, &self.phi_run, &self.cfg).filter(|s| s.accepted) {
+            if let Some(sol) = self.iod.attempt(t, g, &self.phi_run, &self.cfg, false).filter(|s| s.accepted) {
                 self.x = sol.x;
                 self.p = sol.p;
                 self.p_init = sol.p;
@@ -472,10 +480,18 @@ impl NavFilter {
         if self.batch_phase {
             if let Some(m) = los_rtn {
                 self.iod.push_measurement(t, &m, g, &self.phi_run);
-                if let Some(sol) = self.iod.attempt(t, g, &self.phi_run, &self.cfg) {
+                // Locked out: the rejected lines of sight may be the good ones. The batch, with
+                // its own outlier cut over all of them, decides at once.
+                let locked = self.cfg.lockout_rejections > 0
+                    && self.rejections >= self.cfg.lockout_rejections;
+                if let Some(sol) = self.iod.attempt(t, g, &self.phi_run, &self.cfg, locked) {
                     self.x = sol.x;
                     self.p = sol.p;
                     self.batch_phase = !(sol.accepted && self.cfg.batch_until_accepted);
+                    if locked {
+                        self.rejections = 0;
+                        status = Status::Reset;
+                    }
                 }
             }
         }
@@ -631,10 +647,13 @@ mod tests {
     /// Lines of sight of a target moving by the filter's own model (the numerical J2 state
     /// transition), with maneuvers, 20 arcsec.
     pub(crate) fn run(prior: bool, maneuvers: bool, seed: u64, hours: f64) -> (NavFilter, Vec<(f64, Estimate, Vec3)>) {
-        run_with(NavConfig::default(), prior, maneuvers, seed, hours)
+        run_with(NavConfig::default(), prior, maneuvers, seed, hours, 0)
     }
 
-    pub(crate) fn run_with(cfg: NavConfig, prior: bool, maneuvers: bool, seed: u64, hours: f64) -> (NavFilter, Vec<(f64, Estimate, Vec3)>) {
+    /// As [`run`], with `bad_first` lines of sight at the start 6.8 deg off (all the same way:
+    /// the a-priori camera mount of paper mode before star identification converges).
+    pub(crate) fn run_with(cfg: NavConfig, prior: bool, maneuvers: bool, seed: u64, hours: f64,
+                           bad_first: usize) -> (NavFilter, Vec<(f64, Estimate, Vec3)>) {
         let mut f = NavFilter::new(cfg.clone()).unwrap();
         let mut truth = Vec6::new(0.0, 30000.0, 0.0, 300.0, 0.0, 400.0);
         let mut noise = Noise(seed.wrapping_mul(0x9E3779B97F4A7C15) | 1);
@@ -671,7 +690,8 @@ mod tests {
             let u = p.normalize();
             let (e1, e2) = tangent_basis(&u);
             let s = 20.0 * ARCSEC;
-            let m = (u + e1 * s * noise.normal() + e2 * s * noise.normal()).normalize();
+            let off = if k < bad_first { 6.8f64.to_radians().tan() } else { 0.0 };
+            let m = (u + e1 * (off + s * noise.normal()) + e2 * s * noise.normal()).normalize();
             let m_j2000 = g.dcm_rtn_from_j2000.transpose() * m;
             let e = f.update(t, &g, Some(&m_j2000)).unwrap();
             out.push((t, e, p));
@@ -709,6 +729,34 @@ mod tests {
         let off = p.normalize() + tangent_basis(&p.normalize()).0 * 0.5f64.to_radians();
         let e = f.update(t, &g, Some(&(g.dcm_rtn_from_j2000.transpose() * off.normalize()))).unwrap();
         assert!(!e.measurement_used && e.nis > 100.0);
+    }
+
+    /// The longest run of good lines of sight (after the first `bad_first`) the filter rejected.
+    fn longest_rejected_run(out: &[(f64, Estimate, Vec3)], bad_first: usize) -> usize {
+        let (mut run, mut longest) = (0, 0);
+        for (_, e, _) in &out[bad_first..] {
+            run = if e.measurement_used { 0 } else { run + 1 };
+            longest = longest.max(run);
+        }
+        longest
+    }
+
+    #[test]
+    fn filter_locked_out_by_lines_of_sight_seven_degrees_off_reruns_the_batch_at_once() {
+        // The prior's covariance lets the first bad line of sight in (2.4 sigma), the others
+        // follow, and then every good one is rejected: the lockout reruns the batch at once.
+        let bad = 12;
+        let cfg = NavConfig::default();
+        let (_, out) = run_with(cfg.clone(), true, true, 11, 6.0, bad);
+        let longest = longest_rejected_run(&out, bad);
+        assert!(longest <= cfg.lockout_rejections, "{longest} good lines of sight in a row rejected");
+        assert!(out[bad..].iter().any(|(_, e, _)| e.status == Status::Reset));
+        let (_, e, p) = out.last().unwrap();
+        let err = (e.range_m - p.norm()).abs() / p.norm();
+        assert!(err < 0.05, "range error {err}");
+        // Without it the filter waits for the batch's next interval (600 s, 20 rows).
+        let (_, out) = run_with(NavConfig { lockout_rejections: 0, ..cfg }, true, true, 11, 6.0, bad);
+        assert!(longest_rejected_run(&out, bad) > 10);
     }
 
     #[test]

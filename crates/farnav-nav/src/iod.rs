@@ -166,10 +166,11 @@ impl Iod {
         self.mans.push(Man { t, dv: *dv, var, bi });
     }
 
-    /// Try the batch at time `t_now` (the time of the last line of sight, geometry `g_now`).
+    /// Try the batch at time `t_now` (the time of the last line of sight, geometry `g_now`);
+    /// `now` skips the wait for the next interval (a filter locked out of its lines of sight).
     /// Returns the ROE and covariance at `t_now` when the batch is accepted.
-    pub(crate) fn attempt(&mut self, t_now: f64, g_now: &ChaserGeometry, phi_now: &Mat6, cfg: &NavConfig)
-        -> Option<Solution> {
+    pub(crate) fn attempt(&mut self, t_now: f64, g_now: &ChaserGeometry, phi_now: &Mat6, cfg: &NavConfig,
+                          now: bool) -> Option<Solution> {
         let n = self.meas.len();
         let with_prior = self.prior.is_some() || self.anchored;
         if n < if with_prior { 4 } else { cfg.iod_min_measurements } {
@@ -177,8 +178,8 @@ impl Iod {
         }
         let t0 = self.epoch();
         let interval = if with_prior { cfg.iod_prior_interval_s } else { cfg.iod_interval_s };
-        if (!with_prior && t_now - t0 < cfg.iod_min_span_s) || t_now - self.last_attempt < interval
-            || self.closed || self.meas.len() >= self.cap_meas {
+        if (!with_prior && t_now - t0 < cfg.iod_min_span_s)
+            || (!now && t_now - self.last_attempt < interval) || self.closed || self.meas.len() >= self.cap_meas {
             return None;
         }
         self.last_attempt = t_now;

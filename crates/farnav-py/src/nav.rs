@@ -39,6 +39,7 @@ fn config_to_dict<'py>(py: Python<'py>, c: &NavConfig) -> PyResult<Bound<'py, Py
     d.set_item("update_iterations", c.update_iterations)?;
     d.set_item("max_consecutive_rejections", c.max_consecutive_rejections)?;
     d.set_item("rejection_inflation", c.rejection_inflation)?;
+    d.set_item("lockout_rejections", c.lockout_rejections)?;
     d.set_item("iod_capacity", c.iod_capacity)?;
     d.set_item("iod_max_maneuvers", c.iod_max_maneuvers)?;
     d.set_item("iod_min_span_s", c.iod_min_span_s)?;
@@ -81,6 +82,7 @@ fn config_from_dict(obj: Option<&Bound<'_, PyDict>>) -> PyResult<NavConfig> {
             "update_iterations" => c.update_iterations = u()?,
             "max_consecutive_rejections" => c.max_consecutive_rejections = u()?,
             "rejection_inflation" => c.rejection_inflation = f()?,
+            "lockout_rejections" => c.lockout_rejections = u()?,
             "iod_capacity" => c.iod_capacity = u()?,
             "iod_max_maneuvers" => c.iod_max_maneuvers = u()?,
             "iod_min_span_s" => c.iod_min_span_s = f()?,
