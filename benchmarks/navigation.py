@@ -8,9 +8,11 @@ execution errors (3 %, 1 deg). Each case is navigated with the prior the simulat
 off in range) and without it.
 
 With ``--pipeline DAY [DAY ...]`` the lines of sight come instead from the image pipeline: the
-argon-campaign days named are rendered (``farnav simulate``), tracked (``farnav track``, robust
-mode), navigated (``farnav navigate``) and scored (``farnav evaluate``'s navigation metrics), each
-with and without the prior; the table goes to ``--out`` (default ``navigation-pipeline.md``).
+argon-campaign days named are rendered and tracked in robust mode in memory, as a campaign task
+does (fast renderer; ``tests/test_campaign_navigation.py`` checks that a task navigates exactly
+as ``farnav simulate``, ``track``, ``navigate`` and ``evaluate`` do on the written sequence),
+navigated and scored each with and without the prior; the table goes to ``--out`` (default
+``navigation-pipeline.md``). ``--frames N`` shortens each day (a quick look).
 
 Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``,
 ``python benchmarks/navigation.py --pipeline day1 day3 --seeds 23``.
@@ -57,53 +59,68 @@ def _cases(seed: int) -> dict:
     return {"argon-campaign": argon, "approach-day": day, "two-days-no-maneuvers": still}
 
 
-def _pipeline(days: list[str], seeds: list[int], out: Path) -> int:
+def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None = None) -> int:
     """Navigation on lines of sight from the image pipeline (see the module doc)."""
-    from farnav.evaluate import evaluate_sequences
-    from farnav.simulate import simulate
-    from farnav.track import track_sequence
+    from farnav.campaign import campaign_from_dict
+    from farnav.campaign.navigation import navigate_run, navigation_inputs
+    from farnav.campaign.tasks import run_task
+    from farnav.simulate.engine import SequenceSimulator, World
 
     rows = []
-    work = Path(tempfile.mkdtemp(prefix="farnav-nav-pipe-"))
-    try:
-        for seed in seeds:
-            sc = _cases(seed)["argon-campaign"]
-            sel = tuple(d for d in sc.campaign.days if d.name in days)
-            sc = dataclasses.replace(sc, campaign=dataclasses.replace(sc.campaign, days=sel))
-            t0 = time.perf_counter()
-            dirs = simulate(sc, work / f"s{seed}", progress=False)
-            t_sim = time.perf_counter() - t0
-            for d in dirs:
+    for seed in seeds:
+        head = {"modes": ["robust"], "navigation": False}
+        if frames:
+            head["frames"] = frames
+        spec = campaign_from_dict({"campaign": head,
+                                   "run": [{"preset": "argon-campaign", "seeds": [seed],
+                                            "days": list(days)}]})
+        for run in tqdm(spec.runs, desc=f"pipeline seed {seed}", unit="day"):
+            res = run_task(run, ("robust",), "fast", keep_los=True)
+            los = res["los_j2000"]["robust"]
+            t = np.asarray(res["frames"]["t_j2000_s"], float)
+            sim = SequenceSimulator(World(run.scenario, fast_render=True), run.day)
+            orbit, maneuvers, prior = navigation_inputs(sim)
+            false = np.asarray(res["frames"]["false_target"], bool)
+            for with_prior in (True, False):
                 t0 = time.perf_counter()
-                track_sequence(d, progress=False, mode="robust")
-                t_track = time.perf_counter() - t0
-                ev = evaluate_sequences([(d, d / "results.csv")], write_json=False).total
-                for prior in (True, False):
-                    if not prior:
-                        (d / "target_prior.toml").unlink(missing_ok=True)
-                    t0 = time.perf_counter()
-                    s = navigate(d, out=d / "nav.csv")
-                    dt = time.perf_counter() - t0
-                    m = navigation_metrics(d / "nav.csv", d / "truth.csv")
-                    rows.append(dict(seq=d.name, seed=seed, prior=prior, rows=s.rows,
-                                     used=s.used, found=s.measurements, secs=dt,
-                                     hit=ev["hit_rate_pct"], t_sim=t_sim, t_track=t_track, **m))
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+                cols, m = navigate_run(t, los, sim,
+                                       (orbit, maneuvers, prior if with_prior else None))
+                dt = time.perf_counter() - t0
+                used = np.asarray(cols["nav_measurement_used"], bool)
+                rows.append(dict(seq=run.day_name, seed=seed, prior=with_prior, rows=len(t),
+                                 used=int(used.sum()), found=int(np.isfinite(los).all(1).sum()),
+                                 false_used=int((used & false).sum()),
+                                 hit=res["metrics"]["robust"]["hit_rate_pct"], secs=dt,
+                                 t_track=res["seconds"], **m))
     lines = ["# Navigation on lines of sight from the image pipeline", "",
              "Produced by `benchmarks/navigation.py --pipeline` (argon-campaign days rendered by "
-             "the simulator, tracked in robust mode, navigated with and without the prior 20 % "
-             "off in range; GNSS noise 3 m / 3 cm/s, maneuver execution errors 3 % / 1 deg).", "",
-             "| sequence | seed | prior | rows | lines of sight | used | hit rate % "
-             "| range err median % | 2nd half median % | 2nd half p95 % | within 3 sigma % "
-             "| navigate s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "the simulator in memory, fast renderer, tracked in robust mode as a campaign task "
+             "does, navigated with and without the prior 20 % off in range; GNSS noise 3 m / "
+             "3 cm/s, maneuver execution errors 3 % / 1 deg). Seeds: "
+             + ", ".join(map(str, seeds)) + ".", "",
+             "| sequence | seed | prior | rows | lines of sight | used | false targets used "
+             "| hit rate % | range err median % | p95 % | 2nd half median % | 2nd half p95 % "
+             "| within 3 sigma % | navigate s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(
             f"| {r['seq']} | {r['seed']} | {'yes' if r['prior'] else 'no'} | {r['rows']} "
-            f"| {r['found']} | {r['used']} | {r['hit']:.1f} | {r['nav_range_err_median_pct']:.2f} "
+            f"| {r['found']} | {r['used']} | {r['false_used']} | {r['hit']:.1f} "
+            f"| {r['nav_range_err_median_pct']:.2f} | {r['nav_range_err_p95_pct']:.2f} "
             f"| {r['nav_range_err_median_2nd_half_pct']:.2f} "
             f"| {r['nav_range_err_p95_2nd_half_pct']:.2f} | {r['nav_within_3sigma_pct']:.1f} "
             f"| {r['secs']:.1f} |")
+    lines += ["", "## Summary (over days and seeds)", "",
+              "| prior | 2nd half median range error %: median | worst | within 3 sigma %: "
+              "median | worst | rows/s |", "|---|---|---|---|---|---|"]
+    for with_prior in (True, False):
+        sel = [r for r in rows if r["prior"] == with_prior]
+        med = [r["nav_range_err_median_2nd_half_pct"] for r in sel]
+        win = [r["nav_within_3sigma_pct"] for r in sel]
+        rate = sum(r["rows"] for r in sel) / sum(r["secs"] for r in sel)
+        lines.append(f"| {'yes' if with_prior else 'no'} | {np.nanmedian(med):.2f} "
+                     f"| {np.nanmax(med):.2f} | {np.nanmedian(win):.1f} | {np.nanmin(win):.1f} "
+                     f"| {rate:.0f} |")
     out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
@@ -113,13 +130,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[23, 24, 25])
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--frames", type=int, default=None,
+                    help="with --pipeline: frames per day (default the days' own)")
     ap.add_argument("--pipeline", nargs="+", metavar="DAY", default=None,
                     help="argon-campaign days to render and track instead of synthetic lines "
                          "of sight")
     a = ap.parse_args()
     if a.pipeline:
         return _pipeline(a.pipeline, a.seeds,
-                         a.out or Path(__file__).with_name("navigation-pipeline.md"))
+                         a.out or Path(__file__).with_name("navigation-pipeline.md"), a.frames)
     a.out = a.out or Path(__file__).with_name("navigation.md")
     rows = []
     work = Path(tempfile.mkdtemp(prefix="farnav-nav-bench-"))

@@ -205,7 +205,7 @@ def _progress_reporter(topic: str | None, run_id: str) -> Any:
 
 def run_task(run: Any, modes: tuple[str, ...], renderer: str,
              fault: dict | None = None, progress_topic: str | None = None,
-             navigation: bool = False) -> dict:
+             navigation: bool = False, keep_los: bool = False) -> dict:
     """Simulate one run in memory, track it in each mode, score it (and navigate it).
 
     Args:
@@ -218,6 +218,8 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
             :data:`PROGRESS_EVERY`), or None.
         navigation: also navigate each mode's lines of sight
             (:mod:`farnav.campaign.navigation`): ``nav_*`` frame columns and metrics.
+        keep_los: also return each mode's lines of sight, ``"los_j2000": {mode: (n, 3)}``
+            (J2000, NaN where none was reported), to navigate them again (benchmarks).
 
     Returns:
         ``{"run_id", "frames": {column: array}, "metrics": {mode: evaluate metrics},
@@ -300,9 +302,12 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
                 extra.setdefault(c, []).append(v)
     out = {c: _concat(v) for c, v in cols.items()}
     out.update({c: _concat(v) for c, v in extra.items()})
-    return {"run_id": run.run_id, "frames": out, "metrics": metrics, "n_frames": n,
+    done = {"run_id": run.run_id, "frames": out, "metrics": metrics, "n_frames": n,
             "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
             "worker_pid": os.getpid()}
+    if keep_los:
+        done["los_j2000"] = {m: np.asarray(tracked[m][0].los_j2000, float) for m in modes}
+    return done
 
 
 def _concat(parts: list) -> Any:
