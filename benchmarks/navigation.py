@@ -12,7 +12,8 @@ argon-campaign days named are rendered and tracked in robust mode in memory, as 
 does (fast renderer; ``tests/test_campaign_navigation.py`` checks that a task navigates exactly
 as ``farnav simulate``, ``track``, ``navigate`` and ``evaluate`` do on the written sequence),
 navigated and scored each with and without the prior; the table goes to ``--out`` (default
-``navigation-pipeline.md``). ``--frames N`` shortens each day (a quick look).
+``navigation-pipeline.md``). ``--mode paper`` tracks in paper mode instead, ``--frames N``
+shortens each day (a quick look).
 
 Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``,
 ``python benchmarks/navigation.py --pipeline day1 day3 --seeds 23``.
@@ -59,7 +60,8 @@ def _cases(seed: int) -> dict:
     return {"argon-campaign": argon, "approach-day": day, "two-days-no-maneuvers": still}
 
 
-def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None = None) -> int:
+def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None = None,
+              mode: str = "robust") -> int:
     """Navigation on lines of sight from the image pipeline (see the module doc)."""
     from farnav.campaign import campaign_from_dict
     from farnav.campaign.navigation import navigate_run, navigation_inputs
@@ -68,15 +70,15 @@ def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None =
 
     rows = []
     for seed in seeds:
-        head = {"modes": ["robust"], "navigation": False}
+        head = {"modes": [mode], "navigation": False}
         if frames:
             head["frames"] = frames
         spec = campaign_from_dict({"campaign": head,
                                    "run": [{"preset": "argon-campaign", "seeds": [seed],
                                             "days": list(days)}]})
         for run in tqdm(spec.runs, desc=f"pipeline seed {seed}", unit="day"):
-            res = run_task(run, ("robust",), "fast", keep_los=True)
-            los = res["los_j2000"]["robust"]
+            res = run_task(run, (mode,), "fast", keep_los=True)
+            los = res["los_j2000"][mode]
             t = np.asarray(res["frames"]["t_j2000_s"], float)
             sim = SequenceSimulator(World(run.scenario, fast_render=True), run.day)
             orbit, maneuvers, prior = navigation_inputs(sim)
@@ -90,11 +92,11 @@ def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None =
                 rows.append(dict(seq=run.day_name, seed=seed, prior=with_prior, rows=len(t),
                                  used=int(used.sum()), found=int(np.isfinite(los).all(1).sum()),
                                  false_used=int((used & false).sum()),
-                                 hit=res["metrics"]["robust"]["hit_rate_pct"], secs=dt,
+                                 hit=res["metrics"][mode]["hit_rate_pct"], secs=dt,
                                  t_track=res["seconds"], **m))
     lines = ["# Navigation on lines of sight from the image pipeline", "",
              "Produced by `benchmarks/navigation.py --pipeline` (argon-campaign days rendered by "
-             "the simulator in memory, fast renderer, tracked in robust mode as a campaign task "
+             f"the simulator in memory, fast renderer, tracked in {mode} mode as a campaign task "
              "does, navigated with and without the prior 20 % off in range; GNSS noise 3 m / "
              "3 cm/s, maneuver execution errors 3 % / 1 deg). Seeds: "
              + ", ".join(map(str, seeds)) + ".", "",
@@ -130,6 +132,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, nargs="+", default=[23, 24, 25])
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--mode", choices=("robust", "paper"), default="robust",
+                    help="with --pipeline: the pipeline mode (default robust)")
     ap.add_argument("--frames", type=int, default=None,
                     help="with --pipeline: frames per day (default the days' own)")
     ap.add_argument("--pipeline", nargs="+", metavar="DAY", default=None,
@@ -137,8 +141,9 @@ def main() -> int:
                          "of sight")
     a = ap.parse_args()
     if a.pipeline:
-        return _pipeline(a.pipeline, a.seeds,
-                         a.out or Path(__file__).with_name("navigation-pipeline.md"), a.frames)
+        name = "navigation-pipeline.md" if a.mode == "robust" else f"navigation-pipeline-{a.mode}.md"
+        return _pipeline(a.pipeline, a.seeds, a.out or Path(__file__).with_name(name), a.frames,
+                         a.mode)
     a.out = a.out or Path(__file__).with_name("navigation.md")
     rows = []
     work = Path(tempfile.mkdtemp(prefix="farnav-nav-bench-"))
