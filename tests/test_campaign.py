@@ -338,6 +338,41 @@ def test_a_task_that_kills_its_worker_is_retried_and_a_failing_one_is_reported(t
     assert "12/12" in capfd.readouterr().err.replace(" ", "")
 
 
+def test_saved_sequences_are_the_frames_the_campaign_tracked(tmp_path):
+    from farnav.evaluate import evaluate_sequences
+    from farnav.track import track_sequence
+
+    spec = campaign_from_dict({"campaign": {"frames": 10, "modes": ["robust"],
+                                            "save_sequences": True},
+                               "run": [{"preset": "far-16km", "seeds": [4]},
+                                       {"preset": "argon-campaign", "days": ["day2"]}]})
+    out = tmp_path / "out"
+    run_campaign(spec, out, workers=1, progress=False)
+    frames, runs = _tables(out)
+    saved = sorted(p.name for p in (out / "sequences").iterdir())
+    assert saved == sorted(runs["run_id"])
+    for rid in saved:
+        seq = out / "sequences" / rid
+        assert len(list((seq / "frames").iterdir())) == 10
+        assert (seq / "truth.csv").is_file() and (seq / "camera.toml").is_file()
+        track_sequence(seq, results_path=seq / "r.csv", mode="robust", progress=False)
+        ev = evaluate_sequences([(seq, seq / "r.csv")], write_json=False).total
+        row = runs["run_id"].index(rid)
+        for key in ("n_frames", "n_visible", "n_reported", "n_hits"):
+            assert runs[key][row] == ev[key], (rid, key)
+        assert runs["x_err_lt_1px_pct"][row] == pytest.approx(ev["x_err_lt_1px_pct"], abs=1e-9)
+    # Nothing half-written beside them.
+    assert [p.name for p in (out / "sequences").iterdir() if p.name.startswith(".")] == []
+
+
+def test_save_sequences_must_be_a_boolean(tmp_path, capsys):
+    path = _write(tmp_path, MINIMAL.replace("[campaign]", "[campaign]\nsave_sequences = 1"))
+    assert main(["-q", "campaign", str(path), str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "campaign.save_sequences" in err and str(path) in err
+    assert not (tmp_path / "out").exists()
+
+
 # --------------------------------------------------------------------------------------------
 # The summary's statistics
 

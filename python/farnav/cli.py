@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import warnings
 from collections.abc import Sequence
@@ -118,6 +119,8 @@ def _cmd_campaign(a: argparse.Namespace) -> int:
     else:
         spec = load_campaign(a.campaign, frames=a.frames)
         out = a.out
+    if a.save_sequences:
+        spec = dataclasses.replace(spec, save_sequences=True)
     result = run_campaign(spec, out, scheduler=a.scheduler, workers=a.workers,
                           progress=not a.quiet)
     print(result.markdown)
@@ -226,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, default=2,
                    help="LocalCluster worker processes without --scheduler (default 2)")
     c.add_argument("--frames", type=int, default=None, help="override the frames per run")
+    c.add_argument("--save-sequences", action="store_true",
+                   help="also write every run's sequence (frames, telemetry, truth) into "
+                        "OUT/sequences/RUN_ID ([campaign] save_sequences)")
     c.set_defaults(func=_cmd_campaign)
 
     v = sub.add_parser("visibility", help=(

@@ -11,6 +11,7 @@ task simulates its frames in memory, tracks them in every mode and scores them
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -75,11 +76,16 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, *, scheduler: str | No
     from ..simulate.engine import build_camera
     from .report import Summary
     from .tables import frames_table, runs_table, write_parquet
+    from .tasks import unpack_sequence
 
     out = Path(out_dir)
     with open_client(scheduler, workers) as (client, info):
         outcomes = run_tasks(spec, client, info, progress=progress, retries=retries, fault=fault)
     out.mkdir(parents=True, exist_ok=True)
+    for o in outcomes:
+        data = o.result.pop("sequence_tar", None) if o.result else None
+        if data is not None:
+            unpack_sequence(data, out / "sequences" / _dir_name(o.run.run_id))
     frames = frames_table(spec, outcomes)
     runs = runs_table(spec, outcomes)
     write_parquet(frames, out / "frames.parquet")
@@ -100,3 +106,8 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, *, scheduler: str | No
         fh.write("\n")
     return CampaignResult(spec=spec, frames=frames, runs=runs, engine=info, outcomes=outcomes,
                           markdown=md, out_dir=out)
+
+
+def _dir_name(run_id: str) -> str:
+    """``run_id`` as one directory name (path separators and other odd characters as ``_``)."""
+    return re.sub(r"[^A-Za-z0-9._#+-]", "_", run_id)

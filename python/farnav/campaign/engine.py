@@ -123,7 +123,8 @@ def run_tasks(spec: CampaignSpec, client: Any, info: EngineInfo, progress: bool 
     for i in order:
         run = spec.runs[i]
         fut = client.submit(run_task, run, spec.modes, spec.renderer, fault,
-                            topic if progress else None, spec.navigation, pure=False,
+                            topic if progress else None, spec.navigation,
+                            save_sequence=spec.save_sequences, pure=False,
                             retries=retries,
                             key=f"farnav-campaign-{run.run_id}-{uuid.uuid4().hex[:8]}")
         futures[fut] = i

@@ -9,6 +9,8 @@ A campaign file (TOML)::
     renderer = "fast"             # "fast" (Rust) or "reference" (the Python renderer)
     navigation = false            # also navigate each mode's lines of sight (farnav navigate)
                                   # and score the relative orbit (nav_* columns and metrics)
+    save_sequences = false        # also write each run as a sequence directory (PNG frames,
+                                  # telemetry, truth) into OUT/sequences/<run_id>
 
     [[run]]
     preset = "far-16km"           # a simulator preset, or scenario = "file.toml" (relative to
@@ -109,6 +111,8 @@ class CampaignSpec:
             or "".
         navigation: navigate each mode's lines of sight in every run (``farnav navigate``'s
             filter) and score the relative orbit against the truth.
+        save_sequences: also write every run as the sequence directory ``farnav simulate``
+            writes (frames as PNG or the scenario's format), into ``OUT/sequences/<run_id>``.
     """
 
     name: str
@@ -119,6 +123,7 @@ class CampaignSpec:
     source: Path | None = None
     reference: str = ""
     navigation: bool = False
+    save_sequences: bool = False
 
     @property
     def n_frames(self) -> int:
@@ -265,7 +270,8 @@ def draw(spec: Any, seed: int, name: str) -> Any:
 # --------------------------------------------------------------------------------------------
 # Files and presets
 
-_CAMPAIGN_KEYS = {"name", "frames", "modes", "renderer", "reference", "description", "navigation"}
+_CAMPAIGN_KEYS = {"name", "frames", "modes", "renderer", "reference", "description", "navigation",
+                  "save_sequences"}
 _RUN_KEYS = {"preset", "scenario", "seeds", "n_seeds", "first_seed", "frames", "days",
              "dispersions", "name"}
 
@@ -433,13 +439,14 @@ def campaign_from_dict(doc: dict, source: Path | None = None, name: str = "campa
     if reference not in ("", "argon"):
         raise CampaignError(f"unknown reference table {reference!r} (known: argon)",
                             path=source, field="campaign.reference")
-    navigation = head.get("navigation", False)
-    if not isinstance(navigation, bool):
-        raise CampaignError(f"expected true or false, got {navigation!r}", path=source,
-                            field="campaign.navigation")
+    flags = {}
+    for key in ("navigation", "save_sequences"):
+        flags[key] = head.get(key, False)
+        if not isinstance(flags[key], bool):
+            raise CampaignError(f"expected true or false, got {flags[key]!r}", path=source,
+                                field=f"campaign.{key}")
     return CampaignSpec(name=str(cname), modes=tuple(modes), renderer=renderer, runs=tuple(runs),
-                        parameters=tuple(params), source=source, reference=reference,
-                        navigation=navigation)
+                        parameters=tuple(params), source=source, reference=reference, **flags)
 
 
 def load_campaign(path: str | Path, frames: int | None = None) -> CampaignSpec:

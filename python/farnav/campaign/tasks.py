@@ -205,7 +205,8 @@ def _progress_reporter(topic: str | None, run_id: str) -> Any:
 
 def run_task(run: Any, modes: tuple[str, ...], renderer: str,
              fault: dict | None = None, progress_topic: str | None = None,
-             navigation: bool = False, keep_los: bool = False) -> dict:
+             navigation: bool = False, keep_los: bool = False,
+             save_sequence: bool = False) -> dict:
     """Simulate one run in memory, track it in each mode, score it (and navigate it).
 
     Args:
@@ -220,6 +221,9 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
             (:mod:`farnav.campaign.navigation`): ``nav_*`` frame columns and metrics.
         keep_los: also return each mode's lines of sight, ``"los_j2000": {mode: (n, 3)}``
             (J2000, NaN where none was reported), to navigate them again (benchmarks).
+        save_sequence: also return the run as the sequence directory ``farnav simulate``
+            writes, packed as an uncompressed tar (``"sequence_tar"``, bytes): the client, which
+            may not share a filesystem with the worker, unpacks it.
 
     Returns:
         ``{"run_id", "frames": {column: array}, "metrics": {mode: evaluate metrics},
@@ -307,7 +311,56 @@ def run_task(run: Any, modes: tuple[str, ...], renderer: str,
             "worker_pid": os.getpid()}
     if keep_los:
         done["los_j2000"] = {m: np.asarray(tracked[m][0].los_j2000, float) for m in modes}
+    if save_sequence:
+        done["sequence_tar"] = sequence_tar(sim)
     return done
+
+
+def sequence_tar(sim: Any) -> bytes:
+    """The sequence directory that ``farnav simulate`` writes for ``sim``, as tar bytes.
+
+    The frames are rendered again (the renderer is deterministic: the same frames as those
+    tracked), into a temporary directory of the worker.
+    """
+    import io
+    import tarfile
+    import tempfile
+
+    from ..simulate.engine import write_sequence
+
+    buf = io.BytesIO()
+    with tempfile.TemporaryDirectory(prefix="farnav-campaign-") as td:
+        seq = write_sequence(sim, Path(td) / "seq", progress=False)
+        with tarfile.open(fileobj=buf, mode="w") as tar:
+            for f in sorted(seq.rglob("*")):
+                tar.add(f, arcname=f.relative_to(seq).as_posix(), recursive=False)
+    return buf.getvalue()
+
+
+def unpack_sequence(data: bytes, out_dir: Path) -> Path:
+    """Unpack :func:`sequence_tar` bytes into ``out_dir`` (replaced as a whole: unpacked beside
+    it first, then renamed, so that an interrupted unpack leaves no half-written sequence)."""
+    import io
+    import shutil
+    import tarfile
+    import tempfile
+
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r") as tar:
+            if hasattr(tarfile, "data_filter"):
+                tar.extractall(tmp, filter="data")
+            else:  # Python < 3.11.4: the names come from our own worker
+                tar.extractall(tmp)  # noqa: S202
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
 
 
 def _concat(parts: list) -> Any:
