@@ -34,6 +34,6 @@ def test_readme_table_is_found():
 def test_campaign_reproduces_the_readme_table(tmp_path):
     out = tmp_path / "campaign"
     assert main(["-q", "campaign", str(out), "--workers", "2"]) == 0
-    got = (out / "campaign.md").read_text(encoding="utf-8").strip()
+    got = readme_campaign_table((out / "campaign.md").read_text(encoding="utf-8"))
     want = readme_campaign_table(README.read_text(encoding="utf-8"))
     assert got == want, f"farnav campaign gives\n{got}\nthe README says\n{want}"
