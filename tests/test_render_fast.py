@@ -186,3 +186,38 @@ def test_the_canvas_gives_the_frames_of_a_fresh_image_and_is_cleared():
         b = s.read_out(canvas, 0.5, np.random.default_rng([9, k]))
         np.testing.assert_array_equal(a, b)
         assert not canvas.signal().any()
+
+
+@pytest.mark.parametrize("x0, y0", [(5, 7), (-4, -3), (36, 26), (-9, 2), (41, 0)])
+def test_a_patch_on_the_canvas_is_the_reference_add_and_is_read_out(x0, y0):
+    """Sensor.add_patch onto the SimCanvas (clipped, its blocks marked) against slicing it into
+    an array: the same signal, and the same frame as reading out that array."""
+    patch = np.random.default_rng(3).uniform(0.0, 3000.0, (6, 9))
+    ref, fast = _sensor(False), _sensor(True)
+    arr = ref.canvas()
+    ref.add_patch(arr, patch, x0, y0)
+    canvas = fast.canvas()
+    fast.add_patch(canvas, patch, x0, y0)
+    np.testing.assert_array_equal(canvas.signal(), arr)
+    inside = patch[max(0, -y0):max(0, 30 - y0), max(0, -x0):max(0, 40 - x0)]
+    assert arr.sum() == pytest.approx(inside.sum())
+    a = fast.read_out(arr, 0.5, np.random.default_rng(8))
+    b = fast.read_out(canvas, 0.5, np.random.default_rng(8))
+    np.testing.assert_array_equal(a, b)
+    assert not canvas.signal().any()
+
+
+def test_a_bad_patch_is_an_input_error_and_changes_nothing():
+    from farnav import _core
+    from farnav.errors import InputError
+
+    canvas = _core.SimCanvas(20, 10)
+    with pytest.raises(InputError, match="C-contiguous"):
+        canvas.add_patch(np.ones((4, 6))[:, ::2], 0, 0)
+    with pytest.raises(InputError, match="patch value"):
+        canvas.add_patch(np.array([[1.0, np.nan]]), 0, 0)
+    with pytest.raises(TypeError):
+        canvas.add_patch(np.ones((2, 2), np.float32), 0, 0)
+    assert not canvas.signal().any()
+    canvas.add_patch(np.ones((3, 4)), 18, -1)               # clipped to 2 x 2
+    assert canvas.signal().sum() == 4.0 and canvas.signal()[0:2, 18:20].sum() == 4.0

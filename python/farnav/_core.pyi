@@ -531,6 +531,15 @@ class SimCanvas:
                     offsets: _ArrayLike, defocus_radius_px: float = 0.0,
                     max_blur_steps: int = 64) -> _FloatArray:
         """:func:`sim_draw_stamps` onto the canvas; (n,) each stamp's peak, DN."""
+    def add_patch(self, patch: _ArrayLike, x0: int, y0: int) -> None:
+        """Add ``patch`` (float64, (rows, cols), C-contiguous, DN) with its top-left pixel at
+        column ``x0``, row ``y0``, clipped at the frame's borders; the blocks of pixels it
+        reached are read out like those of a stamp.
+
+        Raises:
+            InputError: a patch that is not C-contiguous float64 or holds a value that is not
+                finite (the canvas is then unchanged).
+        """
     def read_out(self, gain_dn_per_e: float, read_noise_dn: float, bias_dn: float,
                  sky_dn: float, dark_dn: float, saturation: float,
                  cosmic_rays_per_frame: float, cosmic_ray_dn: float,

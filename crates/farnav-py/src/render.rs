@@ -1,4 +1,5 @@
-//! Bindings of farnav-sim, the simulator's fast renderer: `sim_draw_stamps` and `sim_read_out`.
+//! Bindings of farnav-sim, the simulator's fast renderer: `sim_draw_stamps`, `sim_read_out` and
+//! `SimCanvas`.
 //!
 //! Used by the simulator's fast path; argument errors are `farnav.errors.InputError`s through
 //! `errors.rs`, like every other binding's.
@@ -232,6 +233,18 @@ impl PySimCanvas {
             .detach(|| inner.draw_stamps(&sources, sigma_px, &off, defocus_radius_px, max_blur_steps))
             .map_err(value_err)?;
         Ok(PyArray1::from_vec(py, peaks))
+    }
+
+    /// Add `patch` (float64, rows x cols, C-contiguous, DN) with its top-left pixel at column
+    /// `x0`, row `y0`, clipped at the borders; the blocks it reached are read out.
+    fn add_patch<'py>(&mut self, py: Python<'py>, patch: PyReadonlyArray2<'py, f64>, x0: i64, y0: i64) -> PyResult<()> {
+        let shape = patch.as_array().shape().to_vec();
+        let (ph, pw) = (shape[0], shape[1]);
+        let values = patch
+            .as_slice()
+            .map_err(|_| value_err("patch must be a C-contiguous float64 array (numpy.ascontiguousarray)"))?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.add_patch(values, pw, ph, x0, y0)).map_err(value_err)
     }
 
     /// `sim_read_out` of the canvas, which is cleared for the next frame.

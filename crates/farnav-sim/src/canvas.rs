@@ -61,6 +61,55 @@ impl Canvas {
         )
     }
 
+    /// Add `patch` (row-major, `patch_width` x `patch_height`, DN) with its top-left pixel at
+    /// column `x0`, row `y0`, clipped at the frame's borders (the part outside is dropped), and
+    /// mark the blocks it reached. For a source drawn elsewhere and changed before it lands,
+    /// such as a target clipped at full well. A patch of the wrong length or with a value that
+    /// is not finite is an error, and the canvas is left as it was.
+    pub fn add_patch(
+        &mut self,
+        patch: &[f64],
+        patch_width: usize,
+        patch_height: usize,
+        x0: i64,
+        y0: i64,
+    ) -> Result<(), SimError> {
+        let expected = patch_width.checked_mul(patch_height).ok_or(SimError::Length {
+            what: "patch",
+            expected: usize::MAX,
+            got: patch.len(),
+        })?;
+        if patch.len() != expected {
+            return Err(SimError::Length { what: "patch", expected, got: patch.len() });
+        }
+        if let Some(&v) = patch.iter().find(|v| !v.is_finite()) {
+            return Err(SimError::Parameter { what: "patch value", value: v });
+        }
+        let (w, h) = (self.width as i64, self.height as i64);
+        // Columns and rows of the frame the patch covers, in i128 so that no offset overflows.
+        let clip = |lo: i64, n: usize, max: i64| {
+            let a = (lo as i128).clamp(0, max as i128) as i64;
+            let b = (lo as i128 + n as i128).clamp(0, max as i128) as i64;
+            (a, b)
+        };
+        let (xa, xb) = clip(x0, patch_width, w);
+        let (ya, yb) = clip(y0, patch_height, h);
+        if xa >= xb || ya >= yb {
+            return Ok(());
+        }
+        let (c0, n) = ((xa as i128 - x0 as i128) as usize, (xb - xa) as usize);
+        for y in ya..yb {
+            let r = (y as i128 - y0 as i128) as usize;
+            let src = &patch[r * patch_width + c0..r * patch_width + c0 + n];
+            let lo = y as usize * self.width + xa as usize;
+            for (d, &v) in self.signal[lo..lo + n].iter_mut().zip(src) {
+                *d += v;
+            }
+        }
+        self.blocks.mark(xa as usize, xb as usize, ya as usize, yb as usize);
+        Ok(())
+    }
+
     /// Read the frame out ([`read_out`](crate::read_out)) and clear the canvas for the next.
     pub fn read_out(
         &mut self,
@@ -141,6 +190,54 @@ mod tests {
             // Cleared for the next frame.
             assert!(canvas.signal().iter().all(|&v| v == 0.0));
         }
+    }
+
+    #[test]
+    fn a_patch_adds_clipped_and_its_blocks_are_read_and_cleared() {
+        let (w, h) = (53, 40);
+        let (pw, ph) = (7, 5);
+        let patch: Vec<f64> = (0..pw * ph).map(|i| 100.0 + 10.0 * i as f64).collect();
+        // Inside, across the left/top corner, across the right/bottom corner, fully outside.
+        let places = [(20, 11), (-3, -2), (50, 37), (60, 5), (-7, 0), (i64::MIN, i64::MAX)];
+        let mut canvas = Canvas::new(w, h);
+        let mut want = vec![0.0; w * h];
+        for &(x0, y0) in &places {
+            canvas.add_patch(&patch, pw, ph, x0, y0).unwrap();
+            for r in 0..ph as i64 {
+                for c in 0..pw as i64 {
+                    let (x, y) = (x0.saturating_add(c), y0.saturating_add(r));
+                    if (0..w as i64).contains(&x) && (0..h as i64).contains(&y) {
+                        want[y as usize * w + x as usize] += patch[(r as usize) * pw + c as usize];
+                    }
+                }
+            }
+        }
+        assert_eq!(canvas.signal(), want.as_slice());
+        // A stamp on top adds as it would on an image.
+        let src = [Source { x_start: 22.0, y_start: 12.0, x_end: 23.0, y_end: 12.5, total_dn: 900.0 }];
+        draw_stamps(&mut want, w, h, &src, 0.9, &[(0.0, 0.0)], 0.0, 64).unwrap();
+        canvas.draw_stamps(&src, 0.9, &[(0.0, 0.0)], 0.0, 64).unwrap();
+        assert_eq!(canvas.signal(), want.as_slice());
+        // The patch's blocks are read (the same frame as a full readout) and cleared after.
+        let frame = canvas.read_out(&params(), None, None, &[], 7).unwrap();
+        assert_eq!(frame, read_out(&want, w, h, &params(), None, None, &[], 7).unwrap());
+        assert!(canvas.signal().iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn a_bad_patch_is_an_error_and_changes_nothing() {
+        let mut canvas = Canvas::new(20, 10);
+        assert_eq!(
+            canvas.add_patch(&[1.0; 5], 2, 3, 0, 0),
+            Err(SimError::Length { what: "patch", expected: 6, got: 5 })
+        );
+        assert!(canvas.add_patch(&[1.0; 5], usize::MAX, 2, 0, 0).is_err());
+        assert!(canvas.add_patch(&[1.0, f64::NAN, 1.0, 1.0], 2, 2, 0, 0).is_err());
+        assert!(canvas.add_patch(&[1.0, f64::INFINITY], 2, 1, 0, 0).is_err());
+        assert!(canvas.signal().iter().all(|&v| v == 0.0));
+        canvas.add_patch(&[], 0, 0, 3, 3).unwrap();
+        canvas.add_patch(&[], 0, 4, 3, 3).unwrap();
+        assert!(canvas.signal().iter().all(|&v| v == 0.0));
     }
 
     #[test]

@@ -79,6 +79,12 @@ def draw_on_canvas(canvas, x_start: np.ndarray, y_start: np.ndarray, x_end: np.n
                               float(defocus_radius_px), int(max_blur_steps))
 
 
+def add_patch_on_canvas(canvas, patch: np.ndarray, x0: int, y0: int) -> None:
+    """Add ``patch`` (rows, cols), DN, onto ``canvas`` with its top-left pixel at column ``x0``,
+    row ``y0``, clipped at the borders; the blocks it reached are read out."""
+    canvas.add_patch(np.ascontiguousarray(patch, dtype=np.float64), int(x0), int(y0))
+
+
 def read_out_canvas(sensor, canvas, exposure_s: float, rng: np.random.Generator) -> np.ndarray:
     """:func:`read_out` of what was drawn on ``canvas``, which is then clear."""
     args, kw = _readout_args(sensor, exposure_s, rng)

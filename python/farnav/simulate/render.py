@@ -203,6 +203,21 @@ class Sensor:
         add_stamps(signal_dn, st)
         return st.peaks
 
+    def add_patch(self, signal_dn, patch: np.ndarray, x0: int, y0: int) -> None:
+        """Add ``patch`` (rows, cols), DN, to ``signal_dn`` (an array or :meth:`canvas`) in
+        place with its top-left pixel at column ``x0``, row ``y0``, clipped at the borders."""
+        if not isinstance(signal_dn, np.ndarray):
+            from .fast import add_patch_on_canvas
+
+            add_patch_on_canvas(signal_dn, patch, x0, y0)
+            return
+        h, w = signal_dn.shape
+        ph, pw = patch.shape
+        ys, xs = max(0, y0), max(0, x0)
+        ye, xe = min(h, y0 + ph), min(w, x0 + pw)
+        if ye > ys and xe > xs:
+            signal_dn[ys:ye, xs:xe] += patch[ys - y0:ye - y0, xs - x0:xe - x0]
+
     def hot_pixel_values(self, exposure_s: float) -> np.ndarray:
         """Hot pixel signal for one exposure: a fixed level plus a part growing with time, DN."""
         return self.hot_level + self.cfg.hot_rate_dn_per_s * exposure_s
