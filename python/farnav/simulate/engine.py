@@ -30,7 +30,7 @@ from ..frames import write_frame
 from .orbit import (ChaserOrbit, RelativeMotion, aberration_velocity, argument_of_latitude,
                     in_earth_shadow, rtn_axes, sun_earth_state)
 from .messages import write_messages
-from .render import Sensor, centred_peak_fraction, roi_extract
+from .render import Sensor, centred_peak_fraction, draw_target, roi_extract
 from .formation import Formation, uses_formation, write_navigation_inputs
 from .scenario import CameraConfig, Scenario, save_scenario
 
@@ -354,6 +354,12 @@ class SequenceSimulator:
         self.rot_body_true = self.rot_jitter * self.rot_body_nominal
         rng_t = np.random.default_rng([world.seed, day, 2])
         tel = rng_t.standard_normal((n, 3)) * att.telemetry_noise_arcsec * ARCSEC
+        if att.telemetry_outlier_frac > 0:
+            # Its own stream, so that scenarios without outliers keep their draws.
+            rng_o = np.random.default_rng([world.seed, day, 5])
+            out = rng_o.random(n) < att.telemetry_outlier_frac
+            tel[out] = rng_o.standard_normal((int(out.sum()), 3)) * (
+                att.telemetry_outlier_arcsec * ARCSEC)
         self.rot_telemetry_noise = Rotation.from_rotvec(tel)
         self.rot_body_measured = self.rot_telemetry_noise * self.rot_body_true
         self.rot_cam = world.rot_mount_true * self.rot_body_true
@@ -476,8 +482,7 @@ class SequenceSimulator:
             flux = (self.target_rate_dn_s[k] * e
                     * float(sensor.vignetting_at(mid[0], mid[1])))
             if np.isfinite(a).all() and np.isfinite(b).all() and flux > 0:
-                sensor.draw(signal, np.array([a[0]]), np.array([a[1]]), np.array([b[0]]),
-                            np.array([b[1]]), np.array([flux]), float(self.target_sigma_px[k]))
+                draw_target(sensor, signal, a, b, flux, float(self.target_sigma_px[k]), sc.target)
             if star_px.shape[0]:
                 dd = np.hypot(*(star_px - self.target_px[k]).T)
                 j = int(np.argmin(dd))

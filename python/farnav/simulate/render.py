@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.special import erf
 
-from .scenario import RoiConfig, SensorConfig
+from .scenario import RoiConfig, SensorConfig, TargetConfig
 
 _SQRT2 = math.sqrt(2.0)
 _GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
@@ -301,13 +301,61 @@ class Sensor:
             img.ravel()[pix] += c.cosmic_ray_dn * rng.uniform(0.5, 1.5, size=pix.size)
 
 
+def draw_target(sensor: Sensor, signal_dn: np.ndarray, start: np.ndarray, end: np.ndarray,
+                total_dn: float, sigma_px: float, cfg: TargetConfig) -> float:
+    """Add the target's image to ``signal_dn`` in place; returns the charge spilled, DN.
+
+    Without ``cfg.overflow_frac`` this is one :meth:`Sensor.draw`. With it, the image is drawn
+    into a patch first; whatever lies above full well (``saturation - bias_dn``) is cut off,
+    and ``overflow_frac`` of it is spread around the target as a Gaussian of sigma
+    ``hypot(sigma_px, cfg.overflow_sigma_px)`` (blooming), smeared along the same motion.
+
+    Args:
+        sensor: the detector.
+        signal_dn: expected signal image (an array or :meth:`Sensor.canvas`), DN.
+        start, end: the target's image position at the exposure's start and end (2,), px.
+        total_dn: the target's total signal, DN.
+        sigma_px: width of its image, px.
+        cfg: target settings.
+    """
+    start = np.asarray(start, float)
+    end = np.asarray(end, float)
+    if cfg.overflow_frac <= 0:
+        sensor.draw(signal_dn, start[:1], start[1:2], end[:1], end[1:2],
+                    np.array([total_dn]), sigma_px)
+        return 0.0
+    blur = float(np.hypot(*(end - start)))
+    half = math.ceil(4.0 * sigma_px + 0.5 * blur + sensor.cfg.defocus_radius_px + 2.0)
+    mid = 0.5 * (start + end)
+    x0 = int(np.rint(mid[0])) - half
+    y0 = int(np.rint(mid[1])) - half
+    size = 2 * half + 1
+    patch = np.zeros((size, size))
+    off = np.array([x0, y0], float)
+    s, e = start - off, end - off
+    sensor.draw(patch, s[:1], s[1:2], e[:1], e[1:2], np.array([total_dn]), sigma_px)
+    well = sensor.saturation - sensor.cfg.bias_dn
+    excess = float(np.sum(np.clip(patch - well, 0.0, None)))
+    np.minimum(patch, well, out=patch)
+    sensor.add_patch(signal_dn, patch, x0, y0)
+    spill = cfg.overflow_frac * excess
+    if spill > 0:
+        sensor.draw(signal_dn, start[:1], start[1:2], end[:1], end[1:2], np.array([spill]),
+                    math.hypot(sigma_px, cfg.overflow_sigma_px))
+    return spill
+
+
 def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
                 noise_sigma_dn: float) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
     """Keep windows around the brightest local maxima and set every other pixel to exactly 0.
 
-    Windows are ``size_px`` wide and start ``size_px // 2`` rows above their maximum; only the
-    first ``max_rows`` rows are kept, so objects taller than that lose their bottom rows (VBS).
-    A maximum within half a window of a brighter chosen one does not get its own window.
+    Windows are ``size_px`` wide and start ``size_px // 2`` rows above their maximum (with
+    ``cfg.anchor = "top"``: ``cfg.top_margin_px`` rows above the first row of the object, the
+    connected pixels above the threshold around the maximum); only the first
+    ``min(size_px, max_rows)`` rows are kept, so taller objects lose their bottom rows (VBS).
+    A maximum within half a window of a brighter chosen one does not get its own window, nor,
+    with ``cfg.per_object``, one connected to a chosen one through pixels above the threshold.
+    Of equal maxima (a saturated plateau) the first in row-major order anchors the window.
 
     Args:
         image: the full frame (uint16).
@@ -330,14 +378,30 @@ def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
     order = np.lexsort((cand, -vals.astype(np.int64)))  # brightest first, then row-major
     half = cfg.size_px // 2
     chosen: list[tuple[int, int]] = []
+    labels = None
+    taken: set[int] = set()
+    tops: list = []
+    if cfg.per_object or cfg.anchor == "top":
+        lab_img, _ = ndimage.label(image > thr, structure=np.ones((3, 3), bool))
+        tops = ndimage.find_objects(lab_img)
+        labels = lab_img.ravel()
+    rows = min(cfg.size_px, cfg.max_rows)
     for idx in cand[order]:
         y, x = divmod(int(idx), w)
         if any(abs(x - cx) <= half and abs(y - cy) <= half for cx, cy in chosen):
             continue
+        lab = int(labels[idx]) if labels is not None else 0
+        if cfg.per_object:
+            if lab in taken:
+                continue
+            taken.add(lab)
         chosen.append((x, y))
-        x0, y0 = max(0, x - half), max(0, y - half)
+        top = y - half
+        if cfg.anchor == "top":
+            top = tops[lab - 1][0].start - cfg.top_margin_px
+        x0, y0 = max(0, x - half), max(0, top)
         x1 = min(w, x - half + cfg.size_px)
-        y1 = min(h, y - half + min(cfg.size_px, cfg.max_rows))
+        y1 = min(h, top + rows)
         out[y0:y1, x0:x1] = image[y0:y1, x0:x1]
         windows.append((x0, y0, x1, y1))
         if len(chosen) >= cfg.n_windows:

@@ -177,6 +177,10 @@ class AttitudeConfig:
         jitter_tau_s: correlation time of the jitter, s. Default 300.
         telemetry_noise_arcsec: 1-sigma per axis white noise on the reported
             q_body_from_j2000, arcsec. Default 3.
+        telemetry_outlier_frac: share of the frames whose reported attitude has a larger
+            error instead (white, per frame: a star tracker hand-over or a blinded tracker
+            bridged by the gyros, a slipped image time tag), in [0, 1]. Default 0.
+        telemetry_outlier_arcsec: 1-sigma per axis of those frames' error, arcsec. Default 300.
     """
 
     mode: str = "orbit_fixed"
@@ -186,6 +190,8 @@ class AttitudeConfig:
     jitter_arcsec: float = 2.0
     jitter_tau_s: float = 300.0
     telemetry_noise_arcsec: float = 3.0
+    telemetry_outlier_frac: float = 0.0
+    telemetry_outlier_arcsec: float = 300.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -250,6 +256,15 @@ class TargetConfig:
             apparent radius, scaled by sin(phase / 2). Default 0.3.
         visible_margin_px: the target counts as in the field when its centre of mass projects
             at least this far inside the image, px. Default 2.
+        overflow_frac: share of the target's signal above full well (``camera.saturation`` -
+            ``sensor.bias_dn``) that spills into the surrounding pixels instead of being
+            clipped (CCD blooming; the rest is taken by the anti-blooming drain), in [0, 1].
+            Nothing spills while the exposure keeps the target below full scale; once the
+            shutter reaches ``exposure.min_s`` and the target over-exposes, the spill grows with
+            its brightness, so its image grows as the range shrinks. Only the target is treated:
+            the stars stay below full well. Default 0 (the excess is clipped).
+        overflow_sigma_px: Gaussian sigma of the spilled charge around the target's image,
+            added in quadrature to the target's own width, px. Default 3.
     """
 
     enabled: bool = True
@@ -257,6 +272,8 @@ class TargetConfig:
     albedo: float = 0.005
     cob_offset_frac: float = 0.3
     visible_margin_px: float = 2.0
+    overflow_frac: float = 0.0
+    overflow_sigma_px: float = 3.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -345,6 +362,18 @@ class RoiConfig:
             bottom of large objects, as the VBS did. Default 24.
         threshold_sigma: a local maximum must exceed the background by this many noise sigma.
             Default 5.
+        per_object: one window per object: a local maximum connected to an already windowed
+            one through pixels above the threshold gets no window of its own, so a large
+            object is cut by its one fixed-size window instead of being tiled by windows on
+            its noise peaks. Default false (every separated local maximum may get a window).
+        anchor: where a window's rows start: "peak" puts its top ``size_px // 2`` rows above
+            the local maximum; "top" puts it ``top_margin_px`` rows above the object's first
+            row above the threshold, as a camera that opens the window when its row-by-row
+            readout first meets the object: an object fits whole if it is at most
+            ``min(size_px, max_rows) - top_margin_px`` rows tall, a taller one loses its bottom
+            rows. Default "peak".
+        top_margin_px: rows kept above the object's first row with ``anchor = "top"``, px.
+            Default 2.
     """
 
     enabled: bool = False
@@ -352,6 +381,9 @@ class RoiConfig:
     size_px: int = 24
     max_rows: int = 24
     threshold_sigma: float = 5.0
+    per_object: bool = False
+    anchor: str = "peak"
+    top_margin_px: int = 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -486,6 +518,7 @@ _CHOICES = {
     ("relative", "model"): ("roe", "hcw"),
     ("attitude", "mode"): ("orbit_fixed", "target_pointing", "inertial"),
     ("camera", "scale_mode"): ("pixel_scale", "fov"),
+    ("roi", "anchor"): ("peak", "top"),
     ("navigation", "propagation"): ("numerical", "linear"),
 }
 
@@ -648,8 +681,19 @@ def validate(sc: Scenario, path: Path | None = None) -> None:
     r = sc.roi
     if r.size_px < 3 or not 1 <= r.max_rows or r.n_windows < 1:
         raise bad("roi.size_px", "need size_px >= 3, max_rows >= 1, n_windows >= 1")
+    if not 0 <= r.top_margin_px < min(r.size_px, r.max_rows):
+        raise bad("roi.top_margin_px", "need 0 <= top_margin_px < min(size_px, max_rows)")
     if sc.target.radius_m <= 0 or sc.target.albedo < 0:
         raise bad("target.radius_m", "need radius_m > 0 and albedo >= 0")
+    a = sc.attitude
+    if not 0 <= a.telemetry_outlier_frac <= 1:
+        raise bad("attitude.telemetry_outlier_frac", "must be in [0, 1]")
+    if not 0 <= a.telemetry_outlier_arcsec <= 36000:
+        raise bad("attitude.telemetry_outlier_arcsec", "must be in [0, 36000] arcsec")
+    if not 0 <= sc.target.overflow_frac <= 1:
+        raise bad("target.overflow_frac", "must be in [0, 1]")
+    if not 0 < sc.target.overflow_sigma_px <= 50:
+        raise bad("target.overflow_sigma_px", "must be in (0, 50] px")
     for i, (a, b) in enumerate(sc.special.eclipse_windows_s):
         if b < a:
             raise bad(f"special.eclipse_windows_s[{i}]", "end before start")
