@@ -9,6 +9,8 @@ import dataclasses
 import numpy as np
 import pytest
 
+from farnav import _core
+from farnav.config import PipelineConfig
 from farnav.errors import ConfigError
 from farnav.simulate import SequenceSimulator, World, override, preset_scenario, replace
 from farnav.simulate.render import Sensor, draw_target, roi_extract
@@ -187,3 +189,68 @@ def test_top_anchor_keeps_small_objects_whole_and_cuts_tall_ones_from_the_bottom
     out_p, _ = roi_extract(img, dataclasses.replace(cfg, anchor="peak"), 10.0, 1.0)
     rows_p = np.flatnonzero((out_p[:, 58:63] == 700).any(axis=1))
     assert rows_p.min() == 32 and rows_p.max() == 32 - 8 + 10 - 1
+
+
+def test_the_argon_preset_round_trips_with_its_flight_effects_on():
+    sc = preset_scenario("argon-campaign")
+    assert scenario_from_dict(scenario_to_dict(sc)) == sc
+    assert (sc.roi.enabled, sc.roi.per_object, sc.roi.max_rows) == (True, True, 10)
+    assert sc.target.overflow_frac > 0 and sc.exposure.min_s > Scenario().exposure.min_s
+    assert sc.attitude.telemetry_outlier_frac > 0
+
+
+def _y_bias(sim: SequenceSimulator, ks) -> list[float]:
+    dc = PipelineConfig.paper().to_core_dict()["detect"]
+    out = []
+    for k in ks:
+        if not sim.target_visible[k]:
+            continue
+        img, _ = sim.render(int(k))
+        cl, _ = _core.detect(np.ascontiguousarray(img), 4095.0, dc)
+        tx, ty = sim.target_px[k]
+        j = int(np.argmin(np.hypot(cl["x"] - tx, cl["y"] - ty)))
+        out.append((float(cl["x"][j] - tx), float(cl["y"][j] - ty)))
+    return out
+
+
+@pytest.mark.slow
+def test_argon_truncation_sets_in_with_decreasing_range():
+    """Days 1-2 nearly unbiased; the y centroid of the ROI product moves up (negative) from
+    day 3 on, more on day 5 than on day 4, while x moves much less: the paper's Fig. 5."""
+    w = World(preset_scenario("argon-campaign"), fast_render=True)
+    res = {}
+    for day in (0, 1, 2, 3, 4):
+        sim = SequenceSimulator(w, day)
+        res[day] = np.array(_y_bias(sim, np.linspace(0, sim.n_frames - 1, 8).astype(int)))
+    assert np.all(np.abs(res[0][:, 1]) < 0.3)
+    assert np.mean(res[1][:, 1]) > -0.3                       # the spill starts to be cut
+    assert np.mean(res[2][:, 1]) < np.mean(res[1][:, 1]) - 0.2
+    assert np.mean(res[3][:, 1]) < -0.5
+    assert np.mean(res[4][:, 1]) < np.mean(res[3][:, 1]) - 0.3
+    assert np.mean(res[4][:, 1]) > -3.0                       # still within the hit radius
+    for day in (0, 1):
+        assert np.all(np.abs(res[day][:, 0]) < 0.3)
+    for day in (2, 3, 4):
+        # The window opens at a saturated plateau's first pixel, the left end of its top row,
+        # and cuts a little of its right side too: x moves less than half as much as y.
+        assert abs(np.mean(res[day][:, 0])) < 0.5 * abs(np.mean(res[day][:, 1]))
+
+
+def test_argon_target_over_exposes_more_as_the_range_shrinks():
+    """At the shutter's floor the target's expected peak grows from about twice full well on
+    day 1 to tens of times on day 5: its spill, and with it its image, grows with the day."""
+    from farnav.simulate.render import centred_peak_fraction
+
+    sc = override(preset_scenario("argon-campaign"), n_frames=200)
+    w = World(sc)
+    well = w.camera.saturation - sc.sensor.bias_dn
+    med = []
+    for day in range(5):
+        sim = SequenceSimulator(w, day)
+        v = sim.target_visible
+        peak = (sim.target_rate_dn_s * centred_peak_fraction(sim.target_sigma_px)
+                * sim.exposure_s)[v] / well
+        assert np.all(sim.exposure_s[v] == pytest.approx(sc.exposure.min_s))
+        med.append(np.median(peak))
+    assert med[0] < 3.0 and med[4] > 20.0
+    assert np.all(np.diff(med) > 0)

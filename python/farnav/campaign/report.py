@@ -245,7 +245,11 @@ class Summary:
                 lines += _md_table(["", *head], [[lab, *c] for lab, c in rows])
             lines += ["", "The flight figures are the paper's Tab. 2. Its RA/Dec errors are our "
                       "x/y errors in the camera frame (1 px = 0.024 deg); the flight's Dec loss "
-                      "on days 3-5 came from ROI truncation of the large target image."]
+                      "on days 3-5 came from ROI truncation of the large target image. A "
+                      "simulated hit is a report within 3 px of the truth and the error columns "
+                      "are of hits, so a report moved more than 3 px by truncation counts as a "
+                      "miss here, where the flight counted it as a detection with a large Dec "
+                      "error."]
         sens = self.sensitivities()
         if sens:
             lines += ["", "## Sensitivities (Spearman rank correlation over runs)", ""]
