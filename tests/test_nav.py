@@ -218,6 +218,39 @@ def test_navigate_without_prior_initialises_from_the_batch(seq, tmp_path):
     assert m["nav_range_err_median_pct"] < 5.0
 
 
+def test_start_up_without_prior_is_not_held_back_by_lines_of_sight_seven_degrees_off(seq, tmp_path):
+    # Paper mode's first lines of sight of a day come through the a-priori camera mount, about
+    # 7 deg off, all the same way, until star identification converges.
+    clean = _copy(seq, tmp_path / "clean")
+    (clean / "target_prior.toml").unlink()
+    navigate(clean)
+    off = _copy(seq, tmp_path / "off")
+    (off / "target_prior.toml").unlink()
+    rows = list(csv.DictReader(open(off / "results.csv")))
+    bad = [i for i, r in enumerate(rows) if r["target_found"] == "1"][:15]
+    for i in bad:
+        m = np.array([float(rows[i][f"los_j2000_{c}"]) for c in "xyz"])
+        e = np.cross(m, [0.0, 0.0, 1.0])
+        m = m + math.tan(math.radians(7.0)) * e / np.linalg.norm(e)
+        m /= np.linalg.norm(m)
+        rows[i].update({f"los_j2000_{c}": f"{v:.15f}" for c, v in zip("xyz", m)})
+    with open(off / "results.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    navigate(off)
+    first = [int(np.argmax(np.isfinite(read_nav_csv(d / "nav.csv")["range_m"])))
+             for d in (clean, off)]
+    # at most one batch attempt later (iod_interval_s, 60 rows, and the attempt waits for a row
+    # with a line of sight): it has 15 fewer lines of sight
+    assert 0 < first[0] <= first[1] <= first[0] + 65, first
+    m, m_clean = (navigation_metrics(d / "nav.csv", d / "truth.csv") for d in (off, clean))
+    assert m["nav_within_3sigma_pct"] >= 90.0
+    # 7.5 hours: the range is still settling (the clean run: 1.8 %)
+    err, err_clean = (x["nav_range_err_median_2nd_half_pct"] for x in (m, m_clean))
+    assert err < 5.0 and err <= err_clean + 0.5, (err, err_clean)
+
+
 def test_no_line_of_sight_gives_empty_rows_with_status(seq, tmp_path):
     d = _copy(seq, tmp_path)
     rows = list(csv.DictReader(open(d / "results.csv")))

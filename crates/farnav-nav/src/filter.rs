@@ -274,6 +274,12 @@ impl NavFilter {
         })
     }
 
+    /// The batch of the initial orbit determination (for the tests of [`crate::iod`]).
+    #[cfg(test)]
+    pub(crate) fn batch(&self) -> &Iod {
+        &self.iod
+    }
+
     /// The configuration.
     pub fn config(&self) -> &NavConfig {
         &self.cfg
@@ -612,12 +618,12 @@ pub(crate) fn gnomonic(x: &Vec6, g: &ChaserGeometry, u0: &Vec3, e1: &Vec3, e2: &
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::roe::MU_EARTH;
 
     /// A deterministic normal deviate generator for the tests (xorshift + Box-Muller).
-    pub(crate) struct Noise(u64);
+    pub(crate) struct Noise(pub(crate) u64);
     impl Noise {
         pub(crate) fn normal(&mut self) -> f64 {
             let mut u = || {
