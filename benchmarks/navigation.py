@@ -13,7 +13,11 @@ does (fast renderer; ``tests/test_campaign_navigation.py`` checks that a task na
 as ``farnav simulate``, ``track``, ``navigate`` and ``evaluate`` do on the written sequence),
 navigated and scored each with and without the prior; the table goes to ``--out`` (default
 ``navigation-pipeline.md``). ``--mode paper`` tracks in paper mode instead, ``--frames N``
-shortens each day (a quick look).
+shortens each day (a quick look). The preset's flight image effects, calibrated against the
+paper's Tab. 2 (the ROI product that cuts the blooming target from day 3 on, the attitude
+telemetry's noise and outliers), are switched off (:data:`CLEAN_OPTICS`): the goals are stated
+for unbiased lines of sight with noise. ``--flight-effects`` keeps them: from day 3 on the lines
+of sight are then biased by up to a few pixels in y, as in flight.
 
 Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``,
 ``python benchmarks/navigation.py --pipeline day1 day3 --seeds 23``.
@@ -60,8 +64,16 @@ def _cases(seed: int) -> dict:
     return {"argon-campaign": argon, "approach-day": day, "two-days-no-maneuvers": still}
 
 
+CLEAN_OPTICS = {
+    "roi.enabled": False, "target.overflow_frac": 0.0, "target.albedo": 0.005,
+    "exposure.min_s": 0.01, "attitude.telemetry_noise_arcsec": 3.0,
+    "attitude.telemetry_outlier_frac": 0.0,
+}
+"""The argon-campaign preset's flight image effects set back to the simulator's defaults."""
+
+
 def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None = None,
-              mode: str = "robust") -> int:
+              mode: str = "robust", flight_effects: bool = False) -> int:
     """Navigation on lines of sight from the image pipeline (see the module doc)."""
     from farnav.campaign import campaign_from_dict
     from farnav.campaign.navigation import navigate_run, navigation_inputs
@@ -75,7 +87,9 @@ def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None =
             head["frames"] = frames
         spec = campaign_from_dict({"campaign": head,
                                    "run": [{"preset": "argon-campaign", "seeds": [seed],
-                                            "days": list(days)}]})
+                                            "days": list(days),
+                                            "dispersions": ({} if flight_effects
+                                                            else dict(CLEAN_OPTICS))}]})
         for run in tqdm(spec.runs, desc=f"pipeline seed {seed}", unit="day"):
             res = run_task(run, (mode,), "fast", keep_los=True)
             los = res["los_j2000"][mode]
@@ -96,8 +110,11 @@ def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None =
                                  t_track=res["seconds"], **m))
     lines = ["# Navigation on lines of sight from the image pipeline", "",
              "Produced by `benchmarks/navigation.py --pipeline` (argon-campaign days rendered by "
-             f"the simulator in memory, fast renderer, tracked in {mode} mode as a campaign task "
-             "does, navigated with and without the prior 20 % off in range; GNSS noise 3 m / "
+             f"the simulator in memory, fast renderer, "
+             + ("with the preset's flight image effects (ROI product, blooming target, attitude "
+                "telemetry noise and outliers), " if flight_effects else
+                "without the preset's flight image effects (CLEAN_OPTICS), ")
+             + f"tracked in {mode} mode as a campaign task does, navigated with and without the prior 20 % off in range; GNSS noise 3 m / "
              "3 cm/s, maneuver execution errors 3 % / 1 deg). Seeds: "
              + ", ".join(map(str, seeds)) + ".", "",
              "| sequence | seed | prior | rows | lines of sight | used | false targets used "
@@ -139,11 +156,14 @@ def main() -> int:
     ap.add_argument("--pipeline", nargs="+", metavar="DAY", default=None,
                     help="argon-campaign days to render and track instead of synthetic lines "
                          "of sight")
+    ap.add_argument("--flight-effects", action="store_true",
+                    help="with --pipeline: keep the preset's flight image effects (see above)")
     a = ap.parse_args()
     if a.pipeline:
-        name = "navigation-pipeline.md" if a.mode == "robust" else f"navigation-pipeline-{a.mode}.md"
+        name = "navigation-pipeline" + ("" if a.mode == "robust" else f"-{a.mode}")
+        name += "-flight.md" if a.flight_effects else ".md"
         return _pipeline(a.pipeline, a.seeds, a.out or Path(__file__).with_name(name), a.frames,
-                         a.mode)
+                         a.mode, a.flight_effects)
     a.out = a.out or Path(__file__).with_name("navigation.md")
     rows = []
     work = Path(tempfile.mkdtemp(prefix="farnav-nav-bench-"))
