@@ -35,15 +35,38 @@
 //! brightness centre of what the window kept. The centre along the intact axis is the eq. 1
 //! centroid, which a cut along the other axis does not bias for a symmetric object.
 //!
-//! Any doubt falls back to the eq. 1 centroid ([`Fallback`]): both axes cut, both sides of one
-//! axis cut, no half-maximum crossing inside the profile, the profile's peak beyond the cut (the
+//! A saturated object cut on more than one side (the VBS window of a bloomed target: its bottom
+//! rows and its spill on both sides in x) has no intact axis, but its plateau gives the peak
+//! height: the isophote at half the plateau's height above the background, `B + (S - B) / 2`
+//! with `S` the saturation, is a circle about the centre for a round object (an ellipse of axis
+//! ratio `fy / fx` in pixels, made a circle by dividing y by it). Each row and column of the box,
+//! walked in from either end, gives one point of it where the first pixel at or above that level
+//! has an outer neighbour that was kept (not an exact zero, not beyond the image) and lies below
+//! it, linearly interpolated between the two; a cut side gives none, so only measured crossings
+//! enter: the intact top arc gives y, as the top half-maximum crossing does above, and the left
+//! and right arcs inside the kept columns give x (for a single row, the midpoint of its two
+//! crossings). A least-squares circle through the points (algebraic fit, refitted once without
+//! the points beyond [`PLATEAU_OUTLIER_PX`]) gives the centre and the half width. It falls back
+//! when the box holds fewer than [`MIN_PLATEAU_PIXELS`] saturated pixels (the half level is then
+//! unknown: [`Fallback::BothAxesCut`] or [`Fallback::BothSidesCut`] as before), when fewer than
+//! [`MIN_PLATEAU_POINTS`] crossings or fewer than [`MIN_PLATEAU_SECTORS`] sectors of 45 degrees
+//! about the centre hold one (too short an arc to fix the centre), when their rms distance from
+//! the circle exceeds [`MAX_PLATEAU_RMS_PX`] (not round), when the centre lies outside the box
+//! beyond [`MAX_CENTRE_BEYOND_CUT_PX`] of a cut side (or at all across an intact one), or when
+//! it moves away from a single cut side of an axis by more than [`MAX_BACKWARD_PX`].
+//!
+//! Any doubt falls back to the eq. 1 centroid ([`Fallback`]): both axes cut or both sides of one
+//! axis cut without a plateau (or without enough of its isophote, above), no half-maximum
+//! crossing inside the profile, the profile's peak beyond the cut (the
 //! maximum sample on the cut row and the parabola through the last three samples peaking more
 //! than [`MAX_PEAK_BEYOND_CUT_PX`] beyond it: then the peak height, and with it the half-maximum
 //! level, is unknown), a larger cluster than [`MAX_PROFILE_PX`], or a result that moves the
 //! centre away from the cut or far from the profile's peak.
 //!
 //! Two visits of the bounding box (at most `MAX_PROFILE_PX^2` pixels each) and two of the bands,
-//! once per frame for the reported target only; fixed-size stack arrays, no allocation.
+//! or for the plateau fit one visit to count saturated pixels and one walk in from each end of
+//! each row and column, once per frame for the reported target only; fixed-size stack arrays,
+//! no allocation.
 
 use crate::detect::{Cluster, ImageView, Pixel};
 
@@ -67,6 +90,25 @@ pub const MAX_PEAK_BEYOND_CUT_PX: f64 = 0.5;
 /// Largest distance of the corrected centre from the sub-pixel maximum of the cut axis' profile,
 /// pixels: for a symmetric object the profile peaks at the centre.
 pub const MAX_PEAK_OFFSET_PX: f64 = 1.5;
+
+/// Fewest saturated pixels in the box that make a plateau, whose level is then known even where
+/// the window cuts it.
+pub const MIN_PLATEAU_PIXELS: usize = 3;
+/// Fewest half-level crossings the plateau fit needs.
+pub const MIN_PLATEAU_POINTS: usize = 8;
+/// Fewest 45-degree sectors about the fitted centre (of 8) that must hold a crossing: the kept
+/// arc must span at least about 90 degrees for its centre to be measured.
+pub const MIN_PLATEAU_SECTORS: usize = 3;
+/// Crossings farther than this from the first fit (a cosmic ray, a star in the window) are
+/// dropped before the second, pixels.
+pub const PLATEAU_OUTLIER_PX: f64 = 1.0;
+/// Largest rms distance of the kept crossings from the fitted circle, pixels.
+pub const MAX_PLATEAU_RMS_PX: f64 = 0.25;
+/// Largest distance of the plateau fit's centre beyond a cut edge of the box, pixels (within an
+/// intact edge it must lie inside the box).
+pub const MAX_CENTRE_BEYOND_CUT_PX: f64 = 2.0;
+/// Room for the half-level crossings: one a side per row and per column of the box.
+const MAX_CROSSINGS: usize = 4 * MAX_PROFILE_PX;
 
 /// Sides of a bounding box, as bits of [`TruncationFix::cut`].
 pub mod sides {
@@ -112,8 +154,12 @@ pub enum Fallback {
     NoHalfMaximum,
     /// The cut axis' profile peaks beyond the cut row or column (see [`MAX_PEAK_BEYOND_CUT_PX`]).
     PeakOnCut,
-    /// The estimate contradicts the geometry (see [`MAX_BACKWARD_PX`], [`MAX_PEAK_OFFSET_PX`]).
+    /// The estimate contradicts the geometry (see [`MAX_BACKWARD_PX`], [`MAX_PEAK_OFFSET_PX`],
+    /// [`MAX_PLATEAU_RMS_PX`], [`MAX_CENTRE_BEYOND_CUT_PX`]).
     Implausible,
+    /// A saturated object cut on more than one side keeps too few half-level crossings, or too
+    /// short an arc of them, to fit its centre ([`MIN_PLATEAU_POINTS`], [`MIN_PLATEAU_SECTORS`]).
+    FewCrossings,
 }
 
 /// The centre of a cluster cut by an ROI window edge or the image border, from the intact side
@@ -134,6 +180,9 @@ pub fn truncation_centre<T: Pixel>(
     let b = checked_box(image, cluster, threshold, saturation, fy_over_fx)?;
     let sums = BandProfiles { image, thr: b.thr, bg: b.bg, saturation };
     let cut = cut_sides(&sums, &b)?;
+    if let Some(reason) = multi_side_cut(cut) {
+        return plateau_centre(image, cluster, &b, cut, saturation, fy_over_fx, reason);
+    }
     let cross = cross_sections(&sums, cluster, &b, cut, fy_over_fx);
     let (pc, pu) = (&cross.pc[..cross.nc], &cross.pu[..cross.nu]);
     let cut_high = cross.cut_high;
@@ -201,8 +250,8 @@ fn checked_box<T: Pixel>(
 
 /// The cut side of the box ([`sides`]), from the row and column sums of `I - B` over the pixels
 /// above the low threshold: a side is cut when its edge profile is significant and exact zeros
-/// (or the image border) lie beyond it. `Err` when no side, sides of both axes or both sides of
-/// one axis are cut.
+/// (or the image border) lie beyond it. `Err` when no side is cut ([`multi_side_cut`] sorts out
+/// cuts on more than one side).
 fn cut_sides<T: Pixel>(sums: &BandProfiles<'_, '_, T>, b: &Bbox) -> Result<u8, Fallback> {
     let image = sums.image;
     let (w, h) = (image.width(), image.height());
@@ -257,18 +306,24 @@ fn cut_sides<T: Pixel>(sums: &BandProfiles<'_, '_, T>, b: &Bbox) -> Result<u8, F
     if significant(p[ny - 1], p_max) && zeros_beyond_row(by1, Some(by1 + 1)) {
         cut |= sides::BOTTOM;
     }
-    let cut_x = cut & (sides::LEFT | sides::RIGHT);
-    let cut_y = cut & (sides::TOP | sides::BOTTOM);
     if cut == 0 {
         return Err(Fallback::NotCut);
     }
-    if cut_x != 0 && cut_y != 0 {
-        return Err(Fallback::BothAxesCut);
-    }
-    if cut_x == sides::LEFT | sides::RIGHT || cut_y == sides::TOP | sides::BOTTOM {
-        return Err(Fallback::BothSidesCut);
-    }
     Ok(cut)
+}
+
+/// `Some(reason)` when the cut leaves no intact axis (sides of both axes cut) or no intact side
+/// of one axis (both sides cut): the single-side correction cannot measure the centre.
+fn multi_side_cut(cut: u8) -> Option<Fallback> {
+    let cut_x = cut & (sides::LEFT | sides::RIGHT);
+    let cut_y = cut & (sides::TOP | sides::BOTTOM);
+    if cut_x != 0 && cut_y != 0 {
+        Some(Fallback::BothAxesCut)
+    } else if cut_x == sides::LEFT | sides::RIGHT || cut_y == sides::TOP | sides::BOTTOM {
+        Some(Fallback::BothSidesCut)
+    } else {
+        None
+    }
 }
 
 /// The two cross-section profiles of a cut cluster, box-relative.
@@ -345,6 +400,142 @@ fn cut_axis_peak(pc: &[f64], cut_high: bool) -> Result<(usize, f64, f64), Fallba
         (value, pos)
     };
     Ok((ic, pc_peak, pc_peak_pos))
+}
+
+/// The centre of a saturated object cut on more than one side, from its isophote at half the
+/// plateau's height above the background (see the module doc). `reason` is returned when the box
+/// holds no plateau: the peak height, and with it the half level, is then unknown.
+fn plateau_centre<T: Pixel>(
+    image: &ImageView<'_, T>,
+    cluster: &Cluster,
+    b: &Bbox,
+    cut: u8,
+    saturation: f64,
+    fy_over_fx: f64,
+    reason: Fallback,
+) -> Result<TruncationFix, Fallback> {
+    let mut n_sat = 0usize;
+    for y in b.y0..=b.y1 {
+        n_sat += image.row(y)[b.x0..=b.x1].iter().filter(|v| v.to_f32() as f64 >= saturation).count();
+    }
+    if n_sat < MIN_PLATEAU_PIXELS || !(saturation > b.bg) {
+        return Err(reason);
+    }
+    let level = b.bg + 0.5 * (saturation - b.bg);
+    let mut pts = [(0.0f64, 0.0f64); MAX_CROSSINGS];
+    let n = level_crossings(image, b, level, fy_over_fx, &mut pts);
+    if n < MIN_PLATEAU_POINTS {
+        return Err(Fallback::FewCrossings);
+    }
+    let pts = &pts[..n];
+    let mut keep = [true; MAX_CROSSINGS];
+    let first = fit_circle(pts, &keep[..n]).ok_or(Fallback::Implausible)?;
+    for (k, p) in keep[..n].iter_mut().zip(pts) {
+        *k = circle_residual(first, *p).abs() <= PLATEAU_OUTLIER_PX;
+    }
+    let (xc, yc, r) = fit_circle(pts, &keep[..n]).ok_or(Fallback::Implausible)?;
+    let (mut used, mut ss, mut sectors) = (0usize, 0.0f64, 0u8);
+    for (p, _) in pts.iter().zip(&keep[..n]).filter(|(_, &k)| k) {
+        used += 1;
+        ss += circle_residual((xc, yc, r), *p).powi(2);
+        let angle = (p.1 - yc).atan2(p.0 - xc) + std::f64::consts::PI;
+        sectors |= 1 << ((angle / std::f64::consts::FRAC_PI_4) as usize).min(7);
+    }
+    if used < MIN_PLATEAU_POINTS || (sectors.count_ones() as usize) < MIN_PLATEAU_SECTORS {
+        return Err(Fallback::FewCrossings);
+    }
+    let (x_px, y_px) = (b.x0 as f64 + xc, b.y0 as f64 + yc * fy_over_fx);
+    let allow = |side: u8| if cut & side != 0 { MAX_CENTRE_BEYOND_CUT_PX } else { 0.0 };
+    let inside = x_px >= b.x0 as f64 - allow(sides::LEFT)
+        && x_px <= b.x1 as f64 + allow(sides::RIGHT)
+        && y_px >= b.y0 as f64 - allow(sides::TOP)
+        && y_px <= b.y1 as f64 + allow(sides::BOTTOM);
+    // A cut on one side of an axis only moves the eq. 1 centroid away from it.
+    let backward = |lo: u8, hi: u8, raw: f64, fixed: f64| match cut & (lo | hi) {
+        c if c == hi => raw - fixed,
+        c if c == lo => fixed - raw,
+        _ => 0.0,
+    };
+    let back_x = backward(sides::LEFT, sides::RIGHT, cluster.x, x_px);
+    let back_y = backward(sides::TOP, sides::BOTTOM, cluster.y, y_px);
+    let rms = (ss / used as f64).sqrt();
+    if !(x_px.is_finite() && y_px.is_finite() && r >= 1.0 && rms <= MAX_PLATEAU_RMS_PX && inside)
+        || back_x > MAX_BACKWARD_PX
+        || back_y > MAX_BACKWARD_PX
+    {
+        return Err(Fallback::Implausible);
+    }
+    Ok(TruncationFix { x_px, y_px, cut, half_width_px: r })
+}
+
+/// The crossings of the level `level` (raw) in the box: in each row and each column, walking in
+/// from either end of the box to the first pixel at or above the level, the linear
+/// interpolation between it and its outer neighbour, kept only where that neighbour is a kept
+/// pixel below the level (not an exact zero of the ROI product, not beyond the image). Points
+/// `(x, y / fy_over_fx)` relative to the box's first column and row, so that a round object's
+/// isophote is a circle; returns their number.
+fn level_crossings<T: Pixel>(image: &ImageView<'_, T>, b: &Bbox, level: f64, fy_over_fx: f64, out: &mut [(f64, f64); MAX_CROSSINGS]) -> usize {
+    let (w, h) = (image.width() as isize, image.height() as isize);
+    let value = |x: isize, y: isize| -> Option<f64> {
+        if x < 0 || y < 0 || x >= w || y >= h {
+            return None;
+        }
+        let v = image.row(y as usize)[x as usize];
+        (!v.is_zero()).then(|| v.to_f32() as f64)
+    };
+    let (x0, y0, x1, y1) = (b.x0 as isize, b.y0 as isize, b.x1 as isize, b.y1 as isize);
+    let mut n = 0usize;
+    // One line (a row when `along_x`) walked in from `start` by `step` over `len` pixels.
+    let mut walk = |fixed: isize, start: isize, step: isize, len: isize, along_x: bool| {
+        let at = |i: isize| if along_x { value(i, fixed) } else { value(fixed, i) };
+        let Some(j) = (0..len).map(|k| start + k * step).find(|&i| at(i).is_some_and(|v| v >= level)) else { return };
+        let (Some(vj), Some(vo)) = (at(j), at(j - step)) else { return };
+        if !(vo < level) || n >= out.len() {
+            return;
+        }
+        let pos = j as f64 - step as f64 * (vj - level) / (vj - vo);
+        out[n] = if along_x { (pos - x0 as f64, (fixed - y0) as f64 / fy_over_fx) } else { ((fixed - x0) as f64, (pos - y0 as f64) / fy_over_fx) };
+        n += 1;
+    };
+    for y in y0..=y1 {
+        walk(y, x0, 1, x1 - x0 + 1, true);
+        walk(y, x1, -1, x1 - x0 + 1, true);
+    }
+    for x in x0..=x1 {
+        walk(x, y0, 1, y1 - y0 + 1, false);
+        walk(x, y1, -1, y1 - y0 + 1, false);
+    }
+    n
+}
+
+/// Least-squares circle `(xc, yc, r)` through the points with `keep` set (the algebraic fit:
+/// `x^2 + y^2 + D x + E y + F = 0`, linear in `D, E, F`), about the points' mean for conditioning;
+/// `None` when fewer than 3 points or the system is singular.
+fn fit_circle(pts: &[(f64, f64)], keep: &[bool]) -> Option<(f64, f64, f64)> {
+    let used = || pts.iter().zip(keep).filter(|(_, &k)| k).map(|(p, _)| *p);
+    let m = used().count();
+    if m < 3 {
+        return None;
+    }
+    let (mx, my) = used().fold((0.0, 0.0), |a, p| (a.0 + p.0, a.1 + p.1));
+    let (mx, my) = (mx / m as f64, my / m as f64);
+    let mut a = nalgebra::Matrix3::<f64>::zeros();
+    let mut rhs = nalgebra::Vector3::<f64>::zeros();
+    for (px, py) in used() {
+        let v = nalgebra::Vector3::new(px - mx, py - my, 1.0);
+        let z = v[0] * v[0] + v[1] * v[1];
+        a += v * v.transpose();
+        rhs -= v * z;
+    }
+    let s = a.lu().solve(&rhs)?;
+    let (cx, cy) = (-0.5 * s[0], -0.5 * s[1]);
+    let r2 = cx * cx + cy * cy - s[2];
+    (r2 > 0.0 && r2.is_finite()).then(|| (mx + cx, my + cy, r2.sqrt()))
+}
+
+/// Signed distance of a point from a circle `(xc, yc, r)`, outward positive.
+fn circle_residual(c: (f64, f64, f64), p: (f64, f64)) -> f64 {
+    (p.0 - c.0).hypot(p.1 - c.1) - c.2
 }
 
 /// Sums of `I - B` over the pixels above the threshold of a rectangle of an image, raw units.
@@ -624,6 +815,55 @@ mod tests {
         c.bbox = [10, 10, W as u16, 20];
         assert_eq!(truncation_centre(&view, &c, THR / 4095.0, 4095.0, 1.0), Err(Fallback::BadInput));
         assert!(truncation_centre(&view, &good, THR / 4095.0, 4095.0, 1.0).is_ok());
+    }
+
+    /// A bloomed target: a Gaussian `peak` times the saturation at its centre, flat at 4095
+    /// where it saturates, in the VBS window (11 columns centred on the first saturated pixel in
+    /// readout order, 10 rows from 5 above it).
+    fn bloomed_in_window(x0: f64, y0: f64, sigma: f64, ratio: f64, peak: f64) -> Vec<u16> {
+        let full = gaussian_image(W, H, x0, y0, sigma, sigma * ratio, peak * 4095.0 * 2.0 * std::f64::consts::PI * sigma * sigma * ratio, BG);
+        let first = full.iter().position(|&v| v >= 4095.0).unwrap();
+        let (px, py) = (first % W, first / W);
+        window(&full, W, px - 5, px + 6, py - 5, py + 5)
+    }
+
+    #[test]
+    fn test_bloomed_target_cut_on_both_x_sides_and_the_bottom_is_recentred_from_its_plateau() {
+        let ratio = 8.6 / 8.3;
+        let mut both_x = 0;
+        for k in 0..12 {
+            let (x0, y0) = (30.0 + 0.09 * k as f64, 22.0 + 0.11 * k as f64);
+            let img = bloomed_in_window(x0, y0, 2.2, ratio, 8.0 + k as f64);
+            let (c, fix) = fix_of(&img, ratio);
+            assert!(c.y - y0 < -1.0, "k={k}: raw bias {}", c.y - y0);
+            let fix = fix.unwrap_or_else(|e| panic!("k={k}: {e:?}"));
+            assert_eq!(fix.cut & (sides::RIGHT | sides::BOTTOM), sides::RIGHT | sides::BOTTOM, "k={k}");
+            both_x += (fix.cut & sides::LEFT != 0) as usize;
+            assert!((fix.y_px - y0).abs() < 0.3, "k={k}: y {} vs {y0} (raw {})", fix.y_px, c.y);
+            assert!((fix.x_px - x0).abs() < 0.3, "k={k}: x {} vs {x0} (raw {})", fix.x_px, c.x);
+        }
+        assert!(both_x >= 6, "{both_x}");
+    }
+
+    #[test]
+    fn test_bloomed_target_falls_back_where_its_centre_is_not_measured() {
+        let ratio = 8.6 / 8.3;
+        // Not saturated: the peak height, and with it the half level, is unknown.
+        let full = gaussian_image(W, H, 30.0, 22.0, 2.5, 2.5, 50_000.0, BG);
+        let img = window(&full, W, 26, 35, 17, 24);
+        assert!(matches!(fix_of(&img, 1.0).1, Err(Fallback::BothAxesCut | Fallback::BothSidesCut)));
+        // So bright that the window keeps only the plateau's top arc: too short to fit.
+        let img = bloomed_in_window(30.0, 22.0, 2.2, ratio, 400.0);
+        assert!(matches!(fix_of(&img, ratio).1, Err(Fallback::FewCrossings | Fallback::Implausible)), "{:?}", fix_of(&img, ratio).1);
+        // A window of a few rows: the plateau's top row alone.
+        let full = gaussian_image(W, H, 30.0, 22.0, 2.2, 2.2, 10.0 * 4095.0 * 2.0 * std::f64::consts::PI * 2.2 * 2.2, BG);
+        let img = window(&full, W, 25, 36, 16, 19);
+        assert!(fix_of(&img, 1.0).1.is_err());
+        // An object that is not round (twice as wide as tall): the fit misses its crossings.
+        let full = gaussian_image(W, H, 30.0, 22.0, 4.4, 2.2, 10.0 * 4095.0 * 2.0 * std::f64::consts::PI * 4.4 * 2.2, BG);
+        let img = window(&full, W, 24, 35, 13, 23);
+        let fix = fix_of(&img, 1.0).1;
+        assert!(fix.is_err() || fix.is_ok_and(|f| (f.y_px - 22.0).abs() < 0.3 && (f.x_px - 30.0).abs() < 0.3), "{fix:?}");
     }
 
     #[test]
