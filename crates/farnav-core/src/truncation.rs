@@ -45,8 +45,9 @@
 //! it, linearly interpolated between the two; a cut side gives none, so only measured crossings
 //! enter: the intact top arc gives y, as the top half-maximum crossing does above, and the left
 //! and right arcs inside the kept columns give x (for a single row, the midpoint of its two
-//! crossings). A least-squares circle through the points (algebraic fit, refitted once without
-//! the points beyond [`PLATEAU_OUTLIER_PX`]) gives the centre and the half width. It falls back
+//! crossings). A least-squares circle through the points (algebraic fit, refitted without the
+//! farthest point while it lies beyond [`PLATEAU_OUTLIER_PX`], at most [`MAX_PLATEAU_OUTLIERS`]
+//! times) gives the centre and the half width. It falls back
 //! when the box holds fewer than [`MIN_PLATEAU_PIXELS`] saturated pixels (the half level is then
 //! unknown: [`Fallback::BothAxesCut`] or [`Fallback::BothSidesCut`] as before), when fewer than
 //! [`MIN_PLATEAU_POINTS`] crossings or fewer than [`MIN_PLATEAU_SECTORS`] sectors of 45 degrees
@@ -99,9 +100,12 @@ pub const MIN_PLATEAU_POINTS: usize = 8;
 /// Fewest 45-degree sectors about the fitted centre (of 8) that must hold a crossing: the kept
 /// arc must span at least about 90 degrees for its centre to be measured.
 pub const MIN_PLATEAU_SECTORS: usize = 3;
-/// Crossings farther than this from the first fit (a cosmic ray, a star in the window) are
-/// dropped before the second, pixels.
-pub const PLATEAU_OUTLIER_PX: f64 = 1.0;
+/// The crossing farthest from the fit is dropped, and the circle refitted, while it lies more
+/// than this from it (a cosmic ray, a star in the window), pixels: 5-10 times the scatter of the
+/// crossings of a bloomed target's steep edge.
+pub const PLATEAU_OUTLIER_PX: f64 = 0.5;
+/// Most crossings dropped as outliers ([`PLATEAU_OUTLIER_PX`]).
+pub const MAX_PLATEAU_OUTLIERS: usize = 4;
 /// Largest rms distance of the kept crossings from the fitted circle, pixels.
 pub const MAX_PLATEAU_RMS_PX: f64 = 0.25;
 /// Largest distance of the plateau fit's centre beyond a cut edge of the box, pixels (within an
@@ -429,11 +433,22 @@ fn plateau_centre<T: Pixel>(
     }
     let pts = &pts[..n];
     let mut keep = [true; MAX_CROSSINGS];
-    let first = fit_circle(pts, &keep[..n]).ok_or(Fallback::Implausible)?;
-    for (k, p) in keep[..n].iter_mut().zip(pts) {
-        *k = circle_residual(first, *p).abs() <= PLATEAU_OUTLIER_PX;
+    let mut fit = fit_circle(pts, &keep[..n]).ok_or(Fallback::Implausible)?;
+    for _ in 0..MAX_PLATEAU_OUTLIERS {
+        let mut worst = (0usize, 0.0f64);
+        for (k, p) in pts.iter().enumerate().filter(|&(k, _)| keep[k]) {
+            let d = circle_residual(fit, *p).abs();
+            if d > worst.1 {
+                worst = (k, d);
+            }
+        }
+        if worst.1 <= PLATEAU_OUTLIER_PX {
+            break;
+        }
+        keep[worst.0] = false;
+        fit = fit_circle(pts, &keep[..n]).ok_or(Fallback::Implausible)?;
     }
-    let (xc, yc, r) = fit_circle(pts, &keep[..n]).ok_or(Fallback::Implausible)?;
+    let (xc, yc, r) = fit;
     let (mut used, mut ss, mut sectors) = (0usize, 0.0f64, 0u8);
     for (p, _) in pts.iter().zip(&keep[..n]).filter(|(_, &k)| k) {
         used += 1;
@@ -469,7 +484,8 @@ fn plateau_centre<T: Pixel>(
 }
 
 /// The crossings of the level `level` (raw) in the box: in each row and each column, walking in
-/// from either end of the box to the first pixel at or above the level, the linear
+/// from either end of the box to the first pixel at or above the level whose next pixel inward
+/// is too (the edge of the plateau's isophote, not a lone bright pixel), the linear
 /// interpolation between it and its outer neighbour, kept only where that neighbour is a kept
 /// pixel below the level (not an exact zero of the ROI product, not beyond the image). Points
 /// `(x, y / fy_over_fx)` relative to the box's first column and row, so that a round object's
@@ -488,7 +504,10 @@ fn level_crossings<T: Pixel>(image: &ImageView<'_, T>, b: &Bbox, level: f64, fy_
     // One line (a row when `along_x`) walked in from `start` by `step` over `len` pixels.
     let mut walk = |fixed: isize, start: isize, step: isize, len: isize, along_x: bool| {
         let at = |i: isize| if along_x { value(i, fixed) } else { value(fixed, i) };
-        let Some(j) = (0..len).map(|k| start + k * step).find(|&i| at(i).is_some_and(|v| v >= level)) else { return };
+        // The first of two pixels in a row at or above the level: a lone hot pixel or cosmic
+        // ray in the wing is walked past.
+        let high = |i: isize| at(i).is_some_and(|v| v >= level);
+        let Some(j) = (0..len).map(|k| start + k * step).find(|&i| high(i) && high(i + step)) else { return };
         let (Some(vj), Some(vo)) = (at(j), at(j - step)) else { return };
         if !(vo < level) || n >= out.len() {
             return;
@@ -843,6 +862,30 @@ mod tests {
             assert!((fix.x_px - x0).abs() < 0.3, "k={k}: x {} vs {x0} (raw {})", fix.x_px, c.x);
         }
         assert!(both_x >= 6, "{both_x}");
+    }
+
+    #[test]
+    fn test_bloomed_target_fit_ignores_a_cosmic_ray_and_a_hot_pixel_in_its_wing() {
+        let ratio = 8.6 / 8.3;
+        let (x0, y0) = (30.4, 22.3);
+        let mut img = bloomed_in_window(x0, y0, 2.2, ratio, 12.0);
+        let clean = fix_of(&img, ratio).1.unwrap();
+        // A hit above the half level in the second kept column of a row near the centre: that
+        // row's left crossing moves out by a pixel or more, and the column gets a crossing.
+        let (c0, r) = (img.iter().position(|&v| v != 0).unwrap() % W, y0.round() as usize - 1);
+        assert!(img[r * W + c0 + 1] < 2000);
+        img[r * W + c0 + 1] = 4000;
+        let (c, fix) = fix_of(&img, ratio);
+        let fix = fix.unwrap();
+        assert!(c.y - y0 < -1.0);
+        assert!((fix.x_px - clean.x_px).abs() < 0.1 && (fix.y_px - clean.y_px).abs() < 0.1, "{fix:?} vs {clean:?}");
+        assert!((fix.x_px - x0).abs() < 0.3 && (fix.y_px - y0).abs() < 0.3, "{fix:?}");
+        // A hot pixel above the half level two rows over the plateau's top, in its centre
+        // column: walked past, the column's crossing is the plateau's.
+        let top = img.iter().position(|&v| v >= 4095).unwrap();
+        img[top - 2 * W] = 2300;
+        let fix = fix_of(&img, ratio).1.unwrap();
+        assert!((fix.x_px - clean.x_px).abs() < 0.1 && (fix.y_px - clean.y_px).abs() < 0.1, "{fix:?} vs {clean:?}");
     }
 
     #[test]
