@@ -15,8 +15,9 @@ navigated and scored each with and without the prior; the table goes to ``--out`
 ``navigation-pipeline.md``). ``--mode paper`` tracks in paper mode instead, ``--frames N``
 shortens each day (a quick look). The preset's flight image effects, calibrated against the
 paper's Tab. 2 (the ROI product that cuts the blooming target from day 3 on, the attitude
-telemetry's noise and outliers), are switched off (:data:`CLEAN_OPTICS`): the goals are stated
-for unbiased lines of sight with noise. ``--flight-effects`` keeps them: from day 3 on the lines
+telemetry's noise and outliers), are switched off
+(``farnav.simulate.scenario.ARGON_CLEAN_OPTICS``): the goals are stated for unbiased lines of
+sight with noise. ``--flight-effects`` keeps them: from day 3 on the lines
 of sight are then biased by up to a few pixels in y, as in flight.
 
 Run: ``python benchmarks/navigation.py [--seeds 23 24 25] [--out benchmarks/navigation.md]``,
@@ -38,7 +39,8 @@ from tqdm import tqdm
 from farnav.evaluate import navigation_metrics
 from farnav.navigate import navigate
 from farnav.simulate.formation import write_synthetic_sequences
-from farnav.simulate.scenario import Day, Waypoint, preset_scenario, replace
+from farnav.simulate.scenario import (ARGON_CLEAN_OPTICS, Day, Waypoint, preset_scenario,
+                                      replace)
 
 
 def _cases(seed: int) -> dict:
@@ -64,12 +66,6 @@ def _cases(seed: int) -> dict:
     return {"argon-campaign": argon, "approach-day": day, "two-days-no-maneuvers": still}
 
 
-CLEAN_OPTICS = {
-    "roi.enabled": False, "target.overflow_frac": 0.0, "target.albedo": 0.005,
-    "exposure.min_s": 0.01, "attitude.telemetry_noise_arcsec": 3.0,
-    "attitude.telemetry_outlier_frac": 0.0,
-}
-"""The argon-campaign preset's flight image effects set back to the simulator's defaults."""
 
 
 def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None = None,
@@ -89,7 +85,7 @@ def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None =
                                    "run": [{"preset": "argon-campaign", "seeds": [seed],
                                             "days": list(days),
                                             "dispersions": ({} if flight_effects
-                                                            else dict(CLEAN_OPTICS))}]})
+                                                            else dict(ARGON_CLEAN_OPTICS))}]})
         for run in tqdm(spec.runs, desc=f"pipeline seed {seed}", unit="day"):
             res = run_task(run, (mode,), "fast", keep_los=True)
             los = res["los_j2000"][mode]
@@ -110,10 +106,10 @@ def _pipeline(days: list[str], seeds: list[int], out: Path, frames: int | None =
                                  t_track=res["seconds"], **m))
     lines = ["# Navigation on lines of sight from the image pipeline", "",
              "Produced by `benchmarks/navigation.py --pipeline` (argon-campaign days rendered by "
-             f"the simulator in memory, fast renderer, "
+             "the simulator in memory, fast renderer, "
              + ("with the preset's flight image effects (ROI product, blooming target, attitude "
                 "telemetry noise and outliers), " if flight_effects else
-                "without the preset's flight image effects (CLEAN_OPTICS), ")
+                "without the preset's flight image effects (ARGON_CLEAN_OPTICS), ")
              + f"tracked in {mode} mode as a campaign task does, navigated with and without the prior 20 % off in range; GNSS noise 3 m / "
              "3 cm/s, maneuver execution errors 3 % / 1 deg). Seeds: "
              + ", ".join(map(str, seeds)) + ".", "",

@@ -61,12 +61,15 @@ def test_paper_mode_lines_of_sight_off_at_the_start_do_not_lock_the_filter_out()
     """Paper mode's first lines of sight on day 2 are about 7 deg off (the a-priori mount before
     star identification converges); the prior's wide covariance lets the first in, and the
     filter then rejected every good one after it (1 of 295 used, 112 % range error) until the
-    lockout reran the batch at once."""
+    lockout reran the batch at once. Without the preset's flight image effects, whose biased
+    lines of sight are another matter (README)."""
     from farnav.navigate import NavConfig
+    from farnav.simulate.scenario import ARGON_CLEAN_OPTICS
 
     spec = campaign_from_dict({"campaign": {"frames": 300, "modes": ["paper"], "navigation": True},
                                "run": [{"preset": "argon-campaign", "seeds": [23],
-                                        "days": ["day2"]}]})
+                                        "days": ["day2"],
+                                        "dispersions": dict(ARGON_CLEAN_OPTICS)}]})
     fr = run_task(spec.runs[0], spec.modes, spec.renderer, navigation=True)["frames"]
     hit = np.asarray(fr["hit"], bool)
     found = np.asarray(fr["target_found"], bool)

@@ -747,6 +747,17 @@ def _preset_text(name: str) -> str:
         encoding="utf-8")
 
 
+ARGON_CLEAN_OPTICS = {
+    "roi.enabled": False, "target.overflow_frac": 0.0, "target.albedo": 0.005,
+    "exposure.min_s": 0.01, "attitude.telemetry_noise_arcsec": 3.0,
+    "attitude.telemetry_outlier_frac": 0.0,
+}
+"""Campaign dispersions (fixed values) that set the argon-campaign preset's flight image effects
+back to the simulator's defaults: no ROI product, no blooming target at a shutter floor, the
+default attitude telemetry noise and no outliers. Its lines of sight are then unbiased, with
+noise, as the navigation goals assume."""
+
+
 def preset_scenario(name: str) -> Scenario:
     """The named preset (see :data:`PRESET_NAMES`).
 
