@@ -748,9 +748,12 @@ def _preset_text(name: str) -> str:
 
 
 ARGON_CLEAN_OPTICS = {
-    "roi.enabled": False, "target.overflow_frac": 0.0, "target.albedo": 0.005,
-    "exposure.min_s": 0.01, "attitude.telemetry_noise_arcsec": 3.0,
-    "attitude.telemetry_outlier_frac": 0.0,
+    "roi.enabled": RoiConfig().enabled,
+    "target.overflow_frac": TargetConfig().overflow_frac,
+    "target.albedo": TargetConfig().albedo,
+    "exposure.min_s": ExposureConfig().min_s,
+    "attitude.telemetry_noise_arcsec": AttitudeConfig().telemetry_noise_arcsec,
+    "attitude.telemetry_outlier_frac": AttitudeConfig().telemetry_outlier_frac,
 }
 """Campaign dispersions (fixed values) that set the argon-campaign preset's flight image effects
 back to the simulator's defaults: no ROI product, no blooming target at a shutter floor, the
