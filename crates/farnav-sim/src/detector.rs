@@ -136,21 +136,14 @@ pub(crate) fn read_out_blocks(
 ) -> Result<Vec<u16>, SimError> {
     let n = width * height;
     check(signal_dn, n, p, vignetting, static_bg)?;
-    let g = p.gain_dn_per_e;
     let mut rng = SmallRng::seed_from_u64(seed);
     let sat = p.saturation.clamp(0.0, 65535.0);
     let read2 = p.read_noise_dn * p.read_noise_dn;
     let extras = extras(width, height, p, hot, &mut rng);
     let flat = vignetting.is_none() && static_bg.is_none();
-    let bg_at = |i: usize| -> f64 {
-        let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
-        if let Some(s) = static_bg {
-            bg += s[i];
-        }
-        bg
-    };
+    let bg_at = |i: usize| background_at(p, vignetting, static_bg, i);
     let flat_bg = p.sky_dn + p.dark_dn;
-    let table = RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + g * flat_bg).sqrt(), sat);
+    let table = flat_table(p, read2, sat);
     let mut out = vec![0u16; n];
     let px = Pixels { signal_dn, extras: &extras, table: &table, p, read2, sat };
     let mut cur = Cursor::new(&extras);
@@ -175,6 +168,18 @@ pub(crate) fn read_out_blocks(
         _ => px.fill::<false>(0, n, &mut out, &mut rng, bg_at, &mut cur),
     }
     Ok(out)
+}
+
+/// The smooth background of pixel `i`, DN: sky (vignetted) plus dark plus the static map.
+#[inline]
+fn background_at(p: &Readout, vignetting: Option<&[f64]>, static_bg: Option<&[f64]>, i: usize) -> f64 {
+    p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn + static_bg.map_or(0.0, |s| s[i])
+}
+
+/// The flat background's quantised law (bias, sky and dark with their shot and read noise).
+fn flat_table(p: &Readout, read2: f64, sat: f64) -> RoundedGaussian {
+    let flat_bg = p.sky_dn + p.dark_dn;
+    RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + p.gain_dn_per_e * flat_bg).sqrt(), sat)
 }
 
 /// The next extra of a pass in pixel order.
@@ -262,18 +267,11 @@ fn read_out_plain(
     let read2 = p.read_noise_dn * p.read_noise_dn;
     let extras = extras(width, height, p, hot, &mut rng);
     let flat = vignetting.is_none() && static_bg.is_none();
-    let bg_at = |i: usize| -> f64 {
-        let mut bg = p.sky_dn * vignetting.map_or(1.0, |v| v[i]) + p.dark_dn;
-        if let Some(s) = static_bg {
-            bg += s[i];
-        }
-        bg
-    };
+    let bg_at = |i: usize| background_at(p, vignetting, static_bg, i);
     let mut out = vec![0u16; n];
     // Pixels with nothing but the flat background: their quantised value drawn directly from
     // its discrete distribution (the same law as rounding level + sd * z).
-    let flat_bg = p.sky_dn + p.dark_dn;
-    let table = RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + g * flat_bg).sqrt(), sat);
+    let table = flat_table(p, read2, sat);
     if flat {
         for o in out.iter_mut() {
             *o = table.sample(&mut rng);
