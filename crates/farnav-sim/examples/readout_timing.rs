@@ -65,4 +65,9 @@ fn main() {
         std::hint::black_box(canvas.read_out(&p, None, None, &[], s as u64).unwrap());
     }
     println!("frame   {:.3} ms (canvas)", t.elapsed().as_secs_f64() * 1e3 / n as f64);
+    let t = Instant::now();
+    for s in 0..n {
+        std::hint::black_box(canvas.read_out(&p, None, None, &[], s as u64).unwrap());
+    }
+    println!("empty   {:.3} ms (canvas, background only)", t.elapsed().as_secs_f64() * 1e3 / n as f64);
 }

@@ -7,7 +7,7 @@
 //! `[0, saturation]`.
 
 use rand::rngs::SmallRng;
-use rand::{Rng, SeedableRng};
+use rand::{Rng, RngCore, SeedableRng};
 use rand_distr::{Distribution, Poisson, StandardNormal};
 
 use crate::SimError;
@@ -62,10 +62,7 @@ pub fn read_out(
     read_out_blocks(signal_dn, width, height, p, vignetting, static_bg, hot, seed, None)
 }
 
-fn check(signal_dn: &[f64], n: usize, p: &Readout, vignetting: Option<&[f64]>, static_bg: Option<&[f64]>) -> Result<(), SimError> {
-    if signal_dn.len() != n {
-        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
-    }
+fn check(n: usize, p: &Readout, vignetting: Option<&[f64]>, static_bg: Option<&[f64]>) -> Result<(), SimError> {
     for (what, map) in [("vignetting", vignetting), ("static_bg", static_bg)] {
         if let Some(m) = map {
             if m.len() != n {
@@ -135,37 +132,51 @@ pub(crate) fn read_out_blocks(
     blocks: Option<&mut Blocks>,
 ) -> Result<Vec<u16>, SimError> {
     let n = width * height;
-    check(signal_dn, n, p, vignetting, static_bg)?;
+    if signal_dn.len() != n {
+        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
+    }
+    check(n, p, vignetting, static_bg)?;
     let mut rng = SmallRng::seed_from_u64(seed);
     let sat = p.saturation.clamp(0.0, 65535.0);
     let read2 = p.read_noise_dn * p.read_noise_dn;
     let extras = extras(width, height, p, hot, &mut rng);
     let flat = vignetting.is_none() && static_bg.is_none();
     let bg_at = |i: usize| background_at(p, vignetting, static_bg, i);
-    let flat_bg = p.sky_dn + p.dark_dn;
     let table = flat_table(p, read2, sat);
     let mut out = vec![0u16; n];
-    let px = Pixels { signal_dn, extras: &extras, table: &table, p, read2, sat };
-    let mut cur = Cursor::new(&extras);
-    match blocks {
-        Some(b) if flat && b.touched.len() == b.per_row * height => {
-            for &(i, _) in &extras {
-                b.mark(i % width, i % width + 1, i / width, i / width + 1);
-            }
-            for y in 0..height {
-                for k in 0..b.per_row {
-                    let lo = y * width + k * BLOCK_PX;
-                    let hi = (lo + BLOCK_PX).min((y + 1) * width);
-                    if b.touched[y * b.per_row + k] {
-                        px.fill::<true>(lo, hi, &mut out, &mut rng, |_| flat_bg, &mut cur);
-                    } else {
-                        out[lo..hi].iter_mut().for_each(|o| *o = table.sample(&mut rng));
-                    }
+    let px = Pixels { extras: &extras, table: &table, p, read2, sat };
+    let mut cur = Carry::new(&extras);
+    if let Some(b) = blocks.filter(|b| flat && b.touched.len() == b.per_row * height) {
+        for &(i, _) in &extras {
+            b.mark(i % width, i % width + 1, i / width, i / width + 1);
+        }
+        // Blocks in row-major order are consecutive pixels: untouched ones in a row (across
+        // rows too) are read in one run.
+        let mut run_lo = 0;
+        for y in 0..height {
+            for k in 0..b.per_row {
+                let lo = y * width + k * BLOCK_PX;
+                let hi = (lo + BLOCK_PX).min((y + 1) * width);
+                if b.touched[y * b.per_row + k] {
+                    cur.background(&table, &mut out[run_lo..lo], &mut rng);
+                    px.fill_flat(lo, &signal_dn[lo..hi], &mut out, &mut rng, &mut cur);
+                    run_lo = hi;
                 }
             }
         }
-        _ if flat => px.fill::<true>(0, n, &mut out, &mut rng, |_| flat_bg, &mut cur),
-        _ => px.fill::<false>(0, n, &mut out, &mut rng, bg_at, &mut cur),
+        cur.background(&table, &mut out[run_lo..n], &mut rng);
+        return Ok(out);
+    }
+    // The blocks of the canvas's pass, so that both give the same frame for a seed.
+    for y in 0..height {
+        for lo in (y * width..(y + 1) * width).step_by(BLOCK_PX) {
+            let sig = &signal_dn[lo..(lo + BLOCK_PX).min((y + 1) * width)];
+            if flat {
+                px.fill_flat(lo, sig, &mut out, &mut rng, &mut cur);
+            } else {
+                px.fill_varying(lo, sig, &mut out, &mut rng, bg_at, &mut cur);
+            }
+        }
     }
     Ok(out)
 }
@@ -182,21 +193,64 @@ fn flat_table(p: &Readout, read2: f64, sat: f64) -> RoundedGaussian {
     RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + p.gain_dn_per_e * flat_bg).sqrt(), sat)
 }
 
-/// The next extra of a pass in pixel order.
-struct Cursor {
+/// What a pass in pixel order carries from block to block: the next extra, and the unused
+/// half of the last 64-bit draw for the background table (one draw serves two pixels).
+struct Carry {
     e: usize,
     next_extra: usize,
+    /// `1 << 32 | bits` when 32 random bits are left over, else 0.
+    spare: u64,
 }
 
-impl Cursor {
+impl Carry {
     fn new(extras: &[(usize, f64)]) -> Self {
-        Cursor { e: 0, next_extra: extras.first().map_or(usize::MAX, |x| x.0) }
+        Carry { e: 0, next_extra: extras.first().map_or(usize::MAX, |x| x.0), spare: 0 }
+    }
+
+    /// One draw from the background table.
+    #[inline(always)]
+    fn sample(&mut self, table: &RoundedGaussian, rng: &mut SmallRng) -> u16 {
+        if self.spare != 0 {
+            let x = self.spare as u32;
+            self.spare = 0;
+            return table.at(x);
+        }
+        let r = rng.next_u64();
+        self.spare = (1 << 32) | (r >> 32);
+        table.at(r as u32)
+    }
+
+    /// `out` filled from the background table: the same draws as [`Carry::sample`] for each
+    /// pixel in turn, two pixels a 64-bit draw.
+    ///
+    /// Not inlined, and on a copy of the generator: in the readout's pass the generator's state
+    /// and the table would live on the stack, and this loop is most of a frame's pixels.
+    #[inline(never)]
+    fn background(&mut self, table: &RoundedGaussian, out: &mut [u16], rng_out: &mut SmallRng) {
+        let mut local = rng_out.clone();
+        let rng = &mut local;
+        let mut it = out.iter_mut();
+        if self.spare != 0 {
+            match it.next() {
+                Some(o) => *o = self.sample(table, rng),
+                None => return,
+            }
+        }
+        let mut pairs = it.into_slice().chunks_exact_mut(2);
+        for pair in &mut pairs {
+            let r = rng.next_u64();
+            pair[0] = table.at(r as u32);
+            pair[1] = table.at((r >> 32) as u32);
+        }
+        for o in pairs.into_remainder() {
+            *o = self.sample(table, rng);
+        }
+        *rng_out = local;
     }
 }
 
-/// What the readout's pixel pass reads.
+/// What the readout's pixel pass reads besides the signal.
 struct Pixels<'a> {
-    signal_dn: &'a [f64],
     /// Hot pixels and cosmic-ray deposits `(pixel, DN)`, sorted by pixel.
     extras: &'a [(usize, f64)],
     /// The flat background's quantised law.
@@ -207,42 +261,118 @@ struct Pixels<'a> {
 }
 
 impl Pixels<'_> {
-    /// One pass over pixels `lo..hi`, in order (`cur` carries the extras from pass to pass).
-    /// On a flat background (`FLAT`) a pixel without source signal or extra takes its quantised
-    /// value straight from the table (the same law as rounding level + sd * z); zero and
-    /// source pixels come in long runs, so that branch is well predicted. Every other pixel:
-    /// Poisson source photons, Gaussian background, extras, then rounding.
+    /// Pixels `lo..lo + sig.len()` (at most [`BLOCK_PX`], within a row; `sig` their expected
+    /// signal) on a flat background: first all from
+    /// the background table, as if the block held nothing; then every pixel that caught source
+    /// photons or holds an extra is drawn again as photons plus the Gaussian background's shot
+    /// and read noise plus extras, rounded. A pixel without either keeps its table value, which
+    /// has the law of rounding level + sd * z; so a block that holds nothing draws what an
+    /// untouched one does.
+    ///
+    /// The photons of the block's faint pixels (mean below [`FAINT_E`]: the stamps' wings) are
+    /// drawn together: their total from one Poisson draw of the summed mean, each photon then
+    /// placed on a pixel with probability proportional to its mean. That is the joint law of
+    /// independent Poisson counts, at one draw a block instead of one a pixel. Brighter pixels
+    /// get their own Poisson draw.
     #[inline(always)]
-    fn fill<const FLAT: bool>(
+    fn fill_flat(&self, lo: usize, sig: &[f64], out: &mut [u16], rng: &mut SmallRng, cur: &mut Carry) {
+        let hi = lo + sig.len();
+        cur.background(self.table, &mut out[lo..hi], rng);
+        let (g, inv_g) = (self.p.gain_dn_per_e, 1.0 / self.p.gain_dn_per_e);
+        let mut lam = [0.0_f64; BLOCK_PX];
+        let mut faint_sum = 0.0;
+        // Bit j: pixel lo + j gets drawn again.
+        let mut redraw = 0u32;
+        for (j, (l, &s)) in lam.iter_mut().zip(sig).enumerate() {
+            *l = if s > 0.0 { s * inv_g } else { 0.0 };
+            let bright = !(*l < FAINT_E);
+            faint_sum += if bright { 0.0 } else { *l };
+            redraw |= u32::from(bright) << j;
+        }
+        let mut faint_photons = [0.0_f64; BLOCK_PX];
+        if faint_sum > 0.0 {
+            redraw |= place_faint_photons(&lam[..sig.len()], faint_sum, &mut faint_photons, rng);
+        }
+        let mut extra = [0.0_f64; BLOCK_PX];
+        while cur.e < self.extras.len() && self.extras[cur.e].0 < hi {
+            let (i, v) = self.extras[cur.e];
+            cur.e += 1;
+            // Every extra's block is read in turn, so none lies before `lo`.
+            if let Some(j) = i.checked_sub(lo) {
+                extra[j] += v;
+                redraw |= 1 << j;
+            }
+        }
+        cur.next_extra = self.extras.get(cur.e).map_or(usize::MAX, |x| x.0);
+        let flat_bg = self.p.sky_dn + self.p.dark_dn;
+        while redraw != 0 {
+            let j = redraw.trailing_zeros() as usize;
+            redraw &= redraw - 1;
+            let l = lam[j];
+            let photons = if l < FAINT_E { faint_photons[j] } else { poisson(l, rng) } * g;
+            if photons == 0.0 && extra[j] == 0.0 {
+                continue;
+            }
+            out[lo + j] = quantise(source_pixel(photons, flat_bg, extra[j], self.p, self.read2, rng), self.sat);
+        }
+    }
+
+    /// Pixels `lo..lo + sig.len()` on a background that varies from pixel to pixel (`bg_at`), in order:
+    /// each its own Poisson photons, Gaussian background, extras, then rounding.
+    fn fill_varying(
         &self,
         lo: usize,
-        hi: usize,
+        sig: &[f64],
         out: &mut [u16],
         rng: &mut SmallRng,
         bg_at: impl Fn(usize) -> f64,
-        cur: &mut Cursor,
+        cur: &mut Carry,
     ) {
         let (extras, g) = (self.extras, self.p.gain_dn_per_e);
-        for (i, (o, &s)) in (lo..hi).zip(out[lo..hi].iter_mut().zip(&self.signal_dn[lo..hi])) {
-            if FLAT && !(s > 0.0) && i != cur.next_extra {
-                *o = self.table.sample(rng);
-                continue;
-            }
+        let hi = lo + sig.len();
+        for (i, (o, &s)) in (lo..hi).zip(out[lo..hi].iter_mut().zip(sig)) {
             let mut extra = 0.0;
             while cur.e < extras.len() && extras[cur.e].0 == i {
                 extra += extras[cur.e].1;
                 cur.e += 1;
             }
-            cur.next_extra = extras.get(cur.e).map_or(usize::MAX, |x| x.0);
             let photons = if s > 0.0 { poisson(s / g, rng) * g } else { 0.0 };
-            if FLAT && photons == 0.0 && extra == 0.0 {
-                // A faint stamp wing that caught no photon: a background pixel after all.
-                *o = self.table.sample(rng);
-                continue;
-            }
             *o = quantise(source_pixel(photons, bg_at(i), extra, self.p, self.read2, rng), self.sat);
         }
+        cur.next_extra = extras.get(cur.e).map_or(usize::MAX, |x| x.0);
     }
+}
+
+/// Pixels whose mean photo-electrons lie below this are drawn with their block's other faint
+/// pixels ([`Pixels::fill_flat`]); at 0.5 a faint block's total is mostly zero from one uniform.
+const FAINT_E: f64 = 0.5;
+
+/// The photon counts of a block's faint pixels (`0 < lam < FAINT_E`, summing to `faint_sum` >
+/// 0) into `photons`: a Poisson total, each photon on pixel j with probability
+/// lam_j / faint_sum. Returns the pixels that got one, as bits.
+#[inline]
+fn place_faint_photons(lam: &[f64], faint_sum: f64, photons: &mut [f64; BLOCK_PX], rng: &mut SmallRng) -> u32 {
+    let total = poisson(faint_sum, rng) as usize;
+    let mut got = 0u32;
+    for _ in 0..total {
+        let mut u = rng.random::<f64>() * faint_sum;
+        // The last faint pixel takes what rounding leaves past the end of the walk.
+        let mut at = usize::MAX;
+        for (j, &l) in lam.iter().enumerate() {
+            if l < FAINT_E && l > 0.0 {
+                at = j;
+                if u < l {
+                    break;
+                }
+                u -= l;
+            }
+        }
+        if at < BLOCK_PX {
+            photons[at] += 1.0;
+            got |= 1 << at;
+        }
+    }
+    got
 }
 
 /// The plain reference of [`read_out`]: every pixel drawn from the same law in two passes
@@ -260,7 +390,10 @@ fn read_out_plain(
     seed: u64,
 ) -> Result<Vec<u16>, SimError> {
     let n = width * height;
-    check(signal_dn, n, p, vignetting, static_bg)?;
+    if signal_dn.len() != n {
+        return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
+    }
+    check(n, p, vignetting, static_bg)?;
     let g = p.gain_dn_per_e;
     let mut rng = SmallRng::seed_from_u64(seed);
     let sat = p.saturation.clamp(0.0, 65535.0);
@@ -313,7 +446,10 @@ fn source_pixel(photons: f64, bg: f64, extra: f64, p: &Readout, read2: f64, rng:
 }
 
 fn quantise(v: f64, sat: f64) -> u16 {
-    let r = v.round_ties_even();
+    // Adding and taking away 1.5 * 2^52 rounds half to even below 2^51 in magnitude, without
+    // the libm call `round_ties_even` is on baseline x86-64.
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    let r = if v.abs() < 2_251_799_813_685_248.0 { (v + ROUND) - ROUND } else { v.round_ties_even() };
     if r.is_nan() {
         0
     } else {
@@ -322,12 +458,16 @@ fn quantise(v: f64, sat: f64) -> u16 {
 }
 
 /// The law of `clip(rint(level + sd * z), 0, sat)` for a standard normal `z`, as a Walker alias
-/// table over `level +- 10 sd` (the mass beyond is below 1e-23): one 64-bit draw per sample.
+/// table over `level +- 10 sd` (the mass beyond is below 1e-23) drawn with 32 random bits: the
+/// top bits pick one of a power of two of cells, the rest are compared with its threshold.
+/// Each value's probability is then exact to 2^-32 (a cell's 2^-b of mass split at 32 - b bits).
 struct RoundedGaussian {
-    lo: i64,
-    /// Per cell: the threshold in the high 32 bits, the alias in the low 32, so that a sample
-    /// loads both and selects without a branch (the choice is random: a branch mispredicts).
+    /// Per cell: the threshold in the high 32 bits, the cell's own value in bits 16..32 and its
+    /// alias's in the low 16, so that a sample loads all three and selects without a branch
+    /// (the choice is random: a branch mispredicts).
     cells: Vec<u64>,
+    /// 32 minus the bits that pick the cell.
+    shift: u32,
 }
 
 impl RoundedGaussian {
@@ -335,6 +475,8 @@ impl RoundedGaussian {
         let lo = ((level - 10.0 * sd).floor().max(0.0)) as i64;
         let hi = ((level + 10.0 * sd).ceil().min(sat)).max(lo as f64) as i64;
         let m = (hi - lo + 1) as usize;
+        let cells_n = m.next_power_of_two().max(2);
+        let shift = 32 - cells_n.trailing_zeros();
         let cdf = |x: f64| -> f64 {
             if sd > 0.0 {
                 0.5 * libm::erfc(-(x - level) / (sd * std::f64::consts::SQRT_2))
@@ -344,9 +486,13 @@ impl RoundedGaussian {
                 0.0
             }
         };
-        // Cell k holds [k - 0.5, k + 0.5); the end cells take the clipped tails.
-        let mut prob: Vec<f64> = (0..m)
+        // Cell k holds [k - 0.5, k + 0.5); the end cells take the clipped tails; the cells past
+        // m hold nothing and always give their alias.
+        let mut prob: Vec<f64> = (0..cells_n)
             .map(|j| {
+                if j >= m {
+                    return 0.0;
+                }
                 let k = (lo + j as i64) as f64;
                 let a = if j == 0 { 0.0 } else { cdf(k - 0.5) };
                 let b = if j + 1 == m { 1.0 } else { cdf(k + 0.5) };
@@ -354,36 +500,40 @@ impl RoundedGaussian {
             })
             .collect();
         let total: f64 = prob.iter().sum();
-        prob.iter_mut().for_each(|q| *q *= m as f64 / total);
-        // Vose's alias method.
-        let mut alias = vec![0u32; m];
-        let mut threshold = vec![u32::MAX; m];
-        let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..m).partition(|&j| prob[j] < 1.0);
+        prob.iter_mut().for_each(|q| *q *= cells_n as f64 / total);
+        // Vose's alias method; thresholds rounded down, so a value far in the tails (below
+        // 2^-32) is never drawn rather than drawn too often.
+        let full = 1u64 << shift;
+        let mut alias: Vec<usize> = (0..cells_n).collect();
+        let mut threshold = vec![full; cells_n];
+        let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..cells_n).partition(|&j| prob[j] < 1.0);
         while let (Some(s), Some(&l)) = (small.pop(), large.last()) {
-            threshold[s] = (prob[s] * 4294967296.0).min(4294967295.0) as u32;
-            alias[s] = l as u32;
+            threshold[s] = ((prob[s] * full as f64) as u64).min(full - 1);
+            alias[s] = l;
             prob[l] -= 1.0 - prob[s];
             if prob[l] < 1.0 {
                 large.pop();
                 small.push(l);
             }
         }
-        for j in large.into_iter().chain(small) {
-            threshold[j] = u32::MAX;
-            alias[j] = j as u32;
-        }
-        let cells = threshold.iter().zip(&alias).map(|(&t, &a)| (u64::from(t) << 32) | u64::from(a)).collect();
-        RoundedGaussian { lo, cells }
+        let value = |j: usize| (lo + j.min(m - 1) as i64) as u64 & 0xffff;
+        let cells = (0..cells_n).map(|j| (threshold[j] << 32) | (value(j) << 16) | value(alias[j])).collect();
+        RoundedGaussian { cells, shift }
     }
 
-    #[inline]
+    /// The value for 32 random bits `x`.
+    #[inline(always)]
+    fn at(&self, x: u32) -> u16 {
+        let j = (x >> self.shift) as usize;
+        let c = self.cells[j & (self.cells.len() - 1)];
+        let t = x & ((1u32 << self.shift) - 1);
+        if (t as u64) < (c >> 32) { (c >> 16) as u16 } else { c as u16 }
+    }
+
+    /// One value from a fresh 64-bit draw (half of it unused: for the plain reference).
+    #[cfg(test)]
     fn sample(&self, rng: &mut SmallRng) -> u16 {
-        let r: u64 = rng.random();
-        let m = self.cells.len() as u64;
-        let j = (((r >> 32) * m) >> 32) as usize;
-        let c = self.cells[j];
-        let k = if (r as u32) < (c >> 32) as u32 { j as u64 } else { c & 0xffff_ffff };
-        (self.lo + k as i64) as u16
+        self.at(rng.next_u64() as u32)
     }
 }
 
@@ -425,7 +575,6 @@ fn poisson(lam: f64, rng: &mut SmallRng) -> f64 {
 /// up per pixel, accepted without a logarithm about 86 % of the time.
 fn ptrs(lam: f64, rng: &mut SmallRng) -> f64 {
     let slam = lam.sqrt();
-    let loglam = lam.ln();
     let b = 0.931 + 2.53 * slam;
     let a = -0.059 + 0.02483 * b;
     let inv_alpha = 1.1239 + 1.1328 / (b - 3.4);
@@ -441,7 +590,8 @@ fn ptrs(lam: f64, rng: &mut SmallRng) -> f64 {
         if k < 0.0 || (us < 0.013 && v > us) {
             continue;
         }
-        if (v * inv_alpha / (a / (us * us) + b)).ln() <= -lam + k * loglam - libm::lgamma(k + 1.0) {
+        // The logarithms only here, past the squeeze (about one draw in seven).
+        if (v * inv_alpha / (a / (us * us) + b)).ln() <= -lam + k * lam.ln() - libm::lgamma(k + 1.0) {
             return k;
         }
     }

@@ -15,9 +15,10 @@ const SQRT2: f64 = std::f64::consts::SQRT_2;
 const ERF_MAX: f64 = 6.0;
 const ERF_STEPS: f64 = 128.0;
 
+/// Per interval between two nodes, the Hermite cubic's coefficients in powers of the fraction
+/// `t` (one contiguous load, three multiply-adds).
 struct ErfTable {
-    value: Vec<f64>,
-    slope: Vec<f64>,
+    cubic: Vec<[f64; 4]>,
 }
 
 impl ErfTable {
@@ -25,11 +26,17 @@ impl ErfTable {
         let n = (2.0 * ERF_MAX * ERF_STEPS) as usize + 1;
         let h = 1.0 / ERF_STEPS;
         let two_over_sqrt_pi = 2.0 / std::f64::consts::PI.sqrt();
-        let xs = (0..n).map(|i| -ERF_MAX + i as f64 * h);
-        let value = xs.clone().map(libm::erf).collect();
+        let xs: Vec<f64> = (0..n).map(|i| -ERF_MAX + i as f64 * h).collect();
+        let value: Vec<f64> = xs.iter().map(|&x| libm::erf(x)).collect();
         // Derivatives scaled by the step, as the Hermite basis wants them.
-        let slope = xs.map(|x| two_over_sqrt_pi * (-x * x).exp() * h).collect();
-        ErfTable { value, slope }
+        let slope: Vec<f64> = xs.iter().map(|&x| two_over_sqrt_pi * (-x * x).exp() * h).collect();
+        let cubic = (0..n - 1)
+            .map(|i| {
+                let (p0, p1, m0, m1) = (value[i], value[i + 1], slope[i], slope[i + 1]);
+                [p0, m0, 3.0 * (p1 - p0) - 2.0 * m0 - m1, 2.0 * (p0 - p1) + m0 + m1]
+            })
+            .collect();
+        ErfTable { cubic }
     }
 
     #[inline]
@@ -39,14 +46,11 @@ impl ErfTable {
             return -1.0;
         }
         let i = u as usize;
-        if i + 1 >= self.value.len() {
+        let Some(&[c0, c1, c2, c3]) = self.cubic.get(i) else {
             return 1.0;
-        }
+        };
         let t = u - i as f64;
-        let (p0, p1, m0, m1) = (self.value[i], self.value[i + 1], self.slope[i], self.slope[i + 1]);
-        let t2 = t * t;
-        let t3 = t2 * t;
-        (2.0 * t3 - 3.0 * t2 + 1.0) * p0 + (t3 - 2.0 * t2 + t) * m0 + (-2.0 * t3 + 3.0 * t2) * p1 + (t3 - t2) * m1
+        c0 + t * (c1 + t * (c2 + t * c3))
     }
 }
 
