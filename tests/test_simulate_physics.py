@@ -90,6 +90,24 @@ def test_sun_direction_matches_astropy():
     assert math.degrees(math.acos(min(1.0, float(ours @ ref)))) < 0.01
 
 
+def test_sun_earth_state_of_a_long_series_matches_epv00_at_every_time():
+    # A day of frames every 0.7 s (unsorted, with repeats): interpolated between nodes a minute
+    # apart, against erfa.epv00 evaluated at each time.
+    rng = np.random.default_rng(4)
+    t = EPOCH + np.concatenate([rng.uniform(0.0, 86400.0, 120_000), [0.0, 0.0, 86400.0]])
+    se = sun_earth_state(t)
+    pvh, pvb = erfa.epv00(2451545.0, t / 86400.0)
+    sun = -pvh["p"]
+    dist = np.linalg.norm(sun, axis=1)
+    u = sun / dist[:, None]
+    ang = np.arctan2(np.linalg.norm(np.cross(se["sun_dir"], u), axis=1),
+                     np.sum(se["sun_dir"] * u, axis=1))
+    assert ang.max() / ARCSEC < 1e-6
+    np.testing.assert_allclose(se["sun_dist_au"], dist, rtol=1e-12)
+    np.testing.assert_allclose(se["v_earth_m_s"], pvb["v"] * 149597870700.0 / 86400.0,
+                               rtol=0, atol=1e-6)
+
+
 # -------------------------------------------------------------------------------------------
 # Aberration
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import erfa
 import numpy as np
 from scipy.integrate import solve_ivp
+from scipy.interpolate import CubicSpline
 
 from .scenario import Maneuver, OrbitConfig, RelativeConfig
 
@@ -94,16 +95,20 @@ def rtn_axes(r: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _accel(_t: float, y: np.ndarray, j2: bool) -> np.ndarray:
-    r = y[:3]
-    rn2 = r @ r
+    # On Python floats: the integrators call this some ten thousand times a run, where numpy's
+    # overhead on 3-vectors is most of the cost.
+    x, yy, z, vx, vy, vz = y.tolist()
+    rn2 = x * x + yy * yy + z * z
     rn = math.sqrt(rn2)
-    acc = -MU_EARTH / (rn2 * rn) * r
+    f = -MU_EARTH / (rn2 * rn)
+    ax, ay, az = f * x, f * yy, f * z
     if j2:
-        z2 = r[2] * r[2] / rn2
+        z2 = z * z / rn2
         k = 1.5 * J2_EARTH * MU_EARTH * R_EARTH**2 / (rn2 * rn2 * rn)
-        acc = acc + k * np.array([r[0] * (5.0 * z2 - 1.0), r[1] * (5.0 * z2 - 1.0),
-                                  r[2] * (5.0 * z2 - 3.0)])
-    return np.concatenate([y[3:], acc])
+        ax += k * (x * (5.0 * z2 - 1.0))
+        ay += k * (yy * (5.0 * z2 - 1.0))
+        az += k * (z * (5.0 * z2 - 3.0))
+    return np.array([vx, vy, vz, ax, ay, az])
 
 
 def sun_earth_state(t_j2000_s: np.ndarray) -> dict[str, np.ndarray]:
@@ -116,11 +121,32 @@ def sun_earth_state(t_j2000_s: np.ndarray) -> dict[str, np.ndarray]:
         barycentric velocity of the Earth, J2000 (BCRS axes).
     """
     t = np.atleast_1d(np.asarray(t_j2000_s, float))
-    pvh, pvb = erfa.epv00(_J2000_JD, t / _DAY_S)
-    sun = -pvh["p"]
+    sun, v_earth = _epv00_sun_v(t)
     dist = np.linalg.norm(sun, axis=-1)
     return {"sun_dir": sun / dist[:, None], "sun_dist_au": dist,
-            "v_earth_m_s": pvb["v"] * (_AU_M / _DAY_S)}
+            "v_earth_m_s": v_earth * (_AU_M / _DAY_S)}
+
+
+_EPV00_NODE_S = 60.0
+"""Spacing of the nodes ``sun_earth_state`` interpolates between for long time series, s."""
+
+
+def _epv00_sun_v(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Sun's geocentric position (n, 3) au and the Earth's barycentric velocity (n, 3)
+    au/day at TT seconds ``t``: ``erfa.epv00`` at each time, or, for more times than nodes
+    every ``_EPV00_NODE_S`` over their span, a cubic spline through ``erfa.epv00`` at the
+    nodes (a frame sequence asks for thousands of times; within 1e-13 au and 1e-14 au/day of
+    the direct values, see the tests)."""
+    lo, hi = (float(t.min()), float(t.max())) if t.size else (0.0, 0.0)
+    n_nodes = max(4, math.ceil((hi - lo) / _EPV00_NODE_S) + 1)
+    if t.size <= n_nodes:
+        pvh, pvb = erfa.epv00(_J2000_JD, t / _DAY_S)
+        return -pvh["p"], pvb["v"]
+    nodes = np.linspace(lo, hi, n_nodes)
+    pvh, pvb = erfa.epv00(_J2000_JD, nodes / _DAY_S)
+    spline = CubicSpline(nodes, np.concatenate([-pvh["p"], pvb["v"]], axis=1))
+    out = spline(t)
+    return out[:, :3], out[:, 3:]
 
 
 def in_earth_shadow(r_m: np.ndarray, sun_dir: np.ndarray) -> np.ndarray:
