@@ -127,6 +127,9 @@ impl Canvas {
 
     /// Zero what was drawn.
     pub fn clear(&mut self) {
+        if !std::mem::take(&mut self.blocks.any) {
+            return;
+        }
         let per_row = self.blocks.per_row;
         for (k, t) in self.blocks.touched.iter_mut().enumerate() {
             if std::mem::take(t) {

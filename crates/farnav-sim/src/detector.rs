@@ -96,19 +96,22 @@ pub(crate) const BLOCK_PX: usize = 16;
 pub(crate) struct Blocks {
     pub per_row: usize,
     pub touched: Vec<bool>,
+    /// Whether any block may be marked (false: all are clear, nothing to look at).
+    pub any: bool,
 }
 
 impl Blocks {
     pub fn new(width: usize, height: usize) -> Self {
         let per_row = width.div_ceil(BLOCK_PX);
-        Blocks { per_row, touched: vec![false; per_row * height] }
+        Blocks { per_row, touched: vec![false; per_row * height], any: false }
     }
 
     /// Mark columns `x0..x1` of rows `y0..y1`.
     pub fn mark(&mut self, x0: usize, x1: usize, y0: usize, y1: usize) {
-        if x0 >= x1 {
+        if x0 >= x1 || y0 >= y1 {
             return;
         }
+        self.any = true;
         let (b0, b1) = (x0 / BLOCK_PX, (x1 - 1) / BLOCK_PX);
         for y in y0..y1 {
             self.touched[y * self.per_row + b0..=y * self.per_row + b1].fill(true);

@@ -191,7 +191,7 @@ class World:
         # _CONE_MARGIN (every star in the field is then still among them): a frame tests a few
         # hundred rows instead of the whole catalog.
         self._cos_cone_wide = math.cos(min(math.pi, fov + 2.0 * self._CONE_MARGIN))
-        self._cone: tuple[np.ndarray, np.ndarray] | None = None
+        self._cone: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     _CONE_MARGIN = math.radians(5.0)
 
@@ -201,8 +201,8 @@ class World:
         c = self._cone
         if c is None or float(c[0] @ bore_j2000) < math.cos(self._CONE_MARGIN):
             wide = np.flatnonzero(self.star_los @ bore_j2000 > self._cos_cone_wide)
-            c = self._cone = (np.array(bore_j2000, float), wide)
-        return c[1][self.star_los[c[1]] @ bore_j2000 > self.cos_fov]
+            c = self._cone = (np.array(bore_j2000, float), wide, self.star_los[wide])
+        return c[1][c[2] @ bore_j2000 > self.cos_fov]
 
     def aberration_grid_cam(self) -> np.ndarray:
         """Directions (9, 3), camera frame, of a 3 x 3 grid of pixels spanning the image: where
@@ -472,7 +472,7 @@ class SequenceSimulator:
             near = w.stars_near(bore)
             p_app = w.apparent(w.star_los[near], g, k)
             # Start, end and middle of the exposure in one projection (one call, not three).
-            pa, pb, pm = cam.project(np.einsum("kij,nj->kni", np.stack([m0, m1, mc]), p_app))
+            pa, pb, pm = cam.project(np.matmul(p_app, np.stack([m0, m1, mc]).transpose(0, 2, 1)))
             ok = np.isfinite(pa).all(1) & np.isfinite(pb).all(1)
             ok &= cam.in_image(pm, -8.0)
             near, pa, pb, pm = near[ok], pa[ok], pb[ok], pm[ok]
