@@ -698,6 +698,43 @@ mod tests {
     }
 
     #[test]
+    fn faint_photons_drawn_together_are_independent_poisson_counts() {
+        // A block's faint pixels (with bright and empty ones among them, which get nothing):
+        // per pixel the frequencies of 0, 1 and 2+ photons match Poisson(lam_j), and the counts
+        // of two pixels are uncorrelated, as independent draws would be.
+        let lam: Vec<f64> = vec![0.3, 0.0, 0.05, 0.49, 2.0, 0.12, 0.0, 0.2];
+        let faint: Vec<usize> = (0..lam.len()).filter(|&j| lam[j] > 0.0 && lam[j] < FAINT_E).collect();
+        let sum: f64 = faint.iter().map(|&j| lam[j]).sum();
+        let mut rng = SmallRng::seed_from_u64(11);
+        let n = 400_000;
+        let mut freq = vec![[0usize; 3]; lam.len()];
+        let (mut s0, mut s3, mut s03) = (0.0, 0.0, 0.0);
+        for _ in 0..n {
+            let mut ph = [0.0; BLOCK_PX];
+            let got = place_faint_photons(&lam, sum, &mut ph, &mut rng);
+            for (j, f) in freq.iter_mut().enumerate() {
+                f[(ph[j] as usize).min(2)] += 1;
+                assert_eq!(got >> j & 1 == 1, ph[j] > 0.0);
+            }
+            s0 += ph[0];
+            s3 += ph[3];
+            s03 += ph[0] * ph[3];
+        }
+        for (j, f) in freq.iter().enumerate() {
+            let l = if faint.contains(&j) { lam[j] } else { 0.0 };
+            let p = [(-l).exp(), l * (-l).exp(), 1.0 - (1.0 + l) * (-l).exp()];
+            for k in 0..3 {
+                let want = p[k] * n as f64;
+                let got = f[k] as f64;
+                assert!((got - want).abs() <= 6.0 * want.sqrt() + 1.0, "pixel {j}, {k} photons: {got} vs {want}");
+            }
+        }
+        let nf = n as f64;
+        let cov = s03 / nf - (s0 / nf) * (s3 / nf);
+        assert!(cov.abs() < 6.0 * (lam[0] * lam[3] / nf).sqrt(), "{cov}");
+    }
+
+    #[test]
     fn the_alias_table_draws_the_rounded_clipped_gaussian() {
         let mut rng = SmallRng::seed_from_u64(9);
         for (level, sd, sat) in [(35.0, 5.385, 4095.0), (3.2, 2.0, 4095.0), (4093.0, 3.0, 4095.0), (7.0, 0.0, 10.0)] {
