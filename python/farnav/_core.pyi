@@ -523,7 +523,8 @@ class SimCanvas:
     def shape(self) -> tuple[int, int]:
         """(rows, cols)."""
     def signal(self) -> npt.NDArray[np.float64]:
-        """A copy of the expected signal drawn so far, (rows, cols), DN."""
+        """A copy of the expected signal drawn so far, (rows, cols), DN (the frame's readout
+        then reads the whole image instead of a band at a time: the same frame, slower)."""
     def clear(self) -> None:
         """Zero what was drawn."""
     def draw_stamps(self, x_start: _ArrayLike, y_start: _ArrayLike, x_end: _ArrayLike,

@@ -198,7 +198,7 @@ impl PySimCanvas {
     }
 
     /// The expected signal drawn so far (a copy), DN, (rows, cols).
-    fn signal<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    fn signal<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let (w, h) = self.inner.size();
         let arr = Array2::from_shape_vec((h, w), self.inner.signal().to_vec()).map_err(value_err)?;
         Ok(arr.into_pyarray(py))

@@ -59,7 +59,7 @@ pub fn read_out(
     hot: &[(usize, usize, f64)],
     seed: u64,
 ) -> Result<Vec<u16>, SimError> {
-    read_out_blocks(signal_dn, width, height, p, vignetting, static_bg, hot, seed, None)
+    read_out_whole(signal_dn, width, height, p, vignetting, static_bg, hot, seed)
 }
 
 fn check(n: usize, p: &Readout, vignetting: Option<&[f64]>, static_bg: Option<&[f64]>) -> Result<(), SimError> {
@@ -119,11 +119,39 @@ impl Blocks {
     }
 }
 
-/// [`read_out`], taking the blocks `blocks` does not mark as pure background (they must hold
-/// no signal); the extras' blocks are marked here. Without `blocks`, every pixel is read.
-/// The same draws in the same order as without, so the same frame for the same seed.
+/// What every readout sets up first: the generator, the extras it draws, the flat background's
+/// table.
+struct Setup {
+    rng: SmallRng,
+    extras: Vec<(usize, f64)>,
+    table: RoundedGaussian,
+    read2: f64,
+    sat: f64,
+}
+
+impl Setup {
+    fn new(
+        width: usize,
+        height: usize,
+        p: &Readout,
+        vignetting: Option<&[f64]>,
+        static_bg: Option<&[f64]>,
+        hot: &[(usize, usize, f64)],
+        seed: u64,
+    ) -> Result<Self, SimError> {
+        check(width * height, p, vignetting, static_bg)?;
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let sat = p.saturation.clamp(0.0, 65535.0);
+        let read2 = p.read_noise_dn * p.read_noise_dn;
+        let extras = extras(width, height, p, hot, &mut rng);
+        let table = flat_table(p, read2, sat);
+        Ok(Setup { rng, extras, table, read2, sat })
+    }
+}
+
+/// [`read_out`]: every pixel read, block by block in row-major order.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn read_out_blocks(
+fn read_out_whole(
     signal_dn: &[f64],
     width: usize,
     height: usize,
@@ -132,44 +160,17 @@ pub(crate) fn read_out_blocks(
     static_bg: Option<&[f64]>,
     hot: &[(usize, usize, f64)],
     seed: u64,
-    blocks: Option<&mut Blocks>,
 ) -> Result<Vec<u16>, SimError> {
     let n = width * height;
     if signal_dn.len() != n {
         return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
     }
-    check(n, p, vignetting, static_bg)?;
-    let mut rng = SmallRng::seed_from_u64(seed);
-    let sat = p.saturation.clamp(0.0, 65535.0);
-    let read2 = p.read_noise_dn * p.read_noise_dn;
-    let extras = extras(width, height, p, hot, &mut rng);
+    let Setup { mut rng, extras, table, read2, sat } = Setup::new(width, height, p, vignetting, static_bg, hot, seed)?;
     let flat = vignetting.is_none() && static_bg.is_none();
     let bg_at = |i: usize| background_at(p, vignetting, static_bg, i);
-    let table = flat_table(p, read2, sat);
     let mut out = vec![0u16; n];
     let px = Pixels { extras: &extras, table: &table, p, read2, sat };
     let mut cur = Carry::new(&extras);
-    if let Some(b) = blocks.filter(|b| flat && b.touched.len() == b.per_row * height) {
-        for &(i, _) in &extras {
-            b.mark(i % width, i % width + 1, i / width, i / width + 1);
-        }
-        // Blocks in row-major order are consecutive pixels: untouched ones in a row (across
-        // rows too) are read in one run.
-        let mut run_lo = 0;
-        for y in 0..height {
-            for k in 0..b.per_row {
-                let lo = y * width + k * BLOCK_PX;
-                let hi = (lo + BLOCK_PX).min((y + 1) * width);
-                if b.touched[y * b.per_row + k] {
-                    cur.background(&table, &mut out[run_lo..lo], &mut rng);
-                    px.fill_flat(lo, &signal_dn[lo..hi], &mut out, &mut rng, &mut cur);
-                    run_lo = hi;
-                }
-            }
-        }
-        cur.background(&table, &mut out[run_lo..n], &mut rng);
-        return Ok(out);
-    }
     // The blocks of the canvas's pass, so that both give the same frame for a seed.
     for y in 0..height {
         for lo in (y * width..(y + 1) * width).step_by(BLOCK_PX) {
@@ -181,6 +182,67 @@ pub(crate) fn read_out_blocks(
             }
         }
     }
+    Ok(out)
+}
+
+/// Rows a canvas's readout completes and reads at a time ([`read_out_banded`]): 16 rows of a
+/// 752 px frame are 96 kB of signal, which stay in the cache from drawing to reading.
+pub(crate) const BAND_ROWS: usize = 16;
+
+/// [`read_out`] of a canvas on a flat background, band of [`BAND_ROWS`] rows by band:
+/// `complete(band, y0, y1)` first adds the signal of rows `y0..y1` into `band` (their
+/// row-major image, zero on entry, at least `(y1 - y0) * width` long), then the band's blocks
+/// are read in row-major order, those `blocks` does not mark straight from the table (they must
+/// hold no signal) and the marked ones from `band`, which is zeroed there as it is read; the
+/// blocks are left unmarked. The extras' blocks are marked here. The same draws in the same
+/// order as [`read_out`] of the whole signal, so the same frame for the same seed.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn read_out_banded(
+    band: &mut [f64],
+    width: usize,
+    height: usize,
+    p: &Readout,
+    hot: &[(usize, usize, f64)],
+    seed: u64,
+    blocks: &mut Blocks,
+    mut complete: impl FnMut(&mut [f64], usize, usize),
+) -> Result<Vec<u16>, SimError> {
+    let n = width * height;
+    if band.len() < BAND_ROWS.min(height) * width {
+        return Err(SimError::Length { what: "band", expected: BAND_ROWS.min(height) * width, got: band.len() });
+    }
+    if blocks.touched.len() != blocks.per_row * height || blocks.per_row != width.div_ceil(BLOCK_PX) {
+        return Err(SimError::Length { what: "blocks", expected: width.div_ceil(BLOCK_PX) * height, got: blocks.touched.len() });
+    }
+    let Setup { mut rng, extras, table, read2, sat } = Setup::new(width, height, p, None, None, hot, seed)?;
+    for &(i, _) in &extras {
+        blocks.mark(i % width, i % width + 1, i / width, i / width + 1);
+    }
+    let mut out = vec![0u16; n];
+    let px = Pixels { extras: &extras, table: &table, p, read2, sat };
+    let mut cur = Carry::new(&extras);
+    // Blocks in row-major order are consecutive pixels: untouched ones in a row (across rows
+    // too) are read in one run.
+    let mut run_lo = 0;
+    for y0 in (0..height).step_by(BAND_ROWS) {
+        let y1 = (y0 + BAND_ROWS).min(height);
+        complete(band, y0, y1);
+        for y in y0..y1 {
+            for k in 0..blocks.per_row {
+                let lo = y * width + k * BLOCK_PX;
+                let hi = (lo + BLOCK_PX).min((y + 1) * width);
+                if std::mem::take(&mut blocks.touched[y * blocks.per_row + k]) {
+                    cur.background(&table, &mut out[run_lo..lo], &mut rng);
+                    let sig = &mut band[lo - y0 * width..hi - y0 * width];
+                    px.fill_flat(lo, sig, &mut out, &mut rng, &mut cur);
+                    sig.fill(0.0);
+                    run_lo = hi;
+                }
+            }
+        }
+    }
+    cur.background(&table, &mut out[run_lo..n], &mut rng);
+    blocks.any = false;
     Ok(out)
 }
 
@@ -396,18 +458,13 @@ fn read_out_plain(
     if signal_dn.len() != n {
         return Err(SimError::ImageSize { expected: n, got: signal_dn.len() });
     }
-    check(n, p, vignetting, static_bg)?;
+    let Setup { mut rng, extras, table, read2, sat } = Setup::new(width, height, p, vignetting, static_bg, hot, seed)?;
     let g = p.gain_dn_per_e;
-    let mut rng = SmallRng::seed_from_u64(seed);
-    let sat = p.saturation.clamp(0.0, 65535.0);
-    let read2 = p.read_noise_dn * p.read_noise_dn;
-    let extras = extras(width, height, p, hot, &mut rng);
     let flat = vignetting.is_none() && static_bg.is_none();
     let bg_at = |i: usize| background_at(p, vignetting, static_bg, i);
     let mut out = vec![0u16; n];
     // Pixels with nothing but the flat background: their quantised value drawn directly from
     // its discrete distribution (the same law as rounding level + sd * z).
-    let table = flat_table(p, read2, sat);
     if flat {
         for o in out.iter_mut() {
             *o = table.sample(&mut rng);

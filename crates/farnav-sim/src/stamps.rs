@@ -89,34 +89,42 @@ pub fn draw_stamps(
     defocus_radius_px: f64,
     max_blur_steps: usize,
 ) -> Result<Vec<f64>, SimError> {
-    draw_stamps_marking(image, width, height, sources, sigma_px, offsets, defocus_radius_px, max_blur_steps, |_| {})
+    if image.len() != width * height {
+        return Err(SimError::ImageSize { expected: width * height, got: image.len() });
+    }
+    let (w, h) = (width as i64, height as i64);
+    render_stamps(sources, sigma_px, offsets, defocus_radius_px, max_blur_steps, |st: &Stamp<'_>| {
+        for r in 0..st.size {
+            let yy = st.y0 + r as i64;
+            for c in 0..st.size {
+                let xx = st.x0 + c as i64;
+                if yy >= 0 && yy < h && xx >= 0 && xx < w {
+                    image[(yy * w + xx) as usize] += st.values[r * st.size + c];
+                }
+            }
+        }
+    })
 }
 
-/// The part of the frame a stamp was added to: columns `x0..x1`, rows `y0..y1` (clipped).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct StampBox {
-    pub x0: usize,
-    pub x1: usize,
-    pub y0: usize,
-    pub y1: usize,
+/// One source's stamp: `size` x `size` values (DN, row-major) with its top-left pixel at column
+/// `x0`, row `y0` of the frame (the stamp may reach past its borders).
+pub(crate) struct Stamp<'a> {
+    pub x0: i64,
+    pub y0: i64,
+    pub size: usize,
+    pub values: &'a [f64],
 }
 
-/// [`draw_stamps`], telling `mark` the box of every stamp that reached the frame.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn draw_stamps_marking(
-    image: &mut [f64],
-    width: usize,
-    height: usize,
+/// The stamps of [`draw_stamps`], handed to `emit` one by one in order of their rows (sources
+/// that are not finite get none, and a peak of 0); each stamp's largest value, DN.
+pub(crate) fn render_stamps(
     sources: &[Source],
     sigma_px: f64,
     offsets: &[(f64, f64)],
     defocus_radius_px: f64,
     max_blur_steps: usize,
-    mut mark: impl FnMut(StampBox),
+    mut emit: impl FnMut(&Stamp<'_>),
 ) -> Result<Vec<f64>, SimError> {
-    if image.len() != width * height {
-        return Err(SimError::ImageSize { expected: width * height, got: image.len() });
-    }
     if !(sigma_px > 0.0 && sigma_px.is_finite()) {
         return Err(SimError::Parameter { what: "sigma_px", value: sigma_px });
     }
@@ -152,9 +160,9 @@ pub(crate) fn draw_stamps_marking(
     let mut ex = vec![0.0; size + 1];
     let mut ey = vec![0.0; size + 1];
     let mut stamp = vec![0.0; size * size];
-    let (w, h) = (width as i64, height as i64);
+    let mut values = vec![0.0; size * size];
     let table = erf_table();
-    // Stamps drawn in row order: the frame (3.5 MB at 752 x 580) does not fit in cache, and
+    // Stamps in row order: the frame (3.5 MB at 752 x 580) does not fit in cache, and
     // neighbours in y share the rows a stamp adds into, which sources in catalog order do not.
     peaks.resize(sources.len(), 0.0);
     let mut order: Vec<usize> = (0..sources.len()).filter(|&i| finite(&sources[i])).collect();
@@ -201,23 +209,12 @@ pub(crate) fn draw_stamps_marking(
                 }
             }
         }
-        let (xa, xb) = (x0.clamp(0, w), (x0 + size as i64).clamp(0, w));
-        let (ya, yb) = (y0.clamp(0, h), (y0 + size as i64).clamp(0, h));
-        if xa < xb && ya < yb {
-            mark(StampBox { x0: xa as usize, x1: xb as usize, y0: ya as usize, y1: yb as usize });
-        }
         let mut peak = f64::NEG_INFINITY;
-        for r in 0..size {
-            let yy = y0 + r as i64;
-            for c in 0..size {
-                let v = stamp[r * size + c] * weight;
-                peak = peak.max(v);
-                let xx = x0 + c as i64;
-                if yy >= 0 && yy < h && xx >= 0 && xx < w {
-                    image[(yy * w + xx) as usize] += v;
-                }
-            }
+        for (v, &st) in values.iter_mut().zip(&stamp) {
+            *v = st * weight;
+            peak = peak.max(*v);
         }
+        emit(&Stamp { x0, y0, size, values: &values });
         peaks[at] = peak;
     }
     Ok(peaks)
