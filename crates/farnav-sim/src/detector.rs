@@ -302,10 +302,18 @@ impl Carry {
             }
         }
         let mut pairs = it.into_slice().chunks_exact_mut(2);
-        for pair in &mut pairs {
-            let r = rng.next_u64();
-            pair[0] = table.at(r as u32);
-            pair[1] = table.at((r >> 32) as u32);
+        if let Ok(cells) = <&[u64; 256]>::try_from(table.cells.as_slice()) {
+            for pair in &mut pairs {
+                let r = rng.next_u64();
+                pair[0] = RoundedGaussian::at_256(cells, r as u32);
+                pair[1] = RoundedGaussian::at_256(cells, (r >> 32) as u32);
+            }
+        } else {
+            for pair in &mut pairs {
+                let r = rng.next_u64();
+                pair[0] = table.at(r as u32);
+                pair[1] = table.at((r >> 32) as u32);
+            }
         }
         for o in pairs.into_remainder() {
             *o = self.sample(table, rng);
@@ -535,7 +543,9 @@ impl RoundedGaussian {
         let lo = ((level - 10.0 * sd).floor().max(0.0)) as i64;
         let hi = ((level + 10.0 * sd).ceil().min(sat)).max(lo as f64) as i64;
         let m = (hi - lo + 1) as usize;
-        let cells_n = m.next_power_of_two().max(2);
+        // At least 256 cells: the usual table (sd < 12 DN) is then exactly 256, which the
+        // background's loop indexes with the top byte, without a bounds check.
+        let cells_n = m.next_power_of_two().max(256);
         let shift = 32 - cells_n.trailing_zeros();
         let cdf = |x: f64| -> f64 {
             if sd > 0.0 {
@@ -588,6 +598,13 @@ impl RoundedGaussian {
         let c = self.cells[j & (self.cells.len() - 1)];
         let t = x & ((1u32 << self.shift) - 1);
         if (t as u64) < (c >> 32) { (c >> 16) as u16 } else { c as u16 }
+    }
+
+    /// [`RoundedGaussian::at`] of a table of 256 cells.
+    #[inline(always)]
+    fn at_256(cells: &[u64; 256], x: u32) -> u16 {
+        let c = cells[(x >> 24) as usize];
+        if u64::from(x & 0x00ff_ffff) < (c >> 32) { (c >> 16) as u16 } else { c as u16 }
     }
 
     /// One value from a fresh 64-bit draw (half of it unused: for the plain reference).
