@@ -3,21 +3,28 @@
 1. One worker: a run of N far-16km frames simulated in memory (fast renderer), tracked in robust
    mode and scored (``farnav.campaign.tasks.run_task``, what a campaign worker does), against
    decoding the same frames from PNG alone (``farnav.frames.read_frame``, written beforehand by
-   ``farnav simulate`` with the same renderer). Goal: ratio <= 1.0. The two are timed
-   alternately, twice each, and the better of each pair is kept (the machine is shared).
+   ``farnav simulate`` with the same renderer). Goal: ratio <= 1.0. The two alternate,
+   ``--repeats`` times each, and the median of the paired ratios is quoted (the machine is a
+   shared VM whose speed drifts by 10-20 % within minutes); and interleaved frame by frame (one
+   PNG frame decoded after each frame of the task, the CPU time of each summed), which cancels
+   that drift.
 2. Scaling: the same campaign of R runs on a LocalCluster of one worker and of two workers (one
-   thread each); submission to last result. Goal: two workers >= 1.8 x one.
+   thread each), alternating on fresh clusters; submission to last result; the median of the
+   paired ratios. Goal: two workers >= 1.8 x one.
 3. The ARGON campaign (``farnav campaign --preset argon``), both modes, two workers: wall time
    (only with ``--argon``; it takes minutes).
 
-    python benchmarks/campaign.py [--frames 1000] [--runs 8] [--run-frames 150] [--argon]
+    python benchmarks/campaign.py [--frames 1000] [--repeats 5] [--runs 8] [--run-frames 150]
+                                  [--argon | --argon-wall-s S]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -41,8 +48,9 @@ def _spec(frames: int, seeds: list[int], modes: list[str], renderer: str = "fast
                                "run": [{"preset": "far-16km", "seeds": seeds}]})
 
 
-def bench_one_worker(n_frames: int, tmp: Path) -> dict:
+def bench_one_worker(n_frames: int, tmp: Path, repeats: int) -> dict:
     from farnav import simulate
+    from farnav.campaign import tasks
     from farnav.campaign.tasks import run_task
     from farnav.frames import read_frame
 
@@ -65,35 +73,65 @@ def bench_one_worker(n_frames: int, tmp: Path) -> dict:
         res = run_task(run, ("robust",), "fast")
         return time.perf_counter() - t0, time.process_time() - c0, res
 
-    d1, dc1 = decode()
-    t1, tc1, res = task()
-    d2, dc2 = decode()
-    t2, tc2, _ = task()
-    dec, sim = min(d1, d2), min(t1, t2)
-    dec_cpu, sim_cpu = min(dc1, dc2), min(tc1, tc2)
+    def interleaved() -> float:
+        """The task with one PNG frame decoded after each of its frames: CPU time of the task
+        (less the decoding) over that of the decoding, both taken in the same milliseconds."""
+        decoding = [0.0]
+        pngs = itertools.cycle(frames)
+        plain = tasks.simulated_frames
+
+        def with_decoding(sim):
+            for fr in plain(sim):
+                yield fr
+                c = time.process_time()
+                read_frame(next(pngs))
+                decoding[0] += time.process_time() - c
+
+        tasks.simulated_frames = with_decoding
+        try:
+            c0 = time.process_time()
+            run_task(run, ("robust",), "fast")
+            total = time.process_time() - c0
+        finally:
+            tasks.simulated_frames = plain
+        return (total - decoding[0]) / decoding[0]
+
+    pairs = []
+    for _ in range(repeats):
+        d, dc = decode()
+        t, tc, res = task()
+        pairs.append({"decode_s": d, "decode_cpu_s": dc, "task_s": t, "task_cpu_s": tc})
+    mixed = [interleaved() for _ in range(repeats)]
+    med = {k: statistics.median(p[k] for p in pairs) for k in pairs[0]}
     m = res["metrics"]["robust"]
-    return {"frames": len(frames), "decode_s": dec, "task_s": sim, "ratio": sim / dec,
-            "decode_cpu_s": dec_cpu, "task_cpu_s": sim_cpu, "cpu_ratio": sim_cpu / dec_cpu,
-            "hit_rate_pct": m["hit_rate_pct"], "pairs": [(d1, t1), (d2, t2)]}
+    return {"frames": len(frames), **med, "interleaved": mixed,
+            "interleaved_ratio": statistics.median(mixed),
+            "ratio": statistics.median(p["task_s"] / p["decode_s"] for p in pairs),
+            "cpu_ratio": statistics.median(p["task_cpu_s"] / p["decode_cpu_s"] for p in pairs),
+            "cpu_ratios": [p["task_cpu_s"] / p["decode_cpu_s"] for p in pairs],
+            "hit_rate_pct": m["hit_rate_pct"], "repeats": repeats}
 
 
-def bench_scaling(n_runs: int, run_frames: int, tmp: Path) -> dict:
+def bench_scaling(n_runs: int, run_frames: int, tmp: Path, repeats: int) -> dict:
     """Submission to last result on warm workers (imports and catalog loaded by a first, tiny
-    campaign on the same cluster), so that the figure is the throughput, not the start-up."""
+    campaign on the same cluster), so that the figure is the throughput, not the start-up. One
+    worker and two alternate, ``repeats`` times each, each on a fresh cluster; the speed-up is
+    the median of the paired ratios."""
     from farnav.campaign.engine import open_client, run_tasks
 
     spec = _spec(run_frames, list(range(1, n_runs + 1)), ["robust"])
-    out: dict[int, list[float]] = {}
-    for w in (1, 2):
-        with open_client(None, w) as (client, info):
-            run_tasks(_spec(2, list(range(100, 100 + w)), ["robust"]), client, info,
-                      progress=False)
-            for _ in range(2):
+    out: dict[int, list[float]] = {1: [], 2: []}
+    for _ in range(repeats):
+        for w in (1, 2):
+            with open_client(None, w) as (client, info):
+                run_tasks(_spec(2, list(range(100, 100 + w)), ["robust"]), client, info,
+                          progress=False)
                 run_tasks(spec, client, info, progress=False)
-                out.setdefault(w, []).append(info.wall_time_s)
-    one, two = min(out[1]), min(out[2])
-    return {"runs": n_runs, "run_frames": run_frames, "one_s": one, "two_s": two,
-            "speedup": one / two, "all": out}
+                out[w].append(info.wall_time_s)
+    ratios = [a / b for a, b in zip(out[1], out[2])]
+    return {"runs": n_runs, "run_frames": run_frames, "one_s": statistics.median(out[1]),
+            "two_s": statistics.median(out[2]), "speedup": statistics.median(ratios),
+            "ratios": ratios, "all": out}
 
 
 def bench_argon(tmp: Path) -> dict:
@@ -122,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--argon-wall-s", type=float, default=None,
                     help="quote an ARGON wall time measured separately instead of running it")
     ap.add_argument("--no-scaling", action="store_true", help="skip the scaling measurement")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="alternations of each pair measured (medians are quoted)")
     ap.add_argument("--out", type=Path, default=HERE / "campaign.md")
     a = ap.parse_args(argv)
     lines = ["# Campaign throughput", "",
@@ -131,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         print("one worker ...", file=sys.stderr)
-        r = bench_one_worker(a.frames, tmp)
+        r = bench_one_worker(a.frames, tmp, a.repeats)
         nf = r["frames"]
         lines += ["## One worker: simulate + track + score against PNG decoding", "",
                   "| | frames | wall s | wall ms / frame | CPU s | CPU ms / frame |",
@@ -142,22 +182,30 @@ def main(argv: list[str] | None = None) -> int:
                   f"| simulate in memory + track (robust) + score | {nf} | "
                   f"{r['task_s']:.2f} | {1e3 * r['task_s'] / nf:.2f} | {r['task_cpu_s']:.2f} | "
                   f"{1e3 * r['task_cpu_s'] / nf:.2f} |", "",
-                  f"Ratio task / decode: CPU time {r['cpu_ratio']:.2f}, wall time "
+                  f"Ratio task / decode: CPU time **{r['cpu_ratio']:.2f}**, wall time "
                   f"{r['ratio']:.2f} (goal <= 1.0: "
                   f"{'met' if r['cpu_ratio'] <= 1.0 else 'missed'} in CPU time, which a loaded "
-                  f"machine disturbs far less than wall time); each timed twice, alternately, "
-                  f"best of each kept; wall (decode, task): "
-                  f"{', '.join(f'({d:.1f} s, {t:.1f} s)' for d, t in r['pairs'])}; "
-                  f"robust hit rate {r['hit_rate_pct']:.2f} %. The task includes building the "
-                  "world (orbit, catalog) and the pipeline.", ""]
-        s = None if a.no_scaling else bench_scaling(a.runs, a.run_frames, tmp)
+                  f"machine disturbs less than wall time): medians of {r['repeats']} paired "
+                  f"measurements, decode and task alternately (times in the table are medians "
+                  f"too); the CPU-time ratios of the pairs: "
+                  f"{', '.join(f'{x:.2f}' for x in r['cpu_ratios'])}; robust hit rate "
+                  f"{r['hit_rate_pct']:.2f} %. The task includes building the world (orbit, "
+                  "catalog) and the pipeline.", "",
+                  f"Interleaved, frame by frame (the task with one PNG frame decoded after each "
+                  f"of its frames, CPU time of each summed over the same run, so that both see "
+                  f"the machine in the same state): **{r['interleaved_ratio']:.2f}**, the "
+                  f"median of {len(r['interleaved'])} runs "
+                  f"({', '.join(f'{x:.2f}' for x in r['interleaved'])}).", ""]
+        s = None if a.no_scaling else bench_scaling(a.runs, a.run_frames, tmp, a.repeats)
         lines += [] if s is None else ["## Scaling: one worker against two", "",
                   f"{s['runs']} far-16km runs of {s['run_frames']} frames, robust mode, "
-                  "LocalCluster, warm workers, submission to last result, best of two:", "",
+                  "LocalCluster, warm workers, submission to last result, medians of "
+                  f"{len(s['ratios'])} alternations on fresh clusters:", "",
                   "| workers | s |", "|---|---|", f"| 1 | {s['one_s']:.2f} |",
                   f"| 2 | {s['two_s']:.2f} |", "",
                   f"Speed-up {s['speedup']:.2f} (goal >= 1.8: "
-                  f"{'met' if s['speedup'] >= 1.8 else 'missed'}); all runs "
+                  f"{'met' if s['speedup'] >= 1.8 else 'missed'}; the median of the paired "
+                  f"ratios {', '.join(f'{x:.2f}' for x in s['ratios'])}); all runs "
                   f"{ {k: [round(x, 1) for x in v] for k, v in s['all'].items()} }.", ""]
         if a.argon_wall_s is not None:
             lines += ["## The ARGON campaign", "",
