@@ -233,3 +233,21 @@ def test_a_bad_patch_is_an_input_error_and_changes_nothing():
     assert not canvas.signal().any()
     canvas.add_patch(np.ones((3, 4)), 18, -1)               # clipped to 2 x 2
     assert canvas.signal().sum() == 4.0 and canvas.signal()[0:2, 18:20].sum() == 4.0
+
+
+def test_simulate_with_the_fast_renderer_writes_the_same_sequence_but_its_images(tmp_path):
+    from farnav.cli import main
+    from farnav.frames import read_frame
+
+    ref, fast = tmp_path / "ref", tmp_path / "fast"
+    args = ["-q", "simulate", "--preset", "far-16km", "--frames", "4"]
+    assert main([*args, str(ref)]) == 0
+    assert main([*args, "--renderer", "fast", str(fast)]) == 0
+    for name in ("truth.csv", "telemetry.csv", "camera.toml", "scenario.toml"):
+        assert (ref / name).read_bytes() == (fast / name).read_bytes(), name
+    a, b = read_frame(ref / "frames" / "000002.png"), read_frame(fast / "frames" / "000002.png")
+    assert a.shape == b.shape and a.dtype == b.dtype and not np.array_equal(a, b)
+    # The same scene under independent noise: the same background level, and the pixels agree
+    # where the stars and the target are (correlation about 0.8; noise alone gives 0).
+    assert abs(float(np.median(a)) - float(np.median(b))) <= 1.0
+    assert np.corrcoef(a.ravel().astype(float), b.ravel().astype(float))[0, 1] > 0.6

@@ -50,7 +50,8 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
         out = a.out
     if a.seed is not None or a.frames is not None:
         scenario = simulate.override(scenario, seed=a.seed, n_frames=a.frames)
-    written = simulate.simulate(scenario, out, progress=not a.quiet)
+    written = simulate.simulate(scenario, out, progress=not a.quiet,
+                                fast_render=a.renderer == "fast")
     for path in written:
         print(path)
     return 0
@@ -183,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", default=None, help="a named preset (see farnav presets)")
     s.add_argument("--seed", type=int, default=None, help="override the scenario seed")
     s.add_argument("--frames", type=int, default=None, help="override the number of frames")
+    s.add_argument("--renderer", choices=("reference", "fast"), default="reference",
+                   help="reference: the numpy renderer (default); fast: the Rust one campaigns "
+                        "use (the same truth, statistically equal images)")
     s.set_defaults(func=_cmd_simulate)
 
     pr = sub.add_parser("presets", help="list the simulator presets")

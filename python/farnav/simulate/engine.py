@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -613,6 +615,10 @@ def iter_frames(sim: SequenceSimulator) -> Iterator[tuple[int, np.ndarray, dict]
         yield k, img, info
 
 
+_FRAME_WRITERS = 2
+"""Threads encoding a sequence's frames while the next ones render."""
+
+
 def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True) -> Path:
     """Render every frame of ``sim`` into the sequence directory ``out_dir``."""
     from tqdm import tqdm
@@ -629,13 +635,21 @@ def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True)
     tel_rows: list[list[str]] = []
     truth_rows: list[list[str]] = []
     label = sim.name or sc.sequence.name
-    for k in tqdm(range(sim.n_frames), desc=f"simulate {label}", unit="frame",
-                  disable=not progress, leave=False):
-        rel = f"frames/{k:06d}{suffix}"
-        img, info = sim.render(k)
-        write_frame(out_dir / rel, img)
-        tel_rows.append(sim.telemetry_row(k, rel))
-        truth_rows.append(sim.truth_row(k, rel, info))
+    # Frames are encoded by threads while the next ones render (the encoders and the Rust
+    # renderer release the GIL); at most a few wait, so memory stays bounded.
+    with ThreadPoolExecutor(max_workers=_FRAME_WRITERS) as pool:
+        waiting: deque = deque()
+        for k in tqdm(range(sim.n_frames), desc=f"simulate {label}", unit="frame",
+                      disable=not progress, leave=False):
+            rel = f"frames/{k:06d}{suffix}"
+            img, info = sim.render(k)
+            waiting.append(pool.submit(write_frame, out_dir / rel, img))
+            while len(waiting) > 2 * _FRAME_WRITERS:
+                waiting.popleft().result()
+            tel_rows.append(sim.telemetry_row(k, rel))
+            truth_rows.append(sim.truth_row(k, rel, info))
+        for f in waiting:
+            f.result()
     _write_csv(out_dir / "telemetry.csv", spec.TELEMETRY_COLUMNS, tel_rows)
     _write_csv(out_dir / "truth.csv", spec.TRUTH_COLUMNS + TRUTH_EXTRA_COLUMNS, truth_rows)
     _write_csv(out_dir / "maneuvers.csv", MANEUVER_COLUMNS, sim.maneuver_rows())
@@ -649,11 +663,14 @@ def write_sequence(sim: SequenceSimulator, out_dir: Path, progress: bool = True)
     return out_dir
 
 
-def simulate(scenario: Scenario, out_dir: str | Path, progress: bool = True) -> list[Path]:
+def simulate(scenario: Scenario, out_dir: str | Path, progress: bool = True,
+             fast_render: bool = False) -> list[Path]:
     """Render a scenario into sequence directories.
 
     A single-sequence scenario is written into ``out_dir`` itself; a campaign writes one
-    sequence per day into ``out_dir/<day name>``.
+    sequence per day into ``out_dir/<day name>``. ``fast_render``: draw and read out the frames
+    in Rust (``farnav._core``, what campaigns use: the same truth, statistically equal images)
+    instead of the numpy reference.
 
     Returns:
         The sequence directories written, in order.
@@ -662,7 +679,7 @@ def simulate(scenario: Scenario, out_dir: str | Path, progress: bool = True) -> 
 
     out = Path(out_dir)
     check_writable_dir(out, option="output directory")
-    world = World(scenario)
+    world = World(scenario, fast_render=fast_render)
     written = []
     for day, (name, _, _, _) in enumerate(world.days):
         sim = SequenceSimulator(world, day)
