@@ -271,3 +271,20 @@ def test_large_frame_star_density_matches_vbs():
     density_small = a["n_stars_visible"] / (752 * 580)
     density_big = b["n_stars_visible"] / (2048 * 2048)
     assert 0.4 < density_big / density_small < 2.5
+
+
+def test_roi_local_maxima_are_those_of_scipys_maximum_filter():
+    # Frames of every small size with plateaus (few levels) and thresholds across their range,
+    # against image == maximum_filter(image, 3, mode="nearest") & image > thr.
+    from scipy import ndimage
+
+    from farnav.simulate.render import _local_maxima_above
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(1, 30, 2))
+        img = (rng.integers(0, 6, (h, w)) * rng.integers(1, 900)).astype(np.uint16)
+        thr = float(rng.uniform(-1.0, 3000.0))
+        mx = ndimage.maximum_filter(img, size=3, mode="nearest")
+        want = np.flatnonzero(((img == mx) & (img > thr)).ravel())
+        np.testing.assert_array_equal(_local_maxima_above(img, thr), want)

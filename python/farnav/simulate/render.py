@@ -345,6 +345,26 @@ def draw_target(sensor: Sensor, signal_dn: np.ndarray, start: np.ndarray, end: n
     return spill
 
 
+def _local_maxima_above(image: np.ndarray, thr: float) -> np.ndarray:
+    """Flat indices, ascending, of the pixels above ``thr`` that are at least as bright as
+    their eight neighbours: ``image == maximum_filter(image, 3, mode="nearest")`` there (at the
+    borders the replicated edge adds no other value), looked up for the few pixels above the
+    threshold only instead of filtering the whole frame."""
+    above = np.flatnonzero((image > thr).ravel())
+    if above.size == 0:
+        return above
+    h, w = image.shape
+    padded = np.pad(image, 1, mode="edge")
+    y, x = np.divmod(above, w)
+    v = image.ravel()[above]
+    keep = np.ones(above.size, bool)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy != 1 or dx != 1:
+                keep &= padded[y + dy, x + dx] <= v
+    return above[keep]
+
+
 def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
                 noise_sigma_dn: float) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
     """Keep windows around the brightest local maxima and set every other pixel to exactly 0.
@@ -368,8 +388,7 @@ def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
     """
     h, w = image.shape
     thr = floor_dn + cfg.threshold_sigma * noise_sigma_dn
-    mx = ndimage.maximum_filter(image, size=3, mode="nearest")
-    cand = np.flatnonzero(((image == mx) & (image > thr)).ravel())
+    cand = _local_maxima_above(image, thr)
     out = np.zeros_like(image)
     windows: list[tuple[int, int, int, int]] = []
     if cand.size == 0:
