@@ -402,7 +402,8 @@ def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
     tops: list = []
     if cfg.per_object or cfg.anchor == "top":
         lab_img, _ = ndimage.label(image > thr, structure=np.ones((3, 3), bool))
-        tops = ndimage.find_objects(lab_img)
+        if cfg.anchor == "top":
+            tops = ndimage.find_objects(lab_img)
         labels = lab_img.ravel()
     rows = min(cfg.size_px, cfg.max_rows)
     for idx in cand[order]:
