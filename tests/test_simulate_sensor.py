@@ -287,4 +287,4 @@ def test_roi_local_maxima_are_those_of_scipys_maximum_filter():
         thr = float(rng.uniform(-1.0, 3000.0))
         mx = ndimage.maximum_filter(img, size=3, mode="nearest")
         want = np.flatnonzero(((img == mx) & (img > thr)).ravel())
-        np.testing.assert_array_equal(_local_maxima_above(img, thr), want)
+        np.testing.assert_array_equal(_local_maxima_above(img, img > thr), want)

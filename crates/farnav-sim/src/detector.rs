@@ -170,7 +170,7 @@ fn read_out_whole(
     let bg_at = |i: usize| background_at(p, vignetting, static_bg, i);
     let mut out = vec![0u16; n];
     let px = Pixels { extras: &extras, table: &table, p, read2, sat };
-    let mut cur = Carry::new(&extras);
+    let mut cur = Carry::new();
     // The blocks of the canvas's pass, so that both give the same frame for a seed.
     for y in 0..height {
         for lo in (y * width..(y + 1) * width).step_by(BLOCK_PX) {
@@ -220,7 +220,7 @@ pub(crate) fn read_out_banded(
     }
     let mut out = vec![0u16; n];
     let px = Pixels { extras: &extras, table: &table, p, read2, sat };
-    let mut cur = Carry::new(&extras);
+    let mut cur = Carry::new();
     // Blocks in row-major order are consecutive pixels: untouched ones in a row (across rows
     // too) are read in one run.
     let mut run_lo = 0;
@@ -258,18 +258,18 @@ fn flat_table(p: &Readout, read2: f64, sat: f64) -> RoundedGaussian {
     RoundedGaussian::new(flat_bg + p.bias_dn, (read2 + p.gain_dn_per_e * flat_bg).sqrt(), sat)
 }
 
-/// What a pass in pixel order carries from block to block: the next extra, and the unused
-/// half of the last 64-bit draw for the background table (one draw serves two pixels).
+/// What a pass in pixel order carries from block to block: the index of the next extra, and
+/// the unused half of the last 64-bit draw for the background table (one draw serves two
+/// pixels).
 struct Carry {
     e: usize,
-    next_extra: usize,
     /// `1 << 32 | bits` when 32 random bits are left over, else 0.
     spare: u64,
 }
 
 impl Carry {
-    fn new(extras: &[(usize, f64)]) -> Self {
-        Carry { e: 0, next_extra: extras.first().map_or(usize::MAX, |x| x.0), spare: 0 }
+    fn new() -> Self {
+        Carry { e: 0, spare: 0 }
     }
 
     /// One draw from the background table.
@@ -335,10 +335,9 @@ struct Pixels<'a> {
 
 impl Pixels<'_> {
     /// Pixels `lo..lo + sig.len()` (at most [`BLOCK_PX`], within a row; `sig` their expected
-    /// signal) on a flat background: first all from
-    /// the background table, as if the block held nothing; then every pixel that caught source
-    /// photons or holds an extra is drawn again as photons plus the Gaussian background's shot
-    /// and read noise plus extras, rounded. A pixel without either keeps its table value, which
+    /// signal) on a flat background: first all from the background table, as if the block held
+    /// nothing; then every pixel that caught source photons or holds an extra is drawn again as
+    /// photons plus the Gaussian background's shot and read noise plus extras, rounded. A pixel without either keeps its table value, which
     /// has the law of rounding level + sd * z; so a block that holds nothing draws what an
     /// untouched one does.
     ///
@@ -376,7 +375,6 @@ impl Pixels<'_> {
                 redraw |= 1 << j;
             }
         }
-        cur.next_extra = self.extras.get(cur.e).map_or(usize::MAX, |x| x.0);
         let flat_bg = self.p.sky_dn + self.p.dark_dn;
         while redraw != 0 {
             let j = redraw.trailing_zeros() as usize;
@@ -390,8 +388,8 @@ impl Pixels<'_> {
         }
     }
 
-    /// Pixels `lo..lo + sig.len()` on a background that varies from pixel to pixel (`bg_at`), in order:
-    /// each its own Poisson photons, Gaussian background, extras, then rounding.
+    /// Pixels `lo..lo + sig.len()` on a background that varies from pixel to pixel (`bg_at`), in
+    /// order: each its own Poisson photons, Gaussian background, extras, then rounding.
     fn fill_varying(
         &self,
         lo: usize,
@@ -412,7 +410,6 @@ impl Pixels<'_> {
             let photons = if s > 0.0 { poisson(s / g, rng) * g } else { 0.0 };
             *o = quantise(source_pixel(photons, bg_at(i), extra, self.p, self.read2, rng), self.sat);
         }
-        cur.next_extra = extras.get(cur.e).map_or(usize::MAX, |x| x.0);
     }
 }
 

@@ -345,15 +345,15 @@ def draw_target(sensor: Sensor, signal_dn: np.ndarray, start: np.ndarray, end: n
     return spill
 
 
-def _local_maxima_above(image: np.ndarray, thr: float) -> np.ndarray:
-    """Flat indices, ascending, of the pixels above ``thr`` that are at least as bright as
-    their eight neighbours: ``image == maximum_filter(image, 3, mode="nearest")`` there (at the
-    borders the replicated edge adds no other value), looked up for the few pixels above the
-    threshold only instead of filtering the whole frame."""
-    above = np.flatnonzero((image > thr).ravel())
+def _local_maxima_above(image: np.ndarray, above_thr: np.ndarray) -> np.ndarray:
+    """Flat indices, ascending, of the pixels where ``above_thr`` (a threshold's mask) holds and
+    that are at least as bright as their eight neighbours: ``image == maximum_filter(image, 3,
+    mode="nearest")`` there (at the borders the replicated edge adds no other value), looked up
+    for the few pixels above the threshold only instead of filtering the whole frame."""
+    above = np.flatnonzero(above_thr.ravel())
     if above.size == 0:
         return above
-    h, w = image.shape
+    w = image.shape[1]
     padded = np.pad(image, 1, mode="edge")
     y, x = np.divmod(above, w)
     v = image.ravel()[above]
@@ -388,7 +388,8 @@ def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
     """
     h, w = image.shape
     thr = floor_dn + cfg.threshold_sigma * noise_sigma_dn
-    cand = _local_maxima_above(image, thr)
+    above_thr = image > thr
+    cand = _local_maxima_above(image, above_thr)
     out = np.zeros_like(image)
     windows: list[tuple[int, int, int, int]] = []
     if cand.size == 0:
@@ -401,7 +402,7 @@ def roi_extract(image: np.ndarray, cfg: RoiConfig, floor_dn: float,
     taken: set[int] = set()
     tops: list = []
     if cfg.per_object or cfg.anchor == "top":
-        lab_img, _ = ndimage.label(image > thr, structure=np.ones((3, 3), bool))
+        lab_img, _ = ndimage.label(above_thr, structure=np.ones((3, 3), bool))
         if cfg.anchor == "top":
             tops = ndimage.find_objects(lab_img)
         labels = lab_img.ravel()
